@@ -1,0 +1,1 @@
+"""tsmap.app: files, flags and loops: datasets, config, pipeline, run folders, CLI."""

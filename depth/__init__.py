@@ -1,0 +1,1 @@
+"""tsmap.depth."""
