@@ -7,8 +7,15 @@ from pathlib import Path
 from typing import Protocol, runtime_checkable
 
 import numpy as np
-
-from tsmap.core import FrameError, RangeError, StereoCalib, StereoFrame
+from tsmap.core import (
+    CalibrationError,
+    FrameError,
+    RangeError,
+    SourceError,
+    StereoCalib,
+    StereoFrame,
+)
+from tsmap.core.geometry import invert
 
 
 @dataclass
@@ -119,3 +126,103 @@ def disparity_png_bytes(disparity: np.ndarray) -> np.ndarray:
     """uint16 image of a disparity map in the KITTI convention (x256, clipped, 0 = unknown)."""
     d = np.nan_to_num(np.asarray(disparity, dtype=np.float32), nan=0.0, posinf=0.0)
     return np.clip(np.round(d * 256.0), 0, 65535).astype(np.uint16)
+
+
+# ------------------------------------------------------- text formats the loaders share
+# KITTI-style "key: numbers" calibration files, KITTI pose files, numbered image folders.
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".ppm", ".bmp")
+
+
+def read_calib_txt(path: Path) -> dict[str, np.ndarray]:
+    """``key: n1 n2 ...`` lines of a KITTI calibration file as float64 arrays.
+
+    Lines whose values are not numbers (``calib_time: 09-Jan-2012 ...``) are skipped.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise CalibrationError(f"{path}: calibration file is missing")
+    out: dict[str, np.ndarray] = {}
+    for line in path.read_text(errors="replace").splitlines():
+        key, sep, rest = line.partition(":")
+        if not sep or not key.strip():
+            continue
+        try:
+            values = np.array([float(x) for x in rest.split()], dtype=np.float64)
+        except ValueError:
+            continue
+        out[key.strip()] = values
+    return out
+
+
+def calib_value(calib: dict[str, np.ndarray], key: str, size: int, path: Path) -> np.ndarray:
+    """``calib[key]`` checked to hold ``size`` numbers; CalibrationError naming file and key."""
+    if key not in calib:
+        raise CalibrationError(f"{path}: key {key} missing")
+    v = calib[key]
+    if v.size != size:
+        raise CalibrationError(f"{path}: key {key} has {v.size} numbers, expected {size}")
+    return v
+
+
+def read_poses_txt(path: Path) -> np.ndarray:
+    """KITTI pose file: 12 numbers a line (row-major 3x4 world_from_cam) -> N x 4 x 4."""
+    path = Path(path)
+    rows = []
+    for n, line in enumerate(path.read_text(errors="replace").splitlines(), start=1):
+        if not line.strip():
+            continue
+        try:
+            vals = [float(x) for x in line.split()]
+        except ValueError as err:
+            raise SourceError(f"{path}: line {n} is not numbers ({err})") from None
+        if len(vals) != 12:
+            raise SourceError(f"{path}: line {n} has {len(vals)} numbers, expected 12 (3x4 pose)")
+        rows.append(vals)
+    poses = np.tile(np.eye(4), (len(rows), 1, 1))
+    if rows:
+        poses[:, :3, :] = np.asarray(rows, dtype=np.float64).reshape(-1, 3, 4)
+    return poses
+
+
+def anchor_first(world_from_cam: np.ndarray) -> np.ndarray:
+    """Re-express a trajectory so its first pose is the identity: inv(T_0) @ T_i."""
+    T = np.asarray(world_from_cam, dtype=np.float64)
+    if len(T) == 0:
+        return T.copy()
+    return invert(T[0])[None] @ T
+
+
+def list_images(folder: Path) -> list[Path]:
+    """Image files of a folder sorted by name (hidden files skipped)."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        return []
+    return sorted(
+        p for p in folder.iterdir()
+        if p.suffix.lower() in IMAGE_SUFFIXES and not p.name.startswith(".") and p.is_file()
+    )
+
+
+def frame_number(path: Path) -> int | None:
+    """The frame number in a file name (``0000000042.png``, ``000042_left.png``) or None."""
+    import re
+
+    m = re.match(r"^(\d+)", Path(path).stem)
+    return int(m.group(1)) if m else None
+
+
+def image_size(path: Path) -> tuple[int, int]:
+    """(width, height) of an image file, decoding it once; FrameError naming it when unreadable."""
+    img = read_rgb(path)
+    return img.shape[1], img.shape[0]
+
+
+def read_mask_png(path: Path) -> np.ndarray:
+    """A 0/255 uint8 mask PNG as HxW bool."""
+    import cv2
+
+    m = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if m is None or m.ndim != 2:
+        raise FrameError(f"{path}: expected a single-channel 0/255 mask PNG")
+    return m > 127
