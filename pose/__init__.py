@@ -1,1 +1,50 @@
-"""tsmap.pose."""
+"""tsmap.pose: pose sources (stereo VO, KISS-ICP, ground truth, file, identity), keyframes,
+trajectory I/O and trajectory metrics.
+
+Importing the package is light: the names below are loaded from their submodules on first
+use, so kiss_icp, cv2 and scipy are only imported by the code that needs them.
+"""
+
+from __future__ import annotations
+
+import importlib
+
+_EXPORTS = {
+    "PoseSource": "base",
+    "PoseConfig": "base",
+    "ConstantVelocityPrior": "base",
+    "make_pose_source": "base",
+    "POSE_SPECS": "base",
+    "KissIcpConfig": "kiss",
+    "KissIcpOdometry": "kiss",
+    "VoKissConfig": "combined",
+    "VoKissOdometry": "combined",
+    "StereoVO": "stereo_vo",
+    "StereoVOConfig": "stereo_vo",
+    "GroundTruthPoses": "sources",
+    "FilePoses": "sources",
+    "IdentityPoses": "sources",
+    "KeyframeSelector": "keyframes",
+    "read_kitti": "trajectory",
+    "write_kitti": "trajectory",
+    "read_tum": "trajectory",
+    "write_tum": "trajectory",
+    "read_trajectory": "trajectory",
+    "trajectory_metrics": "metrics",
+    "umeyama_alignment": "metrics",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str):
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module 'tsmap.pose' has no attribute {name!r}")
+    value = getattr(importlib.import_module(f"{__name__}.{module}"), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(__all__))
