@@ -1,0 +1,155 @@
+"""A plain stereo folder: ``left/``, ``right/`` (images sorted by name) and ``calib.yaml``.
+
+``calib.yaml``: fx, fy, cx, cy, baseline (metres) required; width, height (checked against the
+images) and fps (default 10, for timestamps when ``timestamps.txt`` is absent) optional.
+Optional ``poses.txt`` (KITTI format, world_from_cam of the left camera) and
+``timestamps.txt`` (one number of seconds a line).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from tsmap.core import CalibrationError, SourceError, StereoCalib, StereoFrame
+
+from .base import SequenceInfo, anchor_first, check_pair, list_images, read_poses_txt, read_rgb
+
+
+@dataclass
+class GenericConfig:
+    """How to read a generic stereo folder."""
+
+    calib_file: str = "calib.yaml"
+    """Calibration file name inside the folder."""
+
+
+def read_calib_yaml(path: Path) -> dict:
+    """The mapping in a calibration YAML file; CalibrationError naming it when unusable."""
+    import yaml
+
+    if not path.is_file():
+        raise CalibrationError(f"{path}: calibration file is missing (needs fx, fy, cx, cy, "
+                               "baseline)")
+    try:
+        data = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as err:
+        raise CalibrationError(f"{path}: not valid YAML ({str(err).splitlines()[0]})") from None
+    if not isinstance(data, dict):
+        raise CalibrationError(f"{path}: expected a mapping with fx, fy, cx, cy, baseline")
+    return data
+
+
+def _number(data: dict, key: str, path: Path, default: float | None = None) -> float:
+    if key not in data or data[key] is None:
+        if default is not None:
+            return default
+        raise CalibrationError(f"{path}: key {key} missing")
+    try:
+        return float(data[key])
+    except (TypeError, ValueError):
+        raise CalibrationError(f"{path}: key {key} is {data[key]!r}, expected a number") from None
+
+
+class GenericSequence:
+    """A ``left/`` + ``right/`` + ``calib.yaml`` folder as a rectified stereo sequence."""
+
+    format = "generic"
+
+    def __init__(self, path: str | Path, config: GenericConfig | None = None):
+        self.config = config or GenericConfig()
+        self.path = Path(path)
+        if not self.path.is_dir():
+            raise SourceError(f"{self.path}: stereo folder does not exist")
+        self.left_files = list_images(self.path / "left")
+        self.right_files = list_images(self.path / "right")
+        if not self.left_files:
+            raise SourceError(f"{self.path / 'left'}: no images (png/jpg)")
+        if len(self.left_files) != len(self.right_files):
+            raise SourceError(
+                f"{self.path}: {len(self.left_files)} left images in left/ but "
+                f"{len(self.right_files)} right images in right/; a stereo pair needs both"
+            )
+        self.calib_file = self.path / self.config.calib_file
+        data = read_calib_yaml(self.calib_file)
+        f = self.calib_file
+        fx, fy = _number(data, "fx", f), _number(data, "fy", f)
+        cx, cy = _number(data, "cx", f), _number(data, "cy", f)
+        baseline = _number(data, "baseline", f)
+        if fx <= 0 or fy <= 0 or baseline <= 0:
+            raise CalibrationError(f"{f}: fx, fy and baseline must be > 0 (got fx={fx}, "
+                                   f"fy={fy}, baseline={baseline})")
+        self.fps = _number(data, "fps", f, default=10.0)
+        if self.fps <= 0:
+            raise CalibrationError(f"{f}: key fps is {self.fps}, expected > 0")
+        first = read_rgb(self.left_files[0], "left image")
+        w, h = first.shape[1], first.shape[0]
+        if "width" in data or "height" in data:
+            cw = int(_number(data, "width", f, default=w))
+            ch = int(_number(data, "height", f, default=h))
+            if (cw, ch) != (w, h):
+                raise CalibrationError(
+                    f"{f}: width x height {cw}x{ch} does not match {self.left_files[0]} ({w}x{h})"
+                )
+        self.calib = StereoCalib(fx=fx, fy=fy, cx=cx, cy=cy, baseline_m=baseline, width=w,
+                                 height=h)
+        self._timestamps = self._read_timestamps()
+        self._poses = self._read_poses()
+
+    def _read_timestamps(self) -> np.ndarray:
+        f = self.path / "timestamps.txt"
+        if not f.is_file():
+            return np.arange(len(self.left_files), dtype=np.float64) / self.fps
+        try:
+            t = np.array([float(x) for x in f.read_text().split()], dtype=np.float64)
+        except ValueError:
+            raise SourceError(f"{f}: expected one number (seconds) a line") from None
+        if len(t) < len(self.left_files):
+            raise SourceError(f"{f}: {len(t)} timestamps for {len(self.left_files)} frames")
+        t = t[: len(self.left_files)]
+        return t - t[0]
+
+    def _read_poses(self) -> np.ndarray | None:
+        f = self.path / "poses.txt"
+        if not f.is_file():
+            return None
+        poses = read_poses_txt(f)
+        if len(poses) < len(self.left_files):
+            raise SourceError(f"{f}: {len(poses)} poses for {len(self.left_files)} frames")
+        return anchor_first(poses[: len(self.left_files)])
+
+    def __len__(self) -> int:
+        return len(self.left_files)
+
+    def __iter__(self):
+        return (self[i] for i in range(len(self)))
+
+    def timestamps(self) -> np.ndarray:
+        return self._timestamps.copy()
+
+    def gt_poses(self) -> np.ndarray | None:
+        return None if self._poses is None else self._poses.copy()
+
+    def __getitem__(self, index: int) -> StereoFrame:
+        if not isinstance(index, (int, np.integer)) or not 0 <= index < len(self):
+            raise IndexError(f"{self.path}: frame {index} out of range 0..{len(self) - 1}")
+        index = int(index)
+        lf = self.left_files[index]
+        left = read_rgb(lf, "left image")
+        right = read_rgb(self.right_files[index], "right image")
+        check_pair(left, right, self.calib, f"{self.path.name} frame {index} ({lf.name})")
+        return StereoFrame(
+            index=index, timestamp_s=float(self._timestamps[index]), left=left, right=right,
+            calib=self.calib,
+            gt_world_from_cam=None if self._poses is None else self._poses[index].copy(),
+        )
+
+    def info(self) -> SequenceInfo:
+        ts = self._timestamps
+        return SequenceInfo(
+            format=self.format, path=str(self.path), frames=len(self), width=self.calib.width,
+            height=self.calib.height, calib=self.calib, gt_poses=self._poses is not None,
+            gt_disparity_frames=[], duration_s=float(ts[-1] - ts[0]) if len(ts) else 0.0,
+            extras={},
+        )

@@ -1,0 +1,198 @@
+"""KITTI odometry sequences (``<root>/sequences/NN`` with ``calib.txt``, ``times.txt``).
+
+Ground truth poses come from ``<root>/poses/NN.txt`` (world_from_cam0, rectified cam0) when
+present; sparse disparity from ``velodyne/NNNNNN.bin`` through ``Tr`` (velo -> cam0) when
+the scans exist.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from tsmap.core import CalibrationError, ConfigError, SourceError, StereoCalib, StereoFrame
+from tsmap.core.geometry import make_pose
+
+from .base import (
+    SequenceInfo,
+    anchor_first,
+    calib_value,
+    check_pair,
+    frame_number,
+    image_size,
+    list_images,
+    read_calib_txt,
+    read_poses_txt,
+    read_rgb,
+)
+from .kitti_raw import lidar_disparity, read_velodyne_bin
+
+# camera choice -> (left folder, right folder, left projection key, right projection key)
+_CAMERAS = {
+    "color": ("image_2", "image_3", "P2", "P3"),
+    "gray": ("image_0", "image_1", "P0", "P1"),
+}
+
+
+@dataclass
+class KittiOdometryConfig:
+    """How to read a KITTI odometry sequence."""
+
+    camera: str = "auto"
+    """``color`` (image_2/image_3), ``gray`` (image_0/image_1) or ``auto`` (colour if present)."""
+    velodyne_disparity: bool = True
+    """Project the Velodyne scans (when ``velodyne/`` exists) as sparse ground-truth disparity."""
+    min_lidar_depth_m: float = 0.5
+    """LiDAR points closer than this (rectified camera z) are dropped."""
+    fps: float = 10.0
+    """Frame rate used for timestamps when ``times.txt`` is absent."""
+
+
+class KittiOdometrySequence:
+    """A KITTI odometry sequence as a rectified stereo sequence."""
+
+    format = "kitti_odometry"
+
+    def __init__(self, path: str | Path, config: KittiOdometryConfig | None = None):
+        self.config = config or KittiOdometryConfig()
+        self.path = Path(path)
+        if not self.path.is_dir():
+            raise SourceError(f"{self.path}: KITTI odometry sequence folder does not exist")
+        camera = self.config.camera
+        if camera == "auto":
+            camera = "color" if (self.path / "image_2").is_dir() else "gray"
+        if camera not in _CAMERAS:
+            raise ConfigError(
+                f"kitti_odometry camera {self.config.camera!r}: expected auto, color or gray"
+            )
+        self.camera = camera
+        left_name, right_name, p_left_key, p_right_key = _CAMERAS[camera]
+
+        self.left_files = list_images(self.path / left_name)
+        self.right_files = list_images(self.path / right_name)
+        if not self.left_files:
+            raise SourceError(f"{self.path / left_name}: no images (expected NNNNNN.png)")
+        if len(self.left_files) != len(self.right_files):
+            raise SourceError(
+                f"{self.path}: {len(self.left_files)} left images in {left_name} but "
+                f"{len(self.right_files)} right images in {right_name}; a stereo pair needs both"
+            )
+        for lf, rf in zip(self.left_files, self.right_files, strict=True):
+            if lf.stem != rf.stem:
+                raise SourceError(f"{lf}: no right image of the same name in {right_name}/")
+        numbers = [frame_number(p) for p in self.left_files]
+        if any(n is None for n in numbers):
+            bad = self.left_files[numbers.index(None)]
+            raise SourceError(f"{bad}: file name is not a frame number (NNNNNN.png)")
+        self.frame_numbers: list[int] = [int(n) for n in numbers]
+
+        self.calib_file = self.path / "calib.txt"
+        cc = read_calib_txt(self.calib_file)
+        self.P_left = calib_value(cc, p_left_key, 12, self.calib_file).reshape(3, 4)
+        self.P_right = calib_value(cc, p_right_key, 12, self.calib_file).reshape(3, 4)
+        fx = float(self.P_left[0, 0])
+        if fx <= 0:
+            raise CalibrationError(f"{self.calib_file}: key {p_left_key} has fx <= 0")
+        baseline = (self.P_left[0, 3] - self.P_right[0, 3]) / fx
+        if baseline <= 0:
+            raise CalibrationError(
+                f"{self.calib_file}: {p_left_key}/{p_right_key} give baseline {baseline:.4f} m; "
+                "expected the right camera to the right of the left (> 0)"
+            )
+        w, h = image_size(self.left_files[0])
+        self.calib = StereoCalib(fx=fx, fy=float(self.P_left[1, 1]), cx=float(self.P_left[0, 2]),
+                                 cy=float(self.P_left[1, 2]), baseline_m=float(baseline),
+                                 width=w, height=h)
+        # The used left camera's centre sits at x = -P[0,3]/fx in rectified cam0 coordinates.
+        self.cam0_from_cam = make_pose(translation=(-self.P_left[0, 3] / fx, 0.0, 0.0))
+
+        self._velo_files: dict[int, Path] = {}
+        self._cam0_from_velo: np.ndarray | None = None
+        velo_dir = self.path / "velodyne"
+        if self.config.velodyne_disparity and velo_dir.is_dir():
+            for i, n in enumerate(self.frame_numbers):
+                f = velo_dir / f"{n:06d}.bin"
+                if f.is_file():
+                    self._velo_files[i] = f
+            if self._velo_files:
+                tr = calib_value(cc, "Tr", 12, self.calib_file).reshape(3, 4)
+                self._cam0_from_velo = np.vstack([tr, [0.0, 0.0, 0.0, 1.0]])
+
+        self.poses_file = self.path.parent.parent / "poses" / f"{self.path.name}.txt"
+        self._timestamps = self._read_timestamps()
+        self._poses = self._read_poses()
+
+    def _read_timestamps(self) -> np.ndarray:
+        f = self.path / "times.txt"
+        if not f.is_file():
+            n = np.asarray(self.frame_numbers, dtype=np.float64)
+            return (n - n[0]) / self.config.fps
+        try:
+            t = np.array([float(x) for x in f.read_text().split()], dtype=np.float64)
+        except ValueError:
+            raise SourceError(f"{f}: expected one number (seconds) a line") from None
+        need = max(self.frame_numbers)
+        if need >= len(t):
+            raise SourceError(f"{f}: lists {len(t)} times but frame {need} needs line {need + 1}")
+        t = t[self.frame_numbers]
+        return t - t[0]
+
+    def _read_poses(self) -> np.ndarray | None:
+        if not self.poses_file.is_file():
+            return None
+        world_from_cam0 = read_poses_txt(self.poses_file)
+        need = max(self.frame_numbers)
+        if need >= len(world_from_cam0):
+            raise SourceError(
+                f"{self.poses_file}: {len(world_from_cam0)} poses but frame {need} needs line "
+                f"{need + 1}"
+            )
+        return anchor_first(world_from_cam0[self.frame_numbers] @ self.cam0_from_cam)
+
+    def __len__(self) -> int:
+        return len(self.left_files)
+
+    def __iter__(self):
+        return (self[i] for i in range(len(self)))
+
+    def timestamps(self) -> np.ndarray:
+        return self._timestamps.copy()
+
+    def gt_poses(self) -> np.ndarray | None:
+        return None if self._poses is None else self._poses.copy()
+
+    def __getitem__(self, index: int) -> StereoFrame:
+        if not isinstance(index, (int, np.integer)) or not 0 <= index < len(self):
+            raise IndexError(f"{self.path}: frame {index} out of range 0..{len(self) - 1}")
+        index = int(index)
+        lf, rf = self.left_files[index], self.right_files[index]
+        left = read_rgb(lf, "left image")
+        right = read_rgb(rf, "right image")
+        check_pair(left, right, self.calib, f"{self.path.name} frame {index} ({lf.name})")
+        disp = None
+        if index in self._velo_files:
+            disp = lidar_disparity(read_velodyne_bin(self._velo_files[index]),
+                                   self._cam0_from_velo, self.P_left, self.calib.width,
+                                   self.calib.height, self.calib.fx_baseline,
+                                   self.config.min_lidar_depth_m)
+        return StereoFrame(
+            index=index, timestamp_s=float(self._timestamps[index]), left=left, right=right,
+            calib=self.calib,
+            gt_world_from_cam=None if self._poses is None else self._poses[index].copy(),
+            gt_disparity=disp,
+        )
+
+    def info(self) -> SequenceInfo:
+        from tsmap.core.geometry import path_length
+
+        extras: dict = {"camera": self.camera, "velodyne_frames": len(self._velo_files)}
+        if self._poses is not None:
+            extras["gt_path_length_m"] = path_length(self._poses)
+        ts = self._timestamps
+        return SequenceInfo(
+            format=self.format, path=str(self.path), frames=len(self), width=self.calib.width,
+            height=self.calib.height, calib=self.calib, gt_poses=self._poses is not None,
+            gt_disparity_frames=sorted(self._velo_files),
+            duration_s=float(ts[-1] - ts[0]) if len(ts) else 0.0, extras=extras,
+        )

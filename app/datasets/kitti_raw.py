@@ -1,0 +1,392 @@
+"""KITTI raw drives (``YYYY_MM_DD/YYYY_MM_DD_drive_NNNN_sync``, calibration in the date folder).
+
+Ground truth: poses from OXTS (GPS/IMU) following the KITTI devkit, sparse disparity from the
+Velodyne scans; a ``gt/`` folder in the drive (the synthetic writer's layout) takes precedence
+over both.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from dataclasses import dataclass
+from datetime import datetime, timezone
+from pathlib import Path
+
+import numpy as np
+from tsmap.core import CalibrationError, FrameError, SourceError, StereoCalib, StereoFrame
+from tsmap.core.geometry import invert, make_pose, path_length
+
+from .base import (
+    SequenceInfo,
+    anchor_first,
+    calib_value,
+    check_pair,
+    frame_number,
+    image_size,
+    list_images,
+    read_calib_txt,
+    read_disparity_png,
+    read_mask_png,
+    read_poses_txt,
+    read_rgb,
+)
+
+DRIVE_NAME = re.compile(r"^(\d{4}_\d{2}_\d{2})_drive_(\d{4})(_sync)?$")
+"""A KITTI raw drive folder or name: date, drive number, optional ``_sync``."""
+
+EARTH_RADIUS_M = 6378137.0
+"""Earth radius the KITTI devkit uses for its Mercator projection of OXTS positions."""
+
+# camera choice -> (left folder, right folder, left projection key, right projection key,
+# rectified size key)
+_CAMERAS = {
+    "color": ("image_02", "image_03", "P_rect_02", "P_rect_03", "S_rect_02"),
+    "gray": ("image_00", "image_01", "P_rect_00", "P_rect_01", "S_rect_00"),
+}
+
+
+@dataclass
+class KittiRawConfig:
+    """How to read a KITTI raw drive."""
+
+    camera: str = "color"
+    """Which stereo pair: ``color`` (image_02/image_03) or ``gray`` (image_00/image_01)."""
+    velodyne_disparity: bool = True
+    """Project the Velodyne scans into the left image as sparse ground-truth disparity."""
+    min_lidar_depth_m: float = 0.5
+    """LiDAR points closer than this (rectified camera z) are dropped."""
+    fps: float = 10.0
+    """Frame rate used for timestamps when ``timestamps.txt`` is absent (KITTI records 10 Hz)."""
+
+
+# ------------------------------------------------------------------------- shared pieces
+
+
+def parse_kitti_timestamps(path: Path) -> list[tuple[int, float]]:
+    """KITTI ``YYYY-MM-DD HH:MM:SS.fffffffff`` lines as (whole seconds, fraction) pairs.
+
+    Whole seconds and fraction are kept apart so nanosecond digits survive float64.
+    """
+    out: list[tuple[int, float]] = []
+    lines = Path(path).read_text(errors="replace").splitlines()
+    while lines and not lines[-1].strip():
+        lines.pop()
+    for n, line in enumerate(lines, start=1):
+        try:
+            date, clock = line.split()
+            hms, _, frac = clock.partition(".")
+            dt = datetime.strptime(f"{date} {hms}", "%Y-%m-%d %H:%M:%S")
+            whole = int(dt.replace(tzinfo=timezone.utc).timestamp())
+            out.append((whole, float("0." + frac) if frac else 0.0))
+        except ValueError:
+            raise SourceError(
+                f"{path}: line {n} is not a KITTI timestamp (YYYY-MM-DD HH:MM:SS.fff): {line!r}"
+            ) from None
+    return out
+
+
+def oxts_world_from_imu(packets: np.ndarray) -> np.ndarray:
+    """World_from_imu poses of OXTS packets (N x >=6: lat, lon, alt, roll, pitch, yaw).
+
+    KITTI devkit convention: Mercator projection with the scale of the first packet's
+    latitude, rotation Rz(yaw) Ry(pitch) Rx(roll). The world origin is arbitrary (far away).
+    """
+    pk = np.asarray(packets, dtype=np.float64)
+    lat, lon, alt, roll, pitch, yaw = (pk[:, k] for k in range(6))
+    scale = math.cos(lat[0] * math.pi / 180.0)
+    tx = scale * EARTH_RADIUS_M * lon * math.pi / 180.0
+    ty = scale * EARTH_RADIUS_M * np.log(np.tan((90.0 + lat) * math.pi / 360.0))
+    out = np.tile(np.eye(4), (len(pk), 1, 1))
+    for i in range(len(pk)):
+        cr, sr = math.cos(roll[i]), math.sin(roll[i])
+        cp, sp = math.cos(pitch[i]), math.sin(pitch[i])
+        cy, sy = math.cos(yaw[i]), math.sin(yaw[i])
+        rx = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
+        ry = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
+        rz = np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]])
+        out[i, :3, :3] = rz @ ry @ rx
+        out[i, :3, 3] = (tx[i], ty[i], alt[i])
+    return out
+
+
+def read_velodyne_bin(path: Path) -> np.ndarray:
+    """A Velodyne scan file: float32 (x, y, z, reflectance) records -> N x 4."""
+    raw = np.fromfile(str(path), dtype=np.float32)
+    if raw.size % 4:
+        raise FrameError(f"{path}: Velodyne scan size is not a multiple of 4 floats (truncated?)")
+    return raw.reshape(-1, 4)
+
+
+def lidar_disparity(points_velo: np.ndarray, rect_from_velo: np.ndarray, P: np.ndarray,
+                    width: int, height: int, fx_baseline: float,
+                    min_depth_m: float = 0.5) -> np.ndarray:
+    """Sparse disparity (HxW float32, 0 = unknown) of LiDAR points in a rectified camera.
+
+    ``rect_from_velo`` takes points into the rectified reference camera whose coordinates the
+    3x4 projection ``P`` expects; the third row of ``P`` gives the depth in the target camera.
+    Where several points hit one pixel the nearest wins.
+    """
+    pts = np.asarray(points_velo, dtype=np.float64)[:, :3]
+    X = pts @ rect_from_velo[:3, :3].T + rect_from_velo[:3, 3]
+    proj = X @ P[:, :3].T + P[:, 3]
+    z = proj[:, 2]
+    keep = (X[:, 2] > min_depth_m) & (z > min_depth_m)
+    proj, z = proj[keep], z[keep]
+    u = np.round(proj[:, 0] / z).astype(np.int64)
+    v = np.round(proj[:, 1] / z).astype(np.int64)
+    inside = (u >= 0) & (u < width) & (v >= 0) & (v < height)
+    u, v, z = u[inside], v[inside], z[inside]
+    flat = np.zeros(width * height, dtype=np.float64)
+    # Largest disparity = nearest point: the z-buffer.
+    np.maximum.at(flat, v * width + u, fx_baseline / z)
+    return flat.reshape(height, width).astype(np.float32)
+
+
+def rt_to_pose(calib: dict[str, np.ndarray], path: Path) -> np.ndarray:
+    """The 4x4 transform of a KITTI ``R:``/``T:`` calibration file."""
+    R = calib_value(calib, "R", 9, path).reshape(3, 3)
+    T = calib_value(calib, "T", 3, path)
+    return make_pose(R, T)
+
+
+def _image_folder(drive: Path, name: str) -> Path:
+    """``image_0X/data`` as in KITTI; a bare ``image_0X`` holding the images also works."""
+    data = drive / name / "data"
+    return data if data.is_dir() else drive / name
+
+
+# ------------------------------------------------------------------------------ loader
+
+
+class KittiRawSequence:
+    """A KITTI raw drive as a rectified stereo sequence (see module docstring)."""
+
+    format = "kitti_raw"
+
+    def __init__(self, path: str | Path, config: KittiRawConfig | None = None):
+        self.config = config or KittiRawConfig()
+        self.path = Path(path)
+        if self.config.camera not in _CAMERAS:
+            from tsmap.core import ConfigError
+
+            raise ConfigError(
+                f"kitti_raw camera {self.config.camera!r}: expected one of {sorted(_CAMERAS)}"
+            )
+        if not self.path.is_dir():
+            raise SourceError(f"{self.path}: KITTI raw drive folder does not exist")
+        left_name, right_name, p_left_key, p_right_key, size_key = _CAMERAS[self.config.camera]
+        self.calib_dir = self.path.parent
+
+        # --- images: the frames are the images that exist, matched left/right by name.
+        left_dir, right_dir = _image_folder(self.path, left_name), _image_folder(
+            self.path, right_name)
+        self.left_files = list_images(left_dir)
+        self.right_files = list_images(right_dir)
+        if not self.left_files:
+            raise SourceError(f"{left_dir}: no images (expected {left_name}/data/NNNNNNNNNN.png)")
+        if len(self.left_files) != len(self.right_files):
+            raise SourceError(
+                f"{self.path}: {len(self.left_files)} left images in {left_name} but "
+                f"{len(self.right_files)} right images in {right_name}; a stereo pair needs both"
+            )
+        for lf, rf in zip(self.left_files, self.right_files, strict=True):
+            if lf.stem != rf.stem:
+                raise SourceError(f"{lf}: no right image of the same name in {right_dir}")
+        numbers = [frame_number(p) for p in self.left_files]
+        if any(n is None for n in numbers):
+            bad = self.left_files[numbers.index(None)]
+            raise SourceError(f"{bad}: file name is not a frame number (NNNNNNNNNN.png)")
+        self.frame_numbers: list[int] = [int(n) for n in numbers]
+
+        # --- calibration
+        self.cam_to_cam_file = self.calib_dir / "calib_cam_to_cam.txt"
+        cc = read_calib_txt(self.cam_to_cam_file)
+        self.P_left = calib_value(cc, p_left_key, 12, self.cam_to_cam_file).reshape(3, 4)
+        self.P_right = calib_value(cc, p_right_key, 12, self.cam_to_cam_file).reshape(3, 4)
+        fx = float(self.P_left[0, 0])
+        if fx <= 0:
+            raise CalibrationError(f"{self.cam_to_cam_file}: key {p_left_key} has fx <= 0")
+        baseline = (self.P_left[0, 3] - self.P_right[0, 3]) / fx
+        if baseline <= 0:
+            raise CalibrationError(
+                f"{self.cam_to_cam_file}: {p_left_key}/{p_right_key} give baseline "
+                f"{baseline:.4f} m; expected the right camera to the right of the left (> 0)"
+            )
+        if size_key in cc:
+            w, h = (int(round(x)) for x in calib_value(cc, size_key, 2, self.cam_to_cam_file))
+        else:
+            w, h = image_size(self.left_files[0])
+        self.calib = StereoCalib(fx=fx, fy=float(self.P_left[1, 1]), cx=float(self.P_left[0, 2]),
+                                 cy=float(self.P_left[1, 2]), baseline_m=float(baseline),
+                                 width=w, height=h)
+        self._cc = cc
+        # Rectified cam0 -> the rectified left camera used: a pure x shift by P[0,3]/fx
+        # (P_rect_0X = K [I | t] with t_x = P[0,3]/fx in rectified cam0 coordinates, so the
+        # camera centre sits at x = -P[0,3]/fx).
+        self.rectcam0_from_cam = make_pose(translation=(-self.P_left[0, 3] / fx, 0.0, 0.0))
+
+        # --- ground truth sources
+        self.gt_dir = self.path / "gt"
+        self._gt_poses_file = self.gt_dir / "poses_kitti.txt"
+        self._gt_disp_dir = self.gt_dir / "disparity"
+        self._has_gt_disp_dir = self._gt_disp_dir.is_dir()
+        oxts_dir = self.path / "oxts" / "data"
+        self._oxts_files = [oxts_dir / f"{n:010d}.txt" for n in self.frame_numbers]
+        velo_dir = self.path / "velodyne_points" / "data"
+        self._velo_files: dict[int, Path] = {}
+        if self.config.velodyne_disparity and not self._has_gt_disp_dir and velo_dir.is_dir():
+            for i, n in enumerate(self.frame_numbers):
+                f = velo_dir / f"{n:010d}.bin"
+                if f.is_file():
+                    self._velo_files[i] = f
+        self._use_oxts = (not self._gt_poses_file.is_file()) and oxts_dir.is_dir()
+        # Needed calibration files are checked now, so a drive fails on open, not mid-run.
+        self._rect_from_velo: np.ndarray | None = None
+        self._imu_from_velo: np.ndarray | None = None
+        if self._velo_files or self._use_oxts:
+            self._rect_from_velo = self._read_rect_from_velo()
+        if self._use_oxts:
+            f = self.calib_dir / "calib_imu_to_velo.txt"
+            self._imu_from_velo = invert(rt_to_pose(read_calib_txt(f), f))
+
+        self._timestamps = self._read_timestamps(left_name)
+        self._poses: np.ndarray | None = None
+        self._poses_loaded = False
+        self._oxts_missing = 0
+
+    # ------------------------------------------------------------------ calibration pieces
+
+    def _read_rect_from_velo(self) -> np.ndarray:
+        """Rectified cam0 from Velodyne: R_rect_00 @ cam0_from_velo."""
+        f = self.calib_dir / "calib_velo_to_cam.txt"
+        cam0_from_velo = rt_to_pose(read_calib_txt(f), f)
+        r_rect = calib_value(self._cc, "R_rect_00", 9, self.cam_to_cam_file).reshape(3, 3)
+        return make_pose(r_rect) @ cam0_from_velo
+
+    def _read_timestamps(self, left_name: str) -> np.ndarray:
+        ts_file = self.path / left_name / "timestamps.txt"
+        if not ts_file.is_file():
+            n = np.asarray(self.frame_numbers, dtype=np.float64)
+            return (n - n[0]) / self.config.fps
+        stamps = parse_kitti_timestamps(ts_file)
+        need = max(self.frame_numbers)
+        if need >= len(stamps):
+            raise SourceError(
+                f"{ts_file}: lists {len(stamps)} timestamps but image {need:010d} needs line "
+                f"{need + 1}"
+            )
+        w0, f0 = stamps[self.frame_numbers[0]]
+        return np.array([(stamps[n][0] - w0) + (stamps[n][1] - f0) for n in self.frame_numbers])
+
+    # -------------------------------------------------------------------------- protocol
+
+    def __len__(self) -> int:
+        return len(self.left_files)
+
+    def __iter__(self):
+        return (self[i] for i in range(len(self)))
+
+    def timestamps(self) -> np.ndarray:
+        return self._timestamps.copy()
+
+    def gt_poses(self) -> np.ndarray | None:
+        if not self._poses_loaded:
+            self._poses = self._load_poses()
+            self._poses_loaded = True
+        return None if self._poses is None else self._poses.copy()
+
+    def _load_poses(self) -> np.ndarray | None:
+        if self._gt_poses_file.is_file():
+            all_poses = read_poses_txt(self._gt_poses_file)
+            need = max(self.frame_numbers)
+            if need >= len(all_poses):
+                raise SourceError(
+                    f"{self._gt_poses_file}: {len(all_poses)} poses but frame {need} needs line "
+                    f"{need + 1}"
+                )
+            return anchor_first(all_poses[self.frame_numbers])
+        if not self._use_oxts:
+            return None
+        missing = [f for f in self._oxts_files if not f.is_file()]
+        if missing:
+            # Poses must exist for every frame; a partial OXTS folder gives none.
+            self._oxts_missing = len(missing)
+            return None
+        packets = np.stack([self._read_oxts(f) for f in self._oxts_files])
+        world_from_imu = oxts_world_from_imu(packets)
+        imu_from_cam = (self._imu_from_velo @ invert(self._rect_from_velo)
+                        @ self.rectcam0_from_cam)
+        return anchor_first(world_from_imu @ imu_from_cam)
+
+    @staticmethod
+    def _read_oxts(path: Path) -> np.ndarray:
+        try:
+            vals = np.array([float(x) for x in path.read_text().split()], dtype=np.float64)
+        except ValueError:
+            raise SourceError(f"{path}: OXTS packet is not numbers") from None
+        if vals.size < 6:
+            raise SourceError(f"{path}: OXTS packet has {vals.size} numbers, expected 30")
+        return vals[:6]
+
+    def gt_disparity_frames(self) -> list[int]:
+        """Positions of frames with ground-truth disparity (gt/disparity or a Velodyne scan)."""
+        if self._has_gt_disp_dir:
+            return [i for i, n in enumerate(self.frame_numbers)
+                    if (self._gt_disp_dir / f"{n:06d}.png").is_file()]
+        return sorted(self._velo_files)
+
+    def __getitem__(self, index: int) -> StereoFrame:
+        if not isinstance(index, (int, np.integer)) or not 0 <= index < len(self):
+            raise IndexError(f"{self.path}: frame {index} out of range 0..{len(self) - 1}")
+        index = int(index)
+        lf, rf = self.left_files[index], self.right_files[index]
+        left = read_rgb(lf, "left image")
+        right = read_rgb(rf, "right image")
+        check_pair(left, right, self.calib, f"{self.path.name} frame {index} ({lf.name})")
+        n = self.frame_numbers[index]
+        disp = occ = dyn = None
+        if self._has_gt_disp_dir:
+            f = self._gt_disp_dir / f"{n:06d}.png"
+            disp = read_disparity_png(f) if f.is_file() else None
+        elif index in self._velo_files:
+            disp = self.velodyne_disparity(index)
+        occ_f = self.gt_dir / "occlusion" / f"{n:06d}.png"
+        dyn_f = self.gt_dir / "dynamic" / f"{n:06d}.png"
+        if occ_f.is_file():
+            occ = read_mask_png(occ_f)
+        if dyn_f.is_file():
+            dyn = read_mask_png(dyn_f)
+        poses = self.gt_poses()
+        return StereoFrame(
+            index=index, timestamp_s=float(self._timestamps[index]), left=left, right=right,
+            calib=self.calib, gt_world_from_cam=None if poses is None else poses[index],
+            gt_disparity=disp, gt_occlusion=occ, gt_dynamic=dyn,
+        )
+
+    def velodyne_disparity(self, index: int) -> np.ndarray | None:
+        """Sparse disparity of frame ``index`` from its Velodyne scan (None without a scan)."""
+        f = self._velo_files.get(index)
+        if f is None:
+            return None
+        return lidar_disparity(read_velodyne_bin(f), self._rect_from_velo, self.P_left,
+                               self.calib.width, self.calib.height, self.calib.fx_baseline,
+                               self.config.min_lidar_depth_m)
+
+    def info(self) -> SequenceInfo:
+        poses = self.gt_poses()
+        extras: dict = {}
+        if poses is not None and self._use_oxts:
+            extras["oxts_path_length_m"] = path_length(poses)
+        if self._oxts_missing:
+            extras["oxts_missing_packets"] = self._oxts_missing
+        if not self._has_gt_disp_dir:
+            extras["velodyne_frames"] = len(self._velo_files)
+        extras["camera"] = self.config.camera
+        ts = self._timestamps
+        return SequenceInfo(
+            format=self.format, path=str(self.path), frames=len(self), width=self.calib.width,
+            height=self.calib.height, calib=self.calib, gt_poses=poses is not None,
+            gt_disparity_frames=self.gt_disparity_frames(),
+            duration_s=float(ts[-1] - ts[0]) if len(ts) else 0.0, extras=extras,
+        )
