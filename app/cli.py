@@ -1,0 +1,191 @@
+"""The ``tsmap`` command line. Only the CLI knows flags; it builds an AppConfig and calls app/.
+
+Every user error is a TsmapError: printed on one line, exit code 2; tracebacks with --debug.
+Heavy modules are imported inside the commands so ``tsmap --help`` stays fast.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+app = typer.Typer(
+    name="tsmap",
+    help="Dense 3D maps from stereo video: TemporalStereo depth, on-the-fly poses, TSDF "
+    "fusion, a live Rerun view.",
+    add_completion=False,
+    no_args_is_help=False,
+    pretty_exceptions_enable=False,
+    context_settings={"help_option_names": ["-h", "--help"]},
+)
+
+_state = {"debug": False}
+
+
+def _version(value: bool) -> None:
+    if value:
+        from tsmap import __version__
+
+        typer.echo(f"tsmap {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _root(
+    version: bool = typer.Option(False, "--version", callback=_version, is_eager=True,
+                                 help="Print the version and exit."),
+) -> None:
+    """Dense 3D maps from stereo video."""
+
+
+def _debug_option():
+    return typer.Option(False, "--debug", help="Show tracebacks of errors.")
+
+
+@app.command()
+def run(
+    source: str = typer.Argument("synthetic", help="Dataset folder, KITTI raw drive name, or "
+                                 "'synthetic' (the embedded demo)."),
+    out: Optional[Path] = typer.Option(None, "--out", help="Run folder (default runs/<time>)."),
+    frames: Optional[int] = typer.Option(None, "--frames", help="Number of frames to process."),
+    start: int = typer.Option(0, "--start", help="First frame (position in the sequence)."),
+    pose: str = typer.Option("vo", "--pose", help="vo | kiss | vo+kiss | gt | identity | "
+                             "file:PATH"),
+    depth: str = typer.Option("auto", "--depth", help="temporalstereo | sgbm | gt | auto "
+                              "(temporalstereo when weights are given or bundled, else sgbm)."),
+    weights: Optional[Path] = typer.Option(None, "--weights", help="TemporalStereo weights: a "
+                                           "tsmap checkpoint or the authors' .ckpt."),
+    mode: str = typer.Option("temporal", "--mode", help="temporal | single (network state "
+                             "off, for comparison)."),
+    viewer: str = typer.Option("none", "--viewer", help="none | save | spawn | connect | serve"),
+    viewer_url: Optional[str] = typer.Option(None, "--viewer-url", help="URL for --viewer "
+                                             "connect."),
+    voxel: Optional[float] = typer.Option(None, "--voxel", help="TSDF voxel size (m)."),
+    max_depth: Optional[float] = typer.Option(None, "--max-depth", help="Depth range used for "
+                                              "fusion and odometry (m)."),
+    save_disparity: bool = typer.Option(False, "--save-disparity", help="Write "
+                                        "disparity/NNNNNN.png (uint16, x256)."),
+    device: str = typer.Option("auto", "--device", help="auto | cpu | cuda"),
+    config: Optional[Path] = typer.Option(None, "--config", help="YAML config file."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Allow writing into an existing "
+                                   "folder."),
+    resume: Optional[Path] = typer.Option(None, "--resume", help="Continue an interrupted run."),
+    data_root: Optional[list[str]] = typer.Option(None, "--data-root", help="Where to look up "
+                                                  "drive names (repeatable; also TSMAP_DATA)."),
+    debug: bool = _debug_option(),
+) -> None:
+    """Map a stereo sequence: poses, depth, TSDF fusion, exports, metrics."""
+    _state["debug"] = debug
+    from .config import build_run_config
+    from .pipeline import resume_run, run_mapping
+
+    if resume is not None:
+        summary = resume_run(resume, viewer=viewer if viewer != "none" else None,
+                             viewer_url=viewer_url)
+    else:
+        cfg = build_run_config(
+            source=source, frames=frames, start=start, pose=pose, depth=depth,
+            weights=weights, mode=mode, viewer=viewer, viewer_url=viewer_url, voxel=voxel,
+            max_depth=max_depth, save_disparity=save_disparity, device=device,
+            config_file=config, data_roots=data_root,
+        )
+        summary = run_mapping(cfg, out=out, overwrite=overwrite)
+    if summary.status != "complete":
+        raise typer.Exit(code=130 if summary.status == "interrupted" else 1)
+
+
+@app.command()
+def info(
+    source: str = typer.Argument(..., help="Dataset folder, drive name or 'synthetic'."),
+    data_root: Optional[list[str]] = typer.Option(None, "--data-root"),
+    debug: bool = _debug_option(),
+) -> None:
+    """Detected format, frame count, size, calibration, ground truth present."""
+    _state["debug"] = debug
+    from .datasets.detect import describe, open_sequence
+
+    seq = open_sequence(source, data_roots=[Path(p) for p in data_root or []])
+    typer.echo(describe(seq))
+
+
+@app.command()
+def synth(
+    out: Path = typer.Argument(..., help="Folder to write (KITTI raw layout)."),
+    frames: int = typer.Option(30, "--frames", help="Number of frames."),
+    scene: str = typer.Option("street", "--scene", help="street | handheld"),
+    size: Optional[str] = typer.Option(None, "--size", help="HxW, e.g. 375x1242 (scene "
+                                       "default when omitted)."),
+    seed: int = typer.Option(0, "--seed"),
+    debug: bool = _debug_option(),
+) -> None:
+    """Write a synthetic sequence with exact ground truth in KITTI raw layout."""
+    _state["debug"] = debug
+    from .datasets.synth_cli import synth_command
+
+    drive = synth_command(out=out, frames=frames, scene=scene, size=size, seed=seed)
+    typer.echo(f"wrote {frames} frames to {drive}")
+
+
+@app.command("eval")
+def eval_cmd(
+    run_dir: Path = typer.Argument(..., help="A tsmap run folder."),
+    data_root: Optional[list[str]] = typer.Option(None, "--data-root"),
+    debug: bool = _debug_option(),
+) -> None:
+    """Metrics of a run against its source's ground truth (writes metrics.json, report.md)."""
+    _state["debug"] = debug
+    from .evaluate import evaluate_run
+
+    report = evaluate_run(run_dir, data_roots=[Path(p) for p in data_root or []])
+    typer.echo(report)
+
+
+@app.command()
+def bench(
+    size: str = typer.Option("375x1242", "--size", help="HxW of the frames."),
+    frames: int = typer.Option(10, "--frames", help="Frames to time per stage."),
+    depth: str = typer.Option("sgbm", "--depth", help="Depth method to time in the pipeline."),
+    network: str = typer.Option("full", "--network", help="TemporalStereo config to count and "
+                                "time: full | small | none."),
+    pose: str = typer.Option("vo", "--pose"),
+    debug: bool = _debug_option(),
+) -> None:
+    """Per-stage timings, the machine's matmul ceiling, network parameters and MACs."""
+    _state["debug"] = debug
+    from .bench import run_bench
+
+    typer.echo(run_bench(size=size, frames=frames, depth=depth, network=network, pose=pose))
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Console entry point: maps TsmapError and usage errors to one line and exit code 2."""
+    from tsmap.core import TsmapError
+
+    try:
+        app(args=argv, standalone_mode=False)
+    except TsmapError as exc:
+        if _state["debug"]:
+            raise
+        typer.echo(f"tsmap: error: {exc}", err=True)
+        return exc.exit_code
+    except typer.Exit as exc:
+        return exc.exit_code
+    except typer.Abort:
+        typer.echo("tsmap: interrupted", err=True)
+        return 130
+    except typer.TyperException as exc:
+        # Usage errors (unknown option, bad value): one line, like every other user error.
+        message = exc.format_message() if hasattr(exc, "format_message") else str(exc)
+        typer.echo(f"tsmap: error: {message}", err=True)
+        return 2
+    except KeyboardInterrupt:
+        typer.echo("tsmap: interrupted", err=True)
+        return 130
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
