@@ -15,7 +15,7 @@ from tsmap.core import (
     StereoCalib,
     StereoFrame,
 )
-from tsmap.core.geometry import invert
+from tsmap.core.geometry import invert, orthonormalize
 
 
 @dataclass
@@ -166,7 +166,10 @@ def calib_value(calib: dict[str, np.ndarray], key: str, size: int, path: Path) -
 
 
 def read_poses_txt(path: Path) -> np.ndarray:
-    """KITTI pose file: 12 numbers a line (row-major 3x4 world_from_cam) -> N x 4 x 4."""
+    """KITTI pose file: 12 numbers a line (row-major 3x4 world_from_cam) -> N x 4 x 4.
+
+    Rotations are snapped to the nearest rotation matrix (text files carry few digits).
+    """
     path = Path(path)
     rows = []
     for n, line in enumerate(path.read_text(errors="replace").splitlines(), start=1):
@@ -182,6 +185,8 @@ def read_poses_txt(path: Path) -> np.ndarray:
     poses = np.tile(np.eye(4), (len(rows), 1, 1))
     if rows:
         poses[:, :3, :] = np.asarray(rows, dtype=np.float64).reshape(-1, 3, 4)
+        for T in poses:
+            T[:3, :3] = orthonormalize(T[:3, :3])
     return poses
 
 

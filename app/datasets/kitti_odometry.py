@@ -12,7 +12,6 @@ from pathlib import Path
 
 import numpy as np
 from tsmap.core import CalibrationError, ConfigError, SourceError, StereoCalib, StereoFrame
-from tsmap.core.geometry import make_pose
 
 from .base import (
     SequenceInfo,
@@ -26,7 +25,7 @@ from .base import (
     read_poses_txt,
     read_rgb,
 )
-from .kitti_raw import lidar_disparity, read_velodyne_bin
+from .kitti_raw import camera_offset, lidar_disparity, read_velodyne_bin
 
 # camera choice -> (left folder, right folder, left projection key, right projection key)
 _CAMERAS = {
@@ -104,8 +103,7 @@ class KittiOdometrySequence:
         self.calib = StereoCalib(fx=fx, fy=float(self.P_left[1, 1]), cx=float(self.P_left[0, 2]),
                                  cy=float(self.P_left[1, 2]), baseline_m=float(baseline),
                                  width=w, height=h)
-        # The used left camera's centre sits at x = -P[0,3]/fx in rectified cam0 coordinates.
-        self.cam0_from_cam = make_pose(translation=(-self.P_left[0, 3] / fx, 0.0, 0.0))
+        self.cam0_from_cam = camera_offset(self.P_left)
 
         self._velo_files: dict[int, Path] = {}
         self._cam0_from_velo: np.ndarray | None = None

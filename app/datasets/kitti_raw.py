@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 from tsmap.core import CalibrationError, FrameError, SourceError, StereoCalib, StereoFrame
-from tsmap.core.geometry import invert, make_pose, path_length
+from tsmap.core.geometry import invert, make_pose, orthonormalize, path_length
 
 from .base import (
     SequenceInfo,
@@ -143,9 +143,25 @@ def lidar_disparity(points_velo: np.ndarray, rect_from_velo: np.ndarray, P: np.n
     return flat.reshape(height, width).astype(np.float32)
 
 
+def camera_offset(P: np.ndarray) -> np.ndarray:
+    """rectcam0_from_cam of a rectified camera with projection ``P = K [I | t]``.
+
+    The camera frame is rectified cam0 shifted by t = K^-1 P[:, 3], so its centre sits at -t
+    (for KITTI's P_rect_02: x = -0.0598 m, 6 cm left of cam0). The common shortcut
+    t_x = P[0,3]/fx (0.0622) ignores the small t_z KITTI's P_rect_02 carries; the full
+    solve agrees with the unrectified T_02 extrinsics to 0.3 mm.
+    """
+    t = np.linalg.solve(np.asarray(P, dtype=np.float64)[:, :3], np.asarray(P)[:, 3])
+    return make_pose(translation=-t)
+
+
 def rt_to_pose(calib: dict[str, np.ndarray], path: Path) -> np.ndarray:
-    """The 4x4 transform of a KITTI ``R:``/``T:`` calibration file."""
-    R = calib_value(calib, "R", 9, path).reshape(3, 3)
+    """The 4x4 transform of a KITTI ``R:``/``T:`` calibration file.
+
+    The files print 7 digits, so R is snapped to the nearest rotation: inverses stay exact and
+    the first pose of a trajectory comes out as the identity.
+    """
+    R = orthonormalize(calib_value(calib, "R", 9, path).reshape(3, 3))
     T = calib_value(calib, "T", 3, path)
     return make_pose(R, T)
 
@@ -221,10 +237,7 @@ class KittiRawSequence:
                                  cy=float(self.P_left[1, 2]), baseline_m=float(baseline),
                                  width=w, height=h)
         self._cc = cc
-        # Rectified cam0 -> the rectified left camera used: a pure x shift by P[0,3]/fx
-        # (P_rect_0X = K [I | t] with t_x = P[0,3]/fx in rectified cam0 coordinates, so the
-        # camera centre sits at x = -P[0,3]/fx).
-        self.rectcam0_from_cam = make_pose(translation=(-self.P_left[0, 3] / fx, 0.0, 0.0))
+        self.rectcam0_from_cam = camera_offset(self.P_left)
 
         # --- ground truth sources
         self.gt_dir = self.path / "gt"
@@ -261,7 +274,8 @@ class KittiRawSequence:
         """Rectified cam0 from Velodyne: R_rect_00 @ cam0_from_velo."""
         f = self.calib_dir / "calib_velo_to_cam.txt"
         cam0_from_velo = rt_to_pose(read_calib_txt(f), f)
-        r_rect = calib_value(self._cc, "R_rect_00", 9, self.cam_to_cam_file).reshape(3, 3)
+        r_rect = orthonormalize(
+            calib_value(self._cc, "R_rect_00", 9, self.cam_to_cam_file).reshape(3, 3))
         return make_pose(r_rect) @ cam0_from_velo
 
     def _read_timestamps(self, left_name: str) -> np.ndarray:
