@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import sys
 from pathlib import Path
-from typing import Optional
 
 import typer
 
@@ -49,31 +48,31 @@ def _debug_option():
 def run(
     source: str = typer.Argument("synthetic", help="Dataset folder, KITTI raw drive name, or "
                                  "'synthetic' (the embedded demo)."),
-    out: Optional[Path] = typer.Option(None, "--out", help="Run folder (default runs/<time>)."),
-    frames: Optional[int] = typer.Option(None, "--frames", help="Number of frames to process."),
+    out: Path | None = typer.Option(None, "--out", help="Run folder (default runs/<time>)."),
+    frames: int | None = typer.Option(None, "--frames", help="Number of frames to process."),
     start: int = typer.Option(0, "--start", help="First frame (position in the sequence)."),
     pose: str = typer.Option("vo", "--pose", help="vo | kiss | vo+kiss | gt | identity | "
                              "file:PATH"),
     depth: str = typer.Option("auto", "--depth", help="temporalstereo | sgbm | gt | auto "
                               "(temporalstereo when weights are given or bundled, else sgbm)."),
-    weights: Optional[Path] = typer.Option(None, "--weights", help="TemporalStereo weights: a "
+    weights: Path | None = typer.Option(None, "--weights", help="TemporalStereo weights: a "
                                            "tsmap checkpoint or the authors' .ckpt."),
     mode: str = typer.Option("temporal", "--mode", help="temporal | single (network state "
                              "off, for comparison)."),
     viewer: str = typer.Option("none", "--viewer", help="none | save | spawn | connect | serve"),
-    viewer_url: Optional[str] = typer.Option(None, "--viewer-url", help="URL for --viewer "
+    viewer_url: str | None = typer.Option(None, "--viewer-url", help="URL for --viewer "
                                              "connect."),
-    voxel: Optional[float] = typer.Option(None, "--voxel", help="TSDF voxel size (m)."),
-    max_depth: Optional[float] = typer.Option(None, "--max-depth", help="Depth range used for "
+    voxel: float | None = typer.Option(None, "--voxel", help="TSDF voxel size (m)."),
+    max_depth: float | None = typer.Option(None, "--max-depth", help="Depth range used for "
                                               "fusion and odometry (m)."),
     save_disparity: bool = typer.Option(False, "--save-disparity", help="Write "
                                         "disparity/NNNNNN.png (uint16, x256)."),
     device: str = typer.Option("auto", "--device", help="auto | cpu | cuda"),
-    config: Optional[Path] = typer.Option(None, "--config", help="YAML config file."),
+    config: Path | None = typer.Option(None, "--config", help="YAML config file."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Allow writing into an existing "
                                    "folder."),
-    resume: Optional[Path] = typer.Option(None, "--resume", help="Continue an interrupted run."),
-    data_root: Optional[list[str]] = typer.Option(None, "--data-root", help="Where to look up "
+    resume: Path | None = typer.Option(None, "--resume", help="Continue an interrupted run."),
+    data_root: list[str] | None = typer.Option(None, "--data-root", help="Where to look up "
                                                   "drive names (repeatable; also TSMAP_DATA)."),
     debug: bool = _debug_option(),
 ) -> None:
@@ -100,7 +99,7 @@ def run(
 @app.command()
 def info(
     source: str = typer.Argument(..., help="Dataset folder, drive name or 'synthetic'."),
-    data_root: Optional[list[str]] = typer.Option(None, "--data-root"),
+    data_root: list[str] | None = typer.Option(None, "--data-root"),
     debug: bool = _debug_option(),
 ) -> None:
     """Detected format, frame count, size, calibration, ground truth present."""
@@ -116,14 +115,14 @@ def synth(
     out: Path = typer.Argument(..., help="Folder to write (KITTI raw layout)."),
     frames: int = typer.Option(30, "--frames", help="Number of frames."),
     scene: str = typer.Option("street", "--scene", help="street | handheld"),
-    size: Optional[str] = typer.Option(None, "--size", help="HxW, e.g. 375x1242 (scene "
+    size: str | None = typer.Option(None, "--size", help="HxW, e.g. 375x1242 (scene "
                                        "default when omitted)."),
     seed: int = typer.Option(0, "--seed"),
     debug: bool = _debug_option(),
 ) -> None:
     """Write a synthetic sequence with exact ground truth in KITTI raw layout."""
     _state["debug"] = debug
-    from .datasets.synth_cli import synth_command
+    from .synth import synth_command
 
     drive = synth_command(out=out, frames=frames, scene=scene, size=size, seed=seed)
     typer.echo(f"wrote {frames} frames to {drive}")
@@ -132,7 +131,7 @@ def synth(
 @app.command("eval")
 def eval_cmd(
     run_dir: Path = typer.Argument(..., help="A tsmap run folder."),
-    data_root: Optional[list[str]] = typer.Option(None, "--data-root"),
+    data_root: list[str] | None = typer.Option(None, "--data-root"),
     debug: bool = _debug_option(),
 ) -> None:
     """Metrics of a run against its source's ground truth (writes metrics.json, report.md)."""

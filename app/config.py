@@ -129,12 +129,185 @@ def load_yaml(path: Path) -> dict:
     return data
 
 
-def _room_configs():
-    # Imported here so that `tsmap --help` never pays for torch/open3d.
-    from tsmap.depth.sgbm import SgbmConfig
-    from tsmap.fusion.tsdf import TsdfConfig
-    from tsmap.pose.kiss import KissIcpConfig
-    from tsmap.pose.stereo_vo import StereoVOConfig
-    from tsmap.viewers.rerun_viewer import RerunConfig
+# ----------------------------------------------------------------------- the composed tree
+# Room configs are imported at module level: this module is only imported by commands that
+# run the pipeline, never for --help.
+from tsmap.app.datasets.synthetic import SyntheticConfig  # noqa: E402
+from tsmap.depth.estimator import EstimatorConfig  # noqa: E402
+from tsmap.depth.sgbm import SgbmConfig  # noqa: E402
+from tsmap.fusion.tsdf import TsdfConfig  # noqa: E402
+from tsmap.pose.combined import VoKissConfig  # noqa: E402
+from tsmap.pose.kiss import KissIcpConfig  # noqa: E402
+from tsmap.pose.stereo_vo import StereoVOConfig  # noqa: E402
+from tsmap.viewers.rerun_viewer import RerunConfig  # noqa: E402
 
-    return SgbmConfig, TsdfConfig, KissIcpConfig, StereoVOConfig, RerunConfig
+DEPTH_METHODS = ("auto", "temporalstereo", "sgbm", "gt")
+VIEWER_KINDS = ("none", "save", "spawn", "connect", "serve")
+MODES = ("temporal", "single")
+DEVICES = ("auto", "cpu", "cuda")
+
+
+def _demo_synthetic() -> SyntheticConfig:
+    # The embedded demo: a street drive short enough to map in well under 3 minutes here.
+    return SyntheticConfig(scene="street", frames=40, seed=0)
+
+
+@dataclass
+class SourceConfig:
+    """Where the frames come from."""
+
+    path: str = "synthetic"
+    """Dataset folder, KITTI raw drive name, or 'synthetic'."""
+    start: int = 0
+    """First frame (position in the sequence)."""
+    frames: int | None = None
+    """How many frames (None: to the end)."""
+    data_roots: list[str] = field(default_factory=list)
+    """Folders searched for KITTI raw drive names (plus TSMAP_DATA)."""
+    camera: str = "color"
+    """KITTI: 'color' (image_02/03) or 'gray' (image_00/01)."""
+    synthetic: SyntheticConfig = field(default_factory=_demo_synthetic)
+    """The synthetic world used when path is 'synthetic'."""
+
+
+@dataclass
+class DepthConfig:
+    """Which depth estimator runs and how."""
+
+    method: str = "auto"
+    """temporalstereo | sgbm | gt | auto (temporalstereo when weights exist, else sgbm)."""
+    weights: str | None = None
+    """TemporalStereo weights: a tsmap checkpoint or the authors' Lightning .ckpt."""
+    network: EstimatorConfig = field(default_factory=EstimatorConfig)
+    """TemporalStereo estimator settings (network size, mode, device, precision)."""
+    sgbm: SgbmConfig = field(default_factory=SgbmConfig)
+    """OpenCV SGBM settings."""
+
+
+@dataclass
+class PoseStageConfig:
+    """Which pose source runs and its settings."""
+
+    source: str = "vo"
+    """vo | kiss | vo+kiss | gt | identity | file:PATH"""
+    vo: StereoVOConfig = field(default_factory=StereoVOConfig)
+    """Stereo visual odometry."""
+    kiss: KissIcpConfig = field(default_factory=KissIcpConfig)
+    """KISS-ICP on back-projected depth."""
+    combined: VoKissConfig = field(default_factory=VoKissConfig)
+    """vo+kiss fallback rules."""
+
+
+@dataclass
+class ViewerConfig:
+    """Live view."""
+
+    kind: str = "none"
+    """none | save (recording.rrd) | spawn | connect | serve"""
+    rerun: RerunConfig = field(default_factory=RerunConfig)
+    """Rerun settings (URL, ports, image scale, map cadence)."""
+
+
+@dataclass
+class PipelineConfig:
+    """The per-frame loop."""
+
+    fuse: str = "every"
+    """every | keyframes: which frames are integrated into the TSDF."""
+    keyframe_translation_m: float = 0.1
+    """Keyframe fusion: minimum translation since the last keyframe."""
+    keyframe_rotation_deg: float = 15.0
+    """Keyframe fusion: minimum rotation since the last keyframe."""
+    fuse_invalid_poses: bool = False
+    """Integrate frames whose pose estimate is flagged invalid (they can smear the map)."""
+    mask_dynamic: bool = True
+    """Leave ground-truth dynamic pixels out of the map when the source provides them."""
+    save_disparity: bool = False
+    """Write disparity/NNNNNN.png (uint16, x256)."""
+    checkpoint_every: int = 25
+    """Save poses, timings and the TSDF every N frames so a crash loses little."""
+    eval_samples: int = 3
+    """Frames kept for the disparity/error strip of the report."""
+    device: str = "auto"
+    """auto | cpu | cuda for the network and the TSDF."""
+
+
+@dataclass
+class AppConfig:
+    """Everything a run needs; written resolved to <run>/config.yaml."""
+
+    source: SourceConfig = field(default_factory=SourceConfig)
+    depth: DepthConfig = field(default_factory=DepthConfig)
+    pose: PoseStageConfig = field(default_factory=PoseStageConfig)
+    tsdf: TsdfConfig = field(default_factory=TsdfConfig)
+    viewer: ViewerConfig = field(default_factory=ViewerConfig)
+    pipeline: PipelineConfig = field(default_factory=PipelineConfig)
+
+    def to_yaml(self) -> str:
+        import yaml
+
+        return yaml.safe_dump(to_dict(self), sort_keys=False)
+
+    @classmethod
+    def from_yaml_file(cls, path: Path) -> AppConfig:
+        return from_dict(cls, load_yaml(path))
+
+
+def _choice(value: str, valid: tuple[str, ...], flag: str) -> str:
+    if value not in valid:
+        raise ConfigError(f"{flag} {value!r} is not valid; expected one of {', '.join(valid)}")
+    return value
+
+
+def build_run_config(*, source: str, frames: int | None, start: int, pose: str, depth: str,
+                     weights: Path | None, mode: str, viewer: str, viewer_url: str | None,
+                     voxel: float | None, max_depth: float | None, save_disparity: bool,
+                     device: str, config_file: Path | None,
+                     data_roots: list[str] | None) -> AppConfig:
+    """AppConfig from defaults, then the YAML file, then the flags (flags win)."""
+    cfg = AppConfig.from_yaml_file(config_file) if config_file is not None else AppConfig()
+    _choice(depth, DEPTH_METHODS, "--depth")
+    _choice(mode, MODES, "--mode")
+    _choice(viewer, VIEWER_KINDS, "--viewer")
+    _choice(device, DEVICES, "--device")
+    from tsmap.pose.base import POSE_SPECS
+
+    if not (pose in POSE_SPECS or pose.startswith("file:")):
+        raise ConfigError(f"--pose {pose!r} is not valid; expected one of {', '.join(POSE_SPECS)}")
+    if frames is not None and frames <= 0:
+        raise ConfigError(f"--frames {frames} must be a positive number of frames")
+    if voxel is not None and not (0.005 <= voxel <= 5.0):
+        raise ConfigError(f"--voxel {voxel} is outside the sensible range 0.005..5 m")
+    if max_depth is not None and max_depth <= 0:
+        raise ConfigError(f"--max-depth {max_depth} must be positive (metres)")
+    if weights is not None and not Path(weights).is_file():
+        from tsmap.core import WeightsError
+
+        raise WeightsError(f"{weights}: weights file not found")
+
+    cfg.source.path = str(source)
+    cfg.source.start = start
+    if frames is not None:
+        cfg.source.frames = frames
+    if data_roots:
+        cfg.source.data_roots = list(data_roots)
+    cfg.pose.source = pose
+    if depth != "auto" or config_file is None:
+        cfg.depth.method = depth
+    if weights is not None:
+        cfg.depth.weights = str(Path(weights).resolve())
+        if cfg.depth.method == "auto":
+            cfg.depth.method = "temporalstereo"
+    cfg.depth.network = dataclasses.replace(cfg.depth.network, mode=mode)
+    if viewer != "none" or config_file is None:
+        cfg.viewer.kind = viewer
+    if viewer_url is not None:
+        cfg.viewer.rerun = dataclasses.replace(cfg.viewer.rerun, url=viewer_url)
+    if voxel is not None:
+        cfg.tsdf = dataclasses.replace(cfg.tsdf, voxel_size=float(voxel))
+    if max_depth is not None:
+        cfg.tsdf = dataclasses.replace(cfg.tsdf, depth_max=float(max_depth))
+        cfg.pose.kiss = dataclasses.replace(cfg.pose.kiss, max_range=float(max_depth))
+    cfg.pipeline.save_disparity = save_disparity or cfg.pipeline.save_disparity
+    cfg.pipeline.device = device
+    return cfg

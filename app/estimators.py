@@ -1,0 +1,72 @@
+"""Depth estimator selection for the pipeline (``--depth``, ``--weights``, ``--mode``).
+
+Every estimator is called as ``estimator(frame, cur_from_prev) -> DepthFrame | None`` and has
+``reset()``; None means "no depth for this frame" (ground truth missing on that frame).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+from pathlib import Path
+
+import numpy as np
+from tsmap.core import ConfigError, DepthFrame, StereoFrame, WeightsError
+from tsmap.core.geometry import disparity_to_depth
+
+log = logging.getLogger("tsmap.app")
+
+#: Weights shipped in the package (used by --depth auto when present).
+BUNDLED_WEIGHTS = Path(__file__).resolve().parents[1] / "depth" / "weights" / "default.pt"
+
+
+class GroundTruthDepth:
+    """The source's own ground-truth disparity (``--depth gt``), to evaluate pose and fusion
+    alone. Frames without ground truth yield None (nothing is fused for them)."""
+
+    name = "gt"
+
+    def __call__(self, frame: StereoFrame, cur_from_prev: np.ndarray | None = None):
+        if frame.gt_disparity is None:
+            return None
+        disp = np.asarray(frame.gt_disparity, dtype=np.float32)
+        valid = disp > 0
+        return DepthFrame(disparity=disp,
+                          depth_m=disparity_to_depth(disp, frame.calib.fx, frame.calib.baseline_m),
+                          valid=valid)
+
+    def reset(self) -> None:
+        return None
+
+
+def resolve_method(method: str, weights: str | None) -> str:
+    """'auto' becomes temporalstereo when weights are given or bundled, else sgbm."""
+    if method != "auto":
+        return method
+    if weights or BUNDLED_WEIGHTS.is_file():
+        return "temporalstereo"
+    return "sgbm"
+
+
+def make_estimator(depth_cfg, device: str = "auto", sequence=None):
+    """Build the estimator named by ``depth_cfg.method`` (see AppConfig.depth)."""
+    method = resolve_method(depth_cfg.method, depth_cfg.weights)
+    if method == "sgbm":
+        from tsmap.depth.sgbm import SgbmEstimator
+
+        return SgbmEstimator(depth_cfg.sgbm)
+    if method == "gt":
+        return GroundTruthDepth()
+    if method == "temporalstereo":
+        from tsmap.depth.estimator import TemporalStereoEstimator
+
+        weights = depth_cfg.weights or (str(BUNDLED_WEIGHTS) if BUNDLED_WEIGHTS.is_file()
+                                        else None)
+        if weights is None:
+            raise WeightsError(
+                "--depth temporalstereo needs trained weights: pass --weights PATH (a tsmap "
+                "checkpoint or the authors' .ckpt); no bundled weights are installed"
+            )
+        net_cfg = dataclasses.replace(depth_cfg.network, weights=weights, device=device)
+        return TemporalStereoEstimator(net_cfg)
+    raise ConfigError(f"--depth {method!r} is not valid; expected temporalstereo, sgbm, gt or auto")

@@ -1,0 +1,327 @@
+"""``tsmap eval RUN_DIR``: a run's metrics against its source's ground truth.
+
+Trajectory (ATE, drift, RPE, KITTI segments when long enough) from poses_kitti.txt and the
+source's ground-truth poses; disparity (EPE, D1; ALL/NOC/OCC where occlusion is known)
+pooled from the per-frame metrics the pipeline recorded; map accuracy/completeness against
+the synthetic world's exact surfaces. Writes metrics.json, report.md and PNG plots.
+
+Both trajectories start at identity on the run's first frame (no alignment for drift; ATE
+is after rigid Umeyama alignment). The map is compared in the run's world, which for the
+synthetic world is its first frame's camera.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+from tsmap.core import OutputError, TsmapError
+from tsmap.core.geometry import invert
+
+from .io import atomic_path, write_json, write_text
+from .runfolder import RunManifest, is_run_dir
+
+
+def _clean(obj):
+    """NaN/inf become null so metrics.json is strict JSON."""
+    if isinstance(obj, dict):
+        return {k: _clean(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_clean(v) for v in obj]
+    if isinstance(obj, (float, np.floating)):
+        v = float(obj)
+        return v if math.isfinite(v) else None
+    if isinstance(obj, np.integer):
+        return int(obj)
+    return obj
+
+
+def _read_frames(run_dir: Path) -> list[dict]:
+    path = run_dir / "frames.csv"
+    if not path.is_file():
+        raise OutputError(f"{run_dir}: frames.csv missing; the run recorded no frames")
+    return list(csv.DictReader(path.open()))
+
+
+def _open_run_source(run_dir: Path, data_roots):
+    from .config import AppConfig, from_dict, load_yaml
+    from .pipeline import _open_source
+
+    cfg = from_dict(AppConfig, load_yaml(run_dir / "config.yaml"))
+    if data_roots:
+        cfg.source.data_roots = [str(p) for p in data_roots] + cfg.source.data_roots
+    return cfg, _open_source(cfg)
+
+
+def _scene_of(sequence):
+    scene = getattr(sequence, "scene", None)
+    if scene is not None:
+        return scene
+    drive = getattr(sequence, "path", None) or getattr(sequence, "drive", None)
+    if drive is not None and (Path(drive) / "gt" / "scene.json").is_file():
+        from .datasets.synth_writer import load_scene_from_gt
+
+        return load_scene_from_gt(Path(drive) / "gt")
+    return None
+
+
+def evaluate_run(run_dir: Path, sequence=None, data_roots=None, quiet: bool = False,
+                 as_dict: bool = False):
+    """Compute and write the metrics of ``run_dir``; returns the report text (or the dict)."""
+    from tsmap.pose.trajectory import read_kitti
+
+    run_dir = Path(run_dir)
+    if not is_run_dir(run_dir):
+        raise OutputError(f"{run_dir}: not a tsmap run folder (no run.json)")
+    manifest = RunManifest.load(run_dir)
+    rows = _read_frames(run_dir)
+    if not rows:
+        raise OutputError(f"{run_dir}: the run has no mapped frames to evaluate")
+    cfg = None
+    if sequence is None:
+        cfg, sequence = _open_run_source(run_dir, data_roots)
+    positions = [int(r["position"]) for r in rows]
+    est = read_kitti(run_dir / "poses_kitti.txt")
+    if len(est) != len(rows):
+        raise OutputError(f"{run_dir}: poses_kitti.txt has {len(est)} poses but frames.csv "
+                          f"{len(rows)} frames")
+    valid = np.array([bool(int(r["pose_valid"])) for r in rows])
+    metrics: dict = {"run": str(run_dir), "source": manifest.source, "status": manifest.status,
+                     "frames": len(rows), "invalid_pose_frames": int((~valid).sum()),
+                     "skipped_frames": len(manifest.skipped)}
+
+    gt_all = sequence.gt_poses()
+    gt = None
+    if gt_all is not None:
+        from tsmap.pose.metrics import trajectory_metrics
+
+        origin = gt_all[manifest.frames_planned[0]]
+        gt = np.stack([invert(origin) @ gt_all[p] for p in positions])
+        tm = trajectory_metrics(est, gt, valid=None)
+        tm_valid = trajectory_metrics(est, gt, valid=valid) if (~valid).any() else None
+        metrics["trajectory"] = _flat_trajectory(tm)
+        metrics["trajectory_detail"] = tm
+        if tm_valid is not None:
+            metrics["trajectory_valid_only"] = _flat_trajectory(tm_valid)
+
+    dpath = run_dir / "disparity_metrics.json"
+    if dpath.is_file():
+        from tsmap.depth.metrics import aggregate
+
+        per_frame = json.loads(dpath.read_text())
+        if per_frame:
+            parts = [{k: v for k, v in m.items() if k != "index"} for m in per_frame]
+            for p in parts:
+                for region in p.values():
+                    for k, v in region.items():
+                        if v is None:
+                            region[k] = math.nan
+            metrics["disparity"] = aggregate(parts)
+            metrics["disparity"]["frames"] = len(parts)
+
+    scene = _scene_of(sequence)
+    mesh_path = run_dir / "mesh.ply"
+    if scene is not None and mesh_path.is_file():
+        metrics["map"] = _map_metrics(run_dir, sequence, scene, positions, mesh_path,
+                                      manifest.frames_planned[0], cfg)
+
+    metrics = _clean(metrics)
+    write_json(run_dir / "metrics.json", metrics)
+    plots = _plots(run_dir, est, gt, positions)
+    report = _report(metrics, plots)
+    write_text(run_dir / "report.md", report)
+    if as_dict:
+        return metrics
+    return report
+
+
+def _flat_trajectory(tm: dict) -> dict:
+    """The headline numbers of pose.metrics.trajectory_metrics."""
+    out = {"frames": tm.get("frames"), "path_length_m": tm.get("path_length_m")}
+    if "ate" in tm:
+        out["ate_rmse_m"] = tm["ate"]["rmse"] if isinstance(tm["ate"], dict) else tm["ate"]
+    if "ate_sim3" in tm:
+        a = tm["ate_sim3"]
+        out["ate_sim3_rmse_m"] = a["rmse"] if isinstance(a, dict) else a
+    drift = tm.get("drift") or {}
+    out["endpoint_drift_m"] = drift.get("endpoint_m")
+    out["endpoint_drift_pct"] = drift.get("percent")
+    rpe = tm.get("rpe") or {}
+    if rpe:
+        out["rpe_translation_rmse_m"] = rpe["translation_m"]["rmse"]
+        out["rpe_rotation_rmse_deg"] = rpe["rotation_deg"]["rmse"]
+    kitti = tm.get("kitti") or {}
+    out["kitti_t_rel_pct"] = kitti.get("translation_pct")
+    out["kitti_r_rel_deg_per_100m"] = kitti.get("rotation_deg_per_100m")
+    if kitti.get("reason"):
+        out["kitti_note"] = kitti["reason"]
+    return out
+
+
+def _map_metrics(run_dir, sequence, scene, positions, mesh_path, first_position, cfg) -> dict:
+    from tsmap.fusion.evaluate import map_accuracy
+    from tsmap.fusion.export import read_ply
+
+    mesh = read_ply(mesh_path)
+    vertices = np.asarray(mesh.vertices, dtype=np.float64)
+    gt_all = sequence.gt_poses()
+    # The run's world is its first frame; the scene's is the sequence's first frame.
+    if gt_all is not None and len(vertices):
+        T = gt_all[first_position]
+        vertices = vertices @ T[:3, :3].T + T[:3, 3]
+    voxel = _voxel_size(run_dir, cfg)
+    max_depth = _max_depth(run_dir, cfg)
+    samples = sequence.visible_surface_samples(frames=positions, stride=4, max_depth=max_depth)
+    if not len(vertices):
+        return {"accuracy_mean_m": None, "completeness": 0.0, "vertices": 0,
+                "voxel_size_m": voxel}
+    out = map_accuracy(vertices, scene.surface_distance, samples, voxel)
+    out["voxel_size_m"] = voxel
+    return out
+
+
+def _run_config(run_dir: Path, cfg):
+    if cfg is not None:
+        return cfg
+    from .config import AppConfig, from_dict, load_yaml
+
+    return from_dict(AppConfig, load_yaml(run_dir / "config.yaml"))
+
+
+def _voxel_size(run_dir: Path, cfg) -> float:
+    return float(_run_config(run_dir, cfg).tsdf.voxel_size)
+
+
+def _max_depth(run_dir: Path, cfg) -> float:
+    return float(_run_config(run_dir, cfg).tsdf.depth_max)
+
+
+# ------------------------------------------------------------------------------- plots
+
+
+def _savefig(fig, path: Path) -> None:
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=110, bbox_inches="tight", format="png")
+
+
+def _plots(run_dir: Path, est: np.ndarray, gt: np.ndarray | None, positions) -> list[str]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    written = []
+    fig, ax = plt.subplots(figsize=(6, 6))
+    ax.plot(est[:, 0, 3], est[:, 2, 3], "-", color="tab:blue", label="estimated")
+    if gt is not None:
+        ax.plot(gt[:, 0, 3], gt[:, 2, 3], "--", color="tab:green", label="ground truth")
+    ax.plot([0], [0], "ko", ms=4)
+    ax.set_xlabel("x (m, right)")
+    ax.set_ylabel("z (m, forward)")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.grid(True, alpha=0.3)
+    ax.legend()
+    ax.set_title("trajectory, top view")
+    _savefig(fig, run_dir / "plot_trajectory.png")
+    plt.close(fig)
+    written.append("plot_trajectory.png")
+
+    if gt is not None:
+        err = np.linalg.norm(est[:, :3, 3] - gt[:, :3, 3], axis=1)
+        rot = [np.degrees(np.arccos(np.clip((np.trace(invert(g) @ e) - 2.0) / 2.0, -1, 1)))
+               for e, g in zip(est, gt, strict=True)]
+        fig, ax1 = plt.subplots(figsize=(7, 3.5))
+        ax1.plot(positions, err, color="tab:red", label="translation error (m)")
+        ax1.set_xlabel("frame")
+        ax1.set_ylabel("m")
+        ax2 = ax1.twinx()
+        ax2.plot(positions, rot, color="tab:purple", alpha=0.7, label="rotation error (deg)")
+        ax2.set_ylabel("deg")
+        ax1.grid(True, alpha=0.3)
+        ax1.set_title("pose error per frame (no alignment, both start at identity)")
+        fig.legend(loc="upper left")
+        _savefig(fig, run_dir / "plot_pose_error.png")
+        plt.close(fig)
+        written.append("plot_pose_error.png")
+
+    spath = run_dir / "eval_samples.npz"
+    if spath.is_file():
+        with np.load(spath) as z:
+            idx = sorted({int(k.split("_")[1]) for k in z.files})
+            if idx:
+                fig, axes = plt.subplots(len(idx), 3, figsize=(15, 2.2 * len(idx)),
+                                         squeeze=False)
+                for row, i in enumerate(idx):
+                    left, pred, gtd = z[f"left_{i}"], z[f"pred_{i}"], z[f"gt_{i}"]
+                    vmax = float(np.percentile(gtd[gtd > 0], 99)) if (gtd > 0).any() else 64
+                    err = np.where((gtd > 0) & (pred > 0), np.abs(pred - gtd), np.nan)
+                    axes[row, 0].imshow(left)
+                    axes[row, 0].set_title(f"frame {i}")
+                    axes[row, 1].imshow(np.where(pred > 0, pred, np.nan), cmap="turbo", vmin=0,
+                                        vmax=vmax)
+                    axes[row, 1].set_title("predicted disparity")
+                    im = axes[row, 2].imshow(err, cmap="magma", vmin=0, vmax=5)
+                    axes[row, 2].set_title("|error| (px, 0-5) where gt exists")
+                    fig.colorbar(im, ax=axes[row, 2], fraction=0.02)
+                    for a in axes[row]:
+                        a.axis("off")
+                _savefig(fig, run_dir / "plot_disparity.png")
+                plt.close(fig)
+                written.append("plot_disparity.png")
+    return written
+
+
+def _f(v, fmt: str = ".3f") -> str:
+    return "n/a" if v is None else format(v, fmt)
+
+
+def _report(m: dict, plots: list[str]) -> str:
+    lines = [f"# tsmap evaluation: {m['run']}", "",
+             f"source `{m['source']}`, {m['frames']} frames, status {m['status']}, "
+             f"{m['invalid_pose_frames']} frames with an invalid pose, "
+             f"{m['skipped_frames']} skipped", ""]
+    t = m.get("trajectory")
+    if t:
+        lines += ["## Trajectory", "",
+                  f"- path length {_f(t.get('path_length_m'), '.1f')} m",
+                  f"- ATE RMSE (rigid) {_f(t.get('ate_rmse_m'))} m, "
+                  f"(Sim3) {_f(t.get('ate_sim3_rmse_m'))} m",
+                  f"- endpoint drift {_f(t.get('endpoint_drift_m'))} m = "
+                  f"{_f(t.get('endpoint_drift_pct'), '.2f')} % of the path",
+                  f"- RPE per frame: {_f(t.get('rpe_translation_rmse_m'), '.4f')} m, "
+                  f"{_f(t.get('rpe_rotation_rmse_deg'), '.4f')} deg (RMSE)"]
+        if t.get("kitti_t_rel_pct") is not None:
+            lines.append(f"- KITTI t_rel {_f(t['kitti_t_rel_pct'], '.2f')} %, r_rel "
+                         f"{_f(t['kitti_r_rel_deg_per_100m'], '.3f')} deg/100 m")
+        elif t.get("kitti_note"):
+            lines.append(f"- KITTI segments: {t['kitti_note']}")
+        lines.append("")
+    d = m.get("disparity")
+    if d:
+        lines += ["## Disparity", "", "| region | EPE px | >1 px % | >3 px % | D1 % | density % "
+                  "| D1 missing-as-error % | pixels |", "|---|---|---|---|---|---|---|---|"]
+        for region in ("all", "noc", "occ"):
+            r = d.get(region)
+            if r:
+                lines.append(f"| {region} | {_f(r.get('epe'))} | {_f(r.get('bad1'), '.2f')} | "
+                             f"{_f(r.get('bad3'), '.2f')} | {_f(r.get('d1'), '.2f')} | "
+                             f"{_f(r.get('density'), '.1f')} | "
+                             f"{_f(r.get('d1_missing_as_error'), '.2f')} | {r.get('n', 0)} |")
+        lines += ["", f"over {d.get('frames', 0)} frames with ground truth", ""]
+    mp = m.get("map")
+    if mp:
+        lines += ["## Map", "",
+                  f"- accuracy (mean distance of mesh vertices to the true surface) "
+                  f"{_f(mp.get('accuracy_mean_m'))} m "
+                  f"({_f((mp.get('accuracy_mean_m') or 0) / mp['voxel_size_m'], '.2f')} voxel)",
+                  f"- completeness (true surface within 2 voxels of the mesh) "
+                  f"{_f(100 * (mp.get('completeness') or 0), '.1f')} %", ""]
+    if plots:
+        lines += ["## Plots", ""] + [f"- {p}" for p in plots] + [""]
+    return "\n".join(lines)
+
+
+__all__ = ["evaluate_run", "TsmapError"]

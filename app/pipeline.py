@@ -1,0 +1,606 @@
+"""The per-frame mapping loop (DESIGN.md "What flows between rooms") and its run folder.
+
+Per frame t:
+1. pose before depth where the source can (StereoVO): ``est = pose.update(frame, None)``;
+   cur_from_prev for the network comes from it. Otherwise cur_from_prev = ``pose.prior(t)``.
+2. ``depth = estimator(frame, cur_from_prev)`` (TemporalStereo reuses its state).
+3. pose after depth where the source needs it (KISS-ICP): ``est = pose.update(frame, depth)``;
+   the network's state is then re-anchored with the refined pose.
+4. TSDF integration (every frame or keyframes), viewer logging, per-stage timings.
+
+Files are checkpointed every ``pipeline.checkpoint_every`` frames and on interruption, so a
+Ctrl-C or a crash leaves a valid, resumable run folder (``tsmap run --resume RUN_DIR``).
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import io
+import logging
+import signal
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from tsmap.core import FrameError, OutputError, PoseEstimate, TsmapError, ViewerError
+from tsmap.core.geometry import invert, path_length, relative_pose, rotation_angle
+
+from .config import AppConfig, from_dict, load_yaml
+from .io import write_json, write_png, write_text
+from .runfolder import RunManifest, is_run_dir, now_iso, prepare_run_dir, update_latest_link
+
+log = logging.getLogger("tsmap.app")
+
+STAGES = ("load", "pose", "depth", "fusion", "viewer", "write")
+
+
+@dataclass
+class FrameRecord:
+    """What the run remembers of one processed frame (frames.csv, poses, metrics)."""
+
+    index: int
+    """The frame's own index (its file number)."""
+    position: int
+    """Position in the sequence (what --start/--frames address)."""
+    timestamp_s: float
+    world_from_cam: np.ndarray
+    pose_valid: bool
+    fused: bool
+    timings_ms: dict[str, float]
+    disparity_metrics: dict | None = None
+    gt_world_from_cam: np.ndarray | None = None
+
+
+@dataclass
+class RunSummary:
+    """The end of a run, as the CLI reports it."""
+
+    run_dir: Path
+    status: str
+    """complete | interrupted | failed"""
+    frames: int
+    files: list[str] = field(default_factory=list)
+    metrics: dict = field(default_factory=dict)
+
+
+# ------------------------------------------------------------------------------ helpers
+
+
+def _open_source(cfg: AppConfig):
+    from .datasets.detect import open_sequence
+
+    options = {}
+    if cfg.source.path == "synthetic":
+        options["config"] = cfg.source.synthetic
+    else:
+        options["camera"] = cfg.source.camera
+    roots = [Path(p) for p in cfg.source.data_roots]
+    return open_sequence(cfg.source.path, data_roots=roots, **options)
+
+
+def _make_viewer(cfg: AppConfig, run_dir: Path, calib, console):
+    kind = cfg.viewer.kind
+    if kind == "none":
+        from tsmap.viewers.base import NullViewer
+
+        return NullViewer()
+    from tsmap.viewers.rerun_viewer import RerunViewer
+
+    rr_cfg = dataclasses.replace(cfg.viewer.rerun, mode=kind,
+                                 path=str(run_dir / "recording.rrd"))
+    try:
+        viewer = RerunViewer(rr_cfg, calib, recording_name=run_dir.name)
+    except ViewerError as exc:
+        console.print(f"[yellow]viewer {kind} unavailable ({exc}); falling back to save: "
+                      f"{run_dir / 'recording.rrd'}[/yellow]")
+        rr_cfg = dataclasses.replace(rr_cfg, mode="save")
+        viewer = RerunViewer(rr_cfg, calib, recording_name=run_dir.name)
+    url = getattr(viewer, "web_url", None)
+    if url:
+        console.print(f"Rerun web viewer: [bold]{url}[/bold]")
+    return viewer
+
+
+def _disparity_metrics(frame, depth):
+    if frame.gt_disparity is None or depth is None:
+        return None
+    from tsmap.depth.metrics import disparity_metrics
+
+    return disparity_metrics(depth.disparity, frame.gt_disparity, pred_valid=depth.valid,
+                             occlusion=frame.gt_occlusion)
+
+
+def _pose_error(est: np.ndarray, gt: np.ndarray | None) -> dict | None:
+    if gt is None:
+        return None
+    err = invert(gt) @ est
+    return {"translation_m": float(np.linalg.norm(err[:3, 3])),
+            "rotation_deg": float(np.degrees(rotation_angle(err)))}
+
+
+class _Keyframes:
+    """Keyframe fusion: a frame is fused when it moved enough since the last fused one."""
+
+    def __init__(self, translation_m: float, rotation_deg: float):
+        self.t = translation_m
+        self.r = np.radians(rotation_deg)
+        self.last: np.ndarray | None = None
+
+    def __call__(self, world_from_cam: np.ndarray) -> bool:
+        if self.last is None:
+            self.last = world_from_cam
+            return True
+        rel = relative_pose(self.last, world_from_cam)
+        if np.linalg.norm(rel[:3, 3]) >= self.t or rotation_angle(rel) >= self.r:
+            self.last = world_from_cam
+            return True
+        return False
+
+
+# --------------------------------------------------------------------------- run state
+
+
+class MappingRun:
+    """One run: the rooms, the records so far, and the files in its folder."""
+
+    def __init__(self, cfg: AppConfig, run_dir: Path, manifest: RunManifest, console):
+        from tsmap.fusion.tsdf import TsdfMap
+        from tsmap.pose.base import PoseConfig, make_pose_source
+
+        from .estimators import make_estimator, resolve_method
+
+        self.cfg = cfg
+        self.run_dir = run_dir
+        self.manifest = manifest
+        self.console = console
+        self.sequence = _open_source(cfg)
+        self.depth_method = resolve_method(cfg.depth.method, cfg.depth.weights)
+        pose_cfg = PoseConfig(vo=cfg.pose.vo, kiss=cfg.pose.kiss, combined=cfg.pose.combined)
+        self.pose = make_pose_source(cfg.pose.source, sequence=self.sequence, config=pose_cfg)
+        self.estimator = make_estimator(cfg.depth, device=cfg.pipeline.device,
+                                        sequence=self.sequence)
+        tsdf_cfg = cfg.tsdf
+        if cfg.pipeline.device != "auto" and hasattr(tsdf_cfg, "device"):
+            tsdf_cfg = dataclasses.replace(tsdf_cfg, device=cfg.pipeline.device)
+        self.tsdf = TsdfMap(tsdf_cfg)
+        self.gt_poses = self.sequence.gt_poses()
+        self.viewer = None
+        self.records: list[FrameRecord] = []
+        self.samples: list[dict] = []
+        self.keyframes = _Keyframes(cfg.pipeline.keyframe_translation_m,
+                                    cfg.pipeline.keyframe_rotation_deg)
+        # Maps the pose source's world into the run's world (identity unless resumed).
+        self.world_from_source = np.eye(4)
+        self.prev_world_from_cam: np.ndarray | None = None
+
+    # ---------------------------------------------------------------- one frame
+    def step(self, position: int, fuse_allowed: bool = True) -> FrameRecord | None:
+        cfg = self.cfg
+        timings = dict.fromkeys(STAGES, 0.0)
+        t0 = time.perf_counter()
+        try:
+            frame = self.sequence[position]
+        except FrameError as exc:
+            log.warning("frame %d skipped: %s", position, exc)
+            self.manifest.skipped.append({"index": int(position), "reason": str(exc)})
+            self.console.print(f"[yellow]frame {position} skipped: {exc}[/yellow]")
+            return None
+        t1 = time.perf_counter()
+        timings["load"] = (t1 - t0) * 1e3
+
+        pose_ms = 0.0
+        est: PoseEstimate | None = None
+        if self.pose.before_depth:
+            a = time.perf_counter()
+            est = self.pose.update(frame, None)
+            pose_ms += (time.perf_counter() - a) * 1e3
+            used_world_from_cam = self.world_from_source @ est.world_from_cam
+            cur_from_prev = (np.eye(4) if self.prev_world_from_cam is None
+                             else relative_pose(used_world_from_cam, self.prev_world_from_cam))
+        else:
+            cur_from_prev = self.pose.prior(position)
+            used_world_from_cam = (np.eye(4) if self.prev_world_from_cam is None
+                                   else self.prev_world_from_cam @ invert(cur_from_prev))
+
+        a = time.perf_counter()
+        depth = self.estimator(frame, cur_from_prev)
+        timings["depth"] = (time.perf_counter() - a) * 1e3
+
+        if self.pose.needs_depth:
+            a = time.perf_counter()
+            est = self.pose.update(frame, depth)
+            pose_ms += (time.perf_counter() - a) * 1e3
+            refined = self.world_from_source @ est.world_from_cam
+            if hasattr(self.estimator, "reanchor") and self.prev_world_from_cam is not None:
+                self.estimator.reanchor(relative_pose(refined, used_world_from_cam))
+        timings["pose"] = pose_ms
+        world_from_cam = self.world_from_source @ est.world_from_cam
+
+        a = time.perf_counter()
+        fused = False
+        want = fuse_allowed and depth is not None
+        if want and not est.valid and not cfg.pipeline.fuse_invalid_poses:
+            want = False
+        if want and cfg.pipeline.fuse == "keyframes":
+            want = self.keyframes(world_from_cam)
+        if want:
+            depth_m = np.where(depth.valid, depth.depth_m, 0.0).astype(np.float32)
+            if cfg.pipeline.mask_dynamic and frame.gt_dynamic is not None:
+                depth_m[frame.gt_dynamic] = 0.0
+            self.tsdf.integrate(depth_m, frame.left, frame.calib, world_from_cam)
+            fused = True
+        timings["fusion"] = (time.perf_counter() - a) * 1e3
+
+        gt_rel = None
+        if self.gt_poses is not None:
+            origin = self.gt_poses[self.manifest.frames_planned[0]]
+            gt_rel = invert(origin) @ self.gt_poses[position]
+        metrics = _disparity_metrics(frame, depth) if fuse_allowed else None
+
+        a = time.perf_counter()
+        if self.viewer is not None and fuse_allowed and depth is not None:
+            shown = dataclasses.replace(est, world_from_cam=world_from_cam)
+            self.viewer.log_frame(frame, depth, shown, timings,
+                                  pose_error=_pose_error(world_from_cam, gt_rel),
+                                  gt_world_from_cam=gt_rel)
+        timings["viewer"] = (time.perf_counter() - a) * 1e3
+
+        a = time.perf_counter()
+        if fuse_allowed and cfg.pipeline.save_disparity and depth is not None:
+            from .datasets.base import disparity_png_bytes
+
+            disp = np.where(depth.valid, depth.disparity, 0.0)
+            write_png(self.run_dir / "disparity" / f"{frame.index:06d}.png",
+                      disparity_png_bytes(disp))
+        if fuse_allowed and depth is not None and frame.gt_disparity is not None:
+            self._keep_sample(frame, depth)
+        timings["write"] = (time.perf_counter() - a) * 1e3
+        timings["total"] = (time.perf_counter() - t0) * 1e3
+
+        self.prev_world_from_cam = world_from_cam
+        return FrameRecord(index=int(frame.index), position=int(position),
+                           timestamp_s=float(frame.timestamp_s),
+                           world_from_cam=world_from_cam, pose_valid=bool(est.valid),
+                           fused=fused, timings_ms=timings, disparity_metrics=metrics,
+                           gt_world_from_cam=gt_rel)
+
+    def _keep_sample(self, frame, depth) -> None:
+        # A few evenly spread frames for the report's disparity/error strip.
+        n = max(1, self.cfg.pipeline.eval_samples)
+        planned = self.manifest.frames_planned
+        if len(planned) <= n:
+            wanted = set(planned)
+        else:
+            wanted = {planned[int(round(i))] for i in np.linspace(0, len(planned) - 1, n)}
+        if frame.index in wanted:
+            self.samples.append({
+                "index": int(frame.index),
+                "left": frame.left[::2, ::2].copy(),
+                "pred": np.where(depth.valid, depth.disparity, 0)[::2, ::2].astype(np.float32),
+                "gt": np.asarray(frame.gt_disparity)[::2, ::2].astype(np.float32),
+            })
+
+    # ------------------------------------------------------------------- files
+    def save_progress(self, final: bool) -> list[str]:
+        """Write what was computed so far; every file goes through an atomic rename."""
+        from tsmap.pose.trajectory import write_kitti, write_tum
+
+        written = []
+        d = self.run_dir
+        poses = np.stack([r.world_from_cam for r in self.records]) if self.records else None
+        if poses is not None:
+            write_kitti(d / "poses_kitti.txt", poses)
+            write_tum(d / "poses_tum.txt", np.array([r.timestamp_s for r in self.records]), poses)
+            written += ["poses_kitti.txt", "poses_tum.txt"]
+        self._write_tables()
+        written += ["timings.csv", "frames.csv"]
+        self.tsdf.save(d / "tsdf.npz")
+        written.append("tsdf.npz")
+        if self.samples:
+            buf = io.BytesIO()
+            np.savez_compressed(buf, **{f"{k}_{s['index']}": v for s in self.samples
+                                        for k, v in s.items() if k != "index"})
+            from .io import write_bytes
+
+            write_bytes(d / "eval_samples.npz", buf.getvalue())
+        if final:
+            written += self._export_map()
+        self.manifest.frames_done = len(self.records) + len(self.manifest.skipped)
+        self.manifest.save(d)
+        return written
+
+    def _write_tables(self) -> None:
+        d = self.run_dir
+        out = io.StringIO()
+        w = csv.writer(out)
+        w.writerow(["frame", *STAGES, "total"])
+        for r in self.records:
+            w.writerow([r.index, *[f"{r.timings_ms[s]:.2f}" for s in STAGES],
+                        f"{r.timings_ms['total']:.2f}"])
+        write_text(d / "timings.csv", out.getvalue())
+        out = io.StringIO()
+        w = csv.writer(out)
+        w.writerow(["frame", "position", "timestamp_s", "pose_valid", "fused", "epe", "d1",
+                    "density"])
+        for r in self.records:
+            m = (r.disparity_metrics or {}).get("all", {})
+            w.writerow([r.index, r.position, f"{r.timestamp_s:.6f}", int(r.pose_valid),
+                        int(r.fused), _fmt(m.get("epe")), _fmt(m.get("d1")),
+                        _fmt(m.get("density"))])
+        write_text(d / "frames.csv", out.getvalue())
+        write_json(d / "disparity_metrics.json",
+                   [{"index": r.index, **r.disparity_metrics} for r in self.records
+                    if r.disparity_metrics])
+
+    def _export_map(self) -> list[str]:
+        from tsmap.fusion.export import write_ply
+
+        written = []
+        cloud = self.tsdf.extract_point_cloud()
+        write_ply(self.run_dir / "cloud.ply", cloud)
+        written.append("cloud.ply")
+        mesh = self.tsdf.extract_mesh()
+        write_ply(self.run_dir / "mesh.ply", mesh)
+        written.append("mesh.ply")
+        self.map_sizes = {"cloud_points": int(len(cloud.points)),
+                          "mesh_vertices": int(len(mesh.vertices)),
+                          "mesh_triangles": int(len(mesh.triangles))}
+        if self.viewer is not None:
+            self.viewer.log_map(cloud.points, cloud.colors, self.records[-1].index
+                                if self.records else 0)
+            self.viewer.log_mesh(mesh.vertices, mesh.triangles, mesh.colors,
+                                 getattr(mesh, "normals", None))
+        return written
+
+    # -------------------------------------------------------------------- resume
+    def restore(self) -> int:
+        """Load a partial run's records and TSDF; returns how many planned frames are done."""
+        from tsmap.fusion.tsdf import TsdfMap
+        from tsmap.pose.trajectory import read_kitti
+
+        d = self.run_dir
+        done = self.manifest.frames_done
+        if done == 0:
+            return 0
+        poses = read_kitti(d / "poses_kitti.txt")
+        rows = list(csv.DictReader((d / "frames.csv").open()))
+        trows = {int(t["frame"]): t for t in csv.DictReader((d / "timings.csv").open())}
+        metrics = {}
+        mpath = d / "disparity_metrics.json"
+        if mpath.is_file():
+            import json
+
+            metrics = {m.pop("index"): m for m in json.loads(mpath.read_text())}
+        if len(rows) != len(poses):
+            raise OutputError(f"{d}: frames.csv and poses_kitti.txt disagree "
+                              f"({len(rows)} vs {len(poses)} frames); cannot resume")
+        for row, T in zip(rows, poses, strict=True):
+            idx = int(row["frame"])
+            t = trows.get(idx, {})
+            self.records.append(FrameRecord(
+                index=idx, position=int(row["position"]), timestamp_s=float(row["timestamp_s"]),
+                world_from_cam=T,
+                pose_valid=bool(int(row["pose_valid"])), fused=bool(int(row["fused"])),
+                timings_ms={s: float(t.get(s, 0.0)) for s in (*STAGES, "total")},
+                disparity_metrics=metrics.get(idx)))
+        self.tsdf = TsdfMap.load(d / "tsdf.npz")
+        return done
+
+
+def _fmt(v) -> str:
+    return "" if v is None else f"{float(v):.4f}"
+
+
+# -------------------------------------------------------------------------- the loop
+
+
+class _Interrupt:
+    """SIGINT/SIGTERM set a flag; the loop finishes the frame, saves, and stops."""
+
+    def __init__(self):
+        self.hit = False
+        self._old = {}
+
+    def __enter__(self):
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            try:
+                self._old[sig] = signal.signal(sig, self._handle)
+            except ValueError:  # not the main thread (tests calling run_mapping)
+                pass
+        return self
+
+    def _handle(self, signum, frame):
+        if self.hit:  # a second Ctrl-C: stop now
+            raise KeyboardInterrupt
+        self.hit = True
+
+    def __exit__(self, *exc):
+        for sig, old in self._old.items():
+            signal.signal(sig, old)
+        return False
+
+
+def _console():
+    from rich.console import Console
+
+    return Console(stderr=True, highlight=False)
+
+
+def run_mapping(cfg: AppConfig, out: Path | None = None, overwrite: bool = False) -> RunSummary:
+    """Run the pipeline on ``cfg``'s source into a new run folder."""
+    from tsmap import __version__
+
+    from .datasets.base import check_range
+
+    console = _console()
+    run_dir = prepare_run_dir(out, overwrite)
+    manifest = RunManifest(version=__version__, source=cfg.source.path, started=now_iso())
+    write_text(run_dir / "config.yaml", cfg.to_yaml())
+    run = MappingRun(cfg, run_dir, manifest, console)
+    positions = check_range(len(run.sequence), cfg.source.start, cfg.source.frames,
+                            cfg.source.path)
+    manifest.frames_planned = [int(p) for p in positions]
+    manifest.save(run_dir)
+    if out is None:
+        update_latest_link(run_dir)
+    return _loop(run, start_at=0)
+
+
+def resume_run(run_dir: Path, viewer: str | None = None,
+               viewer_url: str | None = None) -> RunSummary:
+    """Continue a partial run from its last saved state."""
+    run_dir = Path(run_dir)
+    if not is_run_dir(run_dir):
+        raise OutputError(f"{run_dir}: not a tsmap run folder (no run.json); nothing to resume")
+    manifest = RunManifest.load(run_dir)
+    if manifest.status == "complete":
+        raise OutputError(f"{run_dir}: run is already complete; nothing to resume")
+    data = load_yaml(run_dir / "config.yaml")
+    cfg = from_dict(AppConfig, data)
+    if viewer is not None:
+        cfg.viewer.kind = viewer
+    if viewer_url is not None:
+        cfg.viewer.rerun = dataclasses.replace(cfg.viewer.rerun, url=viewer_url)
+    console = _console()
+    run = MappingRun(cfg, run_dir, manifest, console)
+    done = run.restore()
+    manifest.status = "running"
+    manifest.note = f"resumed at planned frame {done}"
+    console.print(f"resuming {run_dir} after {done} of {len(manifest.frames_planned)} frames")
+    if done > 0 and run.records:
+        # Warm the pose source and the network on the last saved frame, then map its output
+        # onto the saved pose so the trajectory continues seamlessly.
+        last = run.records[-1]
+        warm = run.step(manifest.frames_planned[done - 1], fuse_allowed=False)
+        if warm is not None:
+            run.world_from_source = last.world_from_cam @ invert(warm.world_from_cam)
+        run.prev_world_from_cam = last.world_from_cam
+    return _loop(run, start_at=done)
+
+
+def _loop(run: MappingRun, start_at: int) -> RunSummary:
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
+
+    cfg, console, manifest = run.cfg, run.console, run.manifest
+    planned = manifest.frames_planned
+    status = "complete"
+    error: BaseException | None = None
+    run.viewer = _make_viewer(cfg, run.run_dir, run.sequence.calib, console)
+    console.print(f"tsmap: {run.sequence.format} source {cfg.source.path} | "
+                  f"{len(planned)} frames | pose {cfg.pose.source} | depth {run.depth_method}"
+                  f" | run folder {run.run_dir}")
+    columns = (TextColumn("[bold]mapping"), BarColumn(), MofNCompleteColumn(),
+               TextColumn("{task.fields[fps]:.2f} fr/s"), TimeElapsedColumn(),
+               TextColumn("eta"), TimeRemainingColumn())
+    t_start = time.perf_counter()
+    try:
+        with _Interrupt() as interrupt, Progress(*columns, console=console,
+                                                 transient=False) as bar:
+            task = bar.add_task("map", total=len(planned), completed=start_at, fps=0.0)
+            n_new = 0
+            for k in range(start_at, len(planned)):
+                if interrupt.hit:
+                    status = "interrupted"
+                    break
+                rec = run.step(planned[k])
+                if rec is not None:
+                    run.records.append(rec)
+                n_new += 1
+                every = cfg.viewer.rerun.map_every if cfg.viewer.kind != "none" else 0
+                if every and len(run.records) % every == 0 and run.records:
+                    cloud = run.tsdf.extract_point_cloud()
+                    run.viewer.log_map(cloud.points, cloud.colors, run.records[-1].index)
+                if cfg.pipeline.checkpoint_every and (k + 1) % cfg.pipeline.checkpoint_every == 0:
+                    run.save_progress(final=False)
+                bar.update(task, advance=1, fps=n_new / (time.perf_counter() - t_start))
+            if interrupt.hit and status != "interrupted":
+                status = "interrupted"
+    except KeyboardInterrupt:
+        status = "interrupted"
+    except TsmapError:
+        status = "failed"
+        raise
+    except Exception as exc:  # a crash mid-run still saves what was computed
+        status = "failed"
+        error = exc
+    finally:
+        manifest.status = "complete" if status == "complete" else "partial"
+        manifest.finished = now_iso()
+        try:
+            files = run.save_progress(final=True)
+        finally:
+            if run.viewer is not None:
+                run.viewer.close()
+        metrics = {}
+        if status == "complete":
+            metrics = _final_eval(run, console)
+        manifest.save(run.run_dir)
+    summary = RunSummary(run_dir=run.run_dir, status=status, frames=len(run.records),
+                         files=files, metrics=metrics)
+    _print_summary(run, summary, time.perf_counter() - t_start, console)
+    if error is not None:
+        raise error
+    return summary
+
+
+def _final_eval(run: MappingRun, console) -> dict:
+    from .evaluate import evaluate_run
+
+    try:
+        return evaluate_run(run.run_dir, sequence=run.sequence, quiet=True, as_dict=True)
+    except TsmapError as exc:
+        console.print(f"[yellow]evaluation skipped: {exc}[/yellow]")
+        return {}
+
+
+def _print_summary(run: MappingRun, summary: RunSummary, wall_s: float, console) -> None:
+    from rich.table import Table
+
+    recs = run.records
+    title = {"complete": "run complete", "interrupted": "run PARTIAL (interrupted)",
+             "failed": "run PARTIAL (failed)"}[summary.status]
+    t = Table(title=f"tsmap: {title}", show_header=False, box=None)
+    t.add_row("frames", f"{len(recs)} mapped, {sum(r.fused for r in recs)} fused, "
+              f"{len(run.manifest.skipped)} skipped, "
+              f"{sum(not r.pose_valid for r in recs)} with an invalid pose")
+    if recs:
+        med = {s: float(np.median([r.timings_ms[s] for r in recs])) for s in (*STAGES, "total")}
+        stage_txt = ", ".join(f"{s} {med[s]:.0f}" for s in STAGES)
+        t.add_row("median ms/frame", f"{stage_txt} | total {med['total']:.0f} "
+                  f"({1000.0 / max(med['total'], 1e-6):.2f} fr/s)")
+        t.add_row("wall time", f"{wall_s:.1f} s")
+        poses = np.stack([r.world_from_cam for r in recs])
+        t.add_row("trajectory", f"{path_length(poses):.1f} m")
+    sizes = getattr(run, "map_sizes", None)
+    if sizes:
+        t.add_row("map", f"{sizes['cloud_points']:,} points, {sizes['mesh_vertices']:,} "
+                  f"vertices, {sizes['mesh_triangles']:,} triangles, "
+                  f"{run.tsdf.num_blocks:,} voxel blocks")
+    m = summary.metrics or {}
+    traj = m.get("trajectory") or {}
+    if traj:
+        t.add_row("trajectory error", f"ATE {traj.get('ate_rmse_m', float('nan')):.3f} m, "
+                  f"drift {traj.get('endpoint_drift_pct', float('nan')):.2f} % of path")
+    disp = (m.get("disparity") or {}).get("all") or {}
+    if disp:
+        t.add_row("disparity error", f"EPE {disp.get('epe', float('nan')):.2f} px, "
+                  f"D1 {disp.get('d1', float('nan')):.1f} % ({disp.get('n', 0):,} gt px)")
+    mp = m.get("map") or {}
+    if mp:
+        t.add_row("map error", f"accuracy {mp.get('accuracy_mean_m', float('nan')):.3f} m, "
+                  f"completeness {100 * mp.get('completeness', float('nan')):.1f} %")
+    t.add_row("run folder", str(run.run_dir))
+    t.add_row("files", ", ".join(summary.files + (["metrics.json", "report.md"]
+                                                   if summary.metrics else [])))
+    if summary.status != "complete":
+        t.add_row("resume with", f"tsmap run --resume {run.run_dir}")
+    console.print(t)

@@ -1,0 +1,38 @@
+"""``tsmap synth``: write a synthetic sequence to disk in KITTI raw layout, with ground truth."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+from tsmap.core import ConfigError, OutputError
+
+SCENES = ("street", "handheld")
+
+
+def parse_size(size: str) -> tuple[int, int]:
+    """'375x1242' -> (375, 1242) as (height, width)."""
+    m = re.fullmatch(r"\s*(\d+)\s*[xX]\s*(\d+)\s*", size)
+    if not m:
+        raise ConfigError(f"--size {size!r}: expected HxW, e.g. 375x1242")
+    return int(m.group(1)), int(m.group(2))
+
+
+def synth_command(out: Path, frames: int, scene: str, size: str | None, seed: int) -> Path:
+    """Render and write the sequence; returns the drive folder."""
+    from .datasets.synth_writer import write_kitti_raw
+    from .datasets.synthetic import SyntheticConfig, make_synthetic
+
+    if scene not in SCENES:
+        raise ConfigError(f"--scene {scene!r}: expected one of {', '.join(SCENES)}")
+    if frames <= 0:
+        raise ConfigError(f"--frames {frames}: must be a positive number of frames")
+    height = width = None
+    if size is not None:
+        height, width = parse_size(size)
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise OutputError(f"{out}: exists and is not a folder")
+    seq = make_synthetic(SyntheticConfig(scene=scene, frames=frames, height=height, width=width,
+                                         seed=seed))
+    return write_kitti_raw(seq, out)
