@@ -71,7 +71,11 @@ class KittiOdometrySequence:
         self.left_files = list_images(self.path / left_name)
         self.right_files = list_images(self.path / right_name)
         if not self.left_files:
-            raise SourceError(f"{self.path / left_name}: no images (expected NNNNNN.png)")
+            other = "image_0" if camera == "color" else "image_2"
+            hint = (f"; {other}/ exists: choose camera "
+                    f"{'gray' if camera == 'color' else 'color'}"
+                    if list_images(self.path / other) else "")
+            raise SourceError(f"{self.path / left_name}: no images (expected NNNNNN.png){hint}")
         if len(self.left_files) != len(self.right_files):
             raise SourceError(
                 f"{self.path}: {len(self.left_files)} left images in {left_name} but "

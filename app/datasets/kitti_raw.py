@@ -51,7 +51,8 @@ class KittiRawConfig:
     """How to read a KITTI raw drive."""
 
     camera: str = "color"
-    """Which stereo pair: ``color`` (image_02/image_03) or ``gray`` (image_00/image_01)."""
+    """Which stereo pair: ``color`` (image_02/image_03), ``gray`` (image_00/image_01) or
+    ``auto`` (colour when image_02/ exists, else grey)."""
     velodyne_disparity: bool = True
     """Project the Velodyne scans into the left image as sparse ground-truth disparity."""
     min_lidar_depth_m: float = 0.5
@@ -183,15 +184,20 @@ class KittiRawSequence:
     def __init__(self, path: str | Path, config: KittiRawConfig | None = None):
         self.config = config or KittiRawConfig()
         self.path = Path(path)
-        if self.config.camera not in _CAMERAS:
+        if not self.path.is_dir():
+            raise SourceError(f"{self.path}: KITTI raw drive folder does not exist")
+        camera = self.config.camera
+        if camera == "auto":
+            camera = "gray" if not (self.path / "image_02").is_dir() and (
+                self.path / "image_00").is_dir() else "color"
+        if camera not in _CAMERAS:
             from tsmap.core import ConfigError
 
             raise ConfigError(
-                f"kitti_raw camera {self.config.camera!r}: expected one of {sorted(_CAMERAS)}"
+                f"kitti_raw camera {self.config.camera!r}: expected auto, color or gray"
             )
-        if not self.path.is_dir():
-            raise SourceError(f"{self.path}: KITTI raw drive folder does not exist")
-        left_name, right_name, p_left_key, p_right_key, size_key = _CAMERAS[self.config.camera]
+        self.camera = camera
+        left_name, right_name, p_left_key, p_right_key, size_key = _CAMERAS[camera]
         self.calib_dir = self.path.parent
 
         # --- images: the frames are the images that exist, matched left/right by name.
@@ -200,7 +206,12 @@ class KittiRawSequence:
         self.left_files = list_images(left_dir)
         self.right_files = list_images(right_dir)
         if not self.left_files:
-            raise SourceError(f"{left_dir}: no images (expected {left_name}/data/NNNNNNNNNN.png)")
+            other = "image_00" if camera == "color" else "image_02"
+            hint = (f"; {other}/ exists: choose camera "
+                    f"{'gray' if camera == 'color' else 'color'}"
+                    if list_images(_image_folder(self.path, other)) else "")
+            raise SourceError(
+                f"{left_dir}: no images (expected {left_name}/data/NNNNNNNNNN.png){hint}")
         if len(self.left_files) != len(self.right_files):
             raise SourceError(
                 f"{self.path}: {len(self.left_files)} left images in {left_name} but "
@@ -396,7 +407,7 @@ class KittiRawSequence:
             extras["oxts_missing_packets"] = self._oxts_missing
         if not self._has_gt_disp_dir:
             extras["velodyne_frames"] = len(self._velo_files)
-        extras["camera"] = self.config.camera
+        extras["camera"] = self.camera
         ts = self._timestamps
         return SequenceInfo(
             format=self.format, path=str(self.path), frames=len(self), width=self.calib.width,

@@ -38,6 +38,16 @@ def test_gray_camera_uses_p_rect_00_01(tmp_path, fake):
     assert seq[1].left.shape == (fake.H, fake.W, 3)
 
 
+def test_camera_auto_and_hint_for_the_other_pair(tmp_path, fake):
+    drive = fake.make_kitti_raw(tmp_path, n=2, camera="gray")
+    with pytest.raises(SourceError, match="image_00/ exists: choose camera gray"):
+        KittiRawSequence(drive)
+    seq = KittiRawSequence(drive, KittiRawConfig(camera="auto"))
+    assert seq.camera == "gray" and seq.info().extras["camera"] == "gray"
+    colour = fake.make_kitti_raw(tmp_path / "c", n=1)
+    assert KittiRawSequence(colour, KittiRawConfig(camera="auto")).camera == "color"
+
+
 def test_timestamps_follow_file_numbers_when_file_lists_more(tmp_path, fake):
     # Images 3, 4, 6 exist; the timestamp file lists 20 lines: frame k takes line k.
     drive = fake.make_kitti_raw(tmp_path, numbers=[3, 4, 6], timestamps_lines=20)

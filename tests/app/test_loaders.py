@@ -35,6 +35,8 @@ def test_odometry_gray_auto(tmp_path, fake):
     assert seq.camera == "gray"
     assert seq.calib.baseline_m == pytest.approx(0.54, abs=1e-9)
     assert np.allclose(seq.cam0_from_cam, np.eye(4))
+    with pytest.raises(SourceError, match="image_0/ exists: choose camera gray"):
+        KittiOdometrySequence(seq.path, KittiOdometryConfig(camera="color"))
 
 
 def test_odometry_poses_converted_to_cam2(tmp_path, fake):
