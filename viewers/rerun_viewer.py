@@ -1,0 +1,536 @@
+"""RerunViewer: streams a tsmap run to Rerun (an .rrd file, the desktop viewer, a running
+viewer, or a web viewer served on localhost).
+
+The module imports rerun and cv2 only when a viewer is built, so configs can import
+``RerunConfig`` from here cheaply. World-from-camera poses become Rerun parent-from-child
+transforms here and nowhere else.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+import shutil
+import socket
+import sys
+import uuid
+from pathlib import Path
+from typing import Any
+from urllib.parse import quote, urlsplit
+
+import numpy as np
+from tsmap.core import DepthFrame, PoseEstimate, StereoCalib, StereoFrame, ViewerError
+
+from . import paths
+from .base import DEFAULT_CONNECT_URL, NullViewer, RerunConfig, Viewer
+
+__all__ = [
+    "APPLICATION_ID",
+    "DEPTH_UNITS_PER_METER",
+    "RerunConfig",
+    "RerunViewer",
+    "build_blueprint",
+    "colorize_disparity",
+    "free_port",
+    "open_viewer",
+]
+
+log = logging.getLogger("tsmap.viewers")
+
+APPLICATION_ID = "tsmap"
+"""Rerun application id of every tsmap recording (blueprints are keyed by it)."""
+
+DEPTH_UNITS_PER_METER = 256.0
+"""Depth is logged as uint16 in 1/256 m (4 mm steps up to 256 m): half the bytes of float32
+and finer than any stereo depth at range."""
+
+# Time stamps above this are seconds since the Unix epoch (KITTI raw); below, seconds since
+# the start of the sequence (logged as a duration so the viewer does not show 1970).
+_EPOCH_THRESHOLD_S = 1e8
+
+
+def free_port(host: str = "127.0.0.1") -> int:
+    """A TCP port that is free on ``host`` right now (the OS picks it)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.bind((host, 0))
+        return int(sock.getsockname()[1])
+
+
+def _port_is_free(port: int, host: str = "127.0.0.1") -> bool:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        try:
+            sock.bind((host, port))
+        except OSError:
+            return False
+        return True
+
+
+def _port_answers(host: str, port: int, timeout_s: float) -> bool:
+    try:
+        with socket.create_connection((host, port), timeout=timeout_s):
+            return True
+    except OSError:
+        return False
+
+
+def _parse_grpc_url(url: str) -> tuple[str, int]:
+    """(host, port) of a rerun gRPC URL; ViewerError when it is not one."""
+    parts = urlsplit(url)
+    if parts.scheme not in ("rerun", "rerun+http", "rerun+https") or not parts.hostname:
+        raise ViewerError(
+            f"viewer URL {url!r} is not a Rerun gRPC URL "
+            f"(expected e.g. {DEFAULT_CONNECT_URL})"
+        )
+    try:
+        port = parts.port
+    except ValueError:
+        raise ViewerError(f"viewer URL {url!r} has an invalid port") from None
+    if port is None:
+        port = 80 if parts.scheme == "rerun+http" else 443
+    return parts.hostname, port
+
+
+def colorize_disparity(disparity: np.ndarray, valid: np.ndarray | None, max_disparity: float,
+                       rgb: bool = True) -> np.ndarray:
+    """HxWx3 uint8 turbo colour map of ``disparity`` over [0, max_disparity]; invalid is black.
+
+    ``rgb=False`` returns OpenCV's BGR order (what cv2.imencode wants).
+    """
+    import cv2
+
+    scale = 255.0 / max(float(max_disparity), 1e-6)
+    # nan_to_num: a NaN from the network must not turn into an arbitrary uint8.
+    grey = np.clip(np.nan_to_num(disparity, nan=0.0, posinf=0.0, neginf=0.0) * scale, 0, 255)
+    out = cv2.applyColorMap(grey.astype(np.uint8), cv2.COLORMAP_TURBO)
+    invalid = ~np.isfinite(disparity) | (disparity <= 0)
+    if valid is not None:
+        invalid |= ~valid.astype(bool)
+    out[invalid] = 0
+    if rgb:
+        out = out[..., ::-1]
+    return np.ascontiguousarray(out)
+
+
+def build_blueprint() -> Any:
+    """The default layout: the 3D scene beside the image views over the time-series plots."""
+    import rerun.blueprint as rrb
+
+    image_views = rrb.Vertical(
+        rrb.Spatial2DView(
+            name="Left image", origin=paths.CAMERA_IMAGE, contents=f"{paths.LEFT_IMAGE}/**"
+        ),
+        rrb.Spatial2DView(name="Disparity", origin=paths.DISPARITY_IMAGE),
+        rrb.Spatial2DView(
+            name="Depth", origin=paths.DEPTH_CAMERA, contents=f"{paths.DEPTH_IMAGE}/**"
+        ),
+    )
+    plots = rrb.Tabs(
+        rrb.TimeSeriesView(name="Stage timings (ms)", origin=paths.TIMINGS),
+        rrb.TimeSeriesView(name="Pose error", origin=paths.POSE_ERROR),
+        rrb.TimeSeriesView(name="Pose valid", origin=paths.POSE_VALID),
+        rrb.TextDocumentView(name="Metrics", origin=paths.METRICS),
+    )
+    layout = rrb.Horizontal(
+        rrb.Spatial3DView(name="3D map", origin=paths.WORLD),
+        rrb.Vertical(image_views, plots, row_shares=[3, 2]),
+        column_shares=[3, 2],
+    )
+    return rrb.Blueprint(layout, collapse_panels=False)
+
+
+def _find_viewer_executable() -> str | None:
+    found = shutil.which("rerun")
+    if found:
+        return found
+    # The rerun-sdk wheel installs the viewer next to the interpreter of its venv, which is
+    # not on PATH when the venv is used without activating it.
+    beside = Path(sys.executable).parent / "rerun"
+    return str(beside) if beside.is_file() and os.access(beside, os.X_OK) else None
+
+
+def _thin(points: np.ndarray, limit: int) -> np.ndarray:
+    """Uniformly thinned rows of ``points``, at most ``limit`` of them, first and last kept."""
+    n = len(points)
+    if n <= limit:
+        return points
+    idx = np.linspace(0, n - 1, limit).round().astype(np.int64)
+    return points[idx]
+
+
+def _as_rgb_u8(colors: np.ndarray | None, n: int) -> np.ndarray | None:
+    if colors is None:
+        return None
+    colors = np.asarray(colors)
+    if colors.shape != (n, 3) and colors.shape != (n, 4):
+        return None
+    if colors.dtype != np.uint8:
+        # Open3D hands colours as floats in [0, 1].
+        colors = np.clip(np.asarray(colors, dtype=np.float64) * 255.0 + 0.5, 0, 255).astype(
+            np.uint8
+        )
+    return colors
+
+
+def _flatten(metrics: dict, prefix: str = "") -> list[tuple[str, Any]]:
+    rows: list[tuple[str, Any]] = []
+    for key, value in metrics.items():
+        name = f"{prefix}{key}"
+        if isinstance(value, dict):
+            rows.extend(_flatten(value, f"{name}."))
+        else:
+            rows.append((name, value))
+    return rows
+
+
+def _format_value(value: Any) -> str:
+    if isinstance(value, (float, np.floating)):
+        return f"{float(value):.6g}"
+    if isinstance(value, (list, tuple)) and len(value) <= 8:
+        return ", ".join(_format_value(v) for v in value)
+    return str(value).replace("|", "\\|").replace("\n", " ")
+
+
+class RerunViewer:
+    """Logs a tsmap run to its own ``rr.RecordingStream`` (never the global one).
+
+    Construction connects the sink chosen by ``config.mode`` and logs the static parts (view
+    coordinates, the camera's Pinhole, the blueprint); a mode that cannot work here raises
+    ViewerError so the caller can fall back to save mode.
+    """
+
+    def __init__(self, config: RerunConfig, calib: StereoCalib,
+                 recording_name: str = "tsmap") -> None:
+        import cv2
+        import rerun as rr
+
+        self._rr = rr
+        self._cv2 = cv2
+        self.config = config.validate()
+        self.calib = calib
+        self.web_url: str | None = None
+        """Serve mode: the address to open in a browser."""
+        self.grpc_url: str | None = None
+        """Serve/spawn/connect mode: the gRPC URL the data goes to."""
+        self._closed = False
+        self._pinhole_key: tuple | None = None
+        self._time_is_epoch: bool | None = None
+        self._last_frame: tuple[int, float] | None = None
+        self._est_positions: list[np.ndarray] = []
+        self._gt_positions: list[np.ndarray] = []
+        self._max_disparity: float | None = None
+
+        self.rec = rr.RecordingStream(APPLICATION_ID, recording_id=uuid.uuid4())
+        blueprint = build_blueprint()
+        try:
+            self._open_sink(blueprint)
+        except ViewerError:
+            self.rec.disconnect()
+            raise
+        except Exception as exc:  # rerun raises plain RuntimeError/ValueError from its sinks
+            self.rec.disconnect()
+            raise ViewerError(f"Rerun {config.mode} mode failed: {exc}".splitlines()[0]) from exc
+        self.rec.send_recording_name(recording_name)
+        self.rec.log(paths.WORLD, rr.ViewCoordinates.RDF, static=True)
+        self._log_pinholes(calib, calib.width, calib.height)
+
+    # ----------------------------------------------------------------------------- sinks
+    def _open_sink(self, blueprint: Any) -> None:
+        rr, cfg = self._rr, self.config
+        if cfg.mode == "save":
+            path = Path(cfg.path)  # validate() guarantees a path in save mode
+            if not path.parent.is_dir():
+                raise ViewerError(f"{path.parent}: folder for the recording does not exist")
+            if not os.access(path.parent, os.W_OK):
+                raise ViewerError(f"{path.parent}: folder for the recording is not writable")
+            self.rec.save(str(path), default_blueprint=blueprint)
+        elif cfg.mode == "connect":
+            url = cfg.url or DEFAULT_CONNECT_URL
+            host, port = _parse_grpc_url(url)
+            # connect_grpc returns at once and buffers silently when nothing listens, so ask
+            # the port first: a user who asked for a live view must hear that there is none.
+            if not _port_answers(host, port, cfg.connect_timeout_s):
+                raise ViewerError(
+                    f"no Rerun viewer answers at {url} (start one with `rerun`, or use "
+                    "--viewer save/serve)"
+                )
+            self.rec.connect_grpc(url, default_blueprint=blueprint)
+            self.grpc_url = url
+        elif cfg.mode == "spawn":
+            if sys.platform.startswith("linux") and not (
+                os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")
+            ):
+                raise ViewerError(
+                    "cannot spawn the Rerun desktop viewer: no display (DISPLAY/WAYLAND_DISPLAY "
+                    "unset); use --viewer serve or save"
+                )
+            exe = _find_viewer_executable()
+            if exe is None:
+                raise ViewerError(
+                    "cannot spawn the Rerun desktop viewer: no `rerun` executable on PATH "
+                    "(it comes with rerun-sdk)"
+                )
+            port = cfg.grpc_port or free_port()
+            rr.spawn(port=port, connect=False, executable_path=exe, hide_welcome_screen=True)
+            if not _port_answers("127.0.0.1", port, cfg.connect_timeout_s):
+                raise ViewerError(
+                    f"the Rerun desktop viewer ({exe}) did not start listening on port {port}"
+                )
+            url = f"rerun+http://127.0.0.1:{port}/proxy"
+            self.rec.connect_grpc(url, default_blueprint=blueprint)
+            self.grpc_url = url
+        elif cfg.mode == "serve":
+            grpc_port = cfg.grpc_port or free_port()
+            web_port = cfg.web_port or free_port()
+            for name, port in (("gRPC", grpc_port), ("web viewer", web_port)):
+                if not _port_is_free(port):
+                    raise ViewerError(f"port {port} for the Rerun {name} is already in use")
+            uri = self.rec.serve_grpc(grpc_port=grpc_port, default_blueprint=blueprint)
+            rr.serve_web_viewer(web_port=web_port, open_browser=False, connect_to=uri)
+            self.grpc_url = uri
+            # With open_browser=False the page does not learn connect_to: it goes in the URL.
+            self.web_url = f"http://127.0.0.1:{web_port}/?url={quote(uri, safe='')}"
+            log.info("Rerun web viewer: %s", self.web_url)
+            if cfg.announce:
+                print(f"Rerun web viewer: open {self.web_url}", file=sys.stderr, flush=True)
+
+    # ----------------------------------------------------------------------------- helpers
+    @staticmethod
+    def _scaled_size(width: int, height: int, scale: float) -> tuple[int, int]:
+        return max(1, int(round(width * scale))), max(1, int(round(height * scale)))
+
+    def _log_pinholes(self, calib: StereoCalib, width: int, height: int) -> None:
+        """(Re-)log the static Pinholes of the colour and depth images for a ``width`` x
+        ``height`` input, only when calibration or size changed."""
+        key = (calib, width, height)
+        if key == self._pinhole_key:
+            return
+        for path, scale in ((paths.CAMERA_IMAGE, self.config.image_scale),
+                            (paths.DEPTH_CAMERA, self.config.depth_scale)):
+            w, h = self._scaled_size(width, height, scale)
+            small = calib.resized(w, h)
+            self.rec.log(
+                path,
+                self._rr.Pinhole(
+                    image_from_camera=small.K,
+                    resolution=[w, h],
+                    camera_xyz=self._rr.ViewCoordinates.RDF,
+                    image_plane_distance=1.0,
+                ),
+                static=True,
+            )
+        self._pinhole_key = key
+
+    def _set_time(self, index: int, timestamp_s: float | None) -> None:
+        self.rec.set_time(paths.TIMELINE_FRAME, sequence=int(index))
+        if timestamp_s is None or not math.isfinite(timestamp_s):
+            self.rec.disable_timeline(paths.TIMELINE_TIME)
+            return
+        if self._time_is_epoch is None:
+            # A timeline keeps one type for the whole recording: decide on the first frame.
+            self._time_is_epoch = timestamp_s > _EPOCH_THRESHOLD_S
+        if self._time_is_epoch:
+            self.rec.set_time(paths.TIMELINE_TIME, timestamp=float(timestamp_s))
+        else:
+            self.rec.set_time(paths.TIMELINE_TIME, duration=float(timestamp_s))
+
+    def _set_time_for_index(self, frame_index: int) -> None:
+        if self._last_frame is not None and self._last_frame[0] == frame_index:
+            self._set_time(*self._last_frame)
+        else:
+            self._set_time(frame_index, None)
+
+    def _encode_color(self, image_rgb_or_bgr: np.ndarray, is_bgr: bool) -> Any:
+        rr, cv2, q = self._rr, self._cv2, self.config.jpeg_quality
+        if q is None:
+            return rr.Image(image_rgb_or_bgr, color_model="BGR" if is_bgr else "RGB")
+        bgr = image_rgb_or_bgr if is_bgr else cv2.cvtColor(image_rgb_or_bgr, cv2.COLOR_RGB2BGR)
+        ok, buf = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, int(q)])
+        if not ok:
+            return rr.Image(image_rgb_or_bgr, color_model="BGR" if is_bgr else "RGB")
+        return rr.EncodedImage(contents=buf.tobytes(), media_type="image/jpeg")
+
+    def _log_strip(self, path: str, positions: list[np.ndarray], color: tuple[int, int, int]
+                   ) -> None:
+        if len(positions) < 2:
+            return
+        strip = _thin(np.asarray(positions, dtype=np.float32), self.config.max_trajectory_points)
+        self.rec.log(
+            path,
+            self._rr.LineStrips3D([strip], colors=[color], radii=self._rr.Radius.ui_points(2.0)),
+        )
+
+    # ----------------------------------------------------------------------------- protocol
+    def log_frame(
+        self,
+        frame: StereoFrame,
+        depth: DepthFrame,
+        pose: PoseEstimate,
+        timings_ms: dict[str, float],
+        pose_error: dict[str, float] | None = None,
+        gt_world_from_cam: np.ndarray | None = None,
+    ) -> None:
+        """Log one frame on the "frame" and "time" timelines."""
+        if self._closed:
+            return
+        rr, cv2, rec = self._rr, self._cv2, self.rec
+        self._set_time(frame.index, frame.timestamp_s)
+        self._last_frame = (int(frame.index), float(frame.timestamp_s))
+
+        height, width = frame.left.shape[:2]
+        self._log_pinholes(frame.calib, width, height)
+        image_size = self._scaled_size(width, height, self.config.image_scale)
+        depth_size = self._scaled_size(width, height, self.config.depth_scale)
+
+        left = frame.left
+        if image_size != (width, height):
+            left = cv2.resize(left, image_size, interpolation=cv2.INTER_AREA)
+        rec.log(paths.LEFT_IMAGE, self._encode_color(np.ascontiguousarray(left), is_bgr=False))
+
+        # Invalid pixels become 0 before resizing so that one nearest-neighbour pass per map
+        # carries validity along (0 = invalid in both). Nearest, not area: averaging across a
+        # depth edge or into invalid pixels would invent surfaces between fore- and background.
+        valid = np.asarray(depth.valid, dtype=bool)
+        disparity = np.where(valid, np.asarray(depth.disparity, dtype=np.float32), 0.0)
+        depth_m = np.where(valid, np.asarray(depth.depth_m, dtype=np.float32), 0.0)
+        if depth_size != (width, height):
+            disparity = cv2.resize(disparity, depth_size, interpolation=cv2.INTER_NEAREST)
+            depth_m = cv2.resize(depth_m, depth_size, interpolation=cv2.INTER_NEAREST)
+
+        if self._max_disparity is None:
+            good = disparity[np.isfinite(disparity) & (disparity > 0)]
+            if good.size:
+                # Fixed after the first frame so colours mean the same distance all run long.
+                self._max_disparity = float(np.percentile(good, 99.0)) * 1.2
+        max_disp = self._max_disparity if self._max_disparity else 1.0
+        colored = colorize_disparity(disparity, None, max_disp, rgb=False)
+        rec.log(paths.DISPARITY_IMAGE, self._encode_color(colored, is_bgr=True))
+
+        keep = np.isfinite(depth_m) & (depth_m > 0) & (depth_m <= self.config.max_depth_m)
+        depth_u16 = np.zeros(depth_m.shape, dtype=np.uint16)
+        depth_u16[keep] = np.round(depth_m[keep] * DEPTH_UNITS_PER_METER).astype(np.uint16)
+        rec.log(
+            paths.DEPTH_IMAGE,
+            rr.DepthImage(
+                depth_u16,
+                meter=DEPTH_UNITS_PER_METER,
+                colormap="turbo",
+                depth_range=[0.0, float(self.config.max_depth_m)],
+            ),
+        )
+
+        world_from_cam = np.asarray(pose.world_from_cam, dtype=np.float64)
+        rec.log(
+            paths.CAMERA,
+            rr.Transform3D(translation=world_from_cam[:3, 3], mat3x3=world_from_cam[:3, :3]),
+        )
+        self._est_positions.append(world_from_cam[:3, 3].copy())
+        self._log_strip(paths.TRAJECTORY_ESTIMATED, self._est_positions, (255, 140, 0))
+
+        gt = gt_world_from_cam if gt_world_from_cam is not None else frame.gt_world_from_cam
+        if gt is not None:
+            self._gt_positions.append(np.asarray(gt, dtype=np.float64)[:3, 3].copy())
+            self._log_strip(paths.TRAJECTORY_GROUND_TRUTH, self._gt_positions, (40, 200, 80))
+
+        rec.log(paths.POSE_VALID, rr.Scalars(1.0 if pose.valid else 0.0))
+        for stage, ms in timings_ms.items():
+            rec.log(paths.timing_path(stage), rr.Scalars(float(ms)))
+        if pose_error:
+            for name, value in pose_error.items():
+                rec.log(paths.pose_error_path(name), rr.Scalars(float(value)))
+
+    def log_map(self, points: np.ndarray, colors: np.ndarray, frame_index: int) -> None:
+        """Log the fused cloud at ``frame_index`` (thinned to ``max_map_points``)."""
+        if self._closed:
+            return
+        points = np.asarray(points, dtype=np.float32).reshape(-1, 3)
+        colors_u8 = _as_rgb_u8(colors, len(points))
+        stride = max(1, math.ceil(len(points) / self.config.max_map_points))
+        if stride > 1:
+            points = points[::stride]
+            colors_u8 = colors_u8[::stride] if colors_u8 is not None else None
+        self._set_time_for_index(int(frame_index))
+        self.rec.log(
+            paths.MAP_CLOUD,
+            self._rr.Points3D(points, colors=colors_u8, radii=self._rr.Radius.ui_points(1.5)),
+        )
+
+    def log_mesh(
+        self,
+        vertices: np.ndarray,
+        triangles: np.ndarray,
+        colors: np.ndarray | None,
+        normals: np.ndarray | None = None,
+    ) -> None:
+        """Log the final mesh at the last logged frame."""
+        if self._closed:
+            return
+        vertices = np.asarray(vertices, dtype=np.float32).reshape(-1, 3)
+        triangles = np.asarray(triangles, dtype=np.uint32).reshape(-1, 3)
+        normals_arr = None
+        if normals is not None:
+            normals_arr = np.asarray(normals, dtype=np.float32).reshape(-1, 3)
+            if len(normals_arr) != len(vertices):
+                normals_arr = None
+        if self._last_frame is not None:
+            self._set_time(*self._last_frame)
+        self.rec.log(
+            paths.MAP_MESH,
+            self._rr.Mesh3D(
+                vertex_positions=vertices,
+                triangle_indices=triangles,
+                vertex_colors=_as_rgb_u8(colors, len(vertices)),
+                vertex_normals=normals_arr,
+            ),
+        )
+
+    def log_metrics(self, metrics: dict) -> None:
+        """Log the metrics as a Markdown table at the last logged frame."""
+        if self._closed:
+            return
+        lines = ["| metric | value |", "|---|---|"]
+        lines += [f"| {name} | {_format_value(v)} |" for name, v in _flatten(metrics)]
+        if self._last_frame is not None:
+            self._set_time(*self._last_frame)
+        self.rec.log(
+            paths.METRICS, self._rr.TextDocument("\n".join(lines), media_type="text/markdown")
+        )
+
+    def close(self) -> None:
+        """Flush and disconnect (in serve mode this stops the gRPC server). Idempotent."""
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            self.rec.flush(timeout_sec=10.0)
+        except Exception as exc:  # a slow or gone viewer must not fail the run at its end
+            log.warning("Rerun flush did not finish: %s", exc)
+        self.rec.disconnect()
+
+    def __enter__(self) -> RerunViewer:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def open_viewer(config: RerunConfig | None, calib: StereoCalib, recording_name: str = "tsmap",
+                fallback_path: str | None = None) -> tuple[Viewer, str | None]:
+    """The viewer for ``config`` (None -> NullViewer), falling back to save mode.
+
+    When a live mode raises ViewerError and ``fallback_path`` is given, a save-mode viewer
+    writing there is returned with a one-line note saying what happened; without a fallback
+    the error propagates. Returns (viewer, note or None).
+    """
+    if config is None:
+        return NullViewer(), None
+    try:
+        return RerunViewer(config, calib, recording_name), None
+    except ViewerError as exc:
+        if config.mode == "save" or fallback_path is None:
+            raise
+        from dataclasses import replace
+
+        saved = RerunViewer(replace(config, mode="save", path=str(fallback_path)), calib,
+                            recording_name)
+        return saved, f"{exc}; recording to {fallback_path} instead"
