@@ -20,9 +20,6 @@ def parse_size(size: str) -> tuple[int, int]:
 
 def synth_command(out: Path, frames: int, scene: str, size: str | None, seed: int) -> Path:
     """Render and write the sequence; returns the drive folder."""
-    from .datasets.synth_writer import write_kitti_raw
-    from .datasets.synthetic import SyntheticConfig, make_synthetic
-
     if scene not in SCENES:
         raise ConfigError(f"--scene {scene!r}: expected one of {', '.join(SCENES)}")
     if frames <= 0:
@@ -33,6 +30,9 @@ def synth_command(out: Path, frames: int, scene: str, size: str | None, seed: in
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise OutputError(f"{out}: exists and is not a folder")
+    from .datasets.synth_writer import write_kitti_raw
+    from .datasets.synthetic import SyntheticConfig, make_synthetic
+
     seq = make_synthetic(SyntheticConfig(scene=scene, frames=frames, height=height, width=width,
                                          seed=seed))
     return write_kitti_raw(seq, out)
