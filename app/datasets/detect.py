@@ -69,16 +69,20 @@ def _unknown_layout(path: Path) -> SourceError:
 
 
 def _data_roots(data_roots: list[Path] | None) -> list[Path]:
-    if data_roots:
-        return [Path(r) for r in data_roots]
-    env = os.environ.get(DATA_ENV, "")
-    return [Path(r) for r in env.split(":") if r.strip()]
+    """The roots given, then those of TSMAP_DATA, each once."""
+    env = [Path(r) for r in os.environ.get(DATA_ENV, "").split(":") if r.strip()]
+    out: list[Path] = []
+    for r in [Path(r) for r in data_roots or []] + env:
+        if r not in out:
+            out.append(r)
+    return out
 
 
 def find_drive(name: str, data_roots: list[Path] | None = None) -> Path:
     """The folder of KITTI raw drive ``name`` (with or without ``_sync``) under the data roots.
 
-    Looks for ``<root>/<date>/<name>_sync`` and ``<root>/kitti_raw/<date>/<name>_sync``.
+    Looks for ``<root>/<date>/<name>_sync`` and ``<root>/kitti_raw/<date>/<name>_sync`` in the
+    roots given, then in those of the ``TSMAP_DATA`` environment variable (colon-separated).
     """
     m = DRIVE_NAME.match(name)
     if not m:

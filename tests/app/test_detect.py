@@ -50,7 +50,8 @@ def test_folder_holding_one_drive_opens_it(tmp_path, fake):
         open_sequence(tmp_path)
 
 
-def test_drive_name_lookup_via_data_roots(tmp_path, fake):
+def test_drive_name_lookup_via_data_roots(tmp_path, fake, monkeypatch):
+    monkeypatch.delenv("TSMAP_DATA", raising=False)
     drive = fake.make_kitti_raw(tmp_path / "data", n=2, drive="0009")
     for name in ("2011_09_26_drive_0009_sync", "2011_09_26_drive_0009"):
         seq = open_sequence(name, data_roots=[tmp_path / "nowhere", tmp_path / "data"])
@@ -62,6 +63,8 @@ def test_drive_name_lookup_via_env_and_kitti_raw_subfolder(tmp_path, fake, monke
     monkeypatch.setenv("TSMAP_DATA", f"{tmp_path / 'empty'}:{tmp_path / 'data'}")
     monkeypatch.chdir(tmp_path)
     assert open_sequence("2011_09_26_drive_0009").path == drive
+    # Roots given come first, TSMAP_DATA's are still searched after them.
+    assert open_sequence("2011_09_26_drive_0009", data_roots=[tmp_path / "x"]).path == drive
 
 
 def test_drive_name_not_found_names_roots(tmp_path, monkeypatch):
