@@ -51,6 +51,8 @@ class FrameRecord:
     timings_ms: dict[str, float]
     disparity_metrics: dict | None = None
     gt_world_from_cam: np.ndarray | None = None
+    rss_mib: float = 0.0
+    """Resident memory after the frame (frames.csv): long runs must stay flat."""
 
 
 @dataclass
@@ -244,7 +246,7 @@ class MappingRun:
             shown = dataclasses.replace(est, world_from_cam=world_from_cam)
             self.viewer.log_frame(frame, depth, shown, timings,
                                   pose_error=_pose_error(world_from_cam, gt_rel),
-                                  gt_world_from_cam=gt_rel)
+                                  gt_world_from_cam=gt_rel, rss_mib=_rss_mib())
         timings["viewer"] = (time.perf_counter() - a) * 1e3
 
         a = time.perf_counter()
@@ -264,7 +266,7 @@ class MappingRun:
                            timestamp_s=float(frame.timestamp_s),
                            world_from_cam=world_from_cam, pose_valid=bool(est.valid),
                            fused=fused, timings_ms=timings, disparity_metrics=metrics,
-                           gt_world_from_cam=gt_rel)
+                           gt_world_from_cam=gt_rel, rss_mib=_rss_mib())
 
     def _keep_sample(self, frame, depth) -> None:
         # A few evenly spread frames for the report's disparity/error strip.
@@ -323,12 +325,12 @@ class MappingRun:
         out = io.StringIO()
         w = csv.writer(out)
         w.writerow(["frame", "position", "timestamp_s", "pose_valid", "fused", "epe", "d1",
-                    "density"])
+                    "density", "rss_mib"])
         for r in self.records:
             m = (r.disparity_metrics or {}).get("all", {})
             w.writerow([r.index, r.position, f"{r.timestamp_s:.6f}", int(r.pose_valid),
                         int(r.fused), _fmt(m.get("epe")), _fmt(m.get("d1")),
-                        _fmt(m.get("density"))])
+                        _fmt(m.get("density")), f"{r.rss_mib:.1f}"])
         write_text(d / "frames.csv", out.getvalue())
         write_json(d / "disparity_metrics.json",
                    [{"index": r.index, **r.disparity_metrics} for r in self.records
@@ -384,9 +386,15 @@ class MappingRun:
                 world_from_cam=T,
                 pose_valid=bool(int(row["pose_valid"])), fused=bool(int(row["fused"])),
                 timings_ms={s: float(t.get(s, 0.0)) for s in (*STAGES, "total")},
-                disparity_metrics=metrics.get(idx)))
+                disparity_metrics=metrics.get(idx), rss_mib=float(row.get("rss_mib") or 0)))
         self.tsdf = TsdfMap.load(d / "tsdf.npz")
         return done
+
+
+def _rss_mib() -> float:
+    import psutil
+
+    return psutil.Process().memory_info().rss / 2**20
 
 
 def _fmt(v) -> str:

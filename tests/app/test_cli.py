@@ -8,7 +8,6 @@ import time
 from pathlib import Path
 
 import pytest
-
 from tsmap.app.cli import main
 
 

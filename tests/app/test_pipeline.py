@@ -1,0 +1,234 @@
+"""End-to-end runs of the pipeline: outputs, metrics, every pose source, interruption, resume."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from tsmap.app.cli import main
+
+SHARED = Path(__file__).resolve().parents[2] / ".." / "shared" / "data"
+DRIVE = SHARED / "kitti_raw" / "2011_09_26" / "2011_09_26_drive_0009_sync"
+
+SMALL = ["--voxel", "0.2"]
+
+
+def synth_config(tmp_path: Path, frames: int, height: int = 128, width: int = 384,
+                 extra: str = "") -> Path:
+    cfg = tmp_path / "synth.yaml"
+    cfg.write_text(
+        "source:\n  synthetic:\n"
+        f"    frames: {frames}\n    height: {height}\n    width: {width}\n    seed: 3\n"
+        "pipeline:\n  checkpoint_every: 5\n" + extra)
+    return cfg
+
+
+def read_csv(path: Path) -> list[dict]:
+    with path.open() as f:
+        return list(csv.DictReader(f))
+
+
+def ply_vertex_count(path: Path) -> int:
+    header = path.read_bytes()[:2000].split(b"end_header")[0].decode("ascii", "replace")
+    for line in header.splitlines():
+        if line.startswith("element vertex"):
+            return int(line.split()[-1])
+    raise AssertionError(f"{path}: no vertex element")
+
+
+def test_synthetic_gt_depth_gt_pose_end_to_end(tmp_path, capsys):
+    out = tmp_path / "run"
+    code = main(["run", "synthetic", "--config", str(synth_config(tmp_path, 8)), "--pose", "gt",
+                 "--depth", "gt", "--out", str(out), "--save-disparity", *SMALL])
+    assert code == 0
+    for name in ("run.json", "config.yaml", "poses_kitti.txt", "poses_tum.txt", "cloud.ply",
+                 "mesh.ply", "tsdf.npz", "timings.csv", "frames.csv", "metrics.json",
+                 "report.md", "plot_trajectory.png"):
+        assert (out / name).is_file(), name
+    assert len(list((out / "disparity").glob("*.png"))) == 8
+    manifest = json.loads((out / "run.json").read_text())
+    assert manifest["status"] == "complete" and manifest["frames_done"] == 8
+    timings = read_csv(out / "timings.csv")
+    assert len(timings) == 8 and {"frame", "depth", "total"} <= set(timings[0])
+    assert ply_vertex_count(out / "mesh.ply") > 1000
+    metrics = json.loads((out / "metrics.json").read_text())
+    # Ground-truth poses and depth: the trajectory is exact and the map accurate.
+    assert metrics["trajectory"]["ate_rmse_m"] < 1e-6
+    assert metrics["disparity"]["all"]["epe"] < 0.01
+    voxel = metrics["map"]["voxel_size_m"]
+    assert voxel == pytest.approx(0.2)
+    assert metrics["map"]["accuracy_mean_m"] < 0.5 * voxel
+    assert metrics["map"]["completeness"] > 0.8
+    # The resolved config reloads and reproduces the flags.
+    assert "pose:\n  source: gt" in (out / "config.yaml").read_text()
+    # tsmap eval recomputes the same numbers from the files alone.
+    assert main(["eval", str(out)]) == 0
+    again = json.loads((out / "metrics.json").read_text())
+    assert again["trajectory"]["ate_rmse_m"] == pytest.approx(metrics["trajectory"]["ate_rmse_m"],
+                                                              abs=1e-9)
+    assert again["map"]["accuracy_mean_m"] == pytest.approx(metrics["map"]["accuracy_mean_m"])
+
+
+@pytest.mark.parametrize("pose", ["vo", "kiss", "vo+kiss", "identity"])
+def test_synthetic_every_pose_source(tmp_path, pose):
+    out = tmp_path / pose.replace("+", "_")
+    code = main(["run", "synthetic", "--config", str(synth_config(tmp_path, 6, 188, 621)),
+                 "--pose", pose, "--depth", "sgbm", "--out", str(out), *SMALL])
+    assert code == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    poses = np.loadtxt(out / "poses_kitti.txt").reshape(-1, 3, 4)
+    assert poses.shape[0] == 6
+    np.testing.assert_allclose(poses[0], np.eye(4)[:3], atol=1e-9)
+    traj = metrics["trajectory"]
+    if pose == "identity":
+        assert traj["endpoint_drift_pct"] == pytest.approx(100.0, abs=1e-6)
+    else:
+        # ~0.5 m per frame over 5 steps: online odometry must stay within decimetres.
+        assert traj["ate_rmse_m"] < 0.15, traj
+        assert traj["endpoint_drift_pct"] < 5.0, traj
+
+
+def test_file_pose_source_reproduces_the_file(tmp_path):
+    first = tmp_path / "a"
+    cfg = synth_config(tmp_path, 5)
+    assert main(["run", "synthetic", "--config", str(cfg), "--pose", "gt", "--depth", "gt",
+                 "--out", str(first), *SMALL]) == 0
+    second = tmp_path / "b"
+    assert main(["run", "synthetic", "--config", str(cfg), "--pose",
+                 f"file:{first / 'poses_kitti.txt'}", "--depth", "gt", "--out", str(second),
+                 *SMALL]) == 0
+    np.testing.assert_allclose(np.loadtxt(second / "poses_kitti.txt"),
+                               np.loadtxt(first / "poses_kitti.txt"), atol=1e-9)
+
+
+def test_keyframe_fusion_fuses_fewer_frames(tmp_path):
+    out = tmp_path / "kf"
+    cfg = synth_config(tmp_path, 8, extra="  fuse: keyframes\n  keyframe_translation_m: 2.0\n")
+    assert main(["run", "synthetic", "--config", str(cfg), "--pose", "gt", "--depth", "gt",
+                 "--out", str(out), *SMALL]) == 0
+    fused = [int(r["fused"]) for r in read_csv(out / "frames.csv")]
+    assert fused[0] == 1 and 1 < sum(fused) < len(fused)
+
+
+def test_existing_run_needs_overwrite(tmp_path, capsys):
+    out = tmp_path / "run"
+    cfg = synth_config(tmp_path, 3)
+    args = ["run", "synthetic", "--config", str(cfg), "--pose", "gt", "--depth", "gt",
+            "--out", str(out), *SMALL]
+    assert main(args) == 0
+    capsys.readouterr()
+    assert main(args) == 2
+    assert "previous tsmap run" in capsys.readouterr().err
+    assert main([*args, "--overwrite"]) == 0
+
+
+def test_unreachable_viewer_falls_back_to_save(tmp_path, capsys):
+    out = tmp_path / "run"
+    code = main(["run", "synthetic", "--config", str(synth_config(tmp_path, 3)), "--pose", "gt",
+                 "--depth", "gt", "--viewer", "connect", "--viewer-url",
+                 "rerun+http://127.0.0.1:9/proxy", "--out", str(out), *SMALL])
+    assert code == 0
+    assert "falling back to save" in capsys.readouterr().err
+    assert (out / "recording.rrd").stat().st_size > 0
+
+
+def test_unreadable_frame_mid_sequence_is_skipped(tmp_path, fake):
+    drive = fake.make_kitti_raw(tmp_path / "data", n=6)
+    bad = sorted((drive / "image_03" / "data").glob("*.png"))[3]
+    bad.write_bytes(b"\x89PNG truncated")
+    out = tmp_path / "run"
+    code = main(["run", str(drive), "--pose", "identity", "--depth", "sgbm", "--out", str(out),
+                 "--voxel", "0.5"])
+    assert code == 0
+    manifest = json.loads((out / "run.json").read_text())
+    assert [s["index"] for s in manifest["skipped"]] == [3]
+    assert bad.name in manifest["skipped"][0]["reason"]
+    assert len(read_csv(out / "frames.csv")) == 5
+
+
+def _tsmap_cmd(*args: str) -> list[str]:
+    return [sys.executable, "-m", "tsmap.app.cli", *args]
+
+
+def test_sigint_leaves_valid_files_and_resume_finishes(tmp_path):
+    out = tmp_path / "run"
+    cfg = synth_config(tmp_path, 40)
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    proc = subprocess.Popen(_tsmap_cmd("run", "synthetic", "--config", str(cfg), "--pose", "gt",
+                                       "--depth", "gt", "--out", str(out), *SMALL),
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env)
+    try:
+        deadline = time.time() + 120
+        # Interrupt once a few frames are done (the first checkpoint lands at frame 5).
+        while time.time() < deadline and not (out / "poses_kitti.txt").is_file():
+            time.sleep(0.2)
+        proc.send_signal(signal.SIGINT)
+        output, _ = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    text = output.decode(errors="replace")
+    assert proc.returncode == 130, text
+    assert "PARTIAL" in text and "--resume" in text
+    manifest = json.loads((out / "run.json").read_text())
+    assert manifest["status"] == "partial"
+    done = manifest["frames_done"]
+    assert 0 < done < 40
+    poses = np.loadtxt(out / "poses_kitti.txt").reshape(-1, 12)
+    assert len(poses) == done == len(read_csv(out / "timings.csv"))
+    assert ply_vertex_count(out / "mesh.ply") > 0
+    with np.load(out / "tsdf.npz") as z:
+        assert len(z.files) > 0
+
+    res = subprocess.run(_tsmap_cmd("run", "--resume", str(out)), capture_output=True,
+                         text=True, env=env, timeout=600)
+    assert res.returncode == 0, res.stdout + res.stderr
+    manifest = json.loads((out / "run.json").read_text())
+    assert manifest["status"] == "complete" and manifest["frames_done"] == 40
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["frames"] == 40
+    # Ground-truth poses continue seamlessly across the resume point.
+    assert metrics["trajectory"]["ate_rmse_m"] < 1e-6
+
+
+@pytest.mark.skipif(not DRIVE.is_dir(), reason=f"KITTI drive not found at {DRIVE}")
+@pytest.mark.parametrize("pose", ["vo", "kiss", "vo+kiss", "gt", "identity"])
+def test_kitti_first_frames_every_pose_source(tmp_path, pose):
+    out = tmp_path / pose.replace("+", "_")
+    code = main(["run", str(DRIVE), "--frames", "4", "--pose", pose, "--depth", "sgbm",
+                 "--out", str(out), "--voxel", "0.2"])
+    assert code == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["frames"] == 4
+    assert "disparity" in metrics  # frame 0 has a Velodyne scan
+    assert metrics["disparity"]["all"]["n"] > 10_000
+    if pose not in ("identity",):
+        # ~1 m per frame on this drive; online poses must agree with OXTS to decimetres.
+        assert metrics["trajectory"]["ate_rmse_m"] < 0.2, metrics["trajectory"]
+    assert ply_vertex_count(out / "mesh.ply") > 10_000
+
+
+@pytest.mark.slow
+def test_long_run_memory_stays_flat(tmp_path):
+    """500 frames at low resolution: resident memory after warm-up must not keep growing."""
+    out = tmp_path / "long"
+    cfg = synth_config(tmp_path, 500, 96, 320,
+                       extra="  checkpoint_every: 100\ntsdf:\n  rolling_radius_m: 30.0\n")
+    res = subprocess.run(_tsmap_cmd("run", "synthetic", "--config", str(cfg), "--pose", "gt",
+                                    "--depth", "gt", "--out", str(out), "--voxel", "0.2"),
+                         capture_output=True, text=True, timeout=1500)
+    assert res.returncode == 0, res.stderr[-2000:]
+    rss = np.array([float(r["rss_mib"]) for r in read_csv(out / "frames.csv")])
+    n = len(rss)
+    assert n == 500
+    warm = rss[n // 5: 2 * n // 5].mean()
+    late = rss[4 * n // 5:].mean()
+    assert late < warm * 1.15 + 50, (warm, late)
