@@ -1,0 +1,168 @@
+"""Classical baseline depth: OpenCV semi-global block matching with a left-right check.
+
+The right view's disparity comes from running the same matcher on the mirrored pair (the
+mirrored right image becomes the left one), since the contrib ``ximgproc`` right matcher is
+not part of the headless OpenCV wheel. A left pixel keeps its disparity d_L(x) only when the
+right disparity where it lands agrees: |d_L(x) - d_R(x - d_L(x))| <= ``lr_max_diff``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from tsmap.core import ConfigError, DepthFrame, StereoFrame
+from tsmap.core.geometry import disparity_to_depth
+
+_MODES = ("sgbm", "hh", "sgbm_3way", "hh4")
+
+
+@dataclass
+class SgbmConfig:
+    """Parameters of :class:`SgbmEstimator` (OpenCV StereoSGBM on grey images)."""
+
+    num_disparities: int = 192
+    """Disparity search range at full resolution (px); a positive multiple of 16."""
+    min_disparity: int = 0
+    """Smallest disparity searched (px); results at or below it are invalid."""
+    block_size: int = 5
+    """Matching window side (odd, >= 1)."""
+    mode: str = "sgbm_3way"
+    """OpenCV mode: ``sgbm`` (5 paths), ``hh`` (8 paths, slow), ``sgbm_3way`` or ``hh4``."""
+    p1: int | None = None
+    """Smoothness penalty for disparity changes of 1 px; None = 8 * 3 * block_size^2."""
+    p2: int | None = None
+    """Penalty for larger disparity changes; None = 32 * 3 * block_size^2."""
+    uniqueness_ratio: int = 10
+    """Margin (%) by which the best cost must beat the second best."""
+    speckle_window_size: int = 100
+    """Largest connected region of similar disparities treated as noise (0 = no filter)."""
+    speckle_range: int = 2
+    """Largest disparity variation (px) inside one speckle region."""
+    pre_filter_cap: int = 63
+    """Clip of the x-derivative prefilter OpenCV applies to the images."""
+    lr_check: bool = True
+    """Invalidate pixels whose left and right disparities disagree (runs the matcher twice)."""
+    lr_max_diff: float = 1.0
+    """Largest allowed |d_L(x) - d_R(x - d_L(x))| (px at full resolution)."""
+    downscale: float = 1.0
+    """Match on images resized by this factor (<= 1, for speed); disparities are scaled back
+    to full resolution (nearest upsampling, values / downscale)."""
+
+    def __post_init__(self) -> None:
+        if self.num_disparities <= 0 or self.num_disparities % 16:
+            raise ConfigError(f"sgbm num_disparities={self.num_disparities}: expected a "
+                              "positive multiple of 16")
+        if self.block_size < 1 or self.block_size % 2 == 0:
+            raise ConfigError(f"sgbm block_size={self.block_size}: expected an odd number >= 1")
+        if self.mode not in _MODES:
+            raise ConfigError(f"sgbm mode={self.mode!r}: expected one of {_MODES}")
+        if not 0.0 < self.downscale <= 1.0:
+            raise ConfigError(f"sgbm downscale={self.downscale}: expected 0 < downscale <= 1")
+        if self.lr_max_diff < 0:
+            raise ConfigError(f"sgbm lr_max_diff={self.lr_max_diff}: expected >= 0")
+
+
+def _grey(rgb: np.ndarray) -> np.ndarray:
+    import cv2
+
+    if rgb.ndim == 2:
+        return np.ascontiguousarray(rgb)
+    return cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2GRAY)
+
+
+def lr_consistent(disp_left: np.ndarray, disp_right: np.ndarray, max_diff: float) -> np.ndarray:
+    """Left pixels whose disparity agrees with the right view's where they land.
+
+    ``disp_left`` (HxW, left view) and ``disp_right`` (HxW, right view, <= 0 = invalid);
+    a left pixel x with d > 0 lands on the right pixel round(x - d), which must be inside the
+    image, valid, and within ``max_diff`` of d.
+    """
+    H, W = disp_left.shape
+    xs = np.arange(W, dtype=np.float32)[None, :]
+    xr = np.rint(xs - disp_left).astype(np.int64)
+    inside = (disp_left > 0) & (xr >= 0) & (xr < W)
+    rows = np.broadcast_to(np.arange(H)[:, None], (H, W))
+    dr = disp_right[rows, np.clip(xr, 0, W - 1)]
+    return inside & (dr > 0) & (np.abs(disp_left - dr) <= max_diff)
+
+
+class SgbmEstimator:
+    """Disparity of a stereo frame from OpenCV StereoSGBM; stateless across frames."""
+
+    def __init__(self, config: SgbmConfig | None = None):
+        self.config = config or SgbmConfig()
+        self._matchers: dict[int, object] = {}
+
+    def reset(self) -> None:
+        """Nothing is carried between frames; present for the estimator protocol."""
+
+    def _matcher(self, num_disp: int):
+        import cv2
+
+        m = self._matchers.get(num_disp)
+        if m is None:
+            c = self.config
+            modes = {"sgbm": cv2.STEREO_SGBM_MODE_SGBM, "hh": cv2.STEREO_SGBM_MODE_HH,
+                     "sgbm_3way": cv2.STEREO_SGBM_MODE_SGBM_3WAY,
+                     "hh4": cv2.STEREO_SGBM_MODE_HH4}
+            bs2 = c.block_size * c.block_size
+            m = cv2.StereoSGBM_create(
+                minDisparity=int(round(c.min_disparity * c.downscale)),
+                numDisparities=num_disp,
+                blockSize=c.block_size,
+                P1=c.p1 if c.p1 is not None else 8 * 3 * bs2,
+                P2=c.p2 if c.p2 is not None else 32 * 3 * bs2,
+                disp12MaxDiff=-1,  # the check is done here, on the mirrored pair
+                preFilterCap=c.pre_filter_cap,
+                uniquenessRatio=c.uniqueness_ratio,
+                speckleWindowSize=c.speckle_window_size,
+                speckleRange=c.speckle_range,
+                mode=modes[c.mode],
+            )
+            self._matchers[num_disp] = m
+        return m
+
+    def disparity(self, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(disparity HxW float32 px, 0 where invalid; valid HxW bool) of an RGB/grey pair."""
+        import cv2
+
+        c = self.config
+        H, W = left.shape[:2]
+        gl, gr = _grey(left), _grey(right)
+        if c.downscale < 1.0:
+            w, h = max(1, int(round(W * c.downscale))), max(1, int(round(H * c.downscale)))
+            gl = cv2.resize(gl, (w, h), interpolation=cv2.INTER_AREA)
+            gr = cv2.resize(gr, (w, h), interpolation=cv2.INTER_AREA)
+        else:
+            h, w = H, W
+        num_disp = max(16, int(math.ceil(c.num_disparities * c.downscale / 16.0)) * 16)
+        matcher = self._matcher(num_disp)
+        min_d = int(round(c.min_disparity * c.downscale))
+        dl = matcher.compute(gl, gr).astype(np.float32) / 16.0
+        valid = np.isfinite(dl) & (dl > min_d)
+        if c.lr_check:
+            # Mirroring turns the right view into a left one. Pad its (mirrored) left side so
+            # the right image's last columns, which the left view still sees, get disparities.
+            pad = num_disp + min_d
+            fr = cv2.copyMakeBorder(np.ascontiguousarray(gr[:, ::-1]), 0, 0, pad, 0,
+                                    cv2.BORDER_REPLICATE)
+            fl = cv2.copyMakeBorder(np.ascontiguousarray(gl[:, ::-1]), 0, 0, pad, 0,
+                                    cv2.BORDER_REPLICATE)
+            dr = matcher.compute(fr, fl).astype(np.float32)[:, pad:][:, ::-1] / 16.0
+            dr = np.where(dr > min_d, dr, 0.0).astype(np.float32)
+            valid &= lr_consistent(np.where(valid, dl, 0.0), dr, c.lr_max_diff * c.downscale)
+        disp = np.where(valid, dl, 0.0).astype(np.float32)
+        if (h, w) != (H, W):
+            disp = cv2.resize(disp, (W, H), interpolation=cv2.INTER_NEAREST) * np.float32(W / w)
+            valid = disp > 0
+        return disp, valid
+
+    def __call__(self, frame: StereoFrame, cur_from_prev: np.ndarray | None = None) -> DepthFrame:
+        """Depth of ``frame``; ``cur_from_prev`` is ignored (SGBM has no temporal state)."""
+        disp, valid = self.disparity(frame.left, frame.right)
+        depth = disparity_to_depth(disp, frame.calib.fx, frame.calib.baseline_m)
+        valid &= depth > 0
+        return DepthFrame(disparity=disp, depth_m=np.where(valid, depth, 0.0).astype(np.float32),
+                          valid=valid)
