@@ -1,0 +1,85 @@
+"""SGBM baseline on the real KITTI raw drive against Velodyne-projected disparity.
+
+Usage: python bench/sgbm_kitti.py [DRIVE_DIR] [--frames 0,5,...] [--no-lr-check]
+       [--speckle-range PX] [--uniqueness PCT] [--downscale S] [--threads N]
+Prints, per frame and pooled over the frames (pixel-weighted), EPE and D1 on the LiDAR pixels
+SGBM gives a value, the density (share of LiDAR pixels with a value), D1 counting a missing
+value as an error, and the time of one SgbmEstimator call (image decoding excluded).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import numpy as np
+
+DEFAULT_DRIVE = (Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "kitti_raw"
+                 / "2011_09_26" / "2011_09_26_drive_0009_sync")
+
+
+def run(drive: Path, frames: list[int], config) -> tuple[list[dict], np.ndarray]:
+    from tsmap.app.datasets.kitti_raw import KittiRawSequence
+    from tsmap.depth.metrics import disparity_metrics
+    from tsmap.depth.sgbm import SgbmEstimator
+
+    seq = KittiRawSequence(drive)
+    est = SgbmEstimator(config)
+    metrics, times = [], []
+    for i in frames:
+        frame = seq[i]
+        if frame.gt_disparity is None:
+            raise SystemExit(f"{drive}: frame {i} has no Velodyne scan")
+        t0 = time.perf_counter()
+        out = est(frame)
+        times.append(1000.0 * (time.perf_counter() - t0))
+        metrics.append(disparity_metrics(out.disparity, frame.gt_disparity, pred_valid=out.valid))
+    return metrics, np.array(times)
+
+
+def _row(name: str, m: dict, ms: float | None = None) -> str:
+    t = f"{ms:8.0f}" if ms is not None else " " * 8
+    return (f"{name:>8} {m['epe']:6.2f} {m['d1']:6.2f} {m['density']:8.2f} "
+            f"{m['d1_missing_as_error']:8.2f} {m['n_gt']:7d} {t}")
+
+
+def main() -> None:
+    from tsmap.depth.metrics import aggregate
+    from tsmap.depth.sgbm import SgbmConfig
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("drive", nargs="?", type=Path, default=DEFAULT_DRIVE)
+    ap.add_argument("--frames", default=",".join(str(i) for i in range(0, 51, 5)))
+    ap.add_argument("--no-lr-check", action="store_true")
+    ap.add_argument("--speckle-range", type=int, default=None)
+    ap.add_argument("--uniqueness", type=int, default=None)
+    ap.add_argument("--downscale", type=float, default=1.0)
+    ap.add_argument("--threads", type=int, default=None, help="cv2.setNumThreads")
+    args = ap.parse_args()
+    if not args.drive.is_dir():
+        raise SystemExit(f"{args.drive}: KITTI raw drive not found")
+    if args.threads is not None:
+        import cv2
+
+        cv2.setNumThreads(args.threads)
+    kw: dict = {"lr_check": not args.no_lr_check, "downscale": args.downscale}
+    if args.speckle_range is not None:
+        kw["speckle_range"] = args.speckle_range
+    if args.uniqueness is not None:
+        kw["uniqueness_ratio"] = args.uniqueness
+    config = SgbmConfig(**kw)
+    frames = [int(s) for s in args.frames.split(",") if s.strip()]
+    metrics, times = run(args.drive, frames, config)
+    print(f"SgbmConfig({', '.join(f'{k}={v}' for k, v in kw.items())}) on {args.drive.name}")
+    print(f"{'frame':>8} {'EPE':>6} {'D1%':>6} {'density%':>8} {'D1miss%':>8} {'n_gt':>7} "
+          f"{'ms':>8}")
+    for i, m, t in zip(frames, metrics, times, strict=True):
+        print(_row(str(i), m["all"], t))
+    print(_row("pooled", aggregate(metrics)["all"], float(np.median(times))))
+    print(f"time per frame (ms): median {np.median(times):.0f}, mean {times.mean():.0f}, "
+          f"max {times.max():.0f}")
+
+
+if __name__ == "__main__":
+    main()
