@@ -217,3 +217,15 @@ def test_scale_intrinsics_matches_stereo_calib_scaled():
         np.testing.assert_allclose(got, ref, atol=1e-12)
     batched = scale_intrinsics(_K().expand(3, 3, 3), 0.5, 0.5)
     assert batched.shape == (3, 3, 3)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
+def test_cuda_matches_cpu():
+    g = torch.Generator().manual_seed(4)
+    d = torch.rand(2, 1, 48, 156, generator=g) * 20 + 1
+    extra = torch.rand(2, 2, 48, 156, generator=g)
+    T = torch.stack([_pose((0.0, 0.02, 0.0), (0.2, 0.0, -0.5)), _pose(trans=(0.0, 0.0, -1.0))])
+    cpu = warp_disparity(d, T, _K(), BASE, extra=extra)
+    gpu = warp_disparity(d.cuda(), T.cuda(), _K().cuda(), BASE, extra=extra.cuda())
+    for a, b in zip(cpu, gpu, strict=True):
+        torch.testing.assert_close(b.cpu(), a, atol=1e-3, rtol=1e-4)
