@@ -240,10 +240,24 @@ class KittiRawSequence:
                 f"{self.cam_to_cam_file}: {p_left_key}/{p_right_key} give baseline "
                 f"{baseline:.4f} m; expected the right camera to the right of the left (> 0)"
             )
-        if size_key in cc:
-            w, h = (int(round(x)) for x in calib_value(cc, size_key, 2, self.cam_to_cam_file))
-        else:
+        # One decode at open catches a calibration of another resolution before any frame
+        # is skipped for it.
+        # A broken first image is left for __getitem__ to report as that frame's FrameError.
+        try:
             w, h = image_size(self.left_files[0])
+        except FrameError:
+            if size_key not in cc:
+                raise
+            w = h = None
+        if size_key in cc:
+            cw, ch = (int(round(x)) for x in calib_value(cc, size_key, 2, self.cam_to_cam_file))
+            if w is None:
+                w, h = cw, ch
+            elif (cw, ch) != (w, h):
+                raise CalibrationError(
+                    f"{self.cam_to_cam_file}: key {size_key} says {cw}x{ch} but "
+                    f"{self.left_files[0]} is {w}x{h}"
+                )
         self.calib = StereoCalib(fx=fx, fy=float(self.P_left[1, 1]), cx=float(self.P_left[0, 2]),
                                  cy=float(self.P_left[1, 2]), baseline_m=float(baseline),
                                  width=w, height=h)

@@ -233,6 +233,16 @@ def test_size_mismatch_names_the_frame(tmp_path, fake):
         seq[1]
 
 
+def test_calibration_size_disagreeing_with_images(tmp_path, fake):
+    drive = fake.make_kitti_raw(tmp_path, n=2)
+    for side in ("image_02", "image_03"):
+        for k in range(2):
+            fake.write_image(drive / side / "data" / f"{k:010d}.png", w=2 * fake.W, h=fake.H)
+    with pytest.raises(CalibrationError, match=rf"S_rect_02 says {fake.W}x{fake.H} but .*"
+                                               rf"0000000000.png is {2 * fake.W}x{fake.H}"):
+        KittiRawSequence(drive)
+
+
 def test_truncated_image_raises_frame_error_naming_file(tmp_path, fake):
     drive = fake.make_kitti_raw(tmp_path, n=2)
     f = drive / "image_02" / "data" / "0000000001.png"
@@ -241,6 +251,13 @@ def test_truncated_image_raises_frame_error_naming_file(tmp_path, fake):
     assert seq[0].left.shape[0] == fake.H
     with pytest.raises(FrameError, match="0000000001.png"):
         seq[1]
+    # A broken first frame does not stop the drive from opening (S_rect_02 gives the size).
+    first = drive / "image_02" / "data" / "0000000000.png"
+    first.write_bytes(b"")
+    seq = KittiRawSequence(drive)
+    assert (seq.calib.width, seq.calib.height) == (fake.W, fake.H)
+    with pytest.raises(FrameError, match="0000000000.png"):
+        seq[0]
 
 
 def test_unknown_camera_option(tmp_path, fake):
