@@ -313,6 +313,11 @@ def test_real_drive_poses_forward_and_match_oxts_speed(real_drive):
     assert np.allclose(poses[0], np.eye(4), atol=1e-9)
     x, y, z = poses[50][:3, 3]
     assert z > 45.0 and abs(x) < 0.1 * z and abs(y) < 0.05 * z
+    # Every step, seen from the camera that takes it, goes forward (+z): the IMU -> camera
+    # rotation is right, not just the overall heading.
+    steps_cam = np.array([np.linalg.inv(poses[i]) @ poses[i + 1] for i in range(50)])[:, :3, 3]
+    assert np.all(steps_cam[:, 2] > 0.9)
+    assert np.all(np.abs(steps_cam[:, 0]) < 0.1) and np.all(np.abs(steps_cam[:, 1]) < 0.05)
     for T in poses:  # rotations stay orthonormal through the calibration chain
         assert np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-6)
     # Independent: the step lengths agree with the OXTS forward speed (vf, field 9) x dt.
