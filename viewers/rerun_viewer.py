@@ -136,7 +136,13 @@ def build_blueprint() -> Any:
         rrb.Vertical(image_views, plots, row_shares=[3, 2]),
         column_shares=[3, 2],
     )
-    return rrb.Blueprint(layout, collapse_panels=False)
+    # Side panels collapsed: the views need the room; the time panel stays as a compact bar.
+    return rrb.Blueprint(
+        layout,
+        rrb.BlueprintPanel(state="collapsed"),
+        rrb.SelectionPanel(state="collapsed"),
+        rrb.TimePanel(state="collapsed"),
+    )
 
 
 def _find_viewer_executable() -> str | None:

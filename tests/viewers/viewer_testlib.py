@@ -2,6 +2,15 @@
 
 from __future__ import annotations
 
+import contextlib
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+from pathlib import Path
+
 import numpy as np
 from tsmap.core import DepthFrame, PoseEstimate, StereoCalib, StereoFrame
 from tsmap.core.geometry import make_pose, rotation_from_axis_angle
@@ -55,3 +64,49 @@ def read_rrd(path) -> dict[str, list[dict]]:
     for entity_rows in rows.values():
         entity_rows.sort(key=lambda r: (not r["_static"], r.get("frame") or -1))
     return rows
+
+
+@contextlib.contextmanager
+def served_demo(frames: int = 5, startup_timeout_s: float = 60.0):
+    """Run serve_demo.py in its own process on free ports; yield its {"web_url", "grpc_url"}.
+
+    The process (and its process group) is always ended on exit.
+    """
+    from tsmap.viewers.rerun_viewer import free_port
+
+    here = Path(__file__).resolve().parent
+    cmd = [sys.executable, str(here / "serve_demo.py"), "--grpc-port", str(free_port()),
+           "--web-port", str(free_port()), "--frames", str(frames)]
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(
+        [str(here), *filter(None, [os.environ.get("PYTHONPATH")])]))
+    proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, env=env, start_new_session=True)
+    try:
+        line = _readline(proc, startup_timeout_s)
+        if not line:
+            raise RuntimeError(f"serve_demo.py did not start: {proc.stderr.read()[-2000:]}")
+        yield json.loads(line)
+    finally:
+        _end(proc)
+
+
+def _readline(proc: subprocess.Popen, timeout_s: float) -> str:
+    result: list[str] = []
+    reader = threading.Thread(target=lambda: result.append(proc.stdout.readline()), daemon=True)
+    reader.start()
+    reader.join(timeout_s)
+    return result[0] if result else ""
+
+
+def _end(proc: subprocess.Popen) -> None:
+    with contextlib.suppress(OSError):
+        proc.stdin.close()
+    try:
+        proc.wait(timeout=5)
+    except subprocess.TimeoutExpired:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=5)
+    for stream in (proc.stdout, proc.stderr):
+        with contextlib.suppress(OSError):
+            stream.close()
