@@ -241,8 +241,8 @@ class KittiRawSequence:
                 f"{baseline:.4f} m; expected the right camera to the right of the left (> 0)"
             )
         # One decode at open catches a calibration of another resolution before any frame
-        # is skipped for it.
-        # A broken first image is left for __getitem__ to report as that frame's FrameError.
+        # is skipped for it; a broken first image is left to __getitem__ (a FrameError the
+        # pipeline can skip) when S_rect gives the size.
         try:
             w, h = image_size(self.left_files[0])
         except FrameError:
