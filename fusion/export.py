@@ -1,0 +1,143 @@
+"""Binary PLY (clouds and meshes) and PCD (clouds) writers, plus a PLY reader.
+
+The writers are plain numpy (structured arrays, binary_little_endian), so exporting needs no
+Open3D; the files open in Open3D, MeshLab and CloudCompare. Every write goes to a temp file
+next to the target and is renamed onto it, so an interrupted run never leaves half a file.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+from tsmap.core import OutputError, TsmapError
+
+from .tsdf import Mesh, PointCloud, _atomic_write_bytes, _to_uint8
+
+__all__ = ["read_ply", "write_pcd", "write_ply"]
+
+
+def _check_vertices(points, colors, normals, what: str):
+    P = np.ascontiguousarray(points, dtype=np.float32).reshape(-1, 3)
+    C = np.asarray(colors)
+    if C.shape != P.shape:
+        raise OutputError(f"{what}: colours of shape {C.shape}, expected {P.shape}")
+    if C.dtype != np.uint8:
+        C = _to_uint8(C) if np.issubdtype(C.dtype, np.floating) else C.astype(np.uint8)
+    N = None
+    if normals is not None:
+        N = np.asarray(normals, dtype=np.float32)
+        if N.shape != P.shape:
+            raise OutputError(f"{what}: normals of shape {N.shape}, expected {P.shape}")
+    return P, C, N
+
+
+def _vertex_record(P, C, N) -> tuple[np.ndarray, list[str]]:
+    names = ["x", "y", "z"] + (["nx", "ny", "nz"] if N is not None else []) + [
+        "red", "green", "blue"]
+    dtype = [(n, "<f4") for n in names[:-3]] + [(n, "u1") for n in names[-3:]]
+    rec = np.empty(len(P), dtype=dtype)
+    rec["x"], rec["y"], rec["z"] = P[:, 0], P[:, 1], P[:, 2]
+    if N is not None:
+        rec["nx"], rec["ny"], rec["nz"] = N[:, 0], N[:, 1], N[:, 2]
+    rec["red"], rec["green"], rec["blue"] = C[:, 0], C[:, 1], C[:, 2]
+    header = [f"element vertex {len(P)}"]
+    header += [f"property float {n}" for n in names[:-3]]
+    header += [f"property uchar {n}" for n in names[-3:]]
+    return rec, header
+
+
+def write_ply(path, geometry: PointCloud | Mesh) -> Path:
+    """Write a coloured cloud or mesh as binary little-endian PLY; returns the path."""
+    path = Path(path)
+    if isinstance(geometry, Mesh):
+        P, C, N = _check_vertices(geometry.vertices, geometry.colors, geometry.normals, str(path))
+        F = np.asarray(geometry.triangles).reshape(-1, 3)
+        if F.size and (F.min() < 0 or F.max() >= len(P)):
+            raise OutputError(f"{path}: triangle indices outside [0, {len(P)})")
+        faces = np.empty(len(F), dtype=[("n", "u1"), ("idx", "<i4", (3,))])
+        faces["n"] = 3
+        faces["idx"] = F
+    elif isinstance(geometry, PointCloud):
+        P, C, N = _check_vertices(geometry.points, geometry.colors, geometry.normals, str(path))
+        faces = None
+    else:
+        raise OutputError(f"{path}: cannot write a {type(geometry).__name__} as PLY; expected "
+                          "PointCloud or Mesh")
+    rec, vheader = _vertex_record(P, C, N)
+    lines = ["ply", "format binary_little_endian 1.0", "comment written by tsmap", *vheader]
+    if faces is not None:
+        lines += [f"element face {len(faces)}", "property list uchar int vertex_indices"]
+    lines.append("end_header")
+    head = ("\n".join(lines) + "\n").encode("ascii")
+
+    def write(fh) -> None:
+        fh.write(head)
+        fh.write(rec.tobytes())
+        if faces is not None:
+            fh.write(faces.tobytes())
+
+    _atomic_write_bytes(path, write)
+    return path
+
+
+def write_pcd(path, cloud: PointCloud) -> Path:
+    """Write a coloured cloud as binary PCD v0.7 (PCL's packed-float ``rgb`` field)."""
+    path = Path(path)
+    if not isinstance(cloud, PointCloud):
+        raise OutputError(f"{path}: PCD holds point clouds; got {type(cloud).__name__}")
+    P, C, N = _check_vertices(cloud.points, cloud.colors, cloud.normals, str(path))
+    names = ["x", "y", "z"] + (["normal_x", "normal_y", "normal_z"] if N is not None else [])
+    rec = np.empty(len(P), dtype=[(n, "<f4") for n in names] + [("rgb", "<u4")])
+    rec["x"], rec["y"], rec["z"] = P[:, 0], P[:, 1], P[:, 2]
+    if N is not None:
+        rec["normal_x"], rec["normal_y"], rec["normal_z"] = N[:, 0], N[:, 1], N[:, 2]
+    rec["rgb"] = (C[:, 0].astype(np.uint32) << 16) | (C[:, 1].astype(np.uint32) << 8) | C[:, 2]
+    allnames = names + ["rgb"]
+    head = "\n".join([
+        "# .PCD v0.7 - Point Cloud Data file format",
+        "VERSION 0.7",
+        "FIELDS " + " ".join(allnames),
+        "SIZE " + " ".join("4" for _ in allnames),
+        # rgb is 4 bytes read as a float whose bits are 0x00RRGGBB (the PCL convention).
+        "TYPE " + " ".join("F" for _ in allnames),
+        "COUNT " + " ".join("1" for _ in allnames),
+        f"WIDTH {len(P)}",
+        "HEIGHT 1",
+        "VIEWPOINT 0 0 0 1 0 0 0",
+        f"POINTS {len(P)}",
+        "DATA binary",
+    ]) + "\n"
+
+    def write(fh) -> None:
+        fh.write(head.encode("ascii"))
+        fh.write(rec.tobytes())
+
+    _atomic_write_bytes(path, write)
+    return path
+
+
+def read_ply(path) -> PointCloud | Mesh:
+    """Read a PLY (any flavour Open3D reads): a Mesh when it has faces, else a PointCloud."""
+    import open3d as o3d  # heavy: only readers need it
+
+    path = Path(path)
+    if not path.is_file():
+        raise TsmapError(f"{path}: no such PLY file")
+    mesh = o3d.io.read_triangle_mesh(str(path))
+    if len(mesh.triangles):
+        V = np.asarray(mesh.vertices, dtype=np.float32)
+        C = (_to_uint8(np.asarray(mesh.vertex_colors)) if mesh.has_vertex_colors()
+             else np.zeros_like(V, dtype=np.uint8))
+        N = np.asarray(mesh.vertex_normals, dtype=np.float32) if mesh.has_vertex_normals() else None
+        return Mesh(V, np.asarray(mesh.triangles, dtype=np.int32), C, N)
+    pcd = o3d.io.read_point_cloud(str(path))
+    P = np.asarray(pcd.points, dtype=np.float32)
+    if len(P) == 0 and path.stat().st_size > 200:
+        with open(path, "rb") as fh:
+            if fh.read(3) != b"ply":
+                raise TsmapError(f"{path}: not a PLY file (no 'ply' magic)")
+    C = (_to_uint8(np.asarray(pcd.colors)) if pcd.has_colors()
+         else np.zeros_like(P, dtype=np.uint8))
+    N = np.asarray(pcd.normals, dtype=np.float32) if pcd.has_normals() else None
+    return PointCloud(P, C, N)
