@@ -40,10 +40,12 @@ _PREFIXES = ("model.", "module.")
 _GROUPS = ("backbone.", "aggregation.")
 
 
-class _Stub:
-    """Stands in for classes a Lightning checkpoint pickles but we do not have (configs)."""
+class _Stub(dict):
+    """Stands in for classes a Lightning checkpoint pickles but we do not have (configs):
+    it accepts constructor arguments, item assignment (dict-like configs) and state."""
 
     def __init__(self, *args, **kwargs):
+        super().__init__()
         self.args = args
 
     def __setstate__(self, state):
