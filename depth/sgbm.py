@@ -91,6 +91,8 @@ def lr_consistent(disp_left: np.ndarray, disp_right: np.ndarray, max_diff: float
 class SgbmEstimator:
     """Disparity of a stereo frame from OpenCV StereoSGBM; stateless across frames."""
 
+    name = "sgbm"
+
     def __init__(self, config: SgbmConfig | None = None):
         self.config = config or SgbmConfig()
         self._matchers: dict[int, object] = {}
