@@ -1,0 +1,259 @@
+"""TemporalStereoEstimator: TemporalStereo on numpy StereoFrames, with its state kept between
+calls.
+
+Per frame: the pair is resized (default, as the authors' evaluation does; KITTI network
+size 384 x 1248) or padded (bottom/right, edge values) to a multiple of 32; intrinsics follow
+(``StereoCalib.resized`` / ``cropped``); the network runs under ``torch.inference_mode``
+(optionally autocast bf16/fp16 on CUDA); the disparity comes back at the frame's resolution
+with values scaled by the width ratio (resize) or cropped (pad). Valid pixels have
+0 < d < max_disp (scaled to the frame) and, optionally, pass a left-right consistency check
+against a second run on the mirrored, swapped pair.
+
+Temporal mode keeps the network's StereoState between calls; ``cur_from_prev=None`` with a
+state (unknown motion) runs that frame as a single pair and restarts the state, as does a
+change of frame size. ``reanchor(correction)`` applies a refined pose to the carried state.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, replace
+
+import numpy as np
+from tsmap.core.errors import ConfigError
+from tsmap.core.types import DepthFrame, StereoCalib, StereoFrame
+
+log = logging.getLogger(__name__)
+
+_MODES = ("temporal", "single")
+_RESIZE = ("resize", "pad")
+_AMP = ("none", "bf16", "fp16")
+_DEVICES = ("auto", "cpu", "cuda")
+
+
+@dataclass
+class EstimatorConfig:
+    """How TemporalStereoEstimator runs the network on frames."""
+
+    weights: str | None = None
+    """Checkpoint (ours or the authors' Lightning .ckpt); None = a built model is passed in."""
+    config: str = "full"
+    """Architecture the weights must have ('full', 'small', 'tiny')."""
+    network_size: tuple[int, int] | None = (384, 1248)
+    """(height, width) the frames are resized to (multiples of 32); None = the frame size
+    rounded up to a multiple of 32. Ignored when padding."""
+    resize_mode: str = "resize"
+    """'resize' (the authors' evaluation) or 'pad' (bottom/right to a multiple of 32)."""
+    mode: str = "temporal"
+    """'temporal' (state carried between frames) or 'single' (every frame a single pair)."""
+    device: str = "auto"
+    """'auto' (CUDA when present), 'cpu' or 'cuda'."""
+    amp: str = "none"
+    """Autocast dtype on CUDA: 'none', 'bf16' or 'fp16' (ignored on CPU)."""
+    max_disp: float = 192.0
+    """Disparities at or above this (network px, scaled to the frame) are invalid."""
+    lr_check: bool = False
+    """Also run the mirrored, swapped pair and invalidate left-right inconsistent pixels."""
+    lr_threshold: float = 1.0
+    """Left-right check tolerance (frame px)."""
+
+    def __post_init__(self) -> None:
+        for name, value, allowed in (("mode", self.mode, _MODES),
+                                     ("resize_mode", self.resize_mode, _RESIZE),
+                                     ("amp", self.amp, _AMP), ("device", self.device, _DEVICES)):
+            if value not in allowed:
+                raise ConfigError(f"estimator {name}={value!r}: expected one of {allowed}")
+        if self.network_size is not None:
+            h, w = (int(v) for v in self.network_size)
+            if h % 32 or w % 32 or h < 96 or w < 96:
+                raise ConfigError(f"estimator network_size={self.network_size}: expected "
+                                  "multiples of 32, at least 96 x 96")
+            self.network_size = (h, w)
+
+
+def _ceil32(v: int) -> int:
+    return max(96, -(-int(v) // 32) * 32)
+
+
+class TemporalStereoEstimator:
+    """Numpy StereoFrame in, DepthFrame out; keeps the temporal state between calls.
+
+    Give either ``model`` (a built TemporalStereo, e.g. randomly initialised by the app) or
+    ``config.weights``.
+    """
+
+    def __init__(self, config: EstimatorConfig | None = None, model=None):
+        import torch
+
+        from .checkpoint import load_checkpoint
+        from .types import TemporalStereoConfig
+
+        self.config = cfg = config or EstimatorConfig()
+        if cfg.device == "cuda" and not torch.cuda.is_available():
+            raise ConfigError("estimator device='cuda' but no CUDA device is available")
+        dev = "cuda" if (cfg.device == "cuda" or (cfg.device == "auto" and
+                                                  torch.cuda.is_available())) else "cpu"
+        self.device = torch.device(dev)
+        if model is None:
+            if cfg.weights is None:
+                raise ConfigError("TemporalStereoEstimator needs a model or config.weights")
+            model = load_checkpoint(cfg.weights, expected_config=TemporalStereoConfig.named(
+                cfg.config))
+        self.model = model.to(self.device).eval()
+        self._state = None
+        self._size: tuple[int, int] | None = None
+
+    # ------------------------------------------------------------------ state control
+    @property
+    def state(self):
+        """The carried StereoState (None before the first temporal frame or after reset)."""
+        return self._state
+
+    def reset(self) -> None:
+        """Forget the temporal state (the next frame runs as a single pair)."""
+        self._state = None
+
+    def reanchor(self, correction: np.ndarray) -> None:
+        """Apply a refined pose for the frame just processed.
+
+        ``correction`` = cam_refined_from_cam_used (4x4): the local-map entries were
+        reprojected into the camera the prior pose implied; they are warped by the correction
+        into the refined camera (the one the current images were taken from). Content
+        computed from the current images (previous disparity, past costs, shift caches) is
+        already in the right camera and is left as is; the keyframe motion is updated.
+        """
+        import torch
+
+        from .temporal import warp_entries
+        from .warp import scale_intrinsics
+
+        st = self._state
+        corr = np.asarray(correction, dtype=np.float64)
+        if corr.shape != (4, 4):
+            raise ConfigError(f"reanchor correction has shape {corr.shape}; expected (4, 4)")
+        if st is None or st.empty:
+            return
+        B = st.prev_disparity.shape[0]
+        T = torch.as_tensor(corr, device=self.device).expand(B, 4, 4).clone()
+        if st.local_map:
+            H, W = st.image_size
+            h8, w8 = st.local_map[0].shape[-2:]
+            K8 = scale_intrinsics(st.K, w8 / W, h8 / H)
+            with torch.inference_mode():
+                st.local_map = warp_entries(st.local_map, T, K8, st.baseline)
+        if st.key_from_prev is not None:
+            st.key_from_prev = st.key_from_prev @ torch.linalg.inv(T)
+
+    # ------------------------------------------------------------------ running
+    def network_size(self, height: int, width: int) -> tuple[int, int]:
+        """(H, W) the network runs at for a frame of ``height`` x ``width``."""
+        cfg = self.config
+        if cfg.resize_mode == "pad":
+            return _ceil32(height), _ceil32(width)
+        if cfg.network_size is not None:
+            return cfg.network_size
+        return _ceil32(height), _ceil32(width)
+
+    def _prepare(self, img: np.ndarray, size: tuple[int, int]):
+        import torch
+        import torch.nn.functional as F
+
+        t = torch.from_numpy(np.ascontiguousarray(img)).to(self.device)
+        t = t.permute(2, 0, 1).unsqueeze(0).float() / 255.0
+        H, W = size
+        h, w = img.shape[:2]
+        if self.config.resize_mode == "pad":
+            return F.pad(t, (0, W - w, 0, H - h), mode="replicate")
+        if (h, w) != (H, W):
+            t = F.interpolate(t, size=(H, W), mode="bilinear", align_corners=False)
+        return t
+
+    def _net_calib(self, calib: StereoCalib, size: tuple[int, int]) -> StereoCalib:
+        H, W = size
+        if self.config.resize_mode == "pad":
+            return calib.cropped(0, 0, W, H)
+        return calib.resized(W, H)
+
+    def _back(self, disp, shape: tuple[int, int]) -> np.ndarray:
+        import torch.nn.functional as F
+
+        h, w = shape
+        if self.config.resize_mode == "pad":
+            d = disp[..., :h, :w]
+        else:
+            W = disp.shape[-1]
+            d = disp
+            if tuple(disp.shape[-2:]) != (h, w):
+                d = F.interpolate(disp, size=(h, w), mode="bilinear",
+                                  align_corners=False) * (w / W)
+        return d[0, 0].float().cpu().numpy()
+
+    def _run(self, left, right, state, T, K, b):
+        import torch
+
+        cfg = self.config
+        use_amp = self.device.type == "cuda" and cfg.amp != "none"
+        dtype = torch.bfloat16 if cfg.amp == "bf16" else torch.float16
+        with torch.autocast(device_type=self.device.type, dtype=dtype, enabled=use_amp):
+            out = self.model(left, right, state, T, K, b)
+        out.disparity = out.disparity.float()
+        return out
+
+    def __call__(self, frame: StereoFrame, cur_from_prev: np.ndarray | None = None) -> DepthFrame:
+        import torch
+        from tsmap.core.geometry import disparity_to_depth
+
+        cfg = self.config
+        h, w = frame.shape
+        size = self.network_size(h, w)
+        if self._size != size:
+            self._state = None
+            self._size = size
+        calib_n = self._net_calib(frame.calib, size)
+        K = torch.as_tensor(calib_n.K, device=self.device)
+        b = torch.tensor([frame.calib.baseline_m], dtype=torch.float64, device=self.device)
+        temporal = cfg.mode == "temporal"
+        state = self._state if temporal else None
+        T = None
+        if state is not None:
+            if cur_from_prev is None:
+                state = None
+            else:
+                T = torch.as_tensor(np.asarray(cur_from_prev, dtype=np.float64),
+                                    device=self.device)
+        with torch.inference_mode():
+            left = self._prepare(frame.left, size)
+            right = self._prepare(frame.right, size)
+            out = self._run(left, right, state, T, K, b)
+            disp = self._back(out.disparity, (h, w))
+            lr = None
+            if cfg.lr_check:
+                mirrored = self._run(right.flip(-1), left.flip(-1), None, None, None, None)
+                lr = self._back(mirrored.disparity.flip(-1), (h, w))
+        self._state = out.state if temporal else None
+
+        scale = (w / size[1]) if cfg.resize_mode == "resize" else 1.0
+        disp = disp.astype(np.float32)
+        valid = np.isfinite(disp) & (disp > 0) & (disp < cfg.max_disp * scale)
+        if lr is not None:
+            valid &= lr_consistent(disp, lr, cfg.lr_threshold)
+        depth = disparity_to_depth(np.where(valid, disp, 0.0), frame.calib.fx,
+                                   frame.calib.baseline_m)
+        return DepthFrame(disparity=disp, depth_m=depth, valid=valid)
+
+    def with_config(self, **changes) -> TemporalStereoEstimator:
+        """A new estimator sharing this model, with some config fields changed."""
+        return TemporalStereoEstimator(replace(self.config, **changes), model=self.model)
+
+
+def lr_consistent(disp_left: np.ndarray, disp_right: np.ndarray, threshold: float) -> np.ndarray:
+    """|d_L(x) - d_R(x - d_L(x))| <= threshold (d_R sampled linearly along the row)."""
+    h, w = disp_left.shape
+    xs = np.arange(w, dtype=np.float32)[None, :] - disp_left
+    x0 = np.floor(xs).astype(np.int64)
+    a = xs - x0
+    inside = (x0 >= 0) & (x0 + 1 < w)
+    x0c = np.clip(x0, 0, w - 2)
+    rows = np.arange(h)[:, None]
+    dr = (1 - a) * disp_right[rows, x0c] + a * disp_right[rows, x0c + 1]
+    return inside & (np.abs(disp_left - dr) <= threshold)
