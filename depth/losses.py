@@ -69,9 +69,10 @@ def offset_loss(stage: Any, gt: Tensor, *, sparse: bool = False, max_disp: float
 
     ``stage`` has ``cost``, ``offset``, ``candidates`` (BxDxhxw, stage px) and ``scale``;
     gt_s is :func:`downscale_gt` of ``gt`` (Bx1xHxW, full-resolution px), valid where
-    0 < gt_s < max_disp / scale.
+    0 < gt_s < max_disp / scale (every known pixel is pooled, out-of-range ones included, and
+    the range is applied to the pooled value, as the reference does). Computed in float32.
     """
-    cost, offset, cand = stage.cost, stage.offset, stage.candidates
+    cost, offset, cand = stage.cost.float(), stage.offset.float(), stage.candidates.float()
     size = (int(cost.shape[-2]), int(cost.shape[-1]))
     gt_s = downscale_gt(gt.to(cost.dtype), size, float(stage.scale), sparse=sparse)
     valid = (gt_s > 0) & (gt_s < max_disp / float(stage.scale))

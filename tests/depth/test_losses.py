@@ -126,3 +126,13 @@ def test_rejects_more_outputs_than_weights_and_wrong_size():
         stereo_loss([gt[:, None]] * 5, [], gt)
     with pytest.raises(ValueError, match="full resolution"):
         stereo_loss([torch.zeros(1, 1, 4, 4)], [], gt)
+
+
+def test_half_precision_stage_outputs_give_float32_loss():
+    gt = torch.full((1, 1, 4, 4), 8.0)
+    stage = _stage([1.5, 3.0], [0.25, 0.0], [0.0, math.log(3.0)])
+    half = FakeStage(cost=stage.cost.bfloat16(), offset=stage.offset.bfloat16(),
+                     candidates=stage.candidates.bfloat16(), scale=4)
+    loss = offset_loss(half, gt)
+    assert loss.dtype == torch.float32
+    assert loss.item() == pytest.approx(0.75, rel=1e-2)
