@@ -1,0 +1,579 @@
+"""StereoVO: feature-based stereo visual odometry on the rectified pair, before any depth network.
+
+Per frame: KLT-track the left corners of the last frame (seeded by the landmarks projected
+with the constant-velocity prior), PnP-RANSAC the tracks against their 3D landmarks, refine
+the pose on left + right reprojections (the right column ties it to the metric baseline),
+and on keyframes add new bucketed corners triangulated from the stereo pair and run a
+windowed stereo bundle adjustment over the last keyframes. Failures (too few inliers, an
+implausible jump) fall back to the prior, re-initialise the map and are logged and counted.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from tsmap.core.errors import ConfigError
+from tsmap.core.geometry import invert, rotation_angle, translation_norm
+from tsmap.core.types import DepthFrame, PoseEstimate, StereoCalib, StereoFrame
+from tsmap.pose.base import ConstantVelocityPrior, new_stats
+
+from . import bundle, features
+
+log = logging.getLogger("tsmap.pose.vo")
+
+_PNP_METHODS = ("iterative", "sqpnp", "epnp", "ap3p")
+
+
+@dataclass
+class StereoVOConfig:
+    """Tuning of StereoVO; the defaults are measured on KITTI raw at 1242x375."""
+
+    cell_px: int = 0
+    """Bucket size (px) of the detection grid that spreads corners over the image; 0: the
+    image width / 26 (48 px at KITTI's 1242), so the corner count does not depend on size."""
+    per_cell: int = 4
+    """Most tracked corners per bucket; new corners only fill buckets below this."""
+    min_distance_px: int = 0
+    """Smallest distance between corners (px); 0: a fifth of the bucket size."""
+    gftt_quality: float = 0.005
+    """Shi-Tomasi quality level, relative to the strongest corner of the image."""
+    detect_half_resolution: bool = True
+    """Compute the corner response on the half-resolution image (4x cheaper detection)."""
+    border_px: int = 12
+    """No corners this close to the image border (KLT windows must fit)."""
+    klt_win: int = 15
+    """KLT window size (px) for temporal tracking."""
+    klt_levels: int = 2
+    """KLT pyramid levels above the full image for temporal tracking (the prior's seed leaves
+    only the prediction error to find)."""
+    klt_iterations: int = 20
+    """Most KLT iterations per pyramid level (temporal and stereo)."""
+    klt_fb_px: float = 1.0
+    """Forward-backward tracking error (px) above which a temporal track is dropped."""
+    stereo_win: int = 11
+    """KLT window size (px) for left-to-right stereo matching (11 matches SGBM at the corners
+    to a median 0.01 px, with fewer gross errors than 21 on KITTI)."""
+    stereo_levels: int = 4
+    """Pyramid levels for stereo matching of new corners (4 covers ~150 px without a seed)."""
+    seeded_stereo_levels: int = 1
+    """Pyramid levels for stereo matching of tracks, seeded by their landmark's disparity."""
+    stereo_lr_px: float = 0.5
+    """Left-right consistency: a right match must track back within this many px."""
+    stereo_vertical_px: float = 1.0
+    """Largest row difference (px) of a stereo match in the rectified pair."""
+    min_disparity_px: float = 1.0
+    """Smallest disparity (px) triangulated into a landmark (depth below fx*b/this)."""
+    max_disparity_px: float = 200.0
+    """Largest disparity (px) accepted from stereo matching."""
+    pnp_method: str = "iterative"
+    """Solver inside RANSAC: iterative (seeded by the prior), sqpnp, epnp or ap3p."""
+    pnp_reprojection_px: float = 1.5
+    """RANSAC inlier threshold (px)."""
+    pnp_iterations: int = 100
+    """RANSAC iterations."""
+    inlier_px: float = 2.0
+    """Reprojection error (px, left and right) of a track after refinement to stay a track."""
+    refine_iterations: int = 6
+    """Gauss-Newton iterations of the motion-only stereo refinement."""
+    huber_px: float = 1.0
+    """Huber threshold (px) of refinement and bundle adjustment."""
+    min_inliers: int = 20
+    """Fewer PnP inliers than this make the frame invalid."""
+    keyframe_ratio: float = 0.8
+    """A frame becomes a keyframe when its inlier tracks fall below this share of the last
+    keyframe's tracks."""
+    keyframe_min_tracks: int = 250
+    """... or below this many tracks."""
+    keyframe_max_gap: int = 1
+    """... or this many frames have passed since the last keyframe (1: every frame)."""
+    ba_window: int = 5
+    """Keyframes in the windowed bundle adjustment (the oldest is fixed); below 2 disables it."""
+    ba_max_nfev: int = 3
+    """Iterations (schur) or function evaluations (scipy) per bundle adjustment."""
+    ba_max_points: int = 300
+    """Most landmarks in one bundle adjustment (those seen in the most keyframes first)."""
+    ba_solver: str = "schur"
+    """Bundle adjustment solver: ``schur`` (Levenberg-Marquardt on the Schur complement, a few
+    ms) or ``scipy`` (scipy.optimize.least_squares, sparse trust region; slower)."""
+    estimate_disparity_offset: bool = True
+    """Estimate a constant disparity offset of the rectified pair inside bundle adjustment
+    (schur solver). On KITTI raw the measured disparities are ~0.5 px short of the metric
+    ones, which inflates the translation scale by ~3 %."""
+    disparity_offset_px: float = 0.0
+    """Disparity offset (px) added to every measured disparity; the starting value when it is
+    estimated."""
+    disparity_offset_weight: float = 50.0
+    """Weight (1/px^2) tying each bundle adjustment's offset to the running estimate."""
+    disparity_offset_min_points: int = 150
+    """The offset is only estimated by a bundle adjustment with at least this many stereo
+    landmarks (with fewer it soaks up noise: measured 0.18 px on an exact synthetic pair)."""
+    max_translation_m: float = 5.0
+    """Largest plausible camera travel between consecutive frames (m)."""
+    max_rotation_deg: float = 20.0
+    """Largest plausible camera rotation between consecutive frames (degrees)."""
+    max_prior_deviation_m: float = 2.0
+    """Largest plausible difference (m) between the estimate and the constant-velocity prior,
+    once the prior is established (two valid frames)."""
+    max_prior_deviation_deg: float = 10.0
+    """Largest plausible rotation (degrees) between estimate and prior, once established."""
+    reinit_min_points: int = 40
+    """A failed frame re-initialises the map from its own stereo pair only when the pair
+    gives this many landmarks; otherwise (blank or blurred pair) the old map is kept."""
+    use_depth: bool = True
+    """When ``update`` gets a DepthFrame, take its disparity for corners without a stereo match."""
+
+    def check(self) -> None:
+        """ConfigError naming the field when a value cannot work."""
+        if self.ba_solver not in ("schur", "scipy"):
+            raise ConfigError(f"StereoVOConfig.ba_solver={self.ba_solver!r}; expected schur or "
+                              "scipy")
+        if self.pnp_method not in _PNP_METHODS:
+            raise ConfigError(f"StereoVOConfig.pnp_method={self.pnp_method!r}; expected one of "
+                              f"{', '.join(_PNP_METHODS)}")
+        for name in ("per_cell", "klt_win", "stereo_win", "min_inliers",
+                     "keyframe_max_gap", "pnp_iterations"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"StereoVOConfig.{name}={getattr(self, name)}; expected >= 1")
+        if self.min_inliers < 6:
+            raise ConfigError(f"StereoVOConfig.min_inliers={self.min_inliers}; PnP needs >= 6")
+        if not 0.0 < self.min_disparity_px < self.max_disparity_px:
+            raise ConfigError(
+                f"StereoVOConfig disparity range [{self.min_disparity_px}, "
+                f"{self.max_disparity_px}] px; expected 0 < min < max")
+
+
+@dataclass
+class Keyframe:
+    """A keyframe of the local map: its pose and what it observed."""
+
+    index: int
+    """Frame index."""
+    cam_from_world: np.ndarray
+    """4x4 pose (updated by bundle adjustment)."""
+    landmarks: np.ndarray
+    """Landmark ids observed (int64)."""
+    uv: np.ndarray
+    """Left pixel of each observation (N x 2)."""
+    ur: np.ndarray
+    """Right column of each observation, NaN without a stereo match (N)."""
+
+
+@dataclass
+class VOState:
+    """Everything StereoVO carries from one frame to the next."""
+
+    index: int
+    """Index of the frame whose image the tracks live in."""
+    cam_from_world: np.ndarray
+    """Pose of that frame."""
+    image: np.ndarray
+    """Its left grey image (what the next frame is tracked from)."""
+    track_uv: np.ndarray
+    """Tracked corners in that frame (N x 2 float32)."""
+    track_lm: np.ndarray
+    """The landmark id of each track (N int64)."""
+    points: np.ndarray
+    """Landmark positions in the world (M x 3), indexed by landmark id."""
+    keyframes: list[Keyframe] = field(default_factory=list)
+    """The local window, oldest first."""
+    keyframe_tracks: int = 0
+    """Tracks at the last keyframe (for the track-ratio keyframe rule)."""
+    since_keyframe: int = 0
+    """Frames since the last keyframe."""
+    valid_run: int = 0
+    """Consecutive valid frames (the prior is trusted after two)."""
+
+
+class StereoVO:
+    """Stereo visual odometry from images only (see module docstring)."""
+
+    name = "vo"
+    before_depth = True
+    needs_depth = False
+
+    def __init__(self, config: StereoVOConfig | None = None):
+        self.config = config or StereoVOConfig()
+        self.config.check()
+        self.state: VOState | None = None
+        self._motion = ConstantVelocityPrior()
+        self.stats: dict = {}
+        self.reset()
+
+    # ------------------------------------------------------------------ protocol
+
+    def reset(self) -> None:
+        """Forget the map and motion; the next frame becomes the world origin."""
+        self.state = None
+        self._motion.reset()
+        self.stats = new_stats()
+        self.stats.update({"keyframes": 0, "mean_inliers": 0.0, "mean_tracks": 0.0,
+                           "bundle_adjustments": 0, "time_ms_mean": 0.0})
+        self._inlier_sum = 0
+        self._track_sum = 0
+        self._tracked_frames = 0
+        self._time_sum = 0.0
+        self._offset = float(self.config.disparity_offset_px)
+        self.stats["disparity_offset_px"] = self._offset
+
+    def prior(self, index: int) -> np.ndarray:
+        """cur_from_prev for frame ``index``: the last estimated motion (identity at start)."""
+        if self.state is None:
+            return np.eye(4)
+        return self._motion.predict()
+
+    def update(self, frame: StereoFrame, depth: DepthFrame | None = None) -> PoseEstimate:
+        """world_from_cam of the left camera of ``frame`` (identity on the first frame)."""
+        t0 = time.perf_counter()
+        cfg = self.config
+        gl = features.to_gray(frame.left)
+        gr = features.to_gray(frame.right)
+        pl, pr = gl, gr
+        disp = None
+        if depth is not None and cfg.use_depth:
+            disp = np.where(depth.valid, depth.disparity, np.nan).astype(np.float32)
+        self.stats["frames"] += 1
+        if self.state is None:
+            cfw = np.eye(4)
+            self.state = self._new_map(frame, gl, pl, pr, cfw, disp)
+            valid = True
+        else:
+            cfw, valid = self._track(frame, gl, pl, pr, disp)
+        world_from_cam = invert(cfw)
+        self._motion.push(world_from_cam)
+        dt = time.perf_counter() - t0
+        self._time_sum += dt
+        self.stats["time_ms_mean"] = 1000.0 * self._time_sum / self.stats["frames"]
+        return PoseEstimate(world_from_cam=world_from_cam, valid=valid, source=self.name)
+
+    # ------------------------------------------------------------------ map building
+
+    def _stereo(self, pl, pr, uv: np.ndarray, calib: StereoCalib,
+                guess: np.ndarray | None, disp: np.ndarray | None,
+                levels: int | None = None) -> np.ndarray:
+        """Disparity of each left corner (NaN where unmatched), DepthFrame fill-in if given."""
+        cfg = self.config
+        if guess is None and disp is not None:
+            guess = _sample(disp, uv)
+        d = features.stereo_match(
+            pl, pr, uv, calib.width, guess_disparity=guess, win=cfg.stereo_win,
+            levels=cfg.stereo_levels if levels is None else levels, iters=cfg.klt_iterations,
+            min_disparity=cfg.min_disparity_px,
+            max_disparity=cfg.max_disparity_px, max_vertical=cfg.stereo_vertical_px,
+            lr_max=cfg.stereo_lr_px)
+        return d
+
+    def _detect(self, gray: np.ndarray, existing: np.ndarray) -> np.ndarray:
+        """New bucketed corners away from ``existing`` ones."""
+        cfg = self.config
+        cell = cfg.cell_px if cfg.cell_px > 0 else max(8, int(round(gray.shape[1] / 26)))
+        dist = cfg.min_distance_px if cfg.min_distance_px > 0 else max(3, cell // 5)
+        return features.detect_bucketed(gray, existing, cell, cfg.per_cell,
+                                        quality=cfg.gftt_quality, min_distance=dist,
+                                        border=cfg.border_px,
+                                        half_resolution=cfg.detect_half_resolution)
+
+    def _triangulate(self, uv: np.ndarray, d: np.ndarray, calib: StereoCalib, cfw: np.ndarray,
+                     disp: np.ndarray | None):
+        """World points of corners with raw stereo disparity ``d`` (NaN: unmatched).
+
+        The DepthFrame's disparity fills in corners without a stereo match. Returns
+        (uv M x 2, raw right column M (NaN where only the DepthFrame gave depth), points M x 3).
+        """
+        cfg = self.config
+        ur = uv[:, 0] - d  # raw right column (the offset is modelled, never baked in)
+        d = d + self._offset
+        if disp is not None and len(uv):
+            dd = _sample(disp, uv)
+            fill = ~np.isfinite(d) & np.isfinite(dd) & (dd >= cfg.min_disparity_px)
+            d = np.where(fill, dd, d)
+        keep = np.isfinite(d)
+        uv, d, ur = uv[keep], d[keep].astype(np.float64), ur[keep]
+        z = calib.fx * calib.baseline_m / d
+        pc = np.stack([(uv[:, 0] - calib.cx) / calib.fx * z, (uv[:, 1] - calib.cy) / calib.fy * z,
+                       z], axis=1)
+        wfc = invert(cfw)
+        pw = pc @ wfc[:3, :3].T + wfc[:3, 3]
+        return uv.astype(np.float32), ur.astype(np.float64), pw
+
+    def _new_landmarks(self, gl, pl, pr, calib: StereoCalib, existing: np.ndarray,
+                       cfw: np.ndarray, disp: np.ndarray | None):
+        """Fresh corners in under-filled buckets with a stereo (or DepthFrame) disparity."""
+        uv = self._detect(gl, existing)
+        d = self._stereo(pl, pr, uv, calib, None, disp)
+        return self._triangulate(uv, d, calib, cfw, disp)
+
+    def _new_map(self, frame: StereoFrame, gl, pl, pr, cfw: np.ndarray,
+                 disp: np.ndarray | None) -> VOState:
+        """A map of the current pair alone (first frame, or re-initialisation)."""
+        uv, ur, pw = self._new_landmarks(gl, pl, pr, frame.calib, np.zeros((0, 2), np.float32),
+                                         cfw, disp)
+        ids = np.arange(len(pw), dtype=np.int64)
+        kf = Keyframe(frame.index, cfw.copy(), ids.copy(), uv.copy(), ur.copy())
+        self.stats["keyframes"] += 1
+        return VOState(index=frame.index, cam_from_world=cfw.copy(), image=pl, track_uv=uv,
+                       track_lm=ids, points=pw, keyframes=[kf], keyframe_tracks=len(ids))
+
+    # ------------------------------------------------------------------ tracking
+
+    def _track(self, frame: StereoFrame, gl, pl, pr, disp) -> tuple[np.ndarray, bool]:
+        cfg = self.config
+        st = self.state
+        calib = frame.calib
+        K = calib.K
+        b = calib.baseline_m
+        prior_cfp = self._motion.predict()
+        pred = prior_cfp @ st.cam_from_world
+        pts = st.points[st.track_lm]
+        guess = _predict_pixels(pred, pts, K, st.track_uv, calib)
+        uv, ok = features.track_klt(st.image, pl, st.track_uv, guess, win=cfg.klt_win,
+                                    levels=cfg.klt_levels, fb_max=cfg.klt_fb_px,
+                                    iters=cfg.klt_iterations)
+        ok &= _inside(uv, calib, cfg.border_px // 2)
+        if ok.sum() < cfg.min_inliers:
+            return self._fail(frame, gl, pl, pr, pred, disp,
+                              f"only {int(ok.sum())} corners tracked"), False
+        uv, lm, pts = uv[ok], st.track_lm[ok], pts[ok]
+        cfw, inl = self._pnp(pts, uv, K, pred)
+        if cfw is None or inl.sum() < cfg.min_inliers:
+            n = 0 if inl is None else int(inl.sum())
+            return self._fail(frame, gl, pl, pr, pred, disp, f"only {n} PnP inliers"), False
+        n_inl = int(inl.sum())
+        st.since_keyframe += 1
+        is_kf = (st.since_keyframe >= cfg.keyframe_max_gap
+                 or n_inl < cfg.keyframe_ratio * st.keyframe_tracks
+                 or n_inl < cfg.keyframe_min_tracks)
+        # New corners of a keyframe are matched in the same stereo KLT call as the tracks
+        # (one pyramid build instead of two); tracks are seeded by the PnP pose's disparity.
+        nuv = np.zeros((0, 2), np.float32)
+        if is_kf:
+            nuv = self._detect(gl, uv)
+        pc = pts @ cfw[:3, :3].T + cfw[:3, 3]
+        dguess = np.where(pc[:, 2] > 0.1, calib.fx * b / np.maximum(pc[:, 2], 0.1), np.nan)
+        dguess = dguess - self._offset
+        if disp is not None and len(nuv):
+            nguess = _sample(disp, nuv) - self._offset
+        else:
+            nguess = np.full(len(nuv), np.nan)
+        d_all = self._stereo(pl, pr, np.concatenate([uv, nuv]), calib,
+                             np.concatenate([dguess, nguess]).astype(np.float32), None,
+                             levels=cfg.stereo_levels if len(nuv) else cfg.seeded_stereo_levels)
+        d, nd = d_all[:len(uv)], d_all[len(uv):]
+        ur = (uv[:, 0] - d).astype(np.float64)
+        urc = ur - self._offset
+        cfw = bundle.refine_pose(cfw, pts[inl], uv[inl].astype(np.float64), urc[inl], K, b,
+                                 iterations=cfg.refine_iterations, huber_px=cfg.huber_px)
+        err = bundle.stereo_errors(cfw, pts, uv.astype(np.float64), urc, K, b)
+        inl = err < cfg.inlier_px
+        n_inl = int(inl.sum())
+        if n_inl < cfg.min_inliers:
+            return self._fail(frame, gl, pl, pr, pred, disp,
+                              f"only {n_inl} inliers after refinement"), False
+        reason = self._implausible(cfw, st.cam_from_world, prior_cfp, st.valid_run)
+        if reason:
+            return self._fail(frame, gl, pl, pr, pred, disp, reason), False
+        self._inlier_sum += n_inl
+        self._track_sum += len(uv)
+        self._tracked_frames += 1
+        self.stats["mean_inliers"] = self._inlier_sum / self._tracked_frames
+        self.stats["mean_tracks"] = self._track_sum / self._tracked_frames
+        uv, lm, ur = uv[inl], lm[inl], ur[inl]
+        if is_kf:
+            new = self._triangulate(nuv, nd, calib, cfw, disp)
+            cfw, uv, lm = self._add_keyframe(frame, cfw, uv, lm, ur, new)
+        st.index = frame.index
+        st.cam_from_world = cfw
+        st.image = pl
+        st.track_uv = np.ascontiguousarray(uv, dtype=np.float32)
+        st.track_lm = lm
+        st.valid_run += 1
+        return cfw, True
+
+    def _pnp(self, pts: np.ndarray, uv: np.ndarray, K: np.ndarray, pred: np.ndarray):
+        """PnP-RANSAC seeded by the predicted pose: (cam_from_world or None, inlier mask)."""
+        import cv2
+
+        cfg = self.config
+        flags = {"iterative": cv2.SOLVEPNP_ITERATIVE, "sqpnp": cv2.SOLVEPNP_SQPNP,
+                 "epnp": cv2.SOLVEPNP_EPNP, "ap3p": cv2.SOLVEPNP_AP3P}[cfg.pnp_method]
+        rvec, _ = cv2.Rodrigues(pred[:3, :3])
+        tvec = pred[:3, 3].reshape(3, 1).copy()
+        try:
+            ok, rvec, tvec, idx = cv2.solvePnPRansac(
+                pts.astype(np.float64), uv.astype(np.float64), K, None, rvec, tvec,
+                useExtrinsicGuess=cfg.pnp_method == "iterative",
+                iterationsCount=cfg.pnp_iterations, reprojectionError=cfg.pnp_reprojection_px,
+                confidence=0.999, flags=flags)
+        except cv2.error:
+            return None, None
+        if not ok or idx is None:
+            return None, None
+        inl = np.zeros(len(pts), bool)
+        inl[idx.ravel()] = True
+        T = np.eye(4)
+        T[:3, :3] = cv2.Rodrigues(rvec)[0]
+        T[:3, 3] = tvec.ravel()
+        return T, inl
+
+    def _implausible(self, cfw, prev_cfw, prior_cfp, valid_run: int) -> str:
+        """Why the motion prev -> cur is implausible ('' when it is plausible)."""
+        cfg = self.config
+        cfp = cfw @ invert(prev_cfw)
+        t = translation_norm(cfp)
+        r = np.degrees(rotation_angle(cfp))
+        if t > cfg.max_translation_m:
+            return f"jump of {t:.2f} m (limit {cfg.max_translation_m} m)"
+        if r > cfg.max_rotation_deg:
+            return f"rotation of {r:.1f} deg (limit {cfg.max_rotation_deg} deg)"
+        if valid_run >= 2:
+            dev = cfp @ invert(prior_cfp)
+            td, rd = translation_norm(dev), np.degrees(rotation_angle(dev))
+            if td > cfg.max_prior_deviation_m:
+                return f"{td:.2f} m away from the prior (limit {cfg.max_prior_deviation_m} m)"
+            if rd > cfg.max_prior_deviation_deg:
+                return (f"{rd:.1f} deg away from the prior "
+                        f"(limit {cfg.max_prior_deviation_deg} deg)")
+        return ""
+
+    def _fail(self, frame, gl, pl, pr, pred, disp, reason: str) -> np.ndarray:
+        """Invalid frame: the prior's pose, and a map rebuilt from this pair when it can be."""
+        cfg = self.config
+        self.stats["invalid"] += 1
+        st = self.state
+        fresh = self._new_map(frame, gl, pl, pr, pred, disp)
+        if len(fresh.track_lm) >= cfg.reinit_min_points:
+            self.stats["reinitialisations"] += 1
+            self.state = fresh
+            action = f"re-initialised the map from this pair ({len(fresh.track_lm)} points)"
+        else:
+            # A blank or unusable pair: keep the old map and track the next frame from the
+            # last good image, whose landmarks the prior projects into the next frame.
+            self.stats["keyframes"] -= 1
+            st.valid_run = 0
+            st.cam_from_world = pred.copy()
+            # Tracks stay in the last good image; the pose they are tracked from is the
+            # prior's, so the next frame's seed comes from the landmarks, not the tracks.
+            action = "kept the previous map (this pair gives too few stereo points)"
+        log.warning("frame %d: %s; pose from the constant-velocity prior, %s",
+                    frame.index, reason, action)
+        return pred
+
+    def _add_keyframe(self, frame, cfw, uv, lm, ur, new):
+        """The keyframe's observations (tracks + ``new`` landmarks), windowed BA."""
+        cfg = self.config
+        st = self.state
+        calib = frame.calib
+        nuv, nur, npw = new
+        new_ids = len(st.points) + np.arange(len(npw), dtype=np.int64)
+        st.points = np.concatenate([st.points, npw]) if len(npw) else st.points
+        kf = Keyframe(frame.index, cfw.copy(), np.concatenate([lm, new_ids]),
+                      np.concatenate([uv, nuv]).astype(np.float64),
+                      np.concatenate([ur, nur]))
+        st.keyframes.append(kf)
+        if len(st.keyframes) > max(cfg.ba_window, 1):
+            st.keyframes = st.keyframes[-max(cfg.ba_window, 1):]
+        self.stats["keyframes"] += 1
+        all_uv = np.concatenate([uv, nuv]).astype(np.float32)
+        all_lm = np.concatenate([lm, new_ids])
+        if cfg.ba_window >= 2 and len(st.keyframes) >= 2:
+            cfw = self._bundle_adjust(calib)
+            # Drop tracks the adjusted map no longer explains.
+            err = bundle.stereo_errors(cfw, st.points[all_lm], all_uv.astype(np.float64),
+                                       kf.ur - self._offset, calib.K, calib.baseline_m)
+            keep = err < 2.0 * cfg.inlier_px
+            all_uv, all_lm = all_uv[keep], all_lm[keep]
+        st.keyframe_tracks = len(all_lm)
+        st.since_keyframe = 0
+        self._compact()
+        return cfw, all_uv, all_lm
+
+    def _bundle_adjust(self, calib: StereoCalib) -> np.ndarray:
+        """BA over the keyframe window; returns the newest keyframe's adjusted pose."""
+        cfg = self.config
+        st = self.state
+        kfs = st.keyframes
+        cams = np.concatenate([np.full(len(k.landmarks), i) for i, k in enumerate(kfs)])
+        lms = np.concatenate([k.landmarks for k in kfs])
+        uv = np.concatenate([k.uv for k in kfs])
+        ur = np.concatenate([k.ur for k in kfs])
+        ids, inverse, counts = np.unique(lms, return_inverse=True, return_counts=True)
+        # Points seen by one keyframe do not constrain the poses; keep the best-observed.
+        multi = np.flatnonzero(counts >= 2)
+        if len(multi) > cfg.ba_max_points:
+            multi = multi[np.argsort(-counts[multi], kind="stable")[:cfg.ba_max_points]]
+        if len(multi) < cfg.min_inliers:
+            return kfs[-1].cam_from_world
+        local = np.full(len(ids), -1)
+        local[multi] = np.arange(len(multi))
+        o = local[inverse]
+        use = o >= 0
+        poses = np.stack([k.cam_from_world for k in kfs])
+        if cfg.ba_solver == "scipy":
+            new_poses, new_pts = bundle.bundle_adjust(
+                poses, 1, st.points[ids[multi]], cams[use], o[use], uv[use],
+                ur[use] - self._offset, calib.K, calib.baseline_m, loss="huber",
+                f_scale=cfg.huber_px, max_nfev=cfg.ba_max_nfev)
+        else:
+            n_stereo = len(np.unique(o[use][np.isfinite(ur[use])]))
+            est = (self._offset if cfg.estimate_disparity_offset
+                   and n_stereo >= cfg.disparity_offset_min_points else None)
+            new_poses, new_pts, off = bundle.bundle_adjust_schur(
+                poses, 1, st.points[ids[multi]], cams[use], o[use], uv[use],
+                ur[use] - (0.0 if est is not None else self._offset), calib.K,
+                calib.baseline_m, huber_px=cfg.huber_px, iterations=cfg.ba_max_nfev,
+                disparity_offset=est, offset_prior=self._offset,
+                offset_weight=cfg.disparity_offset_weight)
+            if off is not None:
+                self._offset = float(off)
+                self.stats["disparity_offset_px"] = self._offset
+        for k, T in zip(kfs, new_poses, strict=True):
+            k.cam_from_world = T
+        st.points[ids[multi]] = new_pts
+        self.stats["bundle_adjustments"] += 1
+        return new_poses[-1]
+
+    def _compact(self) -> None:
+        """Drop landmarks nothing refers to any more, so the point table stays small."""
+        st = self.state
+        if len(st.points) < 20000:
+            return
+        used = np.unique(np.concatenate([st.track_lm] + [k.landmarks for k in st.keyframes]))
+        remap = np.full(len(st.points), -1, np.int64)
+        remap[used] = np.arange(len(used))
+        st.points = st.points[used]
+        st.track_lm = remap[st.track_lm]
+        for k in st.keyframes:
+            k.landmarks = remap[k.landmarks]
+
+
+def _inside(uv: np.ndarray, calib: StereoCalib, margin: int) -> np.ndarray:
+    return ((uv[:, 0] >= margin) & (uv[:, 0] <= calib.width - 1 - margin)
+            & (uv[:, 1] >= margin) & (uv[:, 1] <= calib.height - 1 - margin))
+
+
+def _predict_pixels(cfw: np.ndarray, pts: np.ndarray, K: np.ndarray, fallback: np.ndarray,
+                    calib: StereoCalib) -> np.ndarray:
+    """Landmarks projected with a predicted pose (the KLT seed); ``fallback`` where that fails."""
+    pc = pts @ cfw[:3, :3].T + cfw[:3, 3]
+    z = pc[:, 2]
+    good = z > 0.5
+    zs = np.where(good, z, 1.0)
+    u = K[0, 0] * pc[:, 0] / zs + K[0, 2]
+    v = K[1, 1] * pc[:, 1] / zs + K[1, 2]
+    out = np.stack([u, v], axis=1).astype(np.float32)
+    good &= _inside(out, calib, 0)
+    out[~good] = fallback[~good]
+    return out
+
+
+def _sample(img: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """Nearest-pixel values of ``img`` at ``uv`` (NaN outside)."""
+    h, w = img.shape[:2]
+    u = np.round(uv[:, 0]).astype(np.int64)
+    v = np.round(uv[:, 1]).astype(np.int64)
+    ok = (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    out = np.full(len(uv), np.nan, np.float32)
+    out[ok] = img[v[ok], u[ok]]
+    return out
