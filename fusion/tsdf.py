@@ -335,9 +335,20 @@ class TsdfMap:
             dimg, K, E, 1.0, float(cfg.depth_max), float(cfg.trunc_voxels))
         self._reserve(int(blocks.shape[0]))
         if self.config.weighting == "uniform" and weight is None:
-            rgb = np.ascontiguousarray(color, dtype=np.float32) / np.float32(255.0)
+            # Open3D samples pixel int(u), treating pixel u as covering [u, u+1); shifting the
+            # principal point by half a pixel makes that the nearest pixel centre, as in
+            # core/geometry (without it the map is biased by half a pixel). Its colour lookup
+            # has its own, tighter bounds and leaves black voxels along the image border, so
+            # the colour image gets a one-pixel replicated margin (and intrinsics to match).
+            Kd = calib.K.copy()
+            Kd[:2, 2] += 0.5
+            Kc = Kd.copy()
+            Kc[:2, 2] += 1.0
+            rgb = np.pad(np.asarray(color, dtype=np.float32) / np.float32(255.0),
+                         ((1, 1), (1, 1), (0, 0)), mode="edge")
             cimg = o3d.t.geometry.Image(o3c.Tensor(rgb, device=self._device))
-            self._vbg.integrate(blocks, dimg, cimg, K, K, E, 1.0, float(cfg.depth_max),
+            self._vbg.integrate(blocks, dimg, cimg, o3c.Tensor(Kd, o3c.float64),
+                                o3c.Tensor(Kc, o3c.float64), E, 1.0, float(cfg.depth_max),
                                 float(cfg.trunc_voxels))
         else:
             self._integrate_weighted(blocks, depth, color, calib, cam_from_world, weight)
@@ -345,7 +356,9 @@ class TsdfMap:
 
     def _threshold(self) -> float:
         cfg = self.config
-        return float(cfg.stereo_min_weight if cfg.weighting == "stereo" else cfg.min_weight)
+        thr = float(cfg.stereo_min_weight if cfg.weighting == "stereo" else cfg.min_weight)
+        # Open3D keeps voxels with weight strictly above its threshold; ours is inclusive.
+        return thr * (1.0 - 1e-6)
 
     def _observation_weight(self, depth: np.ndarray, calib: StereoCalib) -> np.ndarray | None:
         """Per-pixel stereo weight (None = uniform)."""
@@ -387,8 +400,9 @@ class TsdfMap:
         Pc, z, flat = Pc[front], z[front], flat[front]
         u = Pc[:, 0] * (np.float32(calib.fx) / z) + np.float32(calib.cx)
         v = Pc[:, 1] * (np.float32(calib.fy) / z) + np.float32(calib.cy)
-        # Bounds on the continuous coordinate, then the nearest pixel (as Open3D does).
-        inside = (u >= 0) & (u <= W - 1) & (v >= 0) & (v <= H - 1)
+        # The nearest pixel centre, within the same bounds as the built-in path (which tests
+        # the half-pixel-shifted coordinate against [0, size - 1]).
+        inside = (u >= -0.5) & (u <= W - 1.5) & (v >= -0.5) & (v <= H - 1.5)
         pix = np.rint(v[inside]).astype(np.int64) * W + np.rint(u[inside]).astype(np.int64)
         z, flat = z[inside], flat[inside]
         d = depth.reshape(-1)[pix]
