@@ -659,15 +659,17 @@ class _Caster:
         self.dy = ((np.arange(self.H) - calib.cy) / calib.fy).astype(np.float32)
 
     def windows(self, prims: Primitives, cam_from_w: np.ndarray):
-        """Screen window (v0, v1, u0, u1) per primitive, or None when it cannot be seen."""
+        """Screen window (v0, v1, u0, u1) per primitive (None when it cannot be seen) and the
+        nearest depth any of its points can have (a bound from its bounding box)."""
         P = len(prims)
         c = self.calib
         full = (0, self.H, 0, self.W)
         out = [full] * P
+        zmin = np.full(P, _NEAR)
         bounded = ~np.isin(prims.kind, (PLANE, INNER_CYL, INNER_BOX))
         bi = np.nonzero(bounded)[0]
         if len(bi) == 0:
-            return out
+            return out, zmin
         local = self.SIGNS[None] * prims.size[bi, None, :]  # (n, 8, 3)
         w = np.einsum("nij,nkj->nki", prims.rot[bi], local) + prims.center[bi, None, :]
         cam = w @ cam_from_w[:3, :3].T + cam_from_w[:3, 3]
@@ -692,6 +694,7 @@ class _Caster:
         vmin = np.where(ok, v, big).min(1)
         vmax = np.where(ok, v, -big).max(1)
         any_ok = ok.any(1)
+        zmin[bi] = np.maximum(np.where(ok, pts[..., 2], np.inf).min(1), _NEAR)
         u0 = np.clip(np.floor(umin) - 1, 0, self.W).astype(int)
         u1 = np.clip(np.ceil(umax) + 2, 0, self.W).astype(int)
         v0 = np.clip(np.floor(vmin) - 1, 0, self.H).astype(int)
@@ -701,19 +704,22 @@ class _Caster:
                 out[i] = None
             else:
                 out[i] = (v0[j], v1[j], u0[j], u1[j])
-        return out
+        return out, zmin
 
     def cast(self, prims: Primitives, cam_from_w: np.ndarray) -> _Hits:
         H, W = self.H, self.W
         t = np.full((H, W), np.inf, np.float32)
         pid = np.full((H, W), -1, np.int32)
         w_from_cam = invert(cam_from_w)
-        wins = self.windows(prims, cam_from_w)
+        wins, zmin = self.windows(prims, cam_from_w)
         kinds = prims.kind
-        # bounded primitives in their screen windows, then planes in the part of the image
-        # below their horizon, then enclosures (room, backdrop) only where nothing nearer was hit
-        order = ([i for i in range(len(prims)) if kinds[i] in (BOX, CYL, SPHERE)]
-                 + [i for i in range(len(prims)) if kinds[i] == PLANE]
+        # bounded primitives near to far in their screen windows (a window band already nearer
+        # everywhere is skipped), then planes in the part of the image below their horizon,
+        # then enclosures (room, backdrop) only where nothing nearer was hit
+        bounded = [i for i in range(len(prims)) if kinds[i] in (BOX, CYL, SPHERE)
+                   and wins[i] is not None]
+        bounded.sort(key=lambda i: zmin[i])
+        order = (bounded + [i for i in range(len(prims)) if kinds[i] == PLANE]
                  + [i for i in range(len(prims)) if kinds[i] in (INNER_BOX, INNER_CYL)])
         for i in order:
             k = kinds[i]
@@ -749,30 +755,32 @@ class _Caster:
             if win is None:
                 continue
             for v0, v1, u0, u1 in _bands(win):
-                self._cast_window(i, k, R32, o, size, t, pid, v0, v1, u0, u1)
+                tw = t[v0:v1, u0:u1]
+                if k != PLANE and tw.max() < zmin[i]:
+                    continue  # hidden behind what is already drawn
+                self._cast_window(i, k, R32, o, size, tw, pid[v0:v1, u0:u1], v0, v1, u0, u1)
         return _Hits(t, pid)
 
-    def _cast_window(self, i, k, R32, o, size, t, pid, v0, v1, u0, u1):
-        if True:
-            dxw, dyw = self.dx[u0:u1], self.dy[v0:v1]
-            tw = t[v0:v1, u0:u1]
-            with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-                if k == PLANE:
-                    dz = (R32[2, 0] * dxw)[None, :] + (R32[2, 1] * dyw + R32[2, 2])[:, None]
-                    th = np.divide(-o[2], dz)
+    def _cast_window(self, i, k, R32, o, size, tw, pw, v0, v1, u0, u1):
+        """Hit-test primitive i over one window; nearer hits update depth tw and id pw."""
+        dxw, dyw = self.dx[u0:u1], self.dy[v0:v1]
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            if k == PLANE:
+                dz = (R32[2, 0] * dxw)[None, :] + (R32[2, 1] * dyw + R32[2, 2])[:, None]
+                th = np.divide(-o[2], dz)
+            else:
+                dl = [(R32[m, 0] * dxw)[None, :] + (R32[m, 1] * dyw + R32[m, 2])[:, None]
+                      for m in range(3)]
+                if k == BOX:
+                    th = _ray_box(o, size, dl, False)
+                elif k == SPHERE:
+                    th = _ray_sphere(o, size[0], dl)
                 else:
-                    dl = [(R32[m, 0] * dxw)[None, :] + (R32[m, 1] * dyw + R32[m, 2])[:, None]
-                          for m in range(3)]
-                    if k == BOX:
-                        th = _ray_box(o, size, dl, False)
-                    elif k == SPHERE:
-                        th = _ray_sphere(o, size[0], dl)
-                    else:
-                        th = _ray_cyl(o, size[0], size[2], dl, False)
-                hit = th < tw
-                hit &= th > _NEAR
-            tw[hit] = th[hit]
-            pid[v0:v1, u0:u1][hit] = i
+                    th = _ray_cyl(o, size[0], size[2], dl, False)
+            hit = th < tw
+            hit &= th > _NEAR
+        tw[hit] = th[hit]
+        pw[hit] = i
 
     def _plane_window(self, R, o):
         """Rows/columns whose rays head towards the plane z = 0 (local) from the camera side."""
@@ -840,28 +848,39 @@ def _ray_sphere(o, r, dl):
 
 
 def _ray_cyl(o, r, hh, dl, inner):
+    """Capped cylinder along local z; ``inner``: the camera is inside, take the exit."""
     a = dl[0] * dl[0] + dl[1] * dl[1]
     b = dl[0] * o[0] + dl[1] * o[1]
     c = np.float32(o[0] * o[0] + o[1] * o[1] - r * r)
     disc = b * b - a * c
-    out = np.full(a.shape, np.inf, np.float32)
-    m = disc >= 0
-    sq = np.sqrt(disc[m])
-    ts = (-b[m] + sq) / a[m] if inner else (-b[m] - sq) / a[m]
-    zs = o[2] + ts * dl[2][m]
-    ts[np.abs(zs) > hh] = np.inf
-    out[m] = ts
-    # caps: planes z = +-hh, inside the disc
+    ok = disc >= 0
+    np.maximum(disc, 0, out=disc)
+    sq = np.sqrt(disc, out=disc)
+    if inner:
+        sq -= b
+    else:
+        sq += b
+        np.negative(sq, out=sq)
+    ts = np.divide(sq, a, out=sq)
+    zs = dl[2] * ts
+    zs += o[2]
+    ok &= np.abs(zs, out=zs) <= hh
+    out = np.where(ok, ts, np.float32(np.inf))
+    # caps z = +-hh inside the disc; from outside only the cap facing the camera can be hit
+    caps = (hh, -hh) if inner else ((hh,) if o[2] > hh else (-hh,) if o[2] < -hh else ())
     dz = dl[2]
-    for zc in (hh, -hh):
-        tc = (zc - o[2]) / dz
-        px = o[0] + tc * dl[0]
-        py = o[1] + tc * dl[1]
-        inside = px * px + py * py <= r * r
-        if inner:
-            inside &= tc > 0
-        tc[~inside] = np.inf
-        np.minimum(out, tc, out=out, where=tc > _NEAR)
+    for zc in caps:
+        tc = np.float32(zc - o[2]) / dz
+        px = tc * dl[0]
+        px += o[0]
+        py = tc * dl[1]
+        py += o[1]
+        px *= px
+        py *= py
+        px += py
+        inside = px <= r * r
+        inside &= tc > _NEAR
+        np.minimum(out, tc, out=out, where=inside)
     return out
 
 
@@ -881,20 +900,29 @@ class _Light:
 
 def _shade(scene: SyntheticScene, prims: Primitives, hits: _Hits, w_from_cam, calib,
            rig_centre_w, light: _Light, texture: _Texture) -> np.ndarray:
-    """Linear RGB (float32 HxWx3, 0..255) of the hits."""
+    """Linear RGB (float32, 0..255) of the hits, as ``(colours n x 3, order)``: colours are in
+    primitive order, ``order`` gives each one's flat pixel index.
+
+    Pixels are processed in primitive order (one sort), so every per-primitive step works on
+    contiguous slices; the caller scatters the final 8-bit pixels back to image order.
+    """
     H, W = hits.t.shape
     n = H * W
-    t = hits.t.reshape(-1)
     pid = hits.pid.reshape(-1)
-    du = (np.arange(W, dtype=np.float32) - np.float32(calib.cx)) / np.float32(calib.fx)
-    dv = (np.arange(H, dtype=np.float32) - np.float32(calib.cy)) / np.float32(calib.fy)
+    order = np.argsort(pid.astype(np.int16), kind="stable")
+    counts = np.bincount(pid, minlength=len(prims))
+    starts = np.concatenate([[0], np.cumsum(counts)])
+    t = hits.t.reshape(-1)[order]
+    du_full, dv_full = _ray_grid(calib)
+    du, dv = du_full[order], dv_full[order]
     R = w_from_cam[:3, :3].astype(np.float32)
     org = w_from_cam[:3, 3]
-    # world points, planar: P_j = t * (R_j0 u + R_j1 v + R_j2) + o_j
+    # world points (sorted order): P_j = t * (R_j0 u + R_j1 v + R_j2) + o_j
     Pw = []
     for j in range(3):
-        d = (R[j, 0] * du)[None, :] + (R[j, 1] * dv + R[j, 2])[:, None]
-        d = d.reshape(-1)
+        d = R[j, 0] * du
+        d += R[j, 1] * dv
+        d += R[j, 2]
         d *= t
         d += np.float32(org[j])
         Pw.append(d)
@@ -904,70 +932,13 @@ def _shade(scene: SyntheticScene, prims: Primitives, hits: _Hits, w_from_cam, ca
     mat = np.empty(n, np.int16)
     ca = np.zeros(n, np.float32)  # in-face coordinates (m)
     cb = np.zeros(n, np.float32)
-    L = light.direction
+    L = light.direction.astype(np.float32)
     rig = rig_centre_w
-    # pixels grouped by primitive: one stable sort, then a slice per primitive
-    order = np.argsort(pid.astype(np.int16), kind="stable")
-    counts = np.bincount(pid, minlength=len(prims))
-    for i, idx in _chunks_by_primitive(order, counts):
-        k = prims.kind[i]
-        Ri = prims.rot[i].astype(np.float32)
-        c = prims.center[i]
-        gx, gy, gz = X[idx] - np.float32(c[0]), Y[idx] - np.float32(c[1]), Z[idx] - np.float32(c[2])
-        fm = prims.face_mat[i]
-        if k == PLANE:  # patterns use world x, y directly; constant normal
-            mat[idx] = fm[0]
-            nrm = (Ri[0, 2], Ri[1, 2], Ri[2, 2])
-        elif k == SPHERE:
-            inv = np.float32(1.0 / prims.size[i, 0])
-            nrm = (gx * inv, gy * inv, gz * inv)
-            mat[idx] = fm[0]
-        else:
-            # local = R^T (P - c)
-            p = [Ri[0, m] * gx + Ri[1, m] * gy + Ri[2, m] * gz for m in range(3)]
-            if k in (BOX, INNER_BOX):
-                h = prims.size[i].astype(np.float32)
-                ax0 = np.abs(p[0]) * (1 / h[0])
-                ax1 = np.abs(p[1]) * (1 / h[1])
-                ax2 = np.abs(p[2]) * (1 / h[2])
-                is0 = (ax0 >= ax1) & (ax0 >= ax2)
-                is2 = ~is0 & (ax2 >= ax1)
-                is1 = ~(is0 | is2)
-                pa = np.where(is0, p[0], np.where(is2, p[2], p[1]))
-                pos = pa > 0
-                ax = is1.astype(np.int16) + 2 * is2
-                mat[idx] = fm[2 * ax + pos]
-                sgn = np.where(pos, np.float32(1.0), np.float32(-1.0))
-                if k == INNER_BOX:
-                    sgn = -sgn
-                nrm = tuple(np.where(is0, Ri[j, 0], np.where(is2, Ri[j, 2], Ri[j, 1])) * sgn
-                            for j in range(3))
-                # vertical faces: (along the face, height above the bottom); top/bottom: (x, y)
-                ca[idx] = np.where(is0, p[1] + h[1], p[0] + h[0])
-                cb[idx] = np.where(is2, p[1] + h[1], p[2] + h[2])
-            else:  # cylinders
-                r, hh = np.float32(prims.size[i, 0]), np.float32(prims.size[i, 2])
-                rad = np.sqrt(p[0] * p[0] + p[1] * p[1])
-                cap = np.abs(np.abs(p[2]) - hh) < np.abs(rad - r)
-                mat[idx] = fm[cap.astype(np.int64)]
-                inv = np.float32(1.0) / np.maximum(rad, np.float32(1e-6))
-                side = ~cap
-                n0 = p[0] * inv * side
-                n1 = p[1] * inv * side
-                n2 = np.sign(p[2]) * cap
-                if k == INNER_CYL:
-                    n0, n1, n2 = -n0, -n1, -n2
-                nrm = tuple(Ri[j, 0] * n0 + Ri[j, 1] * n1 + Ri[j, 2] * n2 for j in range(3))
-                ca[idx] = np.where(cap, p[0], np.arctan2(p[1], p[0]) * r)
-                cb[idx] = np.where(cap, p[1], p[2] + hh)
-        lam = nrm[0] * np.float32(L[0]) + nrm[1] * np.float32(L[1]) + nrm[2] * np.float32(L[2])
-        shade[idx] = np.float32(light.ambient) + np.float32(light.diffuse) * np.maximum(lam, 0)
-        off = (c - rig).astype(np.float32)
-        gx += off[0]
-        gy += off[1]
-        gz += off[2]
-        dist = np.sqrt(gx * gx + gy * gy + gz * gz)
-        cosang[idx] = np.abs(gx * nrm[0] + gy * nrm[1] + gz * nrm[2]) / np.maximum(dist, 1e-6)
+    for i in np.nonzero(counts)[0]:
+        for a0 in range(starts[i], starts[i + 1], _CHUNK):
+            sl = slice(a0, min(a0 + _CHUNK, starts[i + 1]))
+            _shade_primitive(prims, i, X[sl], Y[sl], Z[sl], rig, L, light, shade[sl],
+                             cosang[sl], mat[sl], ca[sl], cb[sl])
     M = scene.materials
     out = np.empty((n, 3), np.float32)
     for a in range(0, n, _CHUNK):
@@ -982,31 +953,107 @@ def _shade(scene: SyntheticScene, prims: Primitives, hits: _Hits, w_from_cam, ca
         noise = texture(x, y, z, M.noise_scale[m], fp)
         rgb = np.take(M.rgb, m, axis=0)
         pat = M.pattern[m]
-        pats = np.unique(pat) if len(pat) else pat
-        for pk in pats:
-            if pk == PAT_NONE:
-                continue
-            idx = np.nonzero(pat == pk)[0]
-            rgb[idx] = _pattern(pk, rgb[idx], ca[sl][idx], cb[sl][idx], x[idx], y[idx], z[idx],
-                                fp[idx], scene)
+        p0, p1 = pat[0], pat[-1]
+        if p0 == p1 and (pat == p0).all():  # the usual case in primitive order
+            if p0 != PAT_NONE:
+                rgb = _pattern(p0, rgb, ca[sl], cb[sl], x, y, z, fp, scene)
+        else:
+            for pk in np.nonzero(np.bincount(pat, minlength=8))[0]:
+                if pk == PAT_NONE:
+                    continue
+                idx = np.nonzero(pat == pk)[0]
+                rgb[idx] = _pattern(pk, rgb[idx], ca[sl][idx], cb[sl][idx], x[idx], y[idx],
+                                    z[idx], fp[idx], scene)
         noise *= M.noise_amp[m]
         noise += 1.0
         noise *= shade[sl]
         rgb *= noise[:, None]
         out[sl] = rgb
-    return out.reshape(H, W, 3)
+    return out, order
+
+
+_RAY_GRIDS: dict = {}
+
+
+def _ray_grid(calib):
+    """Flat per-pixel (x/z, y/z) of the camera rays, cached per calibration."""
+    g = _RAY_GRIDS.get(calib)
+    if g is None:
+        H, W = calib.height, calib.width
+        du = (np.arange(W, dtype=np.float32) - np.float32(calib.cx)) / np.float32(calib.fx)
+        dv = (np.arange(H, dtype=np.float32) - np.float32(calib.cy)) / np.float32(calib.fy)
+        g = (np.tile(du, H), np.repeat(dv, W))
+        if len(_RAY_GRIDS) > 8:
+            _RAY_GRIDS.clear()
+        _RAY_GRIDS[calib] = g
+    return g
+
+
+def _shade_primitive(prims, i, X, Y, Z, rig, L, light, shade, cosang, mat, ca, cb):
+    """Normal, light, obliquity, material and in-face coordinates of one primitive's pixels
+    (all arguments after ``rig`` are output slices)."""
+    k = prims.kind[i]
+    Ri = prims.rot[i].astype(np.float32)
+    c = prims.center[i]
+    gx, gy, gz = X - np.float32(c[0]), Y - np.float32(c[1]), Z - np.float32(c[2])
+    fm = prims.face_mat[i]
+    if k == PLANE:  # patterns use world x, y directly; constant normal
+        mat[:] = fm[0]
+        nrm = (Ri[0, 2], Ri[1, 2], Ri[2, 2])
+    elif k == SPHERE:
+        inv = np.float32(1.0 / prims.size[i, 0])
+        nrm = (gx * inv, gy * inv, gz * inv)
+        mat[:] = fm[0]
+    else:
+        # local = R^T (P - c)
+        p = [Ri[0, m] * gx + Ri[1, m] * gy + Ri[2, m] * gz for m in range(3)]
+        if k in (BOX, INNER_BOX):
+            h = prims.size[i].astype(np.float32)
+            ax0 = np.abs(p[0]) * (1 / h[0])
+            ax1 = np.abs(p[1]) * (1 / h[1])
+            ax2 = np.abs(p[2]) * (1 / h[2])
+            is0 = (ax0 >= ax1) & (ax0 >= ax2)
+            is2 = ~is0 & (ax2 >= ax1)
+            is1 = ~(is0 | is2)
+            pa = np.where(is0, p[0], np.where(is2, p[2], p[1]))
+            pos = pa > 0
+            ax = is1.astype(np.int16) + 2 * is2
+            mat[:] = fm[2 * ax + pos]
+            sgn = np.where(pos, np.float32(1.0), np.float32(-1.0))
+            if k == INNER_BOX:
+                sgn = -sgn
+            nrm = tuple(np.where(is0, Ri[j, 0], np.where(is2, Ri[j, 2], Ri[j, 1])) * sgn
+                        for j in range(3))
+            # vertical faces: (along the face, height above the bottom); top/bottom: (x, y)
+            ca[:] = np.where(is0, p[1] + h[1], p[0] + h[0])
+            cb[:] = np.where(is2, p[1] + h[1], p[2] + h[2])
+        else:  # cylinders
+            r, hh = np.float32(prims.size[i, 0]), np.float32(prims.size[i, 2])
+            rad = np.sqrt(p[0] * p[0] + p[1] * p[1])
+            cap = np.abs(np.abs(p[2]) - hh) < np.abs(rad - r)
+            mat[:] = fm[cap.astype(np.int64)]
+            inv = np.float32(1.0) / np.maximum(rad, np.float32(1e-6))
+            side = ~cap
+            n0 = p[0] * inv * side
+            n1 = p[1] * inv * side
+            n2 = np.sign(p[2]) * cap
+            if k == INNER_CYL:
+                n0, n1, n2 = -n0, -n1, -n2
+            nrm = tuple(Ri[j, 0] * n0 + Ri[j, 1] * n1 + Ri[j, 2] * n2 for j in range(3))
+            ca[:] = np.where(cap, p[0], np.arctan2(p[1], p[0]) * r)
+            cb[:] = np.where(cap, p[1], p[2] + hh)
+    lam = nrm[0] * L[0] + nrm[1] * L[1] + nrm[2] * L[2]
+    shade[:] = np.float32(light.ambient) + np.float32(light.diffuse) * np.maximum(lam, 0)
+    off = (c - rig).astype(np.float32)
+    gx += off[0]
+    gy += off[1]
+    gz += off[2]
+    dist = np.sqrt(gx * gx + gy * gy + gz * gz)
+    cosang[:] = np.abs(gx * nrm[0] + gy * nrm[1] + gz * nrm[2]) / np.maximum(dist, 1e-6)
 
 
 _CHUNK = 32768
 """Pixels per block in the renderer's inner loops: small enough to stay in cache."""
-
-
-def _chunks_by_primitive(order, counts):
-    """(primitive, pixel indices) blocks of at most _CHUNK pixels, grouped by primitive."""
-    starts = np.concatenate([[0], np.cumsum(counts)])
-    for i in np.nonzero(counts)[0]:
-        for a in range(starts[i], starts[i + 1], _CHUNK):
-            yield i, order[a:min(a + _CHUNK, starts[i + 1])]
 
 
 def _pattern(pk, base, a, b, X, Y, Z, fp, scene):
@@ -1492,9 +1539,11 @@ class SyntheticSequence:
 
         def eye(w_from_cam, gain, e):
             hits = self._caster.cast(prims, invert(w_from_cam))
-            col = _shade(self.scene, prims, hits, w_from_cam, cal, rig, self._world.light,
-                         self._texture)
-            return hits, self._sensor(col, gain, i, e)
+            col, order = _shade(self.scene, prims, hits, w_from_cam, cal, rig,
+                                self._world.light, self._texture)
+            img = np.empty((cal.height * cal.width, 3), np.uint8)
+            img[order] = self._sensor(col, gain, i, e)
+            return hits, img.reshape(cal.height, cal.width, 3)
 
         if c.threads > 1:
             # numpy releases the GIL in its loops: the eyes render in parallel, same bytes
@@ -1514,18 +1563,18 @@ class SyntheticSequence:
         return r
 
     def _sensor(self, rgb: np.ndarray, gain: float, i: int, eye: int) -> np.ndarray:
+        """Exposure gain, Gaussian sensor noise (seeded per frame and eye), 8-bit rounding."""
         rng = np.random.Generator(np.random.SFC64([self.config.seed, i, eye, 99]))
         std = np.float32(self.config.noise_std)
+        table = _gauss_table() * std if std > 0 else None
         flat = rgb.reshape(-1)
         out = np.empty(flat.shape, np.uint8)
         for a in range(0, len(flat), 3 * _CHUNK):
             img = flat[a:a + 3 * _CHUNK]
             if gain != 1.0:
                 img *= np.float32(gain)
-            if std > 0:
-                noise = rng.standard_normal(len(img), dtype=np.float32)
-                noise *= std
-                img += noise
+            if table is not None:
+                img += np.take(table, rng.integers(0, 65536, len(img), dtype=np.uint16))
             img += 0.5  # round half up by the truncation below
             np.clip(img, 0.0, 255.0, out=img)
             out[a:a + 3 * _CHUNK] = img
@@ -1557,6 +1606,20 @@ class SyntheticSequence:
 
 
 _POOL = None
+_GAUSS: np.ndarray | None = None
+
+
+def _gauss_table() -> np.ndarray:
+    """Standard normal quantiles at the centres of 65536 equal-probability bins: indexing it
+    with uniform 16-bit integers draws Gaussian noise (tails cut at 4.3 sigma) several times
+    faster than ``standard_normal``."""
+    global _GAUSS
+    if _GAUSS is None:
+        from statistics import NormalDist
+
+        inv = NormalDist().inv_cdf
+        _GAUSS = np.array([inv((k + 0.5) / 65536.0) for k in range(65536)], np.float32)
+    return _GAUSS
 
 
 def _pool():
@@ -1580,12 +1643,14 @@ def _occlusion(z_left, z_right, disp, tol: float = 0.02) -> np.ndarray:
     H, W = z_left.shape
     ur = np.arange(W, dtype=np.float32)[None, :] - disp
     inside = (ur >= 0) & (ur <= W - 1)
-    i0 = np.clip(np.floor(ur).astype(np.int64), 0, W - 1)
-    i1 = np.minimum(i0 + 1, W - 1)
-    rows = np.arange(H)[:, None]
-    zr = np.maximum(z_right[rows, i0], z_right[rows, i1])
+    i0 = np.floor(ur).astype(np.int32)
+    np.clip(i0, 0, W - 2, out=i0)
+    i0 += (np.arange(H, dtype=np.int32) * W)[:, None]  # flat index into the right image
+    zf = z_right.reshape(-1)
+    zr = np.maximum(zf[i0], zf[i0 + 1])
     visible = zr >= z_left * np.float32(1.0 - tol)
-    return ~(visible & inside)
+    visible &= inside
+    return ~visible
 
 
 def make_synthetic(config: SyntheticConfig | None = None, **overrides) -> SyntheticSequence:
