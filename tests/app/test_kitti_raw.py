@@ -371,3 +371,29 @@ def test_real_drive_velodyne_disparity_agrees_with_sgbm(real_drive):
     # No systematic scale error (a wrong baseline or offset would bias the signed error).
     assert abs(np.median(err)) < 0.5
     assert seq[1].gt_disparity is None
+
+
+def test_synthetic_writer_round_trip(tmp_path):
+    """A drive written by the synthetic writer reads back with its exact ground truth."""
+    writer = pytest.importorskip("tsmap.app.datasets.synth_writer")
+    from tsmap.app.datasets.detect import open_sequence
+    from tsmap.app.datasets.synthetic import make_synthetic
+
+    src = make_synthetic(frames=3, height=96, width=128, seed=2)
+    drive = writer.write_kitti_raw(src, tmp_path / "out")
+    seq = open_sequence(tmp_path / "out")  # the folder holding the one drive
+    assert seq.format == "kitti_raw" and seq.path == drive and len(seq) == 3
+    c, s = seq.calib, src.calib
+    assert (c.width, c.height) == (s.width, s.height)
+    assert np.allclose([c.fx, c.fy, c.cx, c.cy, c.baseline_m],
+                       [s.fx, s.fy, s.cx, s.cy, s.baseline_m], rtol=1e-9)
+    assert np.allclose(seq.gt_poses(), src.gt_poses(), atol=1e-9)
+    assert np.allclose(seq.timestamps(), src.timestamps(), atol=1e-6)
+    info = seq.info()
+    assert info.gt_poses and info.gt_disparity_frames == [0, 1, 2]
+    r = src.render(1)
+    f = seq[1]
+    assert np.array_equal(f.left, r.left) and np.array_equal(f.right, r.right)
+    assert np.allclose(f.gt_disparity, r.disparity, atol=0.5 / 256 + 1e-6)
+    assert np.array_equal(f.gt_occlusion, r.occlusion)
+    assert np.array_equal(f.gt_dynamic, r.dynamic)
