@@ -589,7 +589,7 @@ class _Texture:
         d /= np.linalg.norm(d, axis=1, keepdims=True)
         self.w = (d * self.FREQS[:, None]).astype(np.float32)  # K x 3, cycles/m
         self.phase = rng.uniform(0, 1, len(self.FREQS)).astype(np.float32)
-        amp = self.FREQS ** -0.3
+        amp = self.FREQS ** -0.1
         # parabolic wave 4 g (1 - |g|) has std ~0.73; normalise the sum to unit-ish std
         self.amp = (4.0 * amp / np.sqrt((amp ** 2).sum() * 0.53)).astype(np.float32)
 
@@ -916,17 +916,8 @@ def _shade(scene: SyntheticScene, prims: Primitives, hits: _Hits, w_from_cam, ca
     du_full, dv_full = _ray_grid(calib)
     du, dv = du_full[order], dv_full[order]
     R = w_from_cam[:3, :3].astype(np.float32)
-    org = w_from_cam[:3, 3]
-    # world points (sorted order): P_j = t * (R_j0 u + R_j1 v + R_j2) + o_j
-    Pw = []
-    for j in range(3):
-        d = R[j, 0] * du
-        d += R[j, 1] * dv
-        d += R[j, 2]
-        d *= t
-        d += np.float32(org[j])
-        Pw.append(d)
-    X, Y, Z = Pw
+    org = w_from_cam[:3, 3].astype(np.float32)
+    X, Y, Z = (np.empty(n, np.float32) for _ in range(3))
     shade = np.empty(n, np.float32)
     cosang = np.empty(n, np.float32)
     mat = np.empty(n, np.int16)
@@ -937,6 +928,15 @@ def _shade(scene: SyntheticScene, prims: Primitives, hits: _Hits, w_from_cam, ca
     for i in np.nonzero(counts)[0]:
         for a0 in range(starts[i], starts[i + 1], _CHUNK):
             sl = slice(a0, min(a0 + _CHUNK, starts[i + 1]))
+            # world points: P_j = t * (R_j0 u + R_j1 v + R_j2) + o_j
+            u, v, ts = du[sl], dv[sl], t[sl]
+            for P, j in ((X, 0), (Y, 1), (Z, 2)):
+                d = R[j, 0] * u
+                d += R[j, 1] * v
+                d += R[j, 2]
+                d *= ts
+                d += org[j]
+                P[sl] = d
             _shade_primitive(prims, i, X[sl], Y[sl], Z[sl], rig, L, light, shade[sl],
                              cosang[sl], mat[sl], ca[sl], cb[sl])
     M = scene.materials
@@ -1257,24 +1257,35 @@ class _World:
                 s += rng.uniform(15, 35)
 
         if dynamic:
-            # a car ahead in the ego lane, a bit faster, and an oncoming car
-            lead = _Builder()
-            self._car(lead, lambda s_, lat_, z_, yaw_off=0.0: (np.array([0.0, 0.0, z_]), 0.0),
-                      0.0, 0.0, car_cols[int(rng.integers(len(car_cols)))], glass)
-            lead_parts = lead.build()
-            lead_parts.dynamic[:] = True
-            v_lead = speed + rng.uniform(1.5, 3.0)
-            s_lead = self.s0 + rng.uniform(11, 15)
-            self.dyn.append(_DynamicObject(lead_parts, self._road_mover(s_lead, v_lead, 1.75)))
-            onc = _Builder()
-            self._car(onc, lambda s_, lat_, z_, yaw_off=0.0: (np.array([0.0, 0.0, z_]), 0.0),
-                      0.0, 0.0, car_cols[int(rng.integers(len(car_cols)))], glass)
-            onc_parts = onc.build()
-            onc_parts.dynamic[:] = True
-            v_onc = -rng.uniform(8, 12)
+            # a car ahead in the ego lane whose gap opens and closes (so it stays in view of
+            # long sequences), and oncoming cars in the other lane every few seconds
+            def car_parts():
+                cb = _Builder()
+                self._car(cb, lambda s_, lat_, z_: (np.array([0.0, 0.0, z_]), 0.0), 0.0, 0.0,
+                          car_cols[int(rng.integers(len(car_cols)))], glass)
+                parts = cb.build()
+                parts.dynamic[:] = True
+                return parts
+
+            gap0, gap_amp = rng.uniform(12, 16), rng.uniform(3, 6)
+            w_gap, ph_gap = rng.uniform(0.25, 0.45), rng.uniform(0, 2 * np.pi)
+            s0 = self.s0
+
+            def lead_s(t):
+                return s0 + speed * t + gap0 + gap_amp * math.sin(w_gap * t + ph_gap)
+
+            self.dyn.append(_DynamicObject(car_parts(), self._road_mover(lead_s, 1.75, False)))
             meet = min(self.duration, 4.0) * 0.6
-            s_onc = self.s0 + speed * meet - v_onc * meet
-            self.dyn.append(_DynamicObject(onc_parts, self._road_mover(s_onc, v_onc, -1.75)))
+            while meet <= self.duration + 6.0:
+                v_onc = rng.uniform(8, 12)
+                s_meet = s0 + speed * meet
+
+                def onc_s(t, s_meet=s_meet, meet=meet, v_onc=v_onc):
+                    return s_meet - v_onc * (t - meet)
+
+                self.dyn.append(_DynamicObject(car_parts(),
+                                               self._road_mover(onc_s, -1.75, True)))
+                meet += rng.uniform(5.0, 9.0)
 
     @staticmethod
     def _car(b, place, s, lat, col, glass):
@@ -1284,12 +1295,14 @@ class _World:
         b.box(c + R @ np.array([0.0, -0.2, 0.65]), (0.8, 1.1, 0.3),
               [glass, glass, glass, glass, col, col], rot=R)
 
-    def _road_mover(self, s_start, v, lat):
+    def _road_mover(self, s_of_t, lat, backwards):
+        """W_from_object of a car at arc length s_of_t(t), lateral ``lat``, facing along the
+        road (against it when ``backwards``)."""
         road, table = self.road, self.table
 
         def pose(t):
-            pos, psi = road.frame_at(np.array([s_start + v * t]), lat, table)
-            yaw = -float(psi[0]) + (np.pi if v < 0 else 0.0)
+            pos, psi = road.frame_at(np.array([s_of_t(t)]), lat, table)
+            yaw = -float(psi[0]) + (np.pi if backwards else 0.0)
             T = np.eye(4)
             T[:3, :3] = _yaw_matrix(yaw)
             T[:3, 3] = pos[0]
