@@ -130,87 +130,6 @@ def refine_pose(cam_from_world: np.ndarray, points_w: np.ndarray, uv: np.ndarray
     return T
 
 
-def bundle_adjust(cam_from_world: np.ndarray, n_fixed: int, points_w: np.ndarray,
-                  obs_cam: np.ndarray, obs_pt: np.ndarray, obs_uv: np.ndarray,
-                  obs_ur: np.ndarray, K: np.ndarray, baseline: float, loss: str = "huber",
-                  f_scale: float = 1.0, max_nfev: int = 8) -> tuple[np.ndarray, np.ndarray]:
-    """Windowed stereo bundle adjustment with scipy's sparse trust-region solver.
-
-    Optimises the poses ``cam_from_world[n_fixed:]`` (the first ``n_fixed`` fix the gauge) and
-    all ``points_w``, minimising robust (``loss`` with scale ``f_scale`` px) left (u, v) and
-    right (u_R) reprojection residuals of the observations (obs_cam[i] sees obs_pt[i] at
-    obs_uv[i], right column obs_ur[i] or NaN). The analytic Jacobian is returned as a sparse
-    matrix (9 non-zeros a row: one pose, one point), which is what keeps this cheap.
-    Returns (refined poses, refined points).
-    """
-    import scipy.sparse as sp
-    from scipy.optimize import least_squares
-
-    poses0 = np.asarray(cam_from_world, dtype=np.float64)
-    n_cam = len(poses0)
-    n_free = n_cam - n_fixed
-    n_pts = len(points_w)
-    if n_free <= 0 or n_pts == 0 or len(obs_cam) == 0:
-        return poses0.copy(), np.asarray(points_w, dtype=np.float64).copy()
-    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
-    st = np.isfinite(obs_ur)
-    st_idx = np.flatnonzero(st)
-    n_obs = len(obs_cam)
-    n_res = 2 * n_obs + len(st_idx)
-    free_cam = obs_cam >= n_fixed
-    # Row r of the Jacobian: which observation it belongs to.
-    row_obs = np.concatenate([np.arange(n_obs), np.arange(n_obs), st_idx])
-    n_pose_par = 6 * n_free
-    # Column layout of the sparse Jacobian, fixed for the call.
-    rows_pt = np.repeat(np.arange(n_res), 3)
-    cols_pt = (n_pose_par + 3 * obs_pt[row_obs][:, None] + np.arange(3)).ravel()
-    fr = free_cam[row_obs]
-    rows_pose = np.repeat(np.flatnonzero(fr), 6)
-    cols_pose = (6 * (obs_cam[row_obs][fr] - n_fixed)[:, None] + np.arange(6)).ravel()
-    rows = np.concatenate([rows_pose, rows_pt])
-    cols = np.concatenate([cols_pose, cols_pt])
-    shape = (n_res, n_pose_par + 3 * n_pts)
-
-    def unpack(x):
-        poses = poses0.copy()
-        if n_free:
-            poses[n_fixed:] = apply_delta(poses0[n_fixed:], x[:n_pose_par].reshape(n_free, 6))
-        pts = x[n_pose_par:].reshape(n_pts, 3)
-        return poses, pts
-
-    def camera_points(x):
-        poses, pts = unpack(x)
-        R = poses[obs_cam, :3, :3]
-        t = poses[obs_cam, :3, 3]
-        pc = np.einsum("nij,nj->ni", R, pts[obs_pt]) + t
-        # Keep the projection finite if a step pushes a point behind a camera; the cost there
-        # is large, so the trust region rejects the step.
-        pc[:, 2] = np.maximum(pc[:, 2], 1e-3)
-        return pc, R
-
-    def residuals(x):
-        pc, _ = camera_points(x)
-        u, v, ur = project_stereo(pc, fx, fy, cx, cy, baseline)
-        return np.concatenate([u - obs_uv[:, 0], v - obs_uv[:, 1], ur[st] - obs_ur[st]])
-
-    def jacobian(x):
-        pc, R = camera_points(x)
-        du, dv, dur = _point_jacobians(pc, fx, fy, baseline)
-        dres = np.concatenate([du, dv, dur[st]])  # n_res x 3, d(residual)/d(p_c)
-        pcr = pc[row_obs]
-        jpose = _pose_jacobian(pcr, dres)[fr]  # rows of free cameras only
-        jpt = np.einsum("ni,nij->nj", dres, R[row_obs])  # d/d(p_w) = d/d(p_c) @ R
-        data = np.concatenate([jpose.ravel(), jpt.ravel()])
-        return sp.csr_matrix((data, (rows, cols)), shape=shape)
-
-    x0 = np.concatenate([np.zeros(n_pose_par), np.asarray(points_w, dtype=np.float64).ravel()])
-    res = least_squares(residuals, x0, jac=jacobian, method="trf", loss=loss, f_scale=f_scale,
-                        max_nfev=max_nfev, x_scale="jac", tr_solver="lsmr",
-                        tr_options={"atol": 1e-6, "btol": 1e-6}, xtol=1e-6, ftol=1e-5)
-    poses, pts = unpack(res.x)
-    return poses, pts.copy()
-
-
 def _gemm_nt(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """a @ b.T for wide a (m x K), b (n x K), in K-chunks that keep OpenBLAS single-threaded.
 
@@ -249,12 +168,15 @@ def bundle_adjust_schur(cam_from_world: np.ndarray, n_fixed: int, points_w: np.n
                         disparity_offset: float | None = None,
                         offset_prior: float = 0.0, offset_weight: float = 0.0
                         ) -> tuple[np.ndarray, np.ndarray, float | None]:
-    """The same windowed stereo BA as :func:`bundle_adjust`, solved by Levenberg-Marquardt
-    with the Schur complement (points eliminated, a dense system over the window's poses).
+    """Windowed stereo bundle adjustment by Levenberg-Marquardt on the Schur complement.
 
-    Costs a few milliseconds for a 5-keyframe window with hundreds of points, where the
-    general sparse trust-region solver spends most of its time in its iterative linear
-    solver. Huber weights (iteratively reweighted) make it robust.
+    Optimises the poses ``cam_from_world[n_fixed:]`` (the first ``n_fixed`` fix the gauge) and
+    all ``points_w``, minimising Huber-robust (threshold ``huber_px``, iteratively
+    reweighted) left (u, v) and right (u_R) reprojection residuals of the observations:
+    obs_cam[i] sees obs_pt[i] at obs_uv[i], right column obs_ur[i] or NaN. Points are
+    eliminated (3x3 blocks), leaving a dense system over the window's poses: a few ms for
+    5 keyframes and 300 points. (scipy.optimize.least_squares with a sparse Jacobian was
+    measured first: ~100x slower per solve and it stalled on perturbed windows.)
 
     With ``disparity_offset`` given (px), a global offset of the rectified pair is estimated
     too: the measured right column is modelled as u_R = u - fx b / z + offset. A constant

@@ -92,15 +92,12 @@ class StereoVOConfig:
     ba_window: int = 5
     """Keyframes in the windowed bundle adjustment (the oldest is fixed); below 2 disables it."""
     ba_max_nfev: int = 3
-    """Iterations (schur) or function evaluations (scipy) per bundle adjustment."""
+    """Levenberg-Marquardt iterations per bundle adjustment."""
     ba_max_points: int = 300
     """Most landmarks in one bundle adjustment (those seen in the most keyframes first)."""
-    ba_solver: str = "schur"
-    """Bundle adjustment solver: ``schur`` (Levenberg-Marquardt on the Schur complement, a few
-    ms) or ``scipy`` (scipy.optimize.least_squares, sparse trust region; slower)."""
     estimate_disparity_offset: bool = True
     """Estimate a constant disparity offset of the rectified pair inside bundle adjustment
-    (schur solver). On KITTI raw the measured disparities are ~0.5 px short of the metric
+    On KITTI raw the measured disparities are ~0.5 px short of the metric
     ones, which inflates the translation scale by ~3 %."""
     disparity_offset_px: float = 0.0
     """Disparity offset (px) added to every measured disparity; the starting value when it is
@@ -127,9 +124,6 @@ class StereoVOConfig:
 
     def check(self) -> None:
         """ConfigError naming the field when a value cannot work."""
-        if self.ba_solver not in ("schur", "scipy"):
-            raise ConfigError(f"StereoVOConfig.ba_solver={self.ba_solver!r}; expected schur or "
-                              "scipy")
         if self.pnp_method not in _PNP_METHODS:
             raise ConfigError(f"StereoVOConfig.pnp_method={self.pnp_method!r}; expected one of "
                               f"{', '.join(_PNP_METHODS)}")
@@ -510,24 +504,18 @@ class StereoVO:
         o = local[inverse]
         use = o >= 0
         poses = np.stack([k.cam_from_world for k in kfs])
-        if cfg.ba_solver == "scipy":
-            new_poses, new_pts = bundle.bundle_adjust(
-                poses, 1, st.points[ids[multi]], cams[use], o[use], uv[use],
-                ur[use] - self._offset, calib.K, calib.baseline_m, loss="huber",
-                f_scale=cfg.huber_px, max_nfev=cfg.ba_max_nfev)
-        else:
-            n_stereo = len(np.unique(o[use][np.isfinite(ur[use])]))
-            est = (self._offset if cfg.estimate_disparity_offset
-                   and n_stereo >= cfg.disparity_offset_min_points else None)
-            new_poses, new_pts, off = bundle.bundle_adjust_schur(
-                poses, 1, st.points[ids[multi]], cams[use], o[use], uv[use],
-                ur[use] - (0.0 if est is not None else self._offset), calib.K,
-                calib.baseline_m, huber_px=cfg.huber_px, iterations=cfg.ba_max_nfev,
-                disparity_offset=est, offset_prior=self._offset,
-                offset_weight=cfg.disparity_offset_weight)
-            if off is not None:
-                self._offset = float(off)
-                self.stats["disparity_offset_px"] = self._offset
+        n_stereo = len(np.unique(o[use][np.isfinite(ur[use])]))
+        est = (self._offset if cfg.estimate_disparity_offset
+               and n_stereo >= cfg.disparity_offset_min_points else None)
+        new_poses, new_pts, off = bundle.bundle_adjust_schur(
+            poses, 1, st.points[ids[multi]], cams[use], o[use], uv[use],
+            ur[use] - (0.0 if est is not None else self._offset), calib.K,
+            calib.baseline_m, huber_px=cfg.huber_px, iterations=cfg.ba_max_nfev,
+            disparity_offset=est, offset_prior=self._offset,
+            offset_weight=cfg.disparity_offset_weight)
+        if off is not None:
+            self._offset = float(off)
+            self.stats["disparity_offset_px"] = self._offset
         for k, T in zip(kfs, new_poses, strict=True):
             k.cam_from_world = T
         st.points[ids[multi]] = new_pts
