@@ -26,7 +26,7 @@ import math
 from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
-from tsmap.core import ConfigError, FrameError, StereoCalib, StereoFrame
+from tsmap.core import ConfigError, StereoCalib, StereoFrame
 from tsmap.core.geometry import backproject, invert, transform_points
 
 from .base import SequenceInfo
@@ -676,9 +676,9 @@ class _Caster:
         z = cam[..., 2]
         a, b = cam[:, self.EDGES[:, 0]], cam[:, self.EDGES[:, 1]]
         za, zb = a[..., 2], b[..., 2]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            s = (_NEAR - za) / (zb - za)
         cross = ((za - _NEAR) * (zb - _NEAR) < 0)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            s = np.where(cross, (_NEAR - za) / np.where(cross, zb - za, 1.0), 0.0)
         ip = a + s[..., None] * (b - a)
         pts = np.concatenate([cam, ip], axis=1)  # (n, 20, 3)
         ok = np.concatenate([z > _NEAR, cross], axis=1)
@@ -1492,18 +1492,27 @@ class SyntheticSequence:
 
     def _check(self, index: int) -> int:
         n = len(self)
-        if not isinstance(index, (int, np.integer)) or not -n <= index < n:
-            raise FrameError(f"synthetic:{self.config.scene}: frame {index!r} is outside "
+        if isinstance(index, bool) or not isinstance(index, (int, np.integer)):
+            raise TypeError(f"synthetic:{self.config.scene}: frame index must be an integer, "
+                            f"not {index!r}")
+        if not -n <= index < n:
+            raise IndexError(f"synthetic:{self.config.scene}: frame {index} out of range "
                              f"0..{n - 1}")
         return int(index) % n
 
     def __getitem__(self, index: int) -> StereoFrame:
+        """Frame ``index`` (negative counts from the end) with its exact ground truth; the
+        arrays are the caller's own (copies of the cached render)."""
         i = self._check(index)
         r = self.render(i)
-        return StereoFrame(index=i, timestamp_s=i / self.config.fps, left=r.left, right=r.right,
-                           calib=self.calib, gt_world_from_cam=r.world_from_cam.copy(),
-                           gt_disparity=r.disparity, gt_occlusion=r.occlusion,
-                           gt_dynamic=r.dynamic)
+        return StereoFrame(index=i, timestamp_s=i / self.config.fps, left=r.left.copy(),
+                           right=r.right.copy(), calib=self.calib,
+                           gt_world_from_cam=r.world_from_cam.copy(),
+                           gt_disparity=r.disparity.copy(), gt_occlusion=r.occlusion.copy(),
+                           gt_dynamic=r.dynamic.copy())
+
+    def __iter__(self):
+        return (self[i] for i in range(len(self)))
 
     def info(self) -> SequenceInfo:
         c = self.config
@@ -1541,7 +1550,10 @@ class SyntheticSequence:
         return self._depth_cache[i][0]
 
     def render(self, index: int) -> SyntheticRender:
-        """Render frame ``index``: both eyes, exact disparity/depth, occlusion, dynamic mask."""
+        """Render frame ``index``: both eyes, exact disparity/depth, occlusion, dynamic mask.
+
+        The last render is cached and returned as is: treat its arrays as read-only.
+        """
         i = self._check(index)
         if i in self._cache:
             return self._cache[i]

@@ -288,8 +288,14 @@ def test_mesh(street):
     assert ground[:, 2].min() < P[:, 2].min() and ground[:, 2].max() > P[:, 2].max()
 
 
-def test_frame_out_of_range(street):
-    from tsmap.core import FrameError
-
-    with pytest.raises(FrameError, match="12"):
+def test_frame_indexing(street):
+    with pytest.raises(IndexError, match="12"):
         street[12]
+    with pytest.raises(TypeError):
+        street[1.0]
+    assert street[-1].index == 11
+    f = street[4]
+    f.left[:] = 0  # the caller's copy: the sequence is not affected
+    assert street[4].left.any()
+    frames = list(make_synthetic(scene="handheld", frames=2, height=96, width=128))
+    assert [fr.index for fr in frames] == [0, 1]
