@@ -14,6 +14,7 @@ import os
 import shutil
 import socket
 import sys
+import time
 import uuid
 from pathlib import Path
 from typing import Any
@@ -48,6 +49,9 @@ and finer than any stereo depth at range."""
 # Time stamps above this are seconds since the Unix epoch (KITTI raw); below, seconds since
 # the start of the sequence (logged as a duration so the viewer does not show 1970).
 _EPOCH_THRESHOLD_S = 1e8
+
+# How long a freshly spawned desktop viewer gets to fail at opening its window.
+_SPAWN_SETTLE_S = 1.5
 
 
 def free_port(host: str = "127.0.0.1") -> int:
@@ -277,10 +281,20 @@ class RerunViewer:
                     "(it comes with rerun-sdk)"
                 )
             port = cfg.grpc_port or free_port()
-            rr.spawn(port=port, connect=False, executable_path=exe, hide_welcome_screen=True)
-            if not _port_answers("127.0.0.1", port, cfg.connect_timeout_s):
+            # recording= matters: without it rr.spawn looks at the global recording, finds
+            # none and silently does nothing.
+            rr.spawn(port=port, connect=False, executable_path=exe, hide_welcome_screen=True,
+                     recording=self.rec)
+            # The viewer binds its port before it opens a window, and exits when the window
+            # fails (a bad DISPLAY), so ask again after it had time to try.
+            alive = _port_answers("127.0.0.1", port, cfg.connect_timeout_s)
+            if alive:
+                time.sleep(_SPAWN_SETTLE_S)
+                alive = _port_answers("127.0.0.1", port, cfg.connect_timeout_s)
+            if not alive:
                 raise ViewerError(
-                    f"the Rerun desktop viewer ({exe}) did not start listening on port {port}"
+                    f"the Rerun desktop viewer ({exe}) did not start listening on port {port} "
+                    "(no usable display?); use --viewer serve or save"
                 )
             url = f"rerun+http://127.0.0.1:{port}/proxy"
             self.rec.connect_grpc(url, default_blueprint=blueprint)
@@ -326,6 +340,28 @@ class RerunViewer:
                 static=True,
             )
         self._pinhole_key = key
+
+    def _downscale(self, image: np.ndarray, size: tuple[int, int], interpolation: int
+                   ) -> np.ndarray:
+        """``image`` resized to ``size`` (w, h); unchanged when it already has that size."""
+        cv2 = self._cv2
+        if (image.shape[1], image.shape[0]) == size:
+            return image
+        sx, sy = size[0] / image.shape[1], size[1] / image.shape[0]
+        k = round(1.0 / sx)
+        if k > 1 and abs(sx * k - 1.0) < 0.02 and abs(sy * k - 1.0) < 0.02:
+            if interpolation == cv2.INTER_NEAREST:
+                # Sample the middle of each k x k block: the pixel-centre mapping the scaled
+                # Pinhole assumes (cv2's nearest takes the block's corner, k/2 px off).
+                out = image[k // 2 :: k, k // 2 :: k][: size[1], : size[0]]
+            else:
+                # An integer factor given as fx/fy takes OpenCV's fast INTER_AREA path (about
+                # 10x faster than an explicit size such as 375 -> 188 rows, which is inexact).
+                out = cv2.resize(image, None, fx=1.0 / k, fy=1.0 / k,
+                                 interpolation=interpolation)
+            if (out.shape[1], out.shape[0]) == size:
+                return np.ascontiguousarray(out)
+        return cv2.resize(image, size, interpolation=interpolation)
 
     def _set_time(self, index: int, timestamp_s: float | None) -> None:
         self.rec.set_time(paths.TIMELINE_FRAME, sequence=int(index))
@@ -388,20 +424,20 @@ class RerunViewer:
         image_size = self._scaled_size(width, height, self.config.image_scale)
         depth_size = self._scaled_size(width, height, self.config.depth_scale)
 
-        left = frame.left
-        if image_size != (width, height):
-            left = cv2.resize(left, image_size, interpolation=cv2.INTER_AREA)
+        left = self._downscale(frame.left, image_size, cv2.INTER_AREA)
         rec.log(paths.LEFT_IMAGE, self._encode_color(np.ascontiguousarray(left), is_bgr=False))
 
-        # Invalid pixels become 0 before resizing so that one nearest-neighbour pass per map
-        # carries validity along (0 = invalid in both). Nearest, not area: averaging across a
-        # depth edge or into invalid pixels would invent surfaces between fore- and background.
-        valid = np.asarray(depth.valid, dtype=bool)
-        disparity = np.where(valid, np.asarray(depth.disparity, dtype=np.float32), 0.0)
-        depth_m = np.where(valid, np.asarray(depth.depth_m, dtype=np.float32), 0.0)
-        if depth_size != (width, height):
-            disparity = cv2.resize(disparity, depth_size, interpolation=cv2.INTER_NEAREST)
-            depth_m = cv2.resize(depth_m, depth_size, interpolation=cv2.INTER_NEAREST)
+        # Nearest, not area: averaging across a depth edge or into invalid pixels would invent
+        # surfaces between fore- and background. Masking after the resize touches 1/16 of the
+        # pixels at depth_scale 0.25.
+        nearest = cv2.INTER_NEAREST
+        valid = self._downscale(np.asarray(depth.valid, dtype=bool).view(np.uint8), depth_size,
+                                nearest).astype(bool)
+        disparity = self._downscale(np.asarray(depth.disparity, dtype=np.float32), depth_size,
+                                    nearest)
+        depth_m = self._downscale(np.asarray(depth.depth_m, dtype=np.float32), depth_size, nearest)
+        disparity = np.where(valid, disparity, np.float32(0.0))
+        depth_m = np.where(valid, depth_m, np.float32(0.0))
 
         if self._max_disparity is None:
             good = disparity[np.isfinite(disparity) & (disparity > 0)]

@@ -71,11 +71,13 @@ def main() -> None:
         path.unlink()
         viewer = RerunViewer(cfg, calib)
         times = []
+        cpu0 = time.process_time()
         for frame, depth, pose in inputs:
             t0 = time.perf_counter()
             viewer.log_frame(frame, depth, pose, {"depth": 100.0, "pose": 10.0, "fusion": 20.0},
                              {"translation_m": 0.1, "rotation_deg": 0.2})
             times.append((time.perf_counter() - t0) * 1e3)
+        cpu_ms = (time.process_time() - cpu0) * 1e3 / len(inputs)
         t0 = time.perf_counter()
         viewer.close()
         close_ms = (time.perf_counter() - t0) * 1e3
@@ -85,6 +87,7 @@ def main() -> None:
     print(f"{len(inputs)} frames {w}x{h} ({src}), image_scale={args.scale}, jpeg={args.jpeg}")
     print(f"log_frame ms: mean {t.mean():.2f}  median {np.median(t):.2f}  max {t.max():.2f}"
           f"  (first frame {times[0]:.2f})")
+    print(f"process CPU ms per frame (all threads, incl. rerun's writer): {cpu_ms:.2f}")
     print(f"close ms: {close_ms:.1f}")
     print(f".rrd: {size} bytes total, {(size - empty) / len(inputs) / 1024:.1f} KiB per frame")
 

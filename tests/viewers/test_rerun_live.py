@@ -91,3 +91,55 @@ def test_serve_exposes_web_viewer_and_grpc():
             assert b"<html" in resp.read(4096).lower()
         with socket.create_connection(("127.0.0.1", grpc.port), timeout=5):
             pass
+
+
+_SPAWN_PROBE = """
+import ctypes, os, sys, time
+# Become the subreaper of our descendants: the viewer rr.spawn detaches is re-parented to us
+# when it dies, so we can reap it instead of leaving a zombie with a PID 1 that never reaps.
+ctypes.CDLL(None, use_errno=True).prctl(36, 1, 0, 0, 0)  # PR_SET_CHILD_SUBREAPER
+os.environ["DISPLAY"] = ":917"
+os.environ.pop("WAYLAND_DISPLAY", None)
+sys.path.insert(0, sys.argv[1])
+from viewer_testlib import make_calib
+from tsmap.core import ViewerError
+from tsmap.viewers.rerun_viewer import RerunConfig, RerunViewer, free_port
+try:
+    RerunViewer(RerunConfig(mode="spawn", grpc_port=free_port(), connect_timeout_s=1.0),
+                make_calib())
+    print("STARTED")
+except ViewerError as exc:
+    print("VIEWERERROR", exc)
+deadline = time.monotonic() + 10
+while time.monotonic() < deadline:
+    try:
+        pid, _ = os.waitpid(-1, os.WNOHANG)
+    except ChildProcessError:
+        break
+    if pid == 0:
+        time.sleep(0.1)
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="X11 display and prctl")
+def test_spawn_with_unusable_display_raises():
+    # A display that does not exist: the viewer process starts, cannot open a window and
+    # exits; its port never answers, so spawn mode must say so instead of buffering silently.
+    import subprocess
+    from pathlib import Path
+
+    here = str(Path(__file__).resolve().parent)
+    proc = subprocess.run([sys.executable, "-c", _SPAWN_PROBE, here], capture_output=True,
+                          text=True, timeout=60)
+    assert "VIEWERERROR" in proc.stdout, proc.stdout + proc.stderr[-2000:]
+    assert "did not start listening" in proc.stdout
+
+
+def test_package_import_is_light():
+    import subprocess
+
+    code = ("import sys, tsmap.viewers, tsmap.viewers.rerun_viewer; "
+            "print(sorted(m for m in ('rerun', 'cv2') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=60, check=True).stdout.strip()
+    assert out == "[]"

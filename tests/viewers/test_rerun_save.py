@@ -104,8 +104,11 @@ def test_pinholes_and_depth_values(recording, calib):
     logged = np.frombuffer(bytes(row["DepthImage:buffer"][0]), np.uint16).reshape(
         fmt["height"], fmt["width"]) / DEPTH_UNITS_PER_METER
     depth = inputs[3][1]
-    expected = cv2.resize(np.where(depth.valid, depth.depth_m, 0), (fmt["width"], fmt["height"]),
-                          interpolation=cv2.INTER_NEAREST)
+    k = round(1 / cfg.depth_scale)
+    assert (fmt["width"], fmt["height"]) == (calib.width // k, calib.height // k)
+    # Each logged pixel is the input pixel at the middle of its k x k block (within half an
+    # input pixel of where the scaled Pinhole puts that pixel's centre: (u' + 0.5) k - 0.5).
+    expected = np.where(depth.valid, depth.depth_m, 0)[k // 2 :: k, k // 2 :: k]
     # Quantisation to 1/256 m; invalid pixels (the left eighth) stay 0.
     np.testing.assert_allclose(logged, expected, atol=0.5 / DEPTH_UNITS_PER_METER + 1e-6)
     assert (logged[:, 0] == 0).all() and (logged[:, -1] > 0).all()
