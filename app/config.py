@@ -164,8 +164,8 @@ class SourceConfig:
     """How many frames (None: to the end)."""
     data_roots: list[str] = field(default_factory=list)
     """Folders searched for KITTI raw drive names (plus TSMAP_DATA)."""
-    camera: str = "color"
-    """KITTI: 'color' (image_02/03) or 'gray' (image_00/01)."""
+    camera: str = "auto"
+    """KITTI: 'color' (image_02/03), 'gray' (image_00/01) or 'auto' (colour when present)."""
     synthetic: SyntheticConfig = field(default_factory=_demo_synthetic)
     """The synthetic world used when path is 'synthetic'."""
 
@@ -307,7 +307,7 @@ def build_run_config(*, source: str, frames: int | None, start: int, pose: str, 
         cfg.tsdf = dataclasses.replace(cfg.tsdf, voxel_size=float(voxel))
     if max_depth is not None:
         cfg.tsdf = dataclasses.replace(cfg.tsdf, depth_max=float(max_depth))
-        cfg.pose.kiss = dataclasses.replace(cfg.pose.kiss, max_range=float(max_depth))
+        cfg.pose.kiss = dataclasses.replace(cfg.pose.kiss, max_depth_m=float(max_depth))
     cfg.pipeline.save_disparity = save_disparity or cfg.pipeline.save_disparity
     cfg.pipeline.device = device
     return cfg

@@ -131,6 +131,8 @@ def evaluate_run(run_dir: Path, sequence=None, data_roots=None, quiet: bool = Fa
     metrics = _clean(metrics)
     write_json(run_dir / "metrics.json", metrics)
     plots = _plots(run_dir, est, gt, positions)
+    if mesh_path.is_file():
+        plots += _mesh_views(mesh_path, run_dir)
     report = _report(metrics, plots)
     write_text(run_dir / "report.md", report)
     if as_dict:
@@ -257,20 +259,45 @@ def _plots(run_dir: Path, est: np.ndarray, gt: np.ndarray | None, positions) -> 
                 for row, i in enumerate(idx):
                     left, pred, gtd = z[f"left_{i}"], z[f"pred_{i}"], z[f"gt_{i}"]
                     vmax = float(np.percentile(gtd[gtd > 0], 99)) if (gtd > 0).any() else 64
-                    err = np.where((gtd > 0) & (pred > 0), np.abs(pred - gtd), np.nan)
+                    has = (gtd > 0) & (pred > 0)
+                    err = np.where(has, np.abs(pred - gtd), 0.0).astype(np.float32)
+                    if has.mean() < 0.2:  # sparse (LiDAR) ground truth: grow dots to be seen
+                        import cv2
+
+                        kernel = np.ones((3, 3), np.uint8)
+                        err = cv2.dilate(err, kernel)
+                        has = cv2.dilate(has.astype(np.uint8), kernel).astype(bool)
+                    grey = left.mean(axis=2) / 255.0 * 0.5
                     axes[row, 0].imshow(left)
                     axes[row, 0].set_title(f"frame {i}")
                     axes[row, 1].imshow(np.where(pred > 0, pred, np.nan), cmap="turbo", vmin=0,
                                         vmax=vmax)
                     axes[row, 1].set_title("predicted disparity")
-                    im = axes[row, 2].imshow(err, cmap="magma", vmin=0, vmax=5)
-                    axes[row, 2].set_title("|error| (px, 0-5) where gt exists")
+                    axes[row, 2].imshow(grey, cmap="gray", vmin=0, vmax=1)
+                    im = axes[row, 2].imshow(np.where(has, err, np.nan), cmap="RdYlGn_r",
+                                             vmin=0, vmax=5)
+                    axes[row, 2].set_title("|error| px where gt exists (0 green, 5+ red)")
                     fig.colorbar(im, ax=axes[row, 2], fraction=0.02)
                     for a in axes[row]:
                         a.axis("off")
                 _savefig(fig, run_dir / "plot_disparity.png")
                 plt.close(fig)
                 written.append("plot_disparity.png")
+    return written
+
+
+def _mesh_views(mesh_path: Path, run_dir: Path) -> list[str]:
+    """Offscreen renders of the mesh (software rasteriser: no GPU or display needed)."""
+    from tsmap.fusion.export import read_ply
+    from tsmap.fusion.render import render_mesh_png
+
+    mesh = read_ply(mesh_path)
+    if not len(getattr(mesh, "triangles", [])):
+        return []
+    written = []
+    for view in ("perspective", "top"):
+        render_mesh_png(mesh, run_dir / f"mesh_{view}.png", view=view)
+        written.append(f"mesh_{view}.png")
     return written
 
 

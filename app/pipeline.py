@@ -246,7 +246,7 @@ class MappingRun:
             shown = dataclasses.replace(est, world_from_cam=world_from_cam)
             self.viewer.log_frame(frame, depth, shown, timings,
                                   pose_error=_pose_error(world_from_cam, gt_rel),
-                                  gt_world_from_cam=gt_rel, rss_mib=_rss_mib())
+                                  gt_world_from_cam=gt_rel)
         timings["viewer"] = (time.perf_counter() - a) * 1e3
 
         a = time.perf_counter()
@@ -548,6 +548,10 @@ def _loop(run: MappingRun, start_at: int) -> RunSummary:
         finally:
             if run.viewer is not None:
                 run.viewer.close()
+        if (run.run_dir / "recording.rrd").is_file():
+            files.append("recording.rrd")
+        if cfg.pipeline.save_disparity:
+            files.append("disparity/")
         metrics = {}
         if status == "complete":
             metrics = _final_eval(run, console)

@@ -721,13 +721,30 @@ class _Caster:
         bounded.sort(key=lambda i: zmin[i])
         order = (bounded + [i for i in range(len(prims)) if kinds[i] == PLANE]
                  + [i for i in range(len(prims)) if kinds[i] in (INNER_BOX, INNER_CYL)])
+        # local_from_cam of every primitive: rot^T (w_from_cam - c)
+        Rlc = np.einsum("nji,jk->nik", prims.rot, w_from_cam[:3, :3])
+        olc = np.einsum("nji,nj->ni", prims.rot, w_from_cam[:3, 3] - prims.center)
+        Rlc32, olc32, size32 = (a.astype(np.float32) for a in (Rlc, olc, prims.size))
+        small: list[tuple[int, tuple]] = []
+        n_small = 0
         for i in order:
             k = kinds[i]
-            # local_from_cam = rot^T (w_from_cam - c)
-            R = prims.rot[i].T @ w_from_cam[:3, :3]
-            o = (prims.rot[i].T @ (w_from_cam[:3, 3] - prims.center[i])).astype(np.float32)
-            R32 = R.astype(np.float32)
-            size = prims.size[i].astype(np.float32)
+            if k in (BOX, CYL, SPHERE):
+                v0, v1, u0, u1 = wins[i]
+                area = (v1 - v0) * (u1 - u0)
+                if area <= _SMALL:
+                    # small windows are batched (fewer calls); hidden ones skipped first
+                    if t[v0:v1, u0:u1].max() >= zmin[i]:
+                        small.append((i, wins[i]))
+                        n_small += area
+                    if n_small >= _CHUNK:
+                        self._cast_batch(small, kinds, Rlc32, olc32, size32, t, pid)
+                        small, n_small = [], 0
+                    continue
+            if small:
+                self._cast_batch(small, kinds, Rlc32, olc32, size32, t, pid)
+                small, n_small = [], 0
+            R, R32, o, size = Rlc[i], Rlc32[i], olc32[i], size32[i]
             if k in (INNER_BOX, INNER_CYL):
                 # the enclosure is nowhere nearer than reach (the camera is inside it)
                 reach = _enclosure_reach(k, o, size)
@@ -759,7 +776,44 @@ class _Caster:
                 if k != PLANE and tw.max() < zmin[i]:
                     continue  # hidden behind what is already drawn
                 self._cast_window(i, k, R32, o, size, tw, pid[v0:v1, u0:u1], v0, v1, u0, u1)
+        if small:
+            self._cast_batch(small, kinds, Rlc32, olc32, size32, t, pid)
         return _Hits(t, pid)
+
+    def _cast_batch(self, items, kinds, Rlc, olc, size, t, pid):
+        """Hit-test many small windows at once: (pixel, primitive) pairs with per-pair
+        parameters, nearest hit per pixel by a scatter-min."""
+        W = self.W
+        flat = np.concatenate([(np.arange(v0, v1, dtype=np.int64)[:, None] * W
+                                + np.arange(u0, u1)).ravel() for _, (v0, v1, u0, u1) in items])
+        ids = np.repeat(np.array([i for i, _ in items], np.int64),
+                        [(w[1] - w[0]) * (w[3] - w[2]) for _, w in items])
+        du, dv = _ray_grid(self.calib)
+        dx, dy = du[flat], dv[flat]
+        th = np.full(len(flat), np.inf, np.float32)
+        pk = kinds[ids]
+        for k in (BOX, CYL, SPHERE):
+            sel = np.nonzero(pk == k)[0]
+            if len(sel) == 0:
+                continue
+            j = ids[sel]
+            R, o, h = Rlc[j], olc[j], size[j]
+            x, y = dx[sel], dy[sel]
+            dl = [R[:, m, 0] * x + R[:, m, 1] * y + R[:, m, 2] for m in range(3)]
+            with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+                if k == BOX:
+                    th[sel] = _ray_box(o, h, dl, False)
+                elif k == SPHERE:
+                    th[sel] = _ray_sphere(o, h[:, 0], dl)
+                else:
+                    th[sel] = _ray_cyl(o, h[:, 0], h[:, 2], dl, False)
+        tf, pf = t.reshape(-1), pid.reshape(-1)
+        ok = th > _NEAR
+        ok &= th < tf[flat]
+        flat, th, ids = flat[ok], th[ok], ids[ok]
+        np.minimum.at(tf, flat, th)
+        won = th == tf[flat]
+        pf[flat[won]] = ids[won]
 
     def _cast_window(self, i, k, R32, o, size, tw, pw, v0, v1, u0, u1):
         """Hit-test primitive i over one window; nearer hits update depth tw and id pw."""
@@ -816,12 +870,13 @@ def _enclosure_reach(kind, o, size) -> float:
 
 
 def _ray_box(o, h, dl, inner):
+    """Box |p_k| <= h_k (local); o and h are one primitive's (3,) or per ray (n, 3)."""
     tn = tf = None
     for k in range(3):
         inv = np.float32(1.0) / dl[k]
-        mid = inv * (-o[k])
+        mid = inv * (-o[..., k])
         half = np.abs(inv)
-        half *= h[k]
+        half *= h[..., k]
         lo = mid - half
         mid += half
         if tn is None:
@@ -836,22 +891,28 @@ def _ray_box(o, h, dl, inner):
 
 
 def _ray_sphere(o, r, dl):
+    """Sphere of radius r at the local origin (o, r per primitive or per ray)."""
     # |o + t d|^2 = r^2 -> a t^2 + 2 b t + c = 0
     a = dl[0] * dl[0] + dl[1] * dl[1] + dl[2] * dl[2]
-    b = dl[0] * o[0] + dl[1] * o[1] + dl[2] * o[2]
-    c = np.float32(o @ o - r * r)
+    b = dl[0] * o[..., 0] + dl[1] * o[..., 1] + dl[2] * o[..., 2]
+    c = (o * o).sum(axis=-1) - r * r
     disc = b * b - a * c
-    out = np.full(a.shape, np.inf, np.float32)
-    m = disc >= 0
-    out[m] = (-b[m] - np.sqrt(disc[m])) / a[m]
-    return out
+    ok = disc >= 0
+    np.maximum(disc, 0, out=disc)
+    sq = np.sqrt(disc, out=disc)
+    sq += b
+    np.negative(sq, out=sq)
+    sq /= a
+    return np.where(ok, sq, np.float32(np.inf))
 
 
 def _ray_cyl(o, r, hh, dl, inner):
-    """Capped cylinder along local z; ``inner``: the camera is inside, take the exit."""
+    """Capped cylinder along local z; ``inner``: the camera is inside, take the exit.
+    o, r, hh are one primitive's or per ray."""
+    o0, o1, o2 = o[..., 0], o[..., 1], o[..., 2]
     a = dl[0] * dl[0] + dl[1] * dl[1]
-    b = dl[0] * o[0] + dl[1] * o[1]
-    c = np.float32(o[0] * o[0] + o[1] * o[1] - r * r)
+    b = dl[0] * o0 + dl[1] * o1
+    c = o0 * o0 + o1 * o1 - r * r
     disc = b * b - a * c
     ok = disc >= 0
     np.maximum(disc, 0, out=disc)
@@ -863,23 +924,30 @@ def _ray_cyl(o, r, hh, dl, inner):
         np.negative(sq, out=sq)
     ts = np.divide(sq, a, out=sq)
     zs = dl[2] * ts
-    zs += o[2]
+    zs += o2
     ok &= np.abs(zs, out=zs) <= hh
     out = np.where(ok, ts, np.float32(np.inf))
     # caps z = +-hh inside the disc; from outside only the cap facing the camera can be hit
-    caps = (hh, -hh) if inner else ((hh,) if o[2] > hh else (-hh,) if o[2] < -hh else ())
+    if inner:
+        caps = ((hh, None), (-hh, None))
+    elif np.ndim(o2) == 0:
+        caps = ((hh, None),) if o2 > hh else ((-hh, None),) if o2 < -hh else ()
+    else:
+        caps = ((hh, o2 > hh), (-hh, o2 < -hh))
     dz = dl[2]
-    for zc in caps:
-        tc = np.float32(zc - o[2]) / dz
+    for zc, facing in caps:
+        tc = (zc - o2) / dz
         px = tc * dl[0]
-        px += o[0]
+        px += o0
         py = tc * dl[1]
-        py += o[1]
+        py += o1
         px *= px
         py *= py
         px += py
         inside = px <= r * r
         inside &= tc > _NEAR
+        if facing is not None:
+            inside &= facing
         np.minimum(out, tc, out=out, where=inside)
     return out
 
@@ -918,27 +986,47 @@ def _shade(scene: SyntheticScene, prims: Primitives, hits: _Hits, w_from_cam, ca
     R = w_from_cam[:3, :3].astype(np.float32)
     org = w_from_cam[:3, 3].astype(np.float32)
     X, Y, Z = (np.empty(n, np.float32) for _ in range(3))
+    for a0 in range(0, n, _CHUNK):
+        # world points: P_j = t * (R_j0 u + R_j1 v + R_j2) + o_j
+        sl = slice(a0, min(a0 + _CHUNK, n))
+        u, v, ts = du[sl], dv[sl], t[sl]
+        for P, j in ((X, 0), (Y, 1), (Z, 2)):
+            d = R[j, 0] * u
+            d += R[j, 1] * v
+            d += R[j, 2]
+            d *= ts
+            d += org[j]
+            P[sl] = d
     shade = np.empty(n, np.float32)
     cosang = np.empty(n, np.float32)
     mat = np.empty(n, np.int16)
     ca = np.zeros(n, np.float32)  # in-face coordinates (m)
     cb = np.zeros(n, np.float32)
     L = light.direction.astype(np.float32)
-    rig = rig_centre_w
-    for i in np.nonzero(counts)[0]:
+    rig = rig_centre_w.astype(np.float32)
+    rot, cen = prims.rot.astype(np.float32), prims.center.astype(np.float32)
+    size = prims.size.astype(np.float32)
+    # large primitives one by one on contiguous slices (scalar parameters); the many small
+    # ones batched per kind with per-pixel parameters, to keep the call count low
+    small = counts < _SMALL
+    for i in np.nonzero(counts >= _SMALL)[0]:
         for a0 in range(starts[i], starts[i + 1], _CHUNK):
             sl = slice(a0, min(a0 + _CHUNK, starts[i + 1]))
-            # world points: P_j = t * (R_j0 u + R_j1 v + R_j2) + o_j
-            u, v, ts = du[sl], dv[sl], t[sl]
-            for P, j in ((X, 0), (Y, 1), (Z, 2)):
-                d = R[j, 0] * u
-                d += R[j, 1] * v
-                d += R[j, 2]
-                d *= ts
-                d += org[j]
-                P[sl] = d
-            _shade_primitive(prims, i, X[sl], Y[sl], Z[sl], rig, L, light, shade[sl],
-                             cosang[sl], mat[sl], ca[sl], cb[sl])
+            _shade_primitive(prims.kind[i], rot[i], cen[i], size[i], prims.face_mat[i],
+                             X[sl], Y[sl], Z[sl], rig, L, light, shade[sl], cosang[sl], mat[sl],
+                             ca[sl], cb[sl])
+    if small.any():
+        code = np.where(small & (counts > 0), prims.kind, -1).astype(np.int8)
+        pid_sorted = pid[order]
+        code_sorted = code[pid_sorted]
+        for k in np.unique(code[code >= 0]):
+            idx = np.nonzero(code_sorted == k)[0]
+            ids = pid_sorted[idx]
+            outs = [np.empty(len(idx), a.dtype) for a in (shade, cosang, mat, ca, cb)]
+            _shade_primitive(k, rot[ids], cen[ids], size[ids], prims.face_mat[ids],
+                             X[idx], Y[idx], Z[idx], rig, L, light, *outs)
+            for dst, src in zip((shade, cosang, mat, ca, cb), outs, strict=True):
+                dst[idx] = src
     M = scene.materials
     out = np.empty((n, 3), np.float32)
     for a in range(0, n, _CHUNK):
@@ -972,6 +1060,9 @@ def _shade(scene: SyntheticScene, prims: Primitives, hits: _Hits, w_from_cam, ca
     return out, order
 
 
+_CHUNK = 32768
+"""Pixels per block in the renderer's inner loops: small enough to stay in cache."""
+
 _RAY_GRIDS: dict = {}
 
 
@@ -989,49 +1080,60 @@ def _ray_grid(calib):
     return g
 
 
-def _shade_primitive(prims, i, X, Y, Z, rig, L, light, shade, cosang, mat, ca, cb):
-    """Normal, light, obliquity, material and in-face coordinates of one primitive's pixels
-    (all arguments after ``rig`` are output slices)."""
-    k = prims.kind[i]
-    Ri = prims.rot[i].astype(np.float32)
-    c = prims.center[i]
-    gx, gy, gz = X - np.float32(c[0]), Y - np.float32(c[1]), Z - np.float32(c[2])
-    fm = prims.face_mat[i]
+_SMALL = 2048
+"""Primitives with fewer pixels than this are shaded together (batched per kind)."""
+
+
+def _pick(table, index):
+    """table[index] for one primitive's table (1D) or per-pixel tables (n x m)."""
+    if table.ndim == 1:
+        return table[index]
+    return np.take_along_axis(table, np.asarray(index)[:, None], 1)[:, 0]
+
+
+def _shade_primitive(k, Ri, c, h, fm, X, Y, Z, rig, L, light, shade, cosang, mat, ca, cb):
+    """Normal, light, obliquity, material and in-face coordinates of pixels of kind ``k``.
+
+    ``Ri`` (W_from_local), ``c``, ``h`` (size) and ``fm`` (face materials) are one
+    primitive's (3x3, 3, 3, 6) or per pixel (n x ...); the last five arguments are outputs.
+    """
+    cx, cy, cz = c[..., 0], c[..., 1], c[..., 2]
+    gx, gy, gz = X - cx, Y - cy, Z - cz
     if k == PLANE:  # patterns use world x, y directly; constant normal
-        mat[:] = fm[0]
-        nrm = (Ri[0, 2], Ri[1, 2], Ri[2, 2])
+        mat[:] = _pick(fm, np.zeros(len(X), np.int64)) if fm.ndim > 1 else fm[0]
+        nrm = (Ri[..., 0, 2], Ri[..., 1, 2], Ri[..., 2, 2])
     elif k == SPHERE:
-        inv = np.float32(1.0 / prims.size[i, 0])
+        inv = np.float32(1.0) / h[..., 0]
         nrm = (gx * inv, gy * inv, gz * inv)
-        mat[:] = fm[0]
+        mat[:] = _pick(fm, np.zeros(len(X), np.int64)) if fm.ndim > 1 else fm[0]
     else:
         # local = R^T (P - c)
-        p = [Ri[0, m] * gx + Ri[1, m] * gy + Ri[2, m] * gz for m in range(3)]
+        p = [Ri[..., 0, m] * gx + Ri[..., 1, m] * gy + Ri[..., 2, m] * gz for m in range(3)]
         if k in (BOX, INNER_BOX):
-            h = prims.size[i].astype(np.float32)
-            ax0 = np.abs(p[0]) * (1 / h[0])
-            ax1 = np.abs(p[1]) * (1 / h[1])
-            ax2 = np.abs(p[2]) * (1 / h[2])
+            h0, h1, h2 = h[..., 0], h[..., 1], h[..., 2]
+            ax0 = np.abs(p[0]) / h0
+            ax1 = np.abs(p[1]) / h1
+            ax2 = np.abs(p[2]) / h2
             is0 = (ax0 >= ax1) & (ax0 >= ax2)
             is2 = ~is0 & (ax2 >= ax1)
             is1 = ~(is0 | is2)
             pa = np.where(is0, p[0], np.where(is2, p[2], p[1]))
             pos = pa > 0
-            ax = is1.astype(np.int16) + 2 * is2
-            mat[:] = fm[2 * ax + pos]
+            ax = is1.astype(np.int64) + 2 * is2
+            mat[:] = _pick(fm, 2 * ax + pos)
             sgn = np.where(pos, np.float32(1.0), np.float32(-1.0))
             if k == INNER_BOX:
                 sgn = -sgn
-            nrm = tuple(np.where(is0, Ri[j, 0], np.where(is2, Ri[j, 2], Ri[j, 1])) * sgn
-                        for j in range(3))
+            nrm = tuple(np.where(is0, Ri[..., j, 0], np.where(is2, Ri[..., j, 2], Ri[..., j, 1]))
+                        * sgn for j in range(3))
             # vertical faces: (along the face, height above the bottom); top/bottom: (x, y)
-            ca[:] = np.where(is0, p[1] + h[1], p[0] + h[0])
-            cb[:] = np.where(is2, p[1] + h[1], p[2] + h[2])
+            ca[:] = np.where(is0, p[1] + h1, p[0] + h0)
+            cb[:] = np.where(is2, p[1] + h1, p[2] + h2)
         else:  # cylinders
-            r, hh = np.float32(prims.size[i, 0]), np.float32(prims.size[i, 2])
+            r, hh = h[..., 0], h[..., 2]
             rad = np.sqrt(p[0] * p[0] + p[1] * p[1])
             cap = np.abs(np.abs(p[2]) - hh) < np.abs(rad - r)
-            mat[:] = fm[cap.astype(np.int64)]
+            mat[:] = _pick(fm, cap.astype(np.int64))
             inv = np.float32(1.0) / np.maximum(rad, np.float32(1e-6))
             side = ~cap
             n0 = p[0] * inv * side
@@ -1039,21 +1141,17 @@ def _shade_primitive(prims, i, X, Y, Z, rig, L, light, shade, cosang, mat, ca, c
             n2 = np.sign(p[2]) * cap
             if k == INNER_CYL:
                 n0, n1, n2 = -n0, -n1, -n2
-            nrm = tuple(Ri[j, 0] * n0 + Ri[j, 1] * n1 + Ri[j, 2] * n2 for j in range(3))
+            nrm = tuple(Ri[..., j, 0] * n0 + Ri[..., j, 1] * n1 + Ri[..., j, 2] * n2
+                        for j in range(3))
             ca[:] = np.where(cap, p[0], np.arctan2(p[1], p[0]) * r)
             cb[:] = np.where(cap, p[1], p[2] + hh)
     lam = nrm[0] * L[0] + nrm[1] * L[1] + nrm[2] * L[2]
     shade[:] = np.float32(light.ambient) + np.float32(light.diffuse) * np.maximum(lam, 0)
-    off = (c - rig).astype(np.float32)
-    gx += off[0]
-    gy += off[1]
-    gz += off[2]
+    gx += cx - rig[0]
+    gy += cy - rig[1]
+    gz += cz - rig[2]
     dist = np.sqrt(gx * gx + gy * gy + gz * gz)
     cosang[:] = np.abs(gx * nrm[0] + gy * nrm[1] + gz * nrm[2]) / np.maximum(dist, 1e-6)
-
-
-_CHUNK = 32768
-"""Pixels per block in the renderer's inner loops: small enough to stay in cache."""
 
 
 def _pattern(pk, base, a, b, X, Y, Z, fp, scene):

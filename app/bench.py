@@ -1,0 +1,142 @@
+"""``tsmap bench``: where the time goes on this machine.
+
+1. The machine's ceiling: float32 matmul GFLOP/s (torch, 2048^3, best of a few runs).
+2. The pipeline's per-stage timings (load, pose, depth, fusion, viewer, write) over a short
+   synthetic street run at the requested size, with the viewer in save mode.
+3. TemporalStereo (the chosen config, random weights): parameters and MACs per part, CPU
+   time of single-pair and temporal forwards measured side by side, achieved GFLOP/s.
+4. The ratio of everything but the network to the network, per frame.
+
+All timings come from one process, measured back to back, so ratios are meaningful even on
+a shared, noisy machine; absolute numbers are this machine's.
+"""
+
+from __future__ import annotations
+
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .synth import parse_size
+
+
+def matmul_gflops(n: int = 2048, repeats: int = 5) -> float:
+    """Best-of-``repeats`` float32 matmul throughput in GFLOP/s (2 n^3 flops per product)."""
+    import torch
+
+    a = torch.randn(n, n)
+    b = torch.randn(n, n)
+    torch.matmul(a, b)  # warm-up (thread pool, caches)
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        torch.matmul(a, b)
+        best = min(best, time.perf_counter() - t0)
+    return 2.0 * n**3 / best / 1e9
+
+
+def _pipeline_timings(size: tuple[int, int], frames: int, depth: str, pose: str) -> dict:
+    import dataclasses
+    import io
+
+    from rich.console import Console
+
+    from .config import AppConfig
+    from .pipeline import MappingRun, _make_viewer
+    from .runfolder import RunManifest
+
+    cfg = AppConfig()
+    h, w = size
+    cfg.source.synthetic = dataclasses.replace(cfg.source.synthetic, frames=frames + 1,
+                                               height=h, width=w)
+    cfg.depth.method = depth
+    cfg.pose.source = pose
+    cfg.viewer.kind = "save"
+    with tempfile.TemporaryDirectory(prefix="tsmap-bench-") as tmp:
+        console = Console(file=io.StringIO())
+        manifest = RunManifest(version="bench", source="synthetic",
+                               frames_planned=list(range(frames + 1)))
+        run = MappingRun(cfg, Path(tmp), manifest, console)
+        run.viewer = _make_viewer(cfg, Path(tmp), run.sequence.calib, console)
+        records = []
+        for k in range(frames + 1):
+            rec = run.step(k)
+            if k > 0:  # frame 0 initialises every stage (no motion, cold caches)
+                records.append(rec)
+        run.viewer.close()
+    stages = ("load", "pose", "depth", "fusion", "viewer", "write", "total")
+    return {s: statistics.median(r.timings_ms[s] for r in records) for s in stages}
+
+
+def _network_report(name: str, size: tuple[int, int], repeats: int = 3) -> dict:
+    import torch
+
+    from tsmap.depth.model import TemporalStereo
+    from tsmap.depth.profile import count_macs, parameter_breakdown
+    from tsmap.depth.types import TemporalStereoConfig
+
+    h = int(np.ceil(size[0] / 32) * 32)
+    w = int(np.ceil(size[1] / 32) * 32)
+    model = TemporalStereo(TemporalStereoConfig.named(name)).eval()
+    left = torch.rand(1, 3, h, w)
+    right = torch.rand(1, 3, h, w)
+    K = torch.tensor([[[0.58 * w, 0, w / 2], [0, 0.58 * w, h / 2], [0, 0, 1]]],
+                     dtype=torch.float64)
+    base = torch.tensor([0.54], dtype=torch.float64)
+    step = torch.eye(4, dtype=torch.float64)[None].clone()
+    step[0, 2, 3] = -1.0  # one metre forward per frame
+    params = parameter_breakdown(model)
+    macs = count_macs(model, left, right)
+    with torch.inference_mode():
+        state = model(left, right).state
+        state = model(left, right, state=state, cur_from_prev=step, K=K, baseline=base).state
+        single, temporal = [], []
+        for _ in range(repeats):  # interleaved, so drift in machine load hits both alike
+            t0 = time.perf_counter()
+            model(left, right)
+            single.append(time.perf_counter() - t0)
+            t0 = time.perf_counter()
+            model(left, right, state=state, cur_from_prev=step, K=K, baseline=base)
+            temporal.append(time.perf_counter() - t0)
+    s, t = statistics.median(single), statistics.median(temporal)
+    return {"config": name, "input": f"{h}x{w}", "params": params, "macs": macs,
+            "single_ms": s * 1e3, "temporal_ms": t * 1e3, "temporal_overhead_pct":
+            100.0 * (t - s) / s, "gflops_single": 2.0 * macs["total"] / s / 1e9}
+
+
+def run_bench(size: str = "375x1242", frames: int = 10, depth: str = "sgbm",
+              network: str = "full", pose: str = "vo") -> str:
+    """Run the benchmark and return its report as text."""
+    hw = parse_size(size)
+    lines = [f"tsmap bench at {hw[0]}x{hw[1]} ({frames} frames, pose {pose}, depth {depth})",
+             ""]
+    ceiling = matmul_gflops()
+    lines.append(f"float32 matmul ceiling: {ceiling:.1f} GFLOP/s (torch, 2048^3)")
+    stages = _pipeline_timings(hw, frames, depth, pose)
+    lines.append("")
+    lines.append("pipeline, median ms per frame:")
+    for s, v in stages.items():
+        lines.append(f"  {s:7s} {v:8.1f}")
+    non_net_pipeline = stages["total"] - stages["depth"]
+    if network != "none":
+        net = _network_report(network, hw)
+        lines += ["", f"TemporalStereo '{net['config']}' at {net['input']} (random weights):"]
+        p = net["params"]
+        lines.append("  parameters: " + ", ".join(f"{k} {v / 1e6:.2f} M" for k, v in p.items()))
+        m = net["macs"]
+        lines.append("  MACs: " + ", ".join(f"{k} {v / 1e9:.1f} G" for k, v in m.items()))
+        lines.append(f"  CPU forward: single-pair {net['single_ms']:.0f} ms, temporal "
+                     f"{net['temporal_ms']:.0f} ms (temporal adds "
+                     f"{net['temporal_overhead_pct']:+.1f} %)")
+        lines.append(f"  achieved {net['gflops_single']:.1f} GFLOP/s = "
+                     f"{100 * net['gflops_single'] / ceiling:.0f} % of the matmul ceiling")
+        ratio = non_net_pipeline / net["temporal_ms"]
+        lines.append("")
+        lines.append(f"everything but the network: {non_net_pipeline:.0f} ms/frame = "
+                     f"{100 * ratio:.1f} % of the network's temporal forward")
+    else:
+        lines.append(f"everything but depth: {non_net_pipeline:.0f} ms/frame")
+    return "\n".join(lines)

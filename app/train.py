@@ -1,0 +1,551 @@
+"""``tsmap train``: train or fine-tune TemporalStereo with the paper's recipe.
+
+Schedule: single-pair steps first (``single_fraction`` of the run), then temporal windows of
+``window`` frames run oldest first, the first W-1 without gradient in eval mode, only the
+last supervised (the public code's scheme). Loss: depth.losses.stereo_loss (reference
+weights). Optimiser: RMSprop, step decay x0.1 at ``decay_at`` fractions of the run,
+gradient-norm clipping. Augmentation, drawn per sample: asymmetric chromatic changes
+(brightness, contrast, gamma, saturation, separately per eye), random occluding patches on
+the right image, random crops that shift the principal point.
+
+Data: the synthetic world (random scenes and trajectories rendered on the fly), any
+sequence a loader opens (KITTI raw with Velodyne disparity, TartanAir, generic folders...)
+using its ground-truth disparity, and unlabeled video through a teacher: ``sgbm`` (OpenCV
+SGBM with a left-right check) or ``dir:PATH``, a folder of KITTI-convention disparity PNGs
+named ``NNNNNN.png`` by frame index. Any depth source becomes a teacher that way, e.g.
+``tsmap run SEQ --depth ... --save-disparity`` writes exactly such a folder.
+
+Outputs in the training folder: ``train_log.csv`` (a row per logged step), ``val_log.csv``,
+``curve.png``, checkpoints ``step_NNNNNN.pt`` and ``last.pt`` (tsmap format, loadable with
+``--weights``), ``trainer_state.pt`` (optimiser, scheduler, RNG: ``--resume``), and
+``train_config.yaml``.
+"""
+
+from __future__ import annotations
+
+import csv
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from tsmap.core import ConfigError, StereoCalib, StereoFrame
+from tsmap.core.geometry import relative_pose
+
+from .io import atomic_path, write_text
+
+log = logging.getLogger("tsmap.train")
+
+
+@dataclass
+class TrainConfig:
+    """Everything ``tsmap train`` needs; written to <out>/train_config.yaml."""
+
+    network: str = "small"
+    """Architecture: full | small | tiny (depth.types.TemporalStereoConfig.named)."""
+    init: str | None = None
+    """Weights to start from (fine-tuning): a tsmap checkpoint or the authors' .ckpt."""
+    data: list[str] = field(default_factory=lambda: ["synthetic"])
+    """Sources: 'synthetic' and/or dataset folders / drive names (their ground truth)."""
+    teacher: str = "none"
+    """Labels for sources without ground truth: none | sgbm | dir:PATH."""
+    crop: tuple[int, int] = (192, 448)
+    """Training crop (H, W), multiples of 32."""
+    synthetic_size: tuple[int, int] = (188, 621)
+    """Render size (H, W) of synthetic scenes (crops are taken from it)."""
+    synthetic_frames: int = 12
+    """Frames per rendered synthetic scene (windows are drawn from them)."""
+    synthetic_pool: int = 4
+    """Synthetic scenes kept at once; one is replaced every ``synthetic_refresh`` samples."""
+    synthetic_refresh: int = 8
+    batch: int = 2
+    steps: int = 1000
+    single_fraction: float = 0.5
+    """Share of the steps trained single-pair before temporal windows start."""
+    window: int = 4
+    """Temporal window W (the last frame is supervised)."""
+    lr: float = 1e-3
+    decay_at: tuple[float, ...] = (0.7, 0.9)
+    """Fractions of ``steps`` where the learning rate is multiplied by 0.1."""
+    clip: float = 0.1
+    """Gradient-norm clipping."""
+    max_disp: float = 192.0
+    log_every: int = 10
+    val_every: int = 250
+    ckpt_every: int = 250
+    val_synthetic: int = 2
+    """Held-out synthetic sequences (fixed seeds, never trained on) for validation."""
+    val_frames: int = 8
+    val_kitti: str | None = None
+    """A KITTI raw drive for validation against Velodyne (frames with a scan)."""
+    seed: int = 0
+    device: str = "auto"
+    amp: bool = True
+    """bf16 autocast on CUDA (ignored on CPU)."""
+    threads: int = 0
+    """torch CPU threads (0: torch's default)."""
+    save_half: bool = True
+    """Store checkpoints in fp16 (half the size)."""
+
+
+# ------------------------------------------------------------------------------- data
+
+
+@dataclass
+class Sample:
+    """One training window: W frames (oldest first) and the last frame's label."""
+
+    left: np.ndarray  # W x H x W x 3 uint8
+    right: np.ndarray
+    gt: np.ndarray  # H x W float32 (0 = unknown), for the last frame
+    sparse: bool
+    K: np.ndarray  # 3x3 after the crop
+    baseline: float
+    cur_from_prev: np.ndarray  # (W-1) x 4 x 4, cur_from_prev of frames 1..W-1
+
+
+class _SequenceSource:
+    """Windows from a sequence with ground truth (or a teacher) on the last frame."""
+
+    def __init__(self, seq, teacher: str, rng: np.random.Generator):
+        self.seq = seq
+        self.teacher = teacher
+        self.rng = rng
+        self.poses = seq.gt_poses()
+        info = seq.info()
+        labelled = list(info.gt_disparity_frames)
+        self.sparse = seq.format in ("kitti_raw", "kitti_odometry")
+        if teacher == "none":
+            self.targets = labelled
+        else:
+            self.targets = list(range(len(seq)))
+            self.sparse = False
+        if not self.targets:
+            raise ConfigError(f"{info.path}: no frame has ground-truth disparity; pass "
+                              "--teacher sgbm or --teacher dir:PATH to train on it")
+        self._sgbm = None
+
+    def label(self, frame: StereoFrame) -> np.ndarray | None:
+        if self.teacher == "none" or (self.teacher == "sgbm" and frame.gt_disparity is not None):
+            return frame.gt_disparity
+        if self.teacher == "sgbm":
+            if self._sgbm is None:
+                from tsmap.depth.sgbm import SgbmEstimator
+
+                self._sgbm = SgbmEstimator()
+            d = self._sgbm(frame)
+            return np.where(d.valid, d.disparity, 0).astype(np.float32)
+        if self.teacher.startswith("dir:"):
+            from .datasets.base import read_disparity_png
+
+            path = Path(self.teacher[4:]) / f"{frame.index:06d}.png"
+            return read_disparity_png(path) if path.is_file() else None
+        raise ConfigError(f"--teacher {self.teacher!r}: expected none, sgbm or dir:PATH")
+
+    def window(self, w: int) -> tuple[list[StereoFrame], np.ndarray | None]:
+        last = int(self.rng.choice(self.targets))
+        first = max(0, last - w + 1)
+        frames = [self.seq[i] for i in range(first, last + 1)]
+        while len(frames) < w:  # too close to the start: repeat the first frame (no motion)
+            frames.insert(0, frames[0])
+        return frames, self.label(frames[-1])
+
+
+class _SyntheticSource:
+    """Random synthetic scenes rendered on the fly, a small pool refreshed as training goes."""
+
+    def __init__(self, cfg: TrainConfig, rng: np.random.Generator, seed_base: int):
+        self.cfg = cfg
+        self.rng = rng
+        self.seed_base = seed_base
+        self.pool: list = []
+        self.served = 0
+        self.sparse = False
+
+    def _new_scene(self):
+        from .datasets.synthetic import SyntheticConfig, make_synthetic
+
+        h, w = self.cfg.synthetic_size
+        scene = "street" if self.rng.random() < 0.7 else "handheld"
+        seed = self.seed_base + int(self.rng.integers(0, 1_000_000))
+        return make_synthetic(SyntheticConfig(scene=scene, frames=self.cfg.synthetic_frames,
+                                              height=h, width=w, seed=seed))
+
+    def window(self, w: int) -> tuple[list[StereoFrame], np.ndarray | None]:
+        if len(self.pool) < self.cfg.synthetic_pool:
+            self.pool.append(self._new_scene())
+        elif self.served and self.served % self.cfg.synthetic_refresh == 0:
+            self.pool[int(self.rng.integers(len(self.pool)))] = self._new_scene()
+        self.served += 1
+        seq = self.pool[int(self.rng.integers(len(self.pool)))]
+        last = int(self.rng.integers(w - 1, len(seq))) if len(seq) >= w else len(seq) - 1
+        frames = [seq[i] for i in range(max(0, last - w + 1), last + 1)]
+        while len(frames) < w:
+            frames.insert(0, frames[0])
+        return frames, frames[-1].gt_disparity
+
+
+def _augment_pair(left: np.ndarray, right: np.ndarray, rng: np.random.Generator):
+    """Asymmetric chromatic augmentation (per eye) and an occluding patch on the right image.
+
+    The same per-eye parameters apply to every frame of a window, so temporal consistency is
+    kept while the two eyes differ.
+    """
+    def params():
+        return dict(bright=rng.uniform(0.8, 1.2), contrast=rng.uniform(0.8, 1.2),
+                    gamma=rng.uniform(0.85, 1.15), sat=rng.uniform(0.8, 1.2))
+
+    pl, pr = params(), params()
+
+    def apply(img, p):
+        x = img.astype(np.float32) / 255.0
+        grey = x.mean(axis=-1, keepdims=True)
+        x = grey + (x - grey) * p["sat"]
+        x = (x - 0.5) * p["contrast"] + 0.5
+        x = np.clip(x * p["bright"], 0, 1) ** p["gamma"]
+        return np.clip(x * 255.0 + 0.5, 0, 255).astype(np.uint8)
+
+    left = apply(left, pl)
+    right = apply(right, pr)
+    if rng.random() < 0.5:
+        h, w = right.shape[-3:-1]
+        ph, pw = int(rng.integers(h // 10, h // 4)), int(rng.integers(w // 10, w // 4))
+        y0, x0 = int(rng.integers(0, h - ph)), int(rng.integers(0, w - pw))
+        fill = right[..., y0:y0 + ph, x0:x0 + pw, :].reshape(-1, 3).mean(axis=0)
+        right = right.copy()
+        right[-1, y0:y0 + ph, x0:x0 + pw, :] = fill.astype(np.uint8)
+    return left, right
+
+
+def make_sample(frames: list[StereoFrame], gt: np.ndarray, sparse: bool, crop: tuple[int, int],
+                rng: np.random.Generator, augment: bool = True) -> Sample:
+    """Crop (shifting the principal point), augment and stack one window."""
+    calib: StereoCalib = frames[-1].calib
+    H, W = frames[-1].left.shape[:2]
+    ch, cw = crop
+    scale = 1.0
+    if H < ch or W < cw:  # upscale small sources so the crop fits; disparity scales with x
+        scale = max(ch / H, cw / W)
+    left = np.stack([f.left for f in frames])
+    right = np.stack([f.right for f in frames])
+    gtd = np.asarray(gt, dtype=np.float32)
+    if scale != 1.0:
+        import cv2
+
+        nh, nw = int(math.ceil(H * scale)), int(math.ceil(W * scale))
+        left = np.stack([cv2.resize(x, (nw, nh), interpolation=cv2.INTER_LINEAR) for x in left])
+        right = np.stack([cv2.resize(x, (nw, nh), interpolation=cv2.INTER_LINEAR)
+                          for x in right])
+        from tsmap.core.geometry import resize_disparity
+
+        gtd = resize_disparity(gtd, nw, nh, "nearest" if sparse else "linear")
+        calib = calib.resized(nw, nh)
+        H, W = nh, nw
+    y0 = int(rng.integers(0, H - ch + 1))
+    x0 = int(rng.integers(0, W - cw + 1))
+    left = left[:, y0:y0 + ch, x0:x0 + cw]
+    right = right[:, y0:y0 + ch, x0:x0 + cw]
+    gtd = gtd[y0:y0 + ch, x0:x0 + cw]
+    calib = calib.cropped(x0, y0, cw, ch)
+    if augment:
+        left, right = _augment_pair(left, right, rng)
+    poses = [f.gt_world_from_cam for f in frames]
+    if all(p is not None for p in poses):
+        rel = np.stack([relative_pose(poses[i], poses[i - 1]) for i in range(1, len(frames))])
+    else:
+        rel = np.repeat(np.eye(4)[None], len(frames) - 1, axis=0)
+    return Sample(left=np.ascontiguousarray(left), right=np.ascontiguousarray(right), gt=gtd,
+                  sparse=sparse, K=calib.K, baseline=calib.baseline_m,
+                  cur_from_prev=rel.reshape(-1, 4, 4))
+
+
+# ------------------------------------------------------------------------------ trainer
+
+
+def _device(name: str):
+    import torch
+
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise ConfigError("--device cuda: no CUDA device is available")
+    return torch.device(name)
+
+
+def _to_tensors(samples: list[Sample], device):
+    import torch
+
+    def imgs(key):
+        x = np.stack([getattr(s, key) for s in samples])  # B x W x H x W x 3
+        return torch.from_numpy(x).to(device).permute(1, 0, 4, 2, 3).float().div_(255.0)
+
+    left, right = imgs("left"), imgs("right")  # W x B x 3 x H x W
+    gt = torch.from_numpy(np.stack([s.gt for s in samples])[:, None]).to(device)
+    K = torch.from_numpy(np.stack([s.K for s in samples])).to(device)
+    base = torch.tensor([s.baseline for s in samples], dtype=torch.float64, device=device)
+    rel = torch.from_numpy(np.stack([s.cur_from_prev for s in samples])).to(device)
+    return left, right, gt, K, base, rel.permute(1, 0, 2, 3)  # (W-1) x B x 4 x 4
+
+
+class Trainer:
+    """The training loop; see the module docstring."""
+
+    def __init__(self, cfg: TrainConfig, out: Path):
+        import torch
+        from tsmap.depth.checkpoint import load_checkpoint
+        from tsmap.depth.model import TemporalStereo
+        from tsmap.depth.types import TemporalStereoConfig
+
+        self.cfg = cfg
+        self.out = Path(out)
+        self.out.mkdir(parents=True, exist_ok=True)
+        if cfg.threads:
+            torch.set_num_threads(cfg.threads)
+        torch.manual_seed(cfg.seed)
+        self.rng = np.random.default_rng(cfg.seed)
+        self.device = _device(cfg.device)
+        if cfg.init:
+            self.model = load_checkpoint(cfg.init, device=self.device)
+        else:
+            self.model = TemporalStereo(TemporalStereoConfig.named(cfg.network))
+        self.model.to(self.device)
+        for h, w in (cfg.crop,):
+            if h % 32 or w % 32:
+                raise ConfigError(f"--crop {h}x{w}: height and width must be multiples of 32")
+        self.opt = torch.optim.RMSprop(self.model.parameters(), lr=cfg.lr)
+        milestones = sorted({max(1, int(f * cfg.steps)) for f in cfg.decay_at})
+        self.sched = torch.optim.lr_scheduler.MultiStepLR(self.opt, milestones, gamma=0.1)
+        self.step = 0
+        self.sources = self._sources()
+        self.val_sets = self._validation_sets()
+
+    def _sources(self):
+        from .datasets.detect import open_sequence
+
+        out = []
+        for i, spec in enumerate(self.cfg.data):
+            if spec == "synthetic":
+                out.append(_SyntheticSource(self.cfg, self.rng, seed_base=10_000 * (i + 1)))
+            else:
+                out.append(_SequenceSource(open_sequence(spec), self.cfg.teacher, self.rng))
+        if not out:
+            raise ConfigError("--data: at least one training source is needed")
+        return out
+
+    def _validation_sets(self):
+        from .datasets.synthetic import SyntheticConfig, make_synthetic
+
+        h, w = self.cfg.synthetic_size
+        # Seeds far from every training seed (training seeds are < 1e6 + 1e4 * n_sources).
+        sets = [("synthetic", make_synthetic(SyntheticConfig(
+            scene="street", frames=self.cfg.val_frames, height=h, width=w, seed=90_000_000 + k)))
+            for k in range(self.cfg.val_synthetic)]
+        if self.cfg.val_kitti:
+            from .datasets.detect import open_sequence
+
+            sets.append(("kitti", open_sequence(self.cfg.val_kitti)))
+        return sets
+
+    # --------------------------------------------------------------------- steps
+    def _batch(self, temporal: bool) -> list[Sample]:
+        w = self.cfg.window if temporal else 1
+        samples = []
+        while len(samples) < self.cfg.batch:
+            src = self.sources[int(self.rng.integers(len(self.sources)))]
+            frames, gt = src.window(w)
+            if gt is None or not (np.asarray(gt) > 0).any():
+                continue
+            samples.append(make_sample(frames, gt, src.sparse, self.cfg.crop, self.rng))
+        return samples
+
+    def train_step(self) -> dict:
+        import torch
+        from tsmap.depth.losses import stereo_loss
+
+        cfg = self.cfg
+        temporal = self.step >= int(cfg.single_fraction * cfg.steps) and cfg.window > 1
+        samples = self._batch(temporal)
+        left, right, gt, K, base, rel = _to_tensors(samples, self.device)
+        amp = cfg.amp and self.device.type == "cuda"
+        state = None
+        if temporal:
+            # Warm-up frames: eval mode, no gradient, only the state is kept.
+            self.model.eval()
+            with torch.no_grad(), torch.autocast(self.device.type, dtype=torch.bfloat16,
+                                                 enabled=amp):
+                for t in range(left.shape[0] - 1):
+                    prev = None if t == 0 else rel[t - 1]
+                    state = self.model(left[t], right[t], state=state, cur_from_prev=prev,
+                                       K=K, baseline=base).state
+        self.model.train()
+        self.opt.zero_grad(set_to_none=True)
+        with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=amp):
+            out = self.model(left[-1], right[-1], state=state,
+                             cur_from_prev=rel[-1] if temporal else None, K=K, baseline=base,
+                             intermediate=True)
+        sparse = all(s.sparse for s in samples)
+        loss, parts = stereo_loss([d.float() for d in out.disparities], out.stages, gt,
+                                  sparse=sparse, max_disp=cfg.max_disp)
+        loss.backward()
+        grad_norm = float(torch.nn.utils.clip_grad_norm_(self.model.parameters(), cfg.clip))
+        self.opt.step()
+        self.sched.step()
+        self.step += 1
+        with torch.no_grad():
+            d = out.disparity.detach().float()
+            mask = (gt > 0) & (gt < cfg.max_disp)
+            epe = float((d - gt).abs()[mask].mean()) if mask.any() else math.nan
+        return {"step": self.step, "phase": "temporal" if temporal else "single",
+                "loss": parts["total"], "huber": parts["huber"], "offset": parts["offset"],
+                "epe": epe, "lr": self.opt.param_groups[0]["lr"], "grad_norm": grad_norm}
+
+    # ---------------------------------------------------------------- validation
+    def validate(self) -> dict:
+        from tsmap.depth.estimator import EstimatorConfig, TemporalStereoEstimator
+        from tsmap.depth.metrics import aggregate, disparity_metrics
+
+        results: dict = {"step": self.step}
+        self.model.eval()
+        for mode in ("single", "temporal"):
+            est = TemporalStereoEstimator(EstimatorConfig(mode=mode, device=str(self.device)),
+                                          model=self.model)
+            for name, seq in self.val_sets:
+                est.reset()
+                per = []
+                poses = seq.gt_poses()
+                for i in range(len(seq)):
+                    f = seq[i]
+                    rel = (None if i == 0 or poses is None
+                           else relative_pose(poses[i], poses[i - 1]))
+                    d = est(f, rel)
+                    if f.gt_disparity is not None:
+                        per.append(disparity_metrics(d.disparity, f.gt_disparity,
+                                                     pred_valid=d.valid,
+                                                     occlusion=f.gt_occlusion))
+                if per:
+                    agg = aggregate(per)
+                    for region, vals in agg.items():
+                        results[f"{name}_{mode}_{region}_epe"] = vals["epe"]
+                        results[f"{name}_{mode}_{region}_d1"] = vals["d1"]
+        self.model.train()
+        return results
+
+    # ------------------------------------------------------------------- files
+    def save(self, final: bool = False) -> Path:
+        import torch
+        from tsmap.depth.checkpoint import save_checkpoint
+
+        path = self.out / ("last.pt" if final else f"step_{self.step:06d}.pt")
+        with atomic_path(path) as tmp:
+            save_checkpoint(self.model, tmp, half=self.cfg.save_half)
+        if not final:
+            with atomic_path(self.out / "last.pt") as tmp:
+                save_checkpoint(self.model, tmp, half=self.cfg.save_half)
+        state = {"step": self.step, "optimizer": self.opt.state_dict(),
+                 "scheduler": self.sched.state_dict(), "rng": self.rng.bit_generator.state,
+                 "torch_rng": torch.get_rng_state(), "fp32_state_dict": self.model.state_dict()}
+        with atomic_path(self.out / "trainer_state.pt") as tmp:
+            torch.save(state, tmp)
+        return path
+
+    def restore(self) -> None:
+        import torch
+
+        path = self.out / "trainer_state.pt"
+        if not path.is_file():
+            raise ConfigError(f"{self.out}: no trainer_state.pt to resume from")
+        state = torch.load(path, map_location=self.device, weights_only=False)
+        self.model.load_state_dict(state["fp32_state_dict"])
+        self.opt.load_state_dict(state["optimizer"])
+        self.sched.load_state_dict(state["scheduler"])
+        self.rng.bit_generator.state = state["rng"]
+        torch.set_rng_state(state["torch_rng"])
+        self.step = int(state["step"])
+
+
+def _append_csv(path: Path, row: dict) -> None:
+    new = not path.is_file()
+    with path.open("a", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(row))
+        if new:
+            w.writeheader()
+        w.writerow(row)
+
+
+def _curve(out: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = list(csv.DictReader((out / "train_log.csv").open()))
+    if not rows:
+        return
+    steps = [int(r["step"]) for r in rows]
+    fig, ax = plt.subplots(1, 2, figsize=(11, 3.5))
+    ax[0].plot(steps, [float(r["loss"]) for r in rows], label="loss")
+    ax[0].set_yscale("log")
+    ax[0].set_xlabel("step")
+    ax[0].set_title("training loss")
+    ax[1].plot(steps, [float(r["epe"]) for r in rows], label="train EPE", alpha=0.6)
+    vpath = out / "val_log.csv"
+    if vpath.is_file():
+        vrows = list(csv.DictReader(vpath.open()))
+        for key in vrows[0] if vrows else []:
+            if key.endswith("_all_epe"):
+                ax[1].plot([int(r["step"]) for r in vrows],
+                           [float(r[key]) if r[key] not in ("", "nan") else np.nan
+                            for r in vrows], "o-", label=key)
+    ax[1].set_yscale("log")
+    ax[1].set_xlabel("step")
+    ax[1].set_title("EPE (px)")
+    ax[1].legend(fontsize=7)
+    with atomic_path(out / "curve.png") as tmp:
+        fig.savefig(tmp, dpi=100, bbox_inches="tight", format="png")
+    plt.close(fig)
+
+
+def train(cfg: TrainConfig, out: Path, resume: bool = False, console=None) -> dict:
+    """Run the schedule; returns the last validation results."""
+    import yaml
+
+    from .config import to_dict
+
+    out = Path(out)
+    if out.exists() and any(out.iterdir()) and not resume:
+        from tsmap.core import OutputError
+
+        raise OutputError(f"{out}: training folder exists and is not empty; pass --resume to "
+                          "continue it or choose another --out")
+    trainer = Trainer(cfg, out)
+    if resume:
+        trainer.restore()
+    write_text(out / "train_config.yaml", yaml.safe_dump(to_dict(cfg), sort_keys=False))
+    t0 = time.perf_counter()
+    last_val: dict = {}
+    while trainer.step < cfg.steps:
+        row = trainer.train_step()
+        row["elapsed_s"] = round(time.perf_counter() - t0, 2)
+        if trainer.step % cfg.log_every == 0 or trainer.step == 1:
+            _append_csv(out / "train_log.csv", row)
+            if console is not None:
+                console.print(f"step {row['step']:6d} {row['phase']:8s} loss {row['loss']:.3f} "
+                              f"epe {row['epe']:.2f} lr {row['lr']:.1e} "
+                              f"({row['elapsed_s']:.0f} s)")
+        if cfg.val_every and trainer.step % cfg.val_every == 0:
+            last_val = trainer.validate()
+            _append_csv(out / "val_log.csv", last_val)
+        if cfg.ckpt_every and trainer.step % cfg.ckpt_every == 0:
+            trainer.save()
+            _curve(out)
+    if not last_val or last_val.get("step") != trainer.step:
+        last_val = trainer.validate()
+        _append_csv(out / "val_log.csv", last_val)
+    trainer.save(final=True)
+    _curve(out)
+    return last_val
+
+
+__all__ = ["TrainConfig", "Trainer", "make_sample", "train"]
