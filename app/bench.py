@@ -73,7 +73,6 @@ def _pipeline_timings(size: tuple[int, int], frames: int, depth: str, pose: str)
 
 def _network_report(name: str, size: tuple[int, int], repeats: int = 3) -> dict:
     import torch
-
     from tsmap.depth.model import TemporalStereo
     from tsmap.depth.profile import count_macs, parameter_breakdown
     from tsmap.depth.types import TemporalStereoConfig

@@ -443,13 +443,15 @@ def run_mapping(cfg: AppConfig, out: Path | None = None, overwrite: bool = False
     from .datasets.base import check_range
 
     console = _console()
-    run_dir = prepare_run_dir(out, overwrite)
+    run_dir = prepare_run_dir(out, overwrite, create=False)
     manifest = RunManifest(version=__version__, source=cfg.source.path, started=now_iso())
-    write_text(run_dir / "config.yaml", cfg.to_yaml())
+    # Everything that can fail on user input happens before the folder exists.
     run = MappingRun(cfg, run_dir, manifest, console)
     positions = check_range(len(run.sequence), cfg.source.start, cfg.source.frames,
                             cfg.source.path)
     manifest.frames_planned = [int(p) for p in positions]
+    prepare_run_dir(run_dir, overwrite, create=True)
+    write_text(run_dir / "config.yaml", cfg.to_yaml())
     manifest.save(run_dir)
     if out is None:
         update_latest_link(run_dir)

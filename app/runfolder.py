@@ -72,8 +72,12 @@ def default_run_dir(root: Path = Path("runs")) -> Path:
     return path
 
 
-def prepare_run_dir(out: Path | None, overwrite: bool) -> Path:
-    """The folder a new run writes to, created, after applying the rules above."""
+def prepare_run_dir(out: Path | None, overwrite: bool, create: bool = True) -> Path:
+    """The folder a new run writes to, after applying the rules above.
+
+    With ``create=False`` only the rules are checked, so a run that fails to start (bad
+    source, bad weights) leaves nothing behind; call again with ``create=True`` to make it.
+    """
     run_dir = Path(out) if out is not None else default_run_dir()
     if run_dir.exists():
         if not run_dir.is_dir():
@@ -84,13 +88,15 @@ def prepare_run_dir(out: Path | None, overwrite: bool) -> Path:
                 f"{run_dir}: folder exists and is {what}; pass --overwrite to write into it "
                 f"or choose another --out"
             )
-        if overwrite and is_run_dir(run_dir):
+        if create and overwrite and is_run_dir(run_dir):
             # Stale per-frame outputs of the old run would mix with the new ones.
             for sub in ("disparity",):
                 d = run_dir / sub
                 if d.is_dir():
                     for f in d.glob("*.png"):
                         f.unlink()
+    if not create:
+        return run_dir
     run_dir.mkdir(parents=True, exist_ok=True)
     if not os.access(run_dir, os.W_OK):
         raise OutputError(f"{run_dir}: folder is not writable")
