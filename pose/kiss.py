@@ -8,7 +8,7 @@ world_from_sensor = world_from_cam with world = the first camera.
 Stereo is not LiDAR: depth noise grows with the square of depth,
 sigma_z = z^2 * sigma_d / (fx * b), so the range is cut where sigma_z exceeds
 ``max_depth_sigma_m``: z_max = sqrt(max_depth_sigma_m * fx * b / disparity_sigma_px). On KITTI
-(fx 721.5 px, b 0.537 m) with sigma_d 0.5 px and 1 m this gives ~27.9 m. The voxel size
+(fx 721.5 px, b 0.537 m) with sigma_d 0.5 px and 1 m this gives ~27.7 m. The voxel size
 follows KISS-ICP's own rule (1 % of the range, which for 100 m LiDAR is its 1 m default)
 clamped to 0.1..0.5 m: ~0.28 m on KITTI, which is ~3x the depth noise at 10 m (0.13 m) and
 keeps ~2-5k registration points per frame.
