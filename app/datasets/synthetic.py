@@ -1746,13 +1746,16 @@ def _gauss_table() -> np.ndarray:
 
 
 def _pool():
-    """One shared worker thread for the right eye (created on first use)."""
+    """One shared worker thread for the right eye, created on first use in each process (a
+    forked child, e.g. a data-loader worker, does not inherit the parent's thread)."""
     global _POOL
-    if _POOL is None:
+    import os
+
+    if _POOL is None or _POOL[0] != os.getpid():
         from concurrent.futures import ThreadPoolExecutor
 
-        _POOL = ThreadPoolExecutor(max_workers=1, thread_name_prefix="tsmap-synth")
-    return _POOL
+        _POOL = (os.getpid(), ThreadPoolExecutor(max_workers=1, thread_name_prefix="tsmap-synth"))
+    return _POOL[1]
 
 
 def _occlusion(z_left, z_right, disp, tol: float = 0.02) -> np.ndarray:

@@ -299,3 +299,27 @@ def test_frame_indexing(street):
     assert street[4].left.any()
     frames = list(make_synthetic(scene="handheld", frames=2, height=96, width=128))
     assert [fr.index for fr in frames] == [0, 1]
+
+
+def _render_in_child(q):
+    seq = make_synthetic(scene="handheld", frames=2, height=96, width=128, seed=4)
+    q.put(seq[1].left.tobytes())
+
+
+def test_renders_in_a_forked_child_after_the_parent_rendered():
+    """The right-eye worker thread is per process: a forked data-loader worker must not wait
+    on the parent's thread."""
+    import multiprocessing as mp
+
+    if "fork" not in mp.get_all_start_methods():
+        pytest.skip("fork start method not available on this platform")
+    parent = make_synthetic(scene="handheld", frames=2, height=96, width=128, seed=4)
+    expected = parent[1].left.tobytes()
+    ctx = mp.get_context("fork")
+    q = ctx.Queue()
+    p = ctx.Process(target=_render_in_child, args=(q,))
+    p.start()
+    try:
+        assert q.get(timeout=60) == expected
+    finally:
+        p.join(10)
