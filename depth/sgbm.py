@@ -140,6 +140,8 @@ class SgbmEstimator:
         else:
             h, w = H, W
         num_disp = max(16, int(math.ceil(c.num_disparities * c.downscale / 16.0)) * 16)
+        # OpenCV fails (or allocates nonsense) when the search range reaches the image width.
+        num_disp = max(16, min(num_disp, ((w - 1) // 16) * 16))
         matcher = self._matcher(num_disp)
         min_d = int(round(c.min_disparity * c.downscale))
         dl = matcher.compute(gl, gr).astype(np.float32) / 16.0

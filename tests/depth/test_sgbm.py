@@ -157,3 +157,13 @@ def test_kitti_frame0_against_velodyne():
     # Measured: EPE 1.68 px, D1 6.1 %, density 68.9 % of 16818 LiDAR pixels.
     assert m["n_gt"] > 10000
     assert m["epe"] < 2.5 and m["d1"] < 10.0 and m["density"] > 60.0, m
+
+
+def test_search_range_is_clamped_to_narrow_images():
+    # 64 px wide: 192 disparities cannot be searched; the matcher must shrink, not crash.
+    rng = np.random.default_rng(5)
+    left = rng.integers(0, 255, size=(32, 64, 3), dtype=np.uint8)
+    right = np.roll(left, -4, axis=1)
+    disp, valid = SgbmEstimator(SgbmConfig()).disparity(left, right)
+    assert disp.shape == (32, 64) and valid.dtype == bool
+    assert np.all(disp[valid] < 64)
