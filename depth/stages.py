@@ -56,7 +56,8 @@ def _append_sorted(volume: torch.Tensor, candidates: torch.Tensor, extra_volume:
     """Append candidates (and their feature volumes) along D and sort by candidate value."""
     cand = torch.cat([candidates, extra_candidates], dim=1)
     vol = torch.cat([volume, extra_volume], dim=2)
-    cand, idx = torch.sort(cand, dim=1)
+    # Stable, so equal candidates (e.g. the zero past ones) keep a deterministic order.
+    cand, idx = torch.sort(cand, dim=1, stable=True)
     idx = idx.unsqueeze(1).expand(-1, vol.shape[1], -1, -1, -1)
     return torch.gather(vol, 2, idx), cand
 
