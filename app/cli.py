@@ -164,7 +164,8 @@ def main(argv: list[str] | None = None) -> int:
     from tsmap.core import TsmapError
 
     try:
-        app(args=argv, standalone_mode=False)
+        # Without standalone mode click returns an Exit's code instead of raising it.
+        result = app(args=argv, standalone_mode=False)
     except TsmapError as exc:
         if _state["debug"]:
             raise
@@ -183,7 +184,7 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         typer.echo("tsmap: interrupted", err=True)
         return 130
-    return 0
+    return result if isinstance(result, int) else 0
 
 
 if __name__ == "__main__":
