@@ -106,13 +106,14 @@ def detect_bucketed(gray: np.ndarray, existing: np.ndarray, cell: int, per_cell:
 
 
 def track_klt(prev, cur, points: np.ndarray, guess: np.ndarray | None = None, win: int = 21,
-              levels: int = 3, fb_max: float = 1.0, iters: int = 30
-              ) -> tuple[np.ndarray, np.ndarray]:
+              levels: int = 3, fb_max: float = 1.0, iters: int = 30,
+              back_check: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Pyramidal Lucas-Kanade from ``prev`` to ``cur`` with a forward-backward check.
 
-    ``prev``/``cur`` are grey images; ``guess`` (N x 2) seeds the
-    search (e.g. landmarks projected with the motion prior). A point is kept when both
-    directions converge and it returns within ``fb_max`` px of where it started.
+    ``prev``/``cur`` are grey images; ``guess`` (N x 2) seeds the search (e.g. landmarks
+    projected with the motion prior). A point is kept when both directions converge and it
+    returns within ``fb_max`` px of where it started. ``back_check`` (N bool) limits the
+    backward pass to some points (the others only need to converge forwards).
     Returns (tracked N x 2 float32, ok N bool).
     """
     import cv2
@@ -129,27 +130,31 @@ def track_klt(prev, cur, points: np.ndarray, guess: np.ndarray | None = None, wi
         flags = cv2.OPTFLOW_USE_INITIAL_FLOW
     p1, st1, _ = cv2.calcOpticalFlowPyrLK(prev, cur, p0, p1, winSize=(win, win),
                                           maxLevel=levels, criteria=crit, flags=flags)
-    pb = p0.copy()
-    pb, st2, _ = cv2.calcOpticalFlowPyrLK(cur, prev, p1, pb, winSize=(win, win),
-                                          maxLevel=levels, criteria=crit,
-                                          flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
-    p1 = p1.reshape(-1, 2)
-    fb = np.linalg.norm(pb.reshape(-1, 2) - p0.reshape(-1, 2), axis=1)
-    ok = (st1.ravel() == 1) & (st2.ravel() == 1) & (fb < fb_max) & np.isfinite(p1).all(1)
-    return p1, ok
+    ok = (st1.ravel() == 1) & np.isfinite(p1.reshape(-1, 2)).all(1)
+    sel = np.flatnonzero(ok if back_check is None else ok & np.asarray(back_check, bool))
+    if len(sel):
+        pb = p0[sel].copy()
+        pb, st2, _ = cv2.calcOpticalFlowPyrLK(cur, prev, np.ascontiguousarray(p1[sel]), pb,
+                                              winSize=(win, win), maxLevel=levels,
+                                              criteria=crit, flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
+        fb = np.linalg.norm(pb.reshape(-1, 2) - p0[sel].reshape(-1, 2), axis=1)
+        ok[sel] = (st2.ravel() == 1) & (fb < fb_max)
+    return p1.reshape(-1, 2), ok
 
 
 def stereo_match(left, right, points: np.ndarray, width: int,
                  guess_disparity: np.ndarray | None = None, win: int = 21, levels: int = 3,
                  min_disparity: float = 1.0, max_disparity: float = 250.0,
-                 max_vertical: float = 1.0, lr_max: float = 0.7, iters: int = 30) -> np.ndarray:
+                 max_vertical: float = 1.0, lr_max: float = 0.7, iters: int = 30,
+                 back_check: np.ndarray | None = None) -> np.ndarray:
     """Disparity of each left point in a rectified pair (NaN where no reliable match).
 
     The right correspondence is tracked with KLT from the left image (seeded with
     ``guess_disparity`` where finite), then must lie on the same row within ``max_vertical``
     px (epipolar constraint of a rectified pair), fall inside the image, give a disparity in
     [min_disparity, max_disparity] and return to the left point within ``lr_max`` px when
-    tracked back (left-right consistency). Sub-pixel from KLT's iterative refinement.
+    tracked back (left-right consistency; only for ``back_check`` points when given).
+    Sub-pixel from KLT's iterative refinement.
     """
     n = len(points)
     out = np.full(n, np.nan, np.float32)
@@ -162,7 +167,7 @@ def stereo_match(left, right, points: np.ndarray, width: int,
         fin = np.isfinite(g)
         guess[fin, 0] -= g[fin]
     r, ok = track_klt(left, right, pts, guess, win=win, levels=levels, fb_max=lr_max,
-                      iters=iters)
+                      iters=iters, back_check=back_check)
     d = pts[:, 0] - r[:, 0]
     ok &= np.abs(r[:, 1] - pts[:, 1]) <= max_vertical
     ok &= (r[:, 0] >= 0) & (r[:, 0] <= width - 1)

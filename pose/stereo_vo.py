@@ -34,7 +34,7 @@ class StereoVOConfig:
     cell_px: int = 0
     """Bucket size (px) of the detection grid that spreads corners over the image; 0: the
     image width / 26 (48 px at KITTI's 1242), so the corner count does not depend on size."""
-    per_cell: int = 4
+    per_cell: int = 6
     """Most tracked corners per bucket; new corners only fill buckets below this."""
     min_distance_px: int = 0
     """Smallest distance between corners (px); 0: a fifth of the bucket size."""
@@ -44,12 +44,12 @@ class StereoVOConfig:
     """Compute the corner response on the half-resolution image (4x cheaper detection)."""
     border_px: int = 12
     """No corners this close to the image border (KLT windows must fit)."""
-    klt_win: int = 15
+    klt_win: int = 11
     """KLT window size (px) for temporal tracking."""
     klt_levels: int = 2
     """KLT pyramid levels above the full image for temporal tracking (the prior's seed leaves
     only the prediction error to find)."""
-    klt_iterations: int = 20
+    klt_iterations: int = 10
     """Most KLT iterations per pyramid level (temporal and stereo)."""
     klt_fb_px: float = 1.0
     """Forward-backward tracking error (px) above which a temporal track is dropped."""
@@ -62,6 +62,9 @@ class StereoVOConfig:
     """Pyramid levels for stereo matching of tracks, seeded by their landmark's disparity."""
     stereo_lr_px: float = 0.5
     """Left-right consistency: a right match must track back within this many px."""
+    stereo_check_tracks: bool = False
+    """Left-right check the stereo matches of tracks too; off, a track's right match is
+    vetted by its reprojection error against the landmark instead (one KLT pass fewer)."""
     stereo_vertical_px: float = 1.0
     """Largest row difference (px) of a stereo match in the rectified pair."""
     min_disparity_px: float = 1.0
@@ -76,19 +79,20 @@ class StereoVOConfig:
     """RANSAC iterations."""
     inlier_px: float = 2.0
     """Reprojection error (px, left and right) of a track after refinement to stay a track."""
-    refine_iterations: int = 6
+    refine_iterations: int = 4
     """Gauss-Newton iterations of the motion-only stereo refinement."""
     huber_px: float = 1.0
     """Huber threshold (px) of refinement and bundle adjustment."""
     min_inliers: int = 20
     """Fewer PnP inliers than this make the frame invalid."""
-    keyframe_ratio: float = 0.8
+    keyframe_ratio: float = 0.6
     """A frame becomes a keyframe when its inlier tracks fall below this share of the last
     keyframe's tracks."""
-    keyframe_min_tracks: int = 250
+    keyframe_min_tracks: int = 150
     """... or below this many tracks."""
-    keyframe_max_gap: int = 1
-    """... or this many frames have passed since the last keyframe (1: every frame)."""
+    keyframe_max_gap: int = 2
+    """... or this many frames have passed since the last keyframe (1: every frame; 2 was as
+    accurate on KITTI as 1 and halves the bundle adjustments)."""
     ba_window: int = 5
     """Keyframes in the windowed bundle adjustment (the oldest is fixed); below 2 disables it."""
     ba_max_nfev: int = 3
@@ -246,7 +250,7 @@ class StereoVO:
 
     def _stereo(self, pl, pr, uv: np.ndarray, calib: StereoCalib,
                 guess: np.ndarray | None, disp: np.ndarray | None,
-                levels: int | None = None) -> np.ndarray:
+                levels: int | None = None, back_check: np.ndarray | None = None) -> np.ndarray:
         """Disparity of each left corner (NaN where unmatched), DepthFrame fill-in if given."""
         cfg = self.config
         if guess is None and disp is not None:
@@ -256,7 +260,7 @@ class StereoVO:
             levels=cfg.stereo_levels if levels is None else levels, iters=cfg.klt_iterations,
             min_disparity=cfg.min_disparity_px,
             max_disparity=cfg.max_disparity_px, max_vertical=cfg.stereo_vertical_px,
-            lr_max=cfg.stereo_lr_px)
+            lr_max=cfg.stereo_lr_px, back_check=back_check)
         return d
 
     def _detect(self, gray: np.ndarray, existing: np.ndarray) -> np.ndarray:
@@ -353,7 +357,9 @@ class StereoVO:
             nguess = np.full(len(nuv), np.nan)
         d_all = self._stereo(pl, pr, np.concatenate([uv, nuv]), calib,
                              np.concatenate([dguess, nguess]).astype(np.float32), None,
-                             levels=cfg.stereo_levels if len(nuv) else cfg.seeded_stereo_levels)
+                             levels=cfg.stereo_levels if len(nuv) else cfg.seeded_stereo_levels,
+                             back_check=None if cfg.stereo_check_tracks else
+                             np.r_[np.zeros(len(uv), bool), np.ones(len(nuv), bool)])
         d, nd = d_all[:len(uv)], d_all[len(uv):]
         ur = (uv[:, 0] - d).astype(np.float64)
         urc = ur - self._offset
