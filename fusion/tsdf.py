@@ -168,6 +168,35 @@ def _to_uint8(colors01: np.ndarray) -> np.ndarray:
         np.uint8)
 
 
+def _is_cpu(t) -> bool:
+    return t.device.get_type() == t.device.DeviceType.CPU
+
+
+def _get_blocks(grid, name: str, buf: np.ndarray) -> np.ndarray:
+    """Copy of attribute ``name`` of the blocks at buffer indices ``buf`` (host array)."""
+    t = grid.attribute(name)
+    idx = np.ascontiguousarray(buf, dtype=np.int64)
+    if _is_cpu(t):  # numpy fancy indexing on the shared buffer: far faster than Open3D's
+        return t.numpy()[idx]
+    o3c = _o3d().core
+    return t[o3c.Tensor(idx, device=t.device)].cpu().numpy()
+
+
+def _set_blocks(grid, name: str, buf: np.ndarray, values) -> None:
+    """Write ``values`` (array or scalar) into attribute ``name`` of the blocks at ``buf``."""
+    t = grid.attribute(name)
+    idx = np.ascontiguousarray(buf, dtype=np.int64)
+    if _is_cpu(t):
+        t.numpy()[idx] = values
+        return
+    o3c = _o3d().core
+    ti = o3c.Tensor(idx, device=t.device)
+    if np.isscalar(values):
+        t[ti] = float(values)
+    else:
+        t[ti] = o3c.Tensor(np.ascontiguousarray(values, dtype=np.float32), device=t.device)
+
+
 def _atomic_write_bytes(path: Path, write) -> None:
     """Call write(fileobj) on a temp file next to path, then rename it onto path."""
     path = Path(path)
@@ -199,6 +228,8 @@ class TsdfMap:
         self.config.validate()
         self._device = _resolve_device(self.config.device)
         self._attrs = ("tsdf", "weight", "color")
+        # Use the device-generic voxel update on CPU too (tests exercise the CUDA code path).
+        self._tensor_update = False
         self._vbg = self._new_grid(self.config.initial_block_count)
         self._num_integrated = 0
         # Rolling mode: surface pieces of the blocks dropped so far.
@@ -279,16 +310,7 @@ class TsdfMap:
 
     def _values_np(self, name: str, buf: np.ndarray) -> np.ndarray:
         """Copies of one attribute's values for the blocks at buffer indices ``buf``."""
-        o3c = self._o3c
-        t = self._vbg.attribute(name)
-        idx = o3c.Tensor(np.ascontiguousarray(buf, dtype=np.int64), device=self._device)
-        return t[idx].cpu().numpy().copy()
-
-    def _set_values(self, name: str, buf: np.ndarray, values: np.ndarray) -> None:
-        o3c = self._o3c
-        t = self._vbg.attribute(name)
-        idx = o3c.Tensor(np.ascontiguousarray(buf, dtype=np.int64), device=self._device)
-        t[idx] = o3c.Tensor(np.ascontiguousarray(values, dtype=np.float32), device=self._device)
+        return _get_blocks(self._vbg, name, buf)
 
     # ---------------------------------------------------------------- integration
 
@@ -385,33 +407,45 @@ class TsdfMap:
         o3c = self._o3c
         cfg = self.config
         H, W = depth.shape
+        r = int(cfg.block_resolution)
+        r3 = r ** 3
+        vs = float(cfg.voxel_size)
         hm = self._vbg.hashmap()
         hm.activate(blocks)
         buf, _ = hm.find(blocks)
-        coords, flat = self._vbg.voxel_coordinates_and_flattened_indices(buf.to(o3c.int32))
-        P = coords.cpu().numpy()
-        flat = flat.cpu().numpy().reshape(-1)
-        R = cam_from_world[:3, :3].astype(np.float32)
-        t = cam_from_world[:3, 3].astype(np.float32)
-        Pc = P @ R.T
-        Pc += t
-        z = Pc[:, 2]
-        front = z > 1e-6
-        Pc, z, flat = Pc[front], z[front], flat[front]
-        u = Pc[:, 0] * (np.float32(calib.fx) / z) + np.float32(calib.cx)
-        v = Pc[:, 1] * (np.float32(calib.fy) / z) + np.float32(calib.cy)
+        buf = buf.to(o3c.int64).cpu().numpy().reshape(-1)
+        keys = blocks.cpu().numpy().astype(np.float64)
+        R = cam_from_world[:3, :3]
+        t = cam_from_world[:3, 3]
+        # Camera coordinates of every voxel as block origin + in-block offset (both small
+        # products), laid out (block, z*r*r + y*r + x) like the attribute buffers.
+        base = (keys * (r * vs)) @ R.T + t
+        zz, yy, xx = np.meshgrid(np.arange(r), np.arange(r), np.arange(r), indexing="ij")
+        local = np.stack([xx.ravel(), yy.ravel(), zz.ravel()], 1) * vs
+        off = local @ R.T
+        X, Y, Z = ((base[:, None, k] + off[None, :, k]).astype(np.float32).ravel()
+                   for k in range(3))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            inv_z = np.float32(1.0) / Z
+        u = X * inv_z
+        u *= np.float32(calib.fx)
+        u += np.float32(calib.cx)
+        v = Y * inv_z
+        v *= np.float32(calib.fy)
+        v += np.float32(calib.cy)
         # The nearest pixel centre, within the same bounds as the built-in path (which tests
         # the half-pixel-shifted coordinate against [0, size - 1]).
-        inside = (u >= -0.5) & (u <= W - 1.5) & (v >= -0.5) & (v <= H - 1.5)
-        pix = np.rint(v[inside]).astype(np.int64) * W + np.rint(u[inside]).astype(np.int64)
-        z, flat = z[inside], flat[inside]
+        ok = (Z > 1e-6) & (u >= -0.5) & (u <= W - 1.5) & (v >= -0.5) & (v <= H - 1.5)
+        sel = np.flatnonzero(ok)
+        pix = np.rint(v[sel]).astype(np.int64) * W + np.rint(u[sel]).astype(np.int64)
         d = depth.reshape(-1)[pix]
         trunc = np.float32(cfg.trunc_voxels * cfg.voxel_size)
-        sdf = d - z
+        sdf = d - Z[sel]
         use = (d > 0) & (sdf >= -trunc)
-        pix, sdf, idx = pix[use], sdf[use], flat[use]
-        if idx.size == 0:
+        sel, pix, sdf = sel[use], pix[use], sdf[use]
+        if sel.size == 0:
             return
+        idx = buf[sel // r3] * r3 + sel % r3
         obs_tsdf = np.minimum(sdf / trunc, np.float32(1.0))
         w_px = np.ones(H * W, np.float32) if weight is None else weight.reshape(-1)
         stereo = self._observation_weight(depth, calib)
@@ -420,28 +454,39 @@ class TsdfMap:
         w_obs = w_px[pix].astype(np.float32)
         obs_rgb = color.reshape(-1, 3)[pix].astype(np.float32)
 
-        if self._device.get_type() == o3c.Device.DeviceType.CPU:
-            ts = self._flat("tsdf").numpy()[:, 0]
-            wt = self._flat("weight").numpy()[:, 0]
-            cl = self._flat("color").numpy()
-            w_new = wt[idx] + w_obs
-            a = w_obs / w_new
-            ts[idx] += (obs_tsdf - ts[idx]) * a
-            cl[idx] += (obs_rgb - cl[idx]) * a[:, None]
-            wt[idx] = w_new
+        if self._device.get_type() == o3c.Device.DeviceType.CPU and not self._tensor_update:
+            self._update_numpy(idx, obs_tsdf, w_obs, obs_rgb)
         else:
-            # Device tensors: gather, update on the host, scatter back.
-            dev = self._device
-            ti = o3c.Tensor(idx.astype(np.int64), device=dev)
-            ts_t, wt_t, cl_t = self._flat("tsdf"), self._flat("weight"), self._flat("color")
-            w_new = wt_t[ti].cpu().numpy()[:, 0] + w_obs
-            a = w_obs / w_new
-            ts_old = ts_t[ti].cpu().numpy()[:, 0]
-            cl_old = cl_t[ti].cpu().numpy()
-            ts_t[ti] = o3c.Tensor((ts_old + (obs_tsdf - ts_old) * a)[:, None], device=dev)
-            cl_t[ti] = o3c.Tensor((cl_old + (obs_rgb - cl_old) * a[:, None]).astype(np.float32),
-                                  device=dev)
-            wt_t[ti] = o3c.Tensor(w_new[:, None].astype(np.float32), device=dev)
+            self._update_tensor(idx, obs_tsdf, w_obs, obs_rgb)
+
+    # Weighted running averages, in place. The numpy version works on views of CPU buffers;
+    # the tensor version gathers and scatters through Open3D indexing (any device).
+
+    def _update_numpy(self, idx, obs_tsdf, w_obs, obs_rgb) -> None:
+        ts = self._flat("tsdf").numpy()[:, 0]
+        wt = self._flat("weight").numpy()[:, 0]
+        cl = self._flat("color").numpy()
+        w_new = wt[idx] + w_obs
+        a = w_obs / w_new
+        ts[idx] += (obs_tsdf - ts[idx]) * a
+        cl[idx] += (obs_rgb - cl[idx]) * a[:, None]
+        wt[idx] = w_new
+
+    def _update_tensor(self, idx, obs_tsdf, w_obs, obs_rgb) -> None:
+        o3c = self._o3c
+        dev = self._device
+        ti = o3c.Tensor(np.ascontiguousarray(idx, dtype=np.int64), device=dev)
+        ts_t, wt_t, cl_t = self._flat("tsdf"), self._flat("weight"), self._flat("color")
+        w_new = wt_t[ti].cpu().numpy()[:, 0] + w_obs
+        a = w_obs / w_new
+        ts_old = ts_t[ti].cpu().numpy()[:, 0]
+        cl_old = cl_t[ti].cpu().numpy()
+        ts_t[ti] = o3c.Tensor(np.ascontiguousarray((ts_old + (obs_tsdf - ts_old) * a)[:, None],
+                                                   dtype=np.float32), device=dev)
+        cl_t[ti] = o3c.Tensor(np.ascontiguousarray(cl_old + (obs_rgb - cl_old) * a[:, None],
+                                                   dtype=np.float32), device=dev)
+        wt_t[ti] = o3c.Tensor(np.ascontiguousarray(w_new[:, None], dtype=np.float32),
+                              device=dev)
 
     # ---------------------------------------------------------------- rolling mode
 
@@ -483,9 +528,7 @@ class TsdfMap:
         sbuf, _ = shm.find(kt)
         sbuf_np = sbuf.to(o3c.int64).cpu().numpy()
         for name in self._attrs:
-            vals = self._values_np(name, buf[sel])
-            t = scratch.attribute(name)
-            t[o3c.Tensor(sbuf_np, device=self._device)] = o3c.Tensor(vals, device=self._device)
+            _set_blocks(scratch, name, sbuf_np, self._values_np(name, buf[sel]))
 
         def in_drop(vox: np.ndarray) -> np.ndarray:
             b = np.floor_divide(vox, r)
@@ -524,8 +567,7 @@ class TsdfMap:
         # Zero the freed buffers: the hash map hands them out again without clearing them.
         dbuf = buf[drop]
         for name in self._attrs:
-            t = self._vbg.attribute(name)
-            t[o3c.Tensor(dbuf, device=self._device)] = 0.0
+            _set_blocks(self._vbg, name, dbuf, 0.0)
         self._vbg.hashmap().erase(o3c.Tensor(np.ascontiguousarray(drop_keys),
                                              device=self._device))
 
@@ -664,11 +706,9 @@ class TsdfMap:
             kt = o3c.Tensor(keys, device=tsdf._device)
             hm.activate(kt)
             buf, _ = hm.find(kt)
-            bi = buf.to(o3c.int64)
+            bi = buf.to(o3c.int64).cpu().numpy()
             for name in tsdf._attrs:
-                t = tsdf._vbg.attribute(name)
-                t[bi] = o3c.Tensor(np.ascontiguousarray(data[f"attr_{name}"], np.float32),
-                                   device=tsdf._device)
+                _set_blocks(tsdf._vbg, name, bi, data[f"attr_{name}"])
         tsdf._num_integrated = int(data.get("num_integrated", 0))
         if "kept_points" in data:
             tsdf._kept_points = [PointCloud(data["kept_points"].astype(np.float32),

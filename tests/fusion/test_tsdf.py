@@ -267,3 +267,18 @@ def test_import_is_light():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          timeout=60)
     assert out.stdout.strip() == "False", out.stderr
+
+
+def test_device_generic_update_matches_numpy_update(small_calib, wall_world):
+    """The tensor-indexing update (the one CUDA grids use) equals the numpy-view one."""
+    poses = orbit_poses(3)
+    a = TsdfMap(TsdfConfig(weighting="stereo"))
+    b = TsdfMap(TsdfConfig(weighting="stereo"))
+    b._tensor_update = True
+    _integrate(a, wall_world, small_calib, poses)
+    _integrate(b, wall_world, small_calib, poses)
+    sa, sb = _grid_state(a), _grid_state(b)
+    assert np.array_equal(sa["keys"], sb["keys"])
+    for f in ("tsdf", "weight", "color"):
+        assert np.allclose(sa[f], sb[f], atol=1e-5), f
+    assert sa["weight"].max() > 0
