@@ -98,23 +98,36 @@ class SyntheticConfig:
         if self.scene not in SCENES:
             raise ConfigError(f"synthetic scene {self.scene!r} is unknown: expected one of "
                               f"{', '.join(SCENES)}")
-        if int(self.frames) != self.frames or self.frames < 1:
+        if not _is_int(self.frames) or self.frames < 1:
             raise ConfigError(f"synthetic frames={self.frames!r}: expected an integer >= 1")
         for name in ("height", "width"):
             v = getattr(self, name)
-            if v is not None and (int(v) != v or v < MIN_SIZE):
+            if v is not None and (not _is_int(v) or v < MIN_SIZE):
                 raise ConfigError(f"synthetic {name}={v!r}: expected an integer >= {MIN_SIZE} "
                                   "(or None for the scene default)")
+        for name in ("noise_std", "exposure_gain_right", "fps"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float, np.number)):
+                raise ConfigError(f"synthetic {name}={v!r}: expected a number")
         if not (self.noise_std >= 0 and math.isfinite(self.noise_std)):
             raise ConfigError(f"synthetic noise_std={self.noise_std!r}: expected a finite "
                               "value >= 0")
         if not (self.exposure_gain_right > 0 and math.isfinite(self.exposure_gain_right)):
             raise ConfigError(f"synthetic exposure_gain_right={self.exposure_gain_right!r}: "
                               "expected a finite value > 0")
-        if int(self.threads) != self.threads or self.threads < 1:
+        if not _is_int(self.threads) or self.threads < 1:
             raise ConfigError(f"synthetic threads={self.threads!r}: expected an integer >= 1")
         if not (self.fps > 0 and math.isfinite(self.fps)):
             raise ConfigError(f"synthetic fps={self.fps!r}: expected a finite value > 0")
+
+
+def _is_int(v) -> bool:
+    """An integer value (int, numpy integer or integral float), not a bool."""
+    if isinstance(v, bool):
+        return False
+    if isinstance(v, (int, np.integer)):
+        return True
+    return isinstance(v, (float, np.floating)) and math.isfinite(v) and float(v).is_integer()
 
 
 def default_calib(scene: str) -> StereoCalib:
@@ -371,7 +384,7 @@ class SyntheticScene:
                               tuple(d["extent"]))
 
     # ----------------------------------------------------------------- distances
-    def surface_distance(self, points: np.ndarray, chunk: int = 65536) -> np.ndarray:
+    def surface_distance(self, points: np.ndarray, chunk: int = 4096) -> np.ndarray:
         """Exact unsigned distance (m) from Nx3 sequence-world points to the nearest static
         surface (union of the static primitives, backdrop included, moving objects excluded)."""
         P = np.asarray(points, np.float64).reshape(-1, 3)
@@ -393,7 +406,8 @@ class SyntheticScene:
         """Triangle mesh of the static primitives in the sequence world.
 
         Returns ``(vertices Nx3 float64, triangles Mx3 int32, colors Nx3 uint8)``; colours are
-        the material base colours under the scene light. Boxes are exact, cylinders and
+        the unlit material base colours (asphalt, sidewalk or grass by region on the street
+        ground), each face owning its vertices. Boxes are exact, cylinders and
         spheres tessellated with ``segments`` around, the ground a grid of ``ground_cell``
         metres over the scene extent. The far backdrop is left out unless asked for.
         """
@@ -908,38 +922,38 @@ def _ray_box(o, h, dl, inner):
 
 
 def _ray_sphere(o, r, dl):
-    """Sphere of radius r at the local origin (o, r per primitive or per ray)."""
-    # |o + t d|^2 = r^2 -> a t^2 + 2 b t + c = 0
+    """Sphere of radius r at the local origin (o, r per primitive or per ray).
+
+    Solved from the ray's closest approach to the centre, which keeps float32 exact to a few
+    micrometres where the textbook discriminant b^2 - ac cancels catastrophically."""
     a = dl[0] * dl[0] + dl[1] * dl[1] + dl[2] * dl[2]
-    b = dl[0] * o[..., 0] + dl[1] * o[..., 1] + dl[2] * o[..., 2]
-    c = (o * o).sum(axis=-1) - r * r
-    disc = b * b - a * c
-    ok = disc >= 0
-    np.maximum(disc, 0, out=disc)
-    sq = np.sqrt(disc, out=disc)
-    sq += b
-    np.negative(sq, out=sq)
-    sq /= a
-    return np.where(ok, sq, np.float32(np.inf))
+    tc = dl[0] * o[..., 0] + dl[1] * o[..., 1] + dl[2] * o[..., 2]
+    tc /= a
+    np.negative(tc, out=tc)
+    h2 = r * r - (o[..., 0] + tc * dl[0]) ** 2 - (o[..., 1] + tc * dl[1]) ** 2 \
+        - (o[..., 2] + tc * dl[2]) ** 2
+    ok = h2 >= 0
+    np.maximum(h2, 0, out=h2)
+    h2 /= a
+    tc -= np.sqrt(h2, out=h2)
+    return np.where(ok, tc, np.float32(np.inf))
 
 
 def _ray_cyl(o, r, hh, dl, inner):
     """Capped cylinder along local z; ``inner``: the camera is inside, take the exit.
-    o, r, hh are one primitive's or per ray."""
+    o, r, hh are one primitive's or per ray. The side is solved from the closest approach
+    to the axis (see :func:`_ray_sphere`)."""
     o0, o1, o2 = o[..., 0], o[..., 1], o[..., 2]
     a = dl[0] * dl[0] + dl[1] * dl[1]
-    b = dl[0] * o0 + dl[1] * o1
-    c = o0 * o0 + o1 * o1 - r * r
-    disc = b * b - a * c
-    ok = disc >= 0
-    np.maximum(disc, 0, out=disc)
-    sq = np.sqrt(disc, out=disc)
-    if inner:
-        sq -= b
-    else:
-        sq += b
-        np.negative(sq, out=sq)
-    ts = np.divide(sq, a, out=sq)
+    tc = dl[0] * o0 + dl[1] * o1
+    tc /= a
+    np.negative(tc, out=tc)
+    h2 = r * r - (o0 + tc * dl[0]) ** 2 - (o1 + tc * dl[1]) ** 2
+    ok = h2 >= 0
+    np.maximum(h2, 0, out=h2)
+    h2 /= a
+    sq = np.sqrt(h2, out=h2)
+    ts = tc + sq if inner else tc - sq
     zs = dl[2] * ts
     zs += o2
     ok &= np.abs(zs, out=zs) <= hh
@@ -1251,6 +1265,7 @@ class _World:
     """A generated scene plus its camera trajectory and moving objects (internal frame W)."""
 
     def __init__(self, scene_name: str, seed: int, frames: int, fps: float, dynamic: bool):
+        self.seed = seed
         self.rng = np.random.default_rng([seed, 1])
         self.frames, self.fps = frames, fps
         self.duration = max(frames - 1, 0) / fps
@@ -1276,7 +1291,11 @@ class _World:
                                         float(rng.uniform(0, 2 * np.pi))))
         speed = float(rng.uniform(8.0, 12.0))
         self.speed = speed
-        length = speed * self.duration * 1.15 + 20.0
+        # The world is generated for a length rounded up to whole 500 m blocks, each kind of
+        # object from its own random stream, so sequences of different lengths share their
+        # frames: frame i of a 20-frame and of a 200-frame sequence are the same bytes.
+        length = _STREET_BLOCK * math.ceil((speed * self.duration * 1.15 + 20.0) / _STREET_BLOCK)
+        t_max = (length - 20.0) / (speed * 1.15)
         self.table = road.arc_table(-120.0, length + 400.0)
         self.s0 = 100.0  # arc length of the start (the table starts 120 m behind y = 0)
         self.lat_ego = 1.75
@@ -1318,8 +1337,12 @@ class _World:
             pos, psi = road.frame_at(np.array([s]), lat, self.table)
             return np.array([pos[0, 0], pos[0, 1], z]), -float(psi[0]) + yaw_off
 
+        def stream(kind, side):
+            return np.random.default_rng([self.seed, 100 + 10 * kind + (side > 0)])
+
         for side in (-1.0, 1.0):
             # buildings: a row of boxes with gaps, facing the road
+            rng = stream(0, side)
             s = self.s0 - 50.0 + rng.uniform(0, 8)
             while s < s_end + 200.0:
                 w = rng.uniform(8, 24)
@@ -1332,6 +1355,7 @@ class _World:
                 b.box(c, (w / 2, d / 2, h / 2), mats, yaw=yaw + np.pi / 2)
                 s += w + (rng.uniform(2, 10) if rng.random() < 0.45 else rng.uniform(0.3, 1))
             # poles
+            rng = stream(1, side)
             s = self.s0 - 30.0 + rng.uniform(0, 10)
             while s < s_end + 150.0:
                 hgt = rng.uniform(5, 8)
@@ -1342,6 +1366,7 @@ class _World:
                     b.sphere(c + np.array([0, 0, hgt / 2 + 0.2]), 0.25, metal)
                 s += rng.uniform(14, 26)
             # trees on the sidewalk
+            rng = stream(2, side)
             s = self.s0 - 30.0 + rng.uniform(0, 12)
             while s < s_end + 150.0:
                 trunk_h = rng.uniform(2.0, 3.2)
@@ -1351,6 +1376,7 @@ class _World:
                 b.sphere(c + np.array([0, 0, trunk_h / 2 + crown * 0.8]), crown, leaves)
                 s += rng.uniform(12, 30)
             # parked cars in the parking strip
+            rng = stream(3, side)
             s = self.s0 - 20.0 + rng.uniform(0, 10)
             while s < s_end + 150.0:
                 if rng.random() < 0.55:
@@ -1358,6 +1384,7 @@ class _World:
                     self._car(b, place, s, side * 4.3, col, glass)
                 s += rng.uniform(5.5, 12)
             # sculptures: spheres and columns on the sidewalk
+            rng = stream(4, side)
             s = self.s0 - 10.0 + rng.uniform(0, 20)
             while s < s_end + 150.0:
                 lat = side * rng.uniform(road.kerb + 1.2, road.sidewalk - 0.5)
@@ -1374,6 +1401,8 @@ class _World:
         if dynamic:
             # a car ahead in the ego lane whose gap opens and closes (so it stays in view of
             # long sequences), and oncoming cars in the other lane every few seconds
+            rng = stream(5, 1.0)
+
             def car_parts():
                 cb = _Builder()
                 self._car(cb, lambda s_, lat_, z_: (np.array([0.0, 0.0, z_]), 0.0), 0.0, 0.0,
@@ -1390,8 +1419,8 @@ class _World:
                 return s0 + speed * t + gap0 + gap_amp * math.sin(w_gap * t + ph_gap)
 
             self.dyn.append(_DynamicObject(car_parts(), self._road_mover(lead_s, 1.75, False)))
-            meet = min(self.duration, 4.0) * 0.6
-            while meet <= self.duration + 6.0:
+            meet = 2.4
+            while meet <= t_max + 6.0:
                 v_onc = rng.uniform(8, 12)
                 s_meet = s0 + speed * meet
 
@@ -1540,6 +1569,9 @@ class _World:
                                     q.face_mat.copy(), q.dynamic.copy()))
         return Primitives.concat(parts), len(self.statics)
 
+
+_STREET_BLOCK = 500.0
+"""The street world is generated in whole blocks of this many metres of road."""
 
 _CAM_AXES = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
 """W_from_cam of a level camera looking along +y (cam x = east, cam y = down, cam z = north)."""

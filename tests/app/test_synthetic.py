@@ -68,8 +68,10 @@ def test_protocol_and_sizes(street):
 
 
 @pytest.mark.parametrize("bad", [dict(height=50), dict(width=0), dict(width=95.5),
-                                 dict(scene="moon"), dict(frames=0), dict(fps=-1.0),
-                                 dict(noise_std=-1.0), dict(exposure_gain_right=0.0)])
+                                 dict(width="wide"), dict(height=float("nan")),
+                                 dict(scene="moon"), dict(frames=0), dict(frames=None),
+                                 dict(fps=-1.0), dict(fps="fast"), dict(noise_std=-1.0),
+                                 dict(exposure_gain_right=0.0), dict(threads=0)])
 def test_invalid_config_names_the_value(bad):
     with pytest.raises(ConfigError) as e:
         make_synthetic(SyntheticConfig(**{"frames": 2, **bad}))
@@ -195,7 +197,7 @@ def test_surface_distance_zero_on_visible_surface(street, handheld):
         pts = seq.visible_surface_samples(frames=[0, 6], stride=6)
         assert len(pts) > 200
         d = seq.scene.surface_distance(pts)
-        assert np.percentile(d, 99) < 1e-3 and d.max() < 5e-3
+        assert np.percentile(d, 99) < 2e-5 and d.max() < 1e-4  # float32 depth, micrometres
         # moving away from the surface along the view ray is measured
         assert np.median(seq.scene.surface_distance(pts * 1.02)) > 1e-3
 
@@ -323,3 +325,13 @@ def test_renders_in_a_forked_child_after_the_parent_rendered():
         assert q.get(timeout=60) == expected
     finally:
         p.join(10)
+
+
+@pytest.mark.parametrize("scene", ["street", "handheld"])
+def test_frames_do_not_depend_on_sequence_length(scene):
+    short = make_synthetic(scene=scene, frames=4, height=96, width=160, seed=11)
+    long = make_synthetic(scene=scene, frames=40, height=96, width=160, seed=11)
+    a, b = short[3], long[3]
+    assert a.left.tobytes() == b.left.tobytes() and a.right.tobytes() == b.right.tobytes()
+    np.testing.assert_array_equal(a.gt_disparity, b.gt_disparity)
+    np.testing.assert_allclose(short.gt_poses(), long.gt_poses()[:4], atol=1e-12)
