@@ -136,7 +136,7 @@ class RerunConfig:
     """JPEG quality (1-100) of the logged left image and disparity map; None logs them raw."""
 
     max_depth_m: float = 80.0
-    """Upper end of the depth colour map; deeper pixels are logged as invalid."""
+    """Upper end of the depth colour map, at most 255; deeper pixels are logged as invalid."""
 
     max_trajectory_points: int = 2000
     """Each frame re-logs the whole path; older points are thinned beyond this many so the cost
@@ -145,8 +145,9 @@ class RerunConfig:
     connect_timeout_s: float = 2.0
     """Connect/spawn mode: how long to wait for the viewer's port to answer before giving up."""
 
-    announce: bool = True
-    """Serve mode: print the web viewer URL to stderr once it is up."""
+    announce: bool = False
+    """Serve mode: also print the web viewer URL to stderr (it is always logged and exposed
+    as ``viewer.web_url``, which the app prints)."""
 
     def validate(self) -> RerunConfig:
         """Raise ConfigError naming the first invalid field; return self."""
@@ -174,8 +175,9 @@ class RerunConfig:
             raise ConfigError(
                 f"viewer max_trajectory_points {self.max_trajectory_points} must be >= 2"
             )
-        if self.max_depth_m <= 0:
-            raise ConfigError(f"viewer max_depth_m {self.max_depth_m} must be > 0")
+        if not 0 < self.max_depth_m <= 255:
+            # Depth is logged as uint16 in 1/256 m.
+            raise ConfigError(f"viewer max_depth_m {self.max_depth_m} must be in (0, 255]")
         if self.connect_timeout_s <= 0:
             raise ConfigError(f"viewer connect_timeout_s {self.connect_timeout_s} must be > 0")
         return self

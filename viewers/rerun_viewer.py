@@ -182,6 +182,14 @@ def _as_rgb_u8(colors: np.ndarray | None, n: int) -> np.ndarray | None:
     return colors
 
 
+def _as_float(value: Any) -> float | None:
+    """``value`` as a float, or None for None and anything not a number (skipped, not fatal)."""
+    try:
+        return float(value)
+    except (TypeError, ValueError):
+        return None
+
+
 def _flatten(metrics: dict, prefix: str = "") -> list[tuple[str, Any]]:
     rows: list[tuple[str, Any]] = []
     for key, value in metrics.items():
@@ -476,10 +484,13 @@ class RerunViewer:
 
         rec.log(paths.POSE_VALID, rr.Scalars(1.0 if pose.valid else 0.0))
         for stage, ms in timings_ms.items():
-            rec.log(paths.timing_path(stage), rr.Scalars(float(ms)))
-        if pose_error:
-            for name, value in pose_error.items():
-                rec.log(paths.pose_error_path(name), rr.Scalars(float(value)))
+            value = _as_float(ms)
+            if value is not None:
+                rec.log(paths.timing_path(stage), rr.Scalars(value))
+        for name, err in (pose_error or {}).items():
+            value = _as_float(err)
+            if value is not None:
+                rec.log(paths.pose_error_path(name), rr.Scalars(value))
 
     def log_map(self, points: np.ndarray, colors: np.ndarray, frame_index: int) -> None:
         """Log the fused cloud at ``frame_index`` (thinned to ``max_map_points``)."""

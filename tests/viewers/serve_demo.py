@@ -29,7 +29,7 @@ def main() -> int:
 
     calib = make_calib(192, 64)
     cfg = RerunConfig(mode="serve", grpc_port=args.grpc_port, web_port=args.web_port,
-                      image_scale=1.0, depth_scale=1.0, announce=False)
+                      image_scale=1.0, depth_scale=1.0)
     viewer = RerunViewer(cfg, calib, recording_name="browser test")
     signal.signal(signal.SIGTERM, lambda *_: (viewer.close(), sys.exit(0)))
     for i in range(args.frames):

@@ -27,7 +27,8 @@ def recording(tmp_path, calib):
     inputs = [make_frame(i, calib, with_gt=True) for i in range(N_FRAMES)]
     with RerunViewer(cfg, calib, recording_name="test") as viewer:
         for i, (frame, depth, pose) in enumerate(inputs):
-            viewer.log_frame(frame, depth, pose, {"depth": 10.0 + i, "pose estimate": 2.0 * i},
+            viewer.log_frame(frame, depth, pose,
+                             {"depth": 10.0 + i, "pose estimate": 2.0 * i, "skipped": None},
                              {"translation_m": 0.01 * i})
             if i == 2:
                 pts = np.arange(300, dtype=np.float32).reshape(100, 3)
@@ -48,6 +49,7 @@ def test_entities_and_counts(recording):
                 paths.MAP_MESH, paths.METRICS, paths.POSE_VALID, "timings/depth",
                 "timings/pose_estimate", "pose_error/translation_m"}
     assert expected <= set(rows)
+    assert "timings/skipped" not in rows  # a non-number is dropped, not fatal
     for entity in (paths.LEFT_IMAGE, paths.DEPTH_IMAGE, paths.DISPARITY_IMAGE, paths.CAMERA,
                    paths.POSE_VALID, "timings/depth"):
         assert [r["frame"] for r in rows[entity]] == list(range(N_FRAMES)), entity
@@ -187,7 +189,8 @@ def test_save_errors(tmp_path, calib):
 
 @pytest.mark.parametrize("field,value", [("mode", "window"), ("image_scale", 0.0),
                                          ("depth_scale", 1.5), ("jpeg_quality", 0),
-                                         ("grpc_port", 70000), ("max_map_points", 0)])
+                                         ("grpc_port", 70000), ("max_map_points", 0),
+                                         ("max_depth_m", 300.0)])
 def test_config_validation(field, value):
     cfg = RerunConfig(path="x.rrd", **{field: value})
     with pytest.raises(ConfigError, match=field if field != "mode" else "window"):
