@@ -1003,14 +1003,25 @@ def _shade(scene: SyntheticScene, prims: Primitives, hits: _Hits, w_from_cam, ca
     primitive order, ``order`` gives each one's flat pixel index.
 
     Pixels are processed in primitive order (one sort), so every per-primitive step works on
-    contiguous slices; the caller scatters the final 8-bit pixels back to image order.
+    contiguous slices; primitives are ranked by their main surface pattern first, so the
+    texture blocks rarely mix patterns. The caller scatters the final 8-bit pixels back to
+    image order.
     """
     H, W = hits.t.shape
     n = H * W
+    P = len(prims)
     pid = hits.pid.reshape(-1)
-    order = np.argsort(pid.astype(np.int16), kind="stable")
-    counts = np.bincount(pid, minlength=len(prims))
-    starts = np.concatenate([[0], np.cumsum(counts)])
+    pat0 = scene.materials.pattern[prims.face_mat[:, 0]]
+    prim_order = np.lexsort((np.arange(P), pat0))
+    rank = np.empty(P, np.int16 if P < 32768 else np.int32)
+    rank[prim_order] = np.arange(P)
+    key = rank[pid]
+    order = np.argsort(key, kind="stable")  # radix sort for 16-bit keys
+    counts_r = np.bincount(key, minlength=P)
+    starts_r = np.concatenate([[0], np.cumsum(counts_r)])
+    counts = np.empty(P, np.int64)
+    counts[prim_order] = counts_r
+    starts = starts_r[rank]  # first sorted position of each primitive id
     t = hits.t.reshape(-1)[order]
     du_full, dv_full = _ray_grid(calib)
     du, dv = du_full[order], dv_full[order]
@@ -1041,8 +1052,9 @@ def _shade(scene: SyntheticScene, prims: Primitives, hits: _Hits, w_from_cam, ca
     # ones batched per kind with per-pixel parameters, to keep the call count low
     small = counts < _SMALL
     for i in np.nonzero(counts >= _SMALL)[0]:
-        for a0 in range(starts[i], starts[i + 1], _CHUNK):
-            sl = slice(a0, min(a0 + _CHUNK, starts[i + 1]))
+        end = starts[i] + counts[i]
+        for a0 in range(starts[i], end, _CHUNK):
+            sl = slice(a0, min(a0 + _CHUNK, end))
             _shade_primitive(prims.kind[i], rot[i], cen[i], size[i], prims.face_mat[i],
                              X[sl], Y[sl], Z[sl], rig, L, light, shade[sl], cosang[sl], mat[sl],
                              ca[sl], cb[sl])
