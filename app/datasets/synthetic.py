@@ -983,10 +983,6 @@ def _ray_cyl(o, r, hh, dl, inner):
     return out
 
 
-def _ray_plane(o, dl):
-    return -o[2] / dl[2]
-
-
 # ------------------------------------------------------------------------------ shading
 
 
