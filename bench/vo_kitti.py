@@ -76,23 +76,87 @@ def oxts_heading_check(drive: Path, n: int) -> tuple[float, float]:
     return float(diff.mean()), float(np.abs(diff).max())
 
 
-def plot_topview(est: np.ndarray, gt: np.ndarray, path: Path, title: str) -> None:
+def cam_from_velo(drive: Path) -> np.ndarray:
+    """Left colour camera (image_02) from Velodyne, from the drive's calibration files."""
+    from tsmap.app.datasets.base import read_calib_txt
+
+    root = drive.parent
+    v2c = read_calib_txt(root / "calib_velo_to_cam.txt")
+    c2c = read_calib_txt(root / "calib_cam_to_cam.txt")
+    cam0_from_velo = np.eye(4)
+    cam0_from_velo[:3, :3] = v2c["R"].reshape(3, 3)
+    cam0_from_velo[:3, 3] = v2c["T"]
+    rect_from_cam0 = np.eye(4)
+    rect_from_cam0[:3, :3] = c2c["R_rect_00"].reshape(3, 3)
+    P2 = c2c["P_rect_02"].reshape(3, 4)
+    cam2_from_rect = np.eye(4)
+    cam2_from_rect[:3, 3] = np.linalg.solve(P2[:, :3], P2[:, 3])  # P2 = K [I | t]
+    return cam2_from_rect @ rect_from_cam0 @ cam0_from_velo
+
+
+def lidar_icp_trajectory(drive: Path, init: np.ndarray, frames: list[int]) -> np.ndarray:
+    """world_from_cam at ``frames`` by chaining point-to-plane ICP of their Velodyne scans.
+
+    An independent reference: ICP starts from ``init``'s relative motions (pass the OXTS
+    ground truth, so nothing of the VO leaks in) and refines them at 1.0, 0.5 and 0.25 m
+    correspondence distances on 0.25 m voxels of the 3-60 m returns.
+    """
+    import open3d as o3d
+    from tsmap.app.datasets.kitti_raw import read_velodyne_bin
+    from tsmap.core.geometry import invert
+
+    C = cam_from_velo(drive)
+    reg = o3d.pipelines.registration
+
+    def cloud(i):
+        p = read_velodyne_bin(drive / "velodyne_points" / "data" / f"{i:010d}.bin")[:, :3]
+        r = np.linalg.norm(p, axis=1)
+        pc = o3d.geometry.PointCloud(
+            o3d.utility.Vector3dVector(p[(r > 3) & (r < 60)].astype(np.float64)))
+        pc = pc.voxel_down_sample(0.25)
+        pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=1.0, max_nn=30))
+        return pc
+
+    clouds = [cloud(i) for i in frames]
+    out = [np.eye(4)]
+    for k in range(1, len(frames)):
+        a, b = frames[k - 1], frames[k]
+        T = invert(C) @ (invert(init[a]) @ init[b]) @ C  # velo_a from velo_b
+        for dist in (1.0, 0.5, 0.25):
+            T = reg.registration_icp(clouds[k], clouds[k - 1], dist, T,
+                                     reg.TransformationEstimationPointToPlane(),
+                                     reg.ICPConvergenceCriteria(max_iteration=50)
+                                     ).transformation
+        out.append(out[-1] @ C @ T @ invert(C))
+    return np.stack(out)
+
+
+def plot_topview(est: np.ndarray, gt: np.ndarray, path: Path, title: str,
+                 lidar: tuple[list[int], np.ndarray] | None = None) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6, 6))
-    ax.plot(gt[:, 0, 3], gt[:, 2, 3], "k-", lw=2, label="ground truth (OXTS)")
-    ax.plot(est[:, 0, 3], est[:, 2, 3], "r--", lw=1.5, label="StereoVO")
-    ax.plot(gt[-1, 0, 3], gt[-1, 2, 3], "ko")
-    ax.plot(est[-1, 0, 3], est[-1, 2, 3], "ro")
-    ax.set_xlabel("x (m, right)")
-    ax.set_ylabel("z (m, forward)")
-    ax.set_aspect("equal", adjustable="datalim")
-    ax.grid(True, alpha=0.3)
-    ax.legend()
-    ax.set_title(title)
+    # Left: the x-z plane to scale. Right: the same with x stretched, where the metre-level
+    # lateral differences show.
+    fig, axes = plt.subplots(1, 2, figsize=(11, 6), gridspec_kw={"width_ratios": [1, 1]})
+    for ax, equal in zip(axes, (True, False), strict=True):
+        ax.plot(gt[:, 0, 3], gt[:, 2, 3], "k-", lw=2, label="ground truth (OXTS)")
+        ax.plot(est[:, 0, 3], est[:, 2, 3], "r--", lw=1.5, label="StereoVO")
+        if lidar is not None:
+            ax.plot(lidar[1][:, 0, 3], lidar[1][:, 2, 3], "b^", ms=6, mfc="none",
+                    label="Velodyne ICP (every 5th frame)")
+        ax.plot(gt[-1, 0, 3], gt[-1, 2, 3], "ko")
+        ax.plot(est[-1, 0, 3], est[-1, 2, 3], "ro")
+        ax.set_xlabel("x (m, right)")
+        ax.set_ylabel("z (m, forward)")
+        if equal:
+            ax.set_aspect("equal", adjustable="datalim")
+        ax.grid(True, alpha=0.3)
+    axes[0].legend(loc="lower right", fontsize=8)
+    axes[0].set_title(title, fontsize=9)
+    axes[1].set_title("same, x stretched", fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -104,6 +168,8 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=None)
     ap.add_argument("--plot", type=Path, default=Path("/tmp/vo_kitti_topview.png"))
     ap.add_argument("--threads", type=int, default=None, help="cv2.setNumThreads")
+    ap.add_argument("--lidar-check", action="store_true",
+                    help="also chain Velodyne ICP (open3d) as an independent reference")
     ap.add_argument("--repeat", type=int, default=3,
                     help="runs over the drive; per-frame times are the minimum over them")
     args = ap.parse_args()
@@ -131,9 +197,21 @@ def main() -> None:
           f"max {times.max():.1f}  (first frame {times[0]:.1f}); CPU time ms: median "
           f"{np.median(cpu):.1f} (all threads of the process)")
     print(f"invalid {int((~valid).sum())}  stats {stats}")
+    lidar = None
+    if args.lidar_check:
+        scans = sorted(int(p.stem) for p in (args.drive / "velodyne_points" / "data").glob("*.bin"))
+        scans = [i for i in scans if i < len(est)]
+        lid = lidar_icp_trajectory(args.drive, gt, scans)
+        lidar = (scans, lid)
+        length = drift["path_length_m"]
+        e_vo = np.linalg.norm(est[scans[-1], :3, 3] - lid[-1, :3, 3])
+        e_gt = np.linalg.norm(gt[scans[-1], :3, 3] - lid[-1, :3, 3])
+        print(f"Velodyne ICP (frames {scans[0]}..{scans[-1]}, every 5th): endpoint vs VO "
+              f"{e_vo:.3f} m ({100 * e_vo / length:.2f} %), vs OXTS {e_gt:.3f} m "
+              f"({100 * e_gt / length:.2f} %)")
     plot_topview(est, gt, args.plot,
                  f"KITTI {args.drive.name}: drift {drift['percent']:.2f} %, "
-                 f"ATE {a['rmse']:.2f} m")
+                 f"ATE {a['rmse']:.2f} m", lidar)
     print(f"plot {args.plot}")
 
 
