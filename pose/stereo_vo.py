@@ -205,6 +205,7 @@ class StereoVO:
     def reset(self) -> None:
         """Forget the map and motion; the next frame becomes the world origin."""
         self.state = None
+        self._last: PoseEstimate | None = None
         self._motion.reset()
         self.stats = new_stats()
         self.stats.update({"keyframes": 0, "mean_inliers": 0.0, "mean_tracks": 0.0,
@@ -224,39 +225,43 @@ class StereoVO:
 
     def update(self, frame: StereoFrame, depth: DepthFrame | None = None) -> PoseEstimate:
         """world_from_cam of the left camera of ``frame`` (identity on the first frame)."""
+        if self.state is not None and self._last is not None and frame.index == self.state.index:
+            # The same frame again (e.g. a second call with its DepthFrame): the pose stands.
+            return self._last
         t0 = time.perf_counter()
         cfg = self.config
         gl = features.to_gray(frame.left)
         gr = features.to_gray(frame.right)
-        pl, pr = gl, gr
         disp = None
         if depth is not None and cfg.use_depth:
             disp = np.where(depth.valid, depth.disparity, np.nan).astype(np.float32)
         self.stats["frames"] += 1
         if self.state is None:
             cfw = np.eye(4)
-            self.state = self._new_map(frame, gl, pl, pr, cfw, disp)
+            self.state = self._new_map(frame, gl, gr, cfw, disp)
+            self.stats["keyframes"] += 1
             valid = True
         else:
-            cfw, valid = self._track(frame, gl, pl, pr, disp)
+            cfw, valid = self._track(frame, gl, gr, disp)
         world_from_cam = invert(cfw)
         self._motion.push(world_from_cam)
         dt = time.perf_counter() - t0
         self._time_sum += dt
         self.stats["time_ms_mean"] = 1000.0 * self._time_sum / self.stats["frames"]
-        return PoseEstimate(world_from_cam=world_from_cam, valid=valid, source=self.name)
+        self._last = PoseEstimate(world_from_cam=world_from_cam, valid=valid, source=self.name)
+        return self._last
 
     # ------------------------------------------------------------------ map building
 
-    def _stereo(self, pl, pr, uv: np.ndarray, calib: StereoCalib,
+    def _stereo(self, gl, gr, uv: np.ndarray, calib: StereoCalib,
                 guess: np.ndarray | None, disp: np.ndarray | None,
                 levels: int | None = None, back_check: np.ndarray | None = None) -> np.ndarray:
         """Disparity of each left corner (NaN where unmatched), DepthFrame fill-in if given."""
         cfg = self.config
         if guess is None and disp is not None:
-            guess = _sample(disp, uv)
+            guess = _sample(disp, uv) - self._offset  # raw disparity is short by the offset
         d = features.stereo_match(
-            pl, pr, uv, calib.width, guess_disparity=guess, win=cfg.stereo_win,
+            gl, gr, uv, calib.width, guess_disparity=guess, win=cfg.stereo_win,
             levels=cfg.stereo_levels if levels is None else levels, iters=cfg.klt_iterations,
             min_disparity=cfg.min_disparity_px,
             max_disparity=cfg.max_disparity_px, max_vertical=cfg.stereo_vertical_px,
@@ -296,27 +301,26 @@ class StereoVO:
         pw = pc @ wfc[:3, :3].T + wfc[:3, 3]
         return uv.astype(np.float32), ur.astype(np.float64), pw
 
-    def _new_landmarks(self, gl, pl, pr, calib: StereoCalib, existing: np.ndarray,
+    def _new_landmarks(self, gl, gr, calib: StereoCalib, existing: np.ndarray,
                        cfw: np.ndarray, disp: np.ndarray | None):
         """Fresh corners in under-filled buckets with a stereo (or DepthFrame) disparity."""
         uv = self._detect(gl, existing)
-        d = self._stereo(pl, pr, uv, calib, None, disp)
+        d = self._stereo(gl, gr, uv, calib, None, disp)
         return self._triangulate(uv, d, calib, cfw, disp)
 
-    def _new_map(self, frame: StereoFrame, gl, pl, pr, cfw: np.ndarray,
+    def _new_map(self, frame: StereoFrame, gl, gr, cfw: np.ndarray,
                  disp: np.ndarray | None) -> VOState:
         """A map of the current pair alone (first frame, or re-initialisation)."""
-        uv, ur, pw = self._new_landmarks(gl, pl, pr, frame.calib, np.zeros((0, 2), np.float32),
+        uv, ur, pw = self._new_landmarks(gl, gr, frame.calib, np.zeros((0, 2), np.float32),
                                          cfw, disp)
         ids = np.arange(len(pw), dtype=np.int64)
         kf = Keyframe(frame.index, cfw.copy(), ids.copy(), uv.copy(), ur.copy())
-        self.stats["keyframes"] += 1
-        return VOState(index=frame.index, cam_from_world=cfw.copy(), image=pl, track_uv=uv,
+        return VOState(index=frame.index, cam_from_world=cfw.copy(), image=gl, track_uv=uv,
                        track_lm=ids, points=pw, keyframes=[kf], keyframe_tracks=len(ids))
 
     # ------------------------------------------------------------------ tracking
 
-    def _track(self, frame: StereoFrame, gl, pl, pr, disp) -> tuple[np.ndarray, bool]:
+    def _track(self, frame: StereoFrame, gl, gr, disp) -> tuple[np.ndarray, bool]:
         cfg = self.config
         st = self.state
         calib = frame.calib
@@ -326,18 +330,18 @@ class StereoVO:
         pred = prior_cfp @ st.cam_from_world
         pts = st.points[st.track_lm]
         guess = _predict_pixels(pred, pts, K, st.track_uv, calib)
-        uv, ok = features.track_klt(st.image, pl, st.track_uv, guess, win=cfg.klt_win,
+        uv, ok = features.track_klt(st.image, gl, st.track_uv, guess, win=cfg.klt_win,
                                     levels=cfg.klt_levels, fb_max=cfg.klt_fb_px,
                                     iters=cfg.klt_iterations)
         ok &= _inside(uv, calib, cfg.border_px // 2)
         if ok.sum() < cfg.min_inliers:
-            return self._fail(frame, gl, pl, pr, pred, disp,
+            return self._fail(frame, gl, gr, pred, disp,
                               f"only {int(ok.sum())} corners tracked"), False
         uv, lm, pts = uv[ok], st.track_lm[ok], pts[ok]
         cfw, inl = self._pnp(pts, uv, K, pred)
         if cfw is None or inl.sum() < cfg.min_inliers:
             n = 0 if inl is None else int(inl.sum())
-            return self._fail(frame, gl, pl, pr, pred, disp, f"only {n} PnP inliers"), False
+            return self._fail(frame, gl, gr, pred, disp, f"only {n} PnP inliers"), False
         n_inl = int(inl.sum())
         st.since_keyframe += 1
         is_kf = (st.since_keyframe >= cfg.keyframe_max_gap
@@ -355,7 +359,7 @@ class StereoVO:
             nguess = _sample(disp, nuv) - self._offset
         else:
             nguess = np.full(len(nuv), np.nan)
-        d_all = self._stereo(pl, pr, np.concatenate([uv, nuv]), calib,
+        d_all = self._stereo(gl, gr, np.concatenate([uv, nuv]), calib,
                              np.concatenate([dguess, nguess]).astype(np.float32), None,
                              levels=cfg.stereo_levels if len(nuv) else cfg.seeded_stereo_levels,
                              back_check=None if cfg.stereo_check_tracks else
@@ -369,11 +373,11 @@ class StereoVO:
         inl = err < cfg.inlier_px
         n_inl = int(inl.sum())
         if n_inl < cfg.min_inliers:
-            return self._fail(frame, gl, pl, pr, pred, disp,
+            return self._fail(frame, gl, gr, pred, disp,
                               f"only {n_inl} inliers after refinement"), False
         reason = self._implausible(cfw, st.cam_from_world, prior_cfp, st.valid_run)
         if reason:
-            return self._fail(frame, gl, pl, pr, pred, disp, reason), False
+            return self._fail(frame, gl, gr, pred, disp, reason), False
         self._inlier_sum += n_inl
         self._track_sum += len(uv)
         self._tracked_frames += 1
@@ -385,7 +389,7 @@ class StereoVO:
             cfw, uv, lm = self._add_keyframe(frame, cfw, uv, lm, ur, new)
         st.index = frame.index
         st.cam_from_world = cfw
-        st.image = pl
+        st.image = gl
         st.track_uv = np.ascontiguousarray(uv, dtype=np.float32)
         st.track_lm = lm
         st.valid_run += 1
@@ -437,20 +441,20 @@ class StereoVO:
                         f"(limit {cfg.max_prior_deviation_deg} deg)")
         return ""
 
-    def _fail(self, frame, gl, pl, pr, pred, disp, reason: str) -> np.ndarray:
+    def _fail(self, frame, gl, gr, pred, disp, reason: str) -> np.ndarray:
         """Invalid frame: the prior's pose, and a map rebuilt from this pair when it can be."""
         cfg = self.config
         self.stats["invalid"] += 1
         st = self.state
-        fresh = self._new_map(frame, gl, pl, pr, pred, disp)
+        fresh = self._new_map(frame, gl, gr, pred, disp)
         if len(fresh.track_lm) >= cfg.reinit_min_points:
             self.stats["reinitialisations"] += 1
+            self.stats["keyframes"] += 1
             self.state = fresh
             action = f"re-initialised the map from this pair ({len(fresh.track_lm)} points)"
         else:
             # A blank or unusable pair: keep the old map and track the next frame from the
             # last good image, whose landmarks the prior projects into the next frame.
-            self.stats["keyframes"] -= 1
             st.valid_run = 0
             st.cam_from_world = pred.copy()
             # Tracks stay in the last good image; the pose they are tracked from is the

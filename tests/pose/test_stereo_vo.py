@@ -284,3 +284,14 @@ def test_kitti_first_frames_drift():
     assert abs(est_length / length - 1.0) < 0.02  # metric scale from the stereo baseline
     assert _drift_pct(est, gt) < 2.0
     assert _ate_rmse(est, gt) < 0.15
+
+
+def test_second_call_for_the_same_frame_keeps_the_pose():
+    motion = make_pose(None, [0.0, 0.0, -0.3])
+    frames = _plane_frames(4, motion)
+    vo = StereoVO()
+    for f in frames[:3]:
+        first = vo.update(f)
+    again = vo.update(frames[2], None)
+    assert again is first and vo.stats["frames"] == 3
+    assert np.allclose(vo.prior(3)[:3, 3], motion[:3, 3], atol=0.015)
