@@ -80,8 +80,9 @@ class KissIcpConfig:
     converge (KITTI 0009 with SGBM: drift 3.2 % vs 4.6 %, but ~3x the time per frame)."""
     convergence: float = 1e-4
     """ICP stops when the update's norm falls below this."""
-    threads: int = 0
-    """Threads for KISS-ICP's registration; 0 = automatic."""
+    threads: int = 1
+    """Threads for KISS-ICP's registration (0 = all cores). One keeps the ~45 ms per KITTI
+    frame predictable while the depth network and fusion compete for the cores."""
     bootstrap_forward_m: tuple[float, ...] = (0.0, 0.4, 0.8, 1.2, 1.6, 2.0, 2.5)
     """Camera-forward (z) motions tried as initial guesses on the first registration, when no
     velocity is known yet and no external guess is given: stereo point clouds of streets slide
