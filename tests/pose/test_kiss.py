@@ -59,12 +59,28 @@ def test_kiss_recovers_synthetic_street(street_run):
 
 
 def test_kiss_starts_from_the_given_guess(street_run):
-    # Started from the true pose each frame, ICP stays near it.
+    # Frame 1 moves ~1.1 m along the street, where the clouds slide: without a guess (and
+    # without the forward bootstrap) ICP starts at rest and stays there; from the true pose
+    # it stays at the truth.
+    f, d, P = street_run.frames, street_run.depths, street_run.poses
+    assert np.linalg.norm(P[1][:3, 3]) > 1.0
+    results = {}
+    for name, guess in (("none", None), ("truth", P[1])):
+        odo = KissIcpOdometry(KissIcpConfig(**EXACT, bootstrap_forward_m=()))
+        odo.update(f[0], d[0])
+        e = odo.update(f[1], d[1], initial_guess=guess)
+        results[name] = np.linalg.norm(e.world_from_cam[:3, 3] - P[1][:3, 3])
+    assert results["truth"] < 0.1
+    assert results["none"] > 0.5
+
+
+def test_kiss_bootstrap_finds_the_first_motion(street_run):
+    f, d, P = street_run.frames, street_run.depths, street_run.poses
     odo = KissIcpOdometry(KissIcpConfig(**EXACT))
-    est = _run(odo, street_run, guesses=street_run.poses)
-    err = [np.linalg.norm(e.world_from_cam[:3, 3] - g[:3, 3])
-           for e, g in zip(est, street_run.poses, strict=True)]
-    assert max(err) < 0.2
+    odo.update(f[0], d[0])
+    e = odo.update(f[1], d[1])
+    assert np.linalg.norm(e.world_from_cam[:3, 3] - P[1][:3, 3]) < 0.1
+    assert 0 < odo.stats["bootstrap_inliers"] <= 1
 
 
 def test_kiss_rejects_a_jump_and_keeps_the_guess(street_run):
