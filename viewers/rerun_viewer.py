@@ -465,7 +465,8 @@ class RerunViewer:
                 depth_u16,
                 meter=DEPTH_UNITS_PER_METER,
                 colormap="turbo",
-                depth_range=[0.0, float(self.config.max_depth_m)],
+                # In the image's own units (checked in the web viewer: metres saturate it).
+                depth_range=[0.0, float(self.config.max_depth_m) * DEPTH_UNITS_PER_METER],
             ),
         )
 

@@ -103,6 +103,8 @@ def test_pinholes_and_depth_values(recording, calib):
     row = rows[paths.DEPTH_IMAGE][3]
     fmt = row["DepthImage:format"][0]
     assert row["DepthImage:meter"] == [DEPTH_UNITS_PER_METER]
+    # The colour-map range is in the image's units, not metres.
+    assert row["DepthImage:depth_range"] == [[0.0, cfg.max_depth_m * DEPTH_UNITS_PER_METER]]
     logged = np.frombuffer(bytes(row["DepthImage:buffer"][0]), np.uint16).reshape(
         fmt["height"], fmt["width"]) / DEPTH_UNITS_PER_METER
     depth = inputs[3][1]
