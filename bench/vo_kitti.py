@@ -1,8 +1,11 @@
 """StereoVO on a real KITTI raw drive: endpoint drift, ATE, per-frame time, top-view plot.
 
 Usage: python bench/vo_kitti.py [DRIVE_DIR] [--frames N] [--plot PATH] [--threads N]
+                                [--repeat N] [--lidar-check]
 Prints drift (% of path length, both trajectories anchored at the first frame, no alignment),
-ATE RMSE after rigid Umeyama alignment, and the median/mean/max time of StereoVO.update.
+ATE RMSE after rigid Umeyama alignment, the median/mean/max time of StereoVO.update (per
+frame the minimum over --repeat runs; CPU time too), and with --lidar-check the endpoint
+against a Velodyne ICP trajectory, a reference independent of the OXTS ground truth.
 """
 
 from __future__ import annotations

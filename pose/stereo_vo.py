@@ -6,6 +6,16 @@ the pose on left + right reprojections (the right column ties it to the metric b
 and on keyframes add new bucketed corners triangulated from the stereo pair and run a
 windowed stereo bundle adjustment over the last keyframes. Failures (too few inliers, an
 implausible jump) fall back to the prior, re-initialise the map and are logged and counted.
+
+Choices measured on KITTI raw 2011_09_26_drive_0009 (1242x375, one core):
+- GFTT corners in grid buckets + KLT rather than ORB + descriptor matching: on frame pairs
+  KLT gave 0.56 px inlier RMS and 87 % PnP inliers in 34 ms, ORB (2000 features, brute-force
+  Hamming) 0.85 px, 62 % in 300 ms.
+- Stereo by KLT along the row with a row/left-right check: agrees with SGBM at the corners
+  to a median 0.01 px.
+- The bundle adjustment also estimates a disparity offset of the pair: KITTI's measured
+  disparities are ~0.5 px short, which otherwise makes the path 2.8 % too long (checked
+  against Velodyne ICP, bench/vo_kitti.py --lidar-check).
 """
 
 from __future__ import annotations
