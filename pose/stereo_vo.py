@@ -105,7 +105,7 @@ class StereoVOConfig:
     accurate on KITTI as 1 and halves the bundle adjustments)."""
     ba_window: int = 5
     """Keyframes in the windowed bundle adjustment (the oldest is fixed); below 2 disables it."""
-    ba_max_nfev: int = 3
+    ba_iterations: int = 3
     """Levenberg-Marquardt iterations per bundle adjustment."""
     ba_max_points: int = 300
     """Most landmarks in one bundle adjustment (those seen in the most keyframes first)."""
@@ -530,7 +530,7 @@ class StereoVO:
         new_poses, new_pts, off = bundle.bundle_adjust_schur(
             poses, 1, st.points[ids[multi]], cams[use], o[use], uv[use],
             ur[use] - (0.0 if est is not None else self._offset), calib.K,
-            calib.baseline_m, huber_px=cfg.huber_px, iterations=cfg.ba_max_nfev,
+            calib.baseline_m, huber_px=cfg.huber_px, iterations=cfg.ba_iterations,
             disparity_offset=est, offset_prior=self._offset,
             offset_weight=cfg.disparity_offset_weight)
         if off is not None:
