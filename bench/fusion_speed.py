@@ -10,7 +10,8 @@ process-CPU; the first frame, which allocates, is excluded from the median), mes
 extraction time of the whole map, blocks and memory, tsdf.npz save/load and PLY write times,
 and map accuracy/completeness against the world's exact surfaces (fusion.evaluate).
 On a shared machine the wall time includes time other processes took; `os.getloadavg()` is
-printed for context. --png writes a top-view screenshot of the exact-depth uniform mesh.
+printed for context. --png writes top-view and perspective screenshots of the exact-depth
+uniform mesh (FILE.png and FILE_perspective.png).
 """
 
 from __future__ import annotations
@@ -23,31 +24,33 @@ from pathlib import Path
 
 import numpy as np
 from tsmap.app.datasets.synthetic import SyntheticConfig, make_synthetic
-from tsmap.core import StereoCalib
 from tsmap.fusion import TsdfConfig, TsdfMap, map_accuracy, render_mesh_png, write_ply
 
 
 def _frames(args):
+    seq = make_synthetic(SyntheticConfig(scene="street", frames=args.frames, height=args.height,
+                                         width=args.width, seed=args.seed))
+    c = seq.calib
     if args.cache and Path(args.cache).is_file():
         z = np.load(args.cache)
         if z["disp"].shape[0] >= args.frames and z["disp"].shape[1:] == (args.height,
                                                                         args.width):
-            calib = StereoCalib(*[float(v) for v in z["calib"][:5]], args.width, args.height)
-            n = args.frames
-            return calib, z["disp"][:n], z["left"][:n], z["dyn"][:n], z["poses"][:n], None
+            # The cache is only valid for the world as the current code builds it.
+            depth0 = np.where(z["disp"][0] > 0, c.fx_baseline / np.maximum(z["disp"][0], 1e-9),
+                              0.0)
+            if np.allclose(depth0, seq.depth(0), rtol=1e-4, atol=1e-4):
+                n = args.frames
+                return c, z["disp"][:n], z["left"][:n], z["dyn"][:n], z["poses"][:n], seq
+            print(f"{args.cache}: stale (the synthetic world changed), rendering again")
     t = time.perf_counter()
-    seq = make_synthetic(SyntheticConfig(scene="street", frames=args.frames, height=args.height,
-                                         width=args.width, seed=args.seed))
     fr = [seq[i] for i in range(len(seq))]
     print(f"rendered {len(fr)} frames in {time.perf_counter() - t:.1f} s")
     disp = np.stack([f.gt_disparity for f in fr])
     left = np.stack([f.left for f in fr])
     dyn = np.stack([f.gt_dynamic for f in fr])
     poses = np.stack([f.gt_world_from_cam for f in fr])
-    c = seq.calib
     if args.cache:
-        np.savez(args.cache, disp=disp, left=left, dyn=dyn, poses=poses,
-                 calib=np.array([c.fx, c.fy, c.cx, c.cy, c.baseline_m]))
+        np.savez(args.cache, disp=disp, left=left, dyn=dyn, poses=poses)
     return c, disp, left, dyn, poses, seq
 
 
@@ -76,10 +79,6 @@ def main() -> None:
     args = ap.parse_args()
 
     calib, disp, left, dyn, poses, seq = _frames(args)
-    if seq is None and not args.no_accuracy:
-        seq = make_synthetic(SyntheticConfig(scene="street", frames=args.frames,
-                                             height=args.height, width=args.width,
-                                             seed=args.seed))
     print(f"street {calib.width}x{calib.height}, {len(disp)} frames, voxel {args.voxel} m, "
           f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs")
     samples = None
@@ -128,16 +127,30 @@ def main() -> None:
                 if args.png:
                     t = time.perf_counter()
                     render_mesh_png(mesh, args.png, view="top")
-                    print(f"  screenshot {args.png} in {time.perf_counter() - t:.1f} s")
+                    persp = Path(args.png).with_name(Path(args.png).stem + "_perspective.png")
+                    render_mesh_png(mesh, persp, view="perspective")
+                    print(f"  screenshots {args.png}, {persp} in {time.perf_counter() - t:.1f} s")
             if samples is not None:
-                r = map_accuracy(mesh.vertices, seq.scene.surface_distance, samples,
-                                 args.voxel, mesh_triangles=mesh.triangles)
-                print(f"  accuracy mean {r['accuracy_mean_vox']:.3f} voxel "
-                      f"(median {r['accuracy_median_m'] * 100:.1f} cm, p90 "
-                      f"{r['accuracy_p90_m'] * 100:.1f} cm, within 2 voxels "
-                      f"{r['accuracy_within_2vox'] * 100:.1f} %), completeness "
-                      f"{r['completeness'] * 100:.1f} % of {r['num_samples']} samples")
+                _accuracy(mesh, seq, samples, args.voxel, "")
+                if noise > 0:
+                    # The same map at stricter extraction thresholds: accuracy vs completeness.
+                    field = "min_weight" if mode == "uniform" else "stereo_min_weight"
+                    default = getattr(cfg, field)
+                    for thr in ((2.0, 3.0) if mode == "uniform" else (0.003, 0.03)):
+                        setattr(tsdf.config, field, thr)
+                        _accuracy(tsdf.extract_mesh(), seq, samples, args.voxel,
+                                  f" [{field}={thr}]")
+                    setattr(tsdf.config, field, default)
 
+
+def _accuracy(mesh, seq, samples, voxel: float, label: str) -> None:
+    r = map_accuracy(mesh.vertices, seq.scene.surface_distance, samples, voxel,
+                     mesh_triangles=mesh.triangles)
+    print(f"  accuracy{label} mean {r['accuracy_mean_vox']:.3f} voxel "
+          f"(median {r['accuracy_median_m'] * 100:.1f} cm, p90 "
+          f"{r['accuracy_p90_m'] * 100:.1f} cm, within 2 voxels "
+          f"{r['accuracy_within_2vox'] * 100:.1f} %), completeness "
+          f"{r['completeness'] * 100:.1f} % of {r['num_samples']} samples")
 
 if __name__ == "__main__":
     main()
