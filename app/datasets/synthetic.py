@@ -864,8 +864,8 @@ class _Caster:
                     th = _ray_cyl(o, size[0], size[2], dl, False)
             hit = th < tw
             hit &= th > _NEAR
-        tw[hit] = th[hit]
-        pw[hit] = i
+        np.copyto(tw, th, where=hit)
+        np.copyto(pw, np.int32(i), where=hit)
 
     def _plane_window(self, R, o):
         """Rows/columns whose rays head towards the plane z = 0 (local) from the camera side."""
