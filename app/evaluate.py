@@ -180,7 +180,8 @@ def _map_metrics(run_dir, sequence, scene, positions, mesh_path, first_position,
     if not len(vertices):
         return {"accuracy_mean_m": None, "completeness": 0.0, "vertices": 0,
                 "voxel_size_m": voxel}
-    out = map_accuracy(vertices, scene.surface_distance, samples, voxel)
+    out = map_accuracy(vertices, scene.surface_distance, samples, voxel,
+                       mesh_triangles=np.asarray(mesh.triangles))
     out["voxel_size_m"] = voxel
     return out
 
