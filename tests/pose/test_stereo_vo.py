@@ -295,3 +295,32 @@ def test_second_call_for_the_same_frame_keeps_the_pose():
     again = vo.update(frames[2], None)
     assert again is first and vo.stats["frames"] == 3
     assert np.allclose(vo.prior(3)[:3, 3], motion[:3, 3], atol=0.015)
+
+
+@pytest.mark.slow
+def test_kitti_full_drive_matches_velodyne_icp():
+    """Over the whole drive the VO must end where Velodyne ICP ends (an independent sensor;
+    the OXTS ground truth of this drive is ~1.5 m off both, see bench/vo_kitti.py)."""
+    if not (KITTI_DRIVE / "velodyne_points" / "data").is_dir():
+        pytest.skip(f"KITTI raw drive with Velodyne scans not found at {KITTI_DRIVE}")
+    import importlib.util
+
+    from tsmap.app.datasets.kitti_raw import KittiRawSequence
+
+    bench = Path(__file__).resolve().parents[2] / "bench" / "vo_kitti.py"
+    spec = importlib.util.spec_from_file_location("vo_kitti_bench", bench)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    seq = KittiRawSequence(KITTI_DRIVE)
+    frames = [seq[i] for i in range(len(seq))]
+    gt = seq.gt_poses()
+    vo, est, valid = _run(frames)
+    assert valid.all()
+    scans = sorted(int(p.stem) for p in (KITTI_DRIVE / "velodyne_points" / "data").glob("*.bin"))
+    scans = [i for i in scans if i < len(frames)]
+    lidar = mod.lidar_icp_trajectory(KITTI_DRIVE, gt, scans)
+    length = np.sum(np.linalg.norm(np.diff(gt[:, :3, 3], axis=0), axis=1))
+    end_err = np.linalg.norm(est[scans[-1], :3, 3] - lidar[-1, :3, 3])
+    assert 100.0 * end_err / length < 0.5
+    assert _ate_rmse(est[scans], lidar) < 0.15
+    assert _ate_rmse(est, gt) < 0.5
