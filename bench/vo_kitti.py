@@ -1,7 +1,7 @@
 """StereoVO on a real KITTI raw drive: endpoint drift, ATE, per-frame time, top-view plot.
 
 Usage: python bench/vo_kitti.py [DRIVE_DIR] [--frames N] [--plot PATH] [--threads N]
-                                [--repeat N] [--lidar-check]
+                                [--repeat N] [--lidar-check] [--features-check]
 Prints drift (% of path length, both trajectories anchored at the first frame, no alignment),
 ATE RMSE after rigid Umeyama alignment, the median/mean/max time of StereoVO.update (per
 frame the minimum over --repeat runs; CPU time too), and with --lidar-check the endpoint
@@ -134,6 +134,58 @@ def lidar_icp_trajectory(drive: Path, init: np.ndarray, frames: list[int]) -> np
     return np.stack(out)
 
 
+def feature_check(drive: Path, pairs: range = range(0, 50, 5)) -> dict:
+    """GFTT + KLT against ORB + brute-force Hamming matching on consecutive frame pairs.
+
+    Both get their 3D points from the same stereo KLT of frame i and are PnP-RANSACed (1.5 px)
+    into frame i+1: time of detection + matching, PnP inliers, inlier ratio and the inliers'
+    reprojection RMS (px), averaged over the pairs.
+    """
+    import cv2
+    from tsmap.app.datasets.kitti_raw import KittiRawSequence
+    from tsmap.pose import features
+
+    seq = KittiRawSequence(drive)
+    c = seq.calib
+    orb = cv2.ORB_create(nfeatures=2000)
+    bf = cv2.BFMatcher(cv2.NORM_HAMMING, crossCheck=True)
+
+    def pnp(uv0, d, uv1):
+        m = np.isfinite(d)
+        z = c.fx_baseline / d[m]
+        P = np.stack([(uv0[m, 0] - c.cx) / c.fx * z, (uv0[m, 1] - c.cy) / c.fy * z, z], 1)
+        _, r, t, inl = cv2.solvePnPRansac(P, uv1[m].astype(np.float64), c.K, None,
+                                          iterationsCount=100, reprojectionError=1.5)
+        inl = inl.ravel()
+        proj = cv2.projectPoints(P[inl], r, t, c.K, None)[0].reshape(-1, 2)
+        rms = float(np.sqrt(np.mean(np.sum((proj - uv1[m][inl]) ** 2, axis=1))))
+        return len(inl), len(inl) / m.sum(), rms
+
+    out: dict = {"klt": [], "orb": []}
+    for i in pairs:
+        a, ar = features.to_gray(seq[i].left), features.to_gray(seq[i].right)
+        b = features.to_gray(seq[i + 1].left)
+        t0 = time.perf_counter()
+        uv = features.detect_bucketed(a, np.zeros((0, 2), np.float32), 48, 6, quality=0.005,
+                                      min_distance=9, border=12, half_resolution=True)
+        uv1, ok = features.track_klt(a, b, uv, None, win=11, levels=3, iters=10)
+        ms = 1000 * (time.perf_counter() - t0)
+        d = features.stereo_match(a, ar, uv, c.width, None, win=11, levels=4)
+        d[~ok] = np.nan
+        out["klt"].append((ms, *pnp(uv, d, uv1)))
+        t0 = time.perf_counter()
+        k0, d0 = orb.detectAndCompute(a, None)
+        k1, d1 = orb.detectAndCompute(b, None)
+        matches = bf.match(d0, d1)
+        ms = 1000 * (time.perf_counter() - t0)
+        p0 = np.float32([k0[x.queryIdx].pt for x in matches])
+        p1 = np.float32([k1[x.trainIdx].pt for x in matches])
+        d = features.stereo_match(a, ar, p0, c.width, None, win=11, levels=4)
+        out["orb"].append((ms, *pnp(p0, d, p1)))
+    return {k: dict(zip(("ms", "inliers", "inlier_ratio", "rms_px"),
+                        np.mean(v, axis=0).tolist(), strict=True)) for k, v in out.items()}
+
+
 def plot_topview(est: np.ndarray, gt: np.ndarray, path: Path, title: str,
                  lidar: tuple[list[int], np.ndarray] | None = None) -> None:
     import matplotlib
@@ -173,6 +225,8 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=None, help="cv2.setNumThreads")
     ap.add_argument("--lidar-check", action="store_true",
                     help="also chain Velodyne ICP (open3d) as an independent reference")
+    ap.add_argument("--features-check", action="store_true",
+                    help="also compare GFTT+KLT with ORB matching on frame pairs")
     ap.add_argument("--repeat", type=int, default=3,
                     help="runs over the drive; per-frame times are the minimum over them")
     args = ap.parse_args()
@@ -212,6 +266,10 @@ def main() -> None:
         print(f"Velodyne ICP (frames {scans[0]}..{scans[-1]}, every 5th): endpoint vs VO "
               f"{e_vo:.3f} m ({100 * e_vo / length:.2f} %), vs OXTS {e_gt:.3f} m "
               f"({100 * e_gt / length:.2f} %)")
+    if args.features_check:
+        for name, r in feature_check(args.drive).items():
+            print(f"{name}: {r['ms']:.1f} ms detect+match, {r['inliers']:.0f} PnP inliers "
+                  f"({100 * r['inlier_ratio']:.0f} %), inlier RMS {r['rms_px']:.3f} px")
     plot_topview(est, gt, args.plot,
                  f"KITTI {args.drive.name}: drift {drift['percent']:.2f} %, "
                  f"ATE {a['rmse']:.2f} m", lidar)
