@@ -27,6 +27,13 @@ class VoKissConfig:
     """ICP ending farther than this from VO's pose for the frame (m) is discarded."""
     max_deviation_deg: float = 3.0
     """ICP ending rotated more than this from VO's pose for the frame (deg) is discarded."""
+    icp_weight: float = 0.25
+    """Fraction of ICP's translation correction applied to VO's pose (1: ICP's translation,
+    0: VO's). The information-weighted mean of two estimates with per-frame errors s_vo and
+    s_icp takes s_vo^2 / (s_vo^2 + s_icp^2), ~0.3 for KITTI's s_vo ~0.06-0.09 m and
+    s_icp ~0.11-0.13 m; the map keeps pulling, so the output follows it with a lag instead of
+    absorbing each frame's ICP noise. KITTI 0009 with SGBM: ATE 0.11 m at 0.25 vs 0.22 m at 1
+    (VO alone 0.12 m)."""
     keep_vo_rotation: bool = True
     """Take the rotation from VO and only the translation from ICP. Feature bearings fix the
     rotation far better than ICP on noisy stereo points (KITTI 0009, SGBM: per-frame rotation
@@ -94,6 +101,8 @@ class VoKissOdometry:
         if icp.valid:
             # ICP anchored to the map is a valid measurement even when VO lost track.
             pose, valid = icp.world_from_cam.copy(), True
+            w = self.config.icp_weight
+            pose[:3, 3] = guess[:3, 3] + w * (pose[:3, 3] - guess[:3, 3])
             if self.config.keep_vo_rotation:
                 pose[:3, :3] = guess[:3, :3]
             self.stats["icp_used"] += 1

@@ -8,10 +8,13 @@ world_from_sensor = world_from_cam with world = the first camera.
 Stereo is not LiDAR: depth noise grows with the square of depth,
 sigma_z = z^2 * sigma_d / (fx * b), so the range is cut where sigma_z exceeds
 ``max_depth_sigma_m``: z_max = sqrt(max_depth_sigma_m * fx * b / disparity_sigma_px). On KITTI
-(fx 721.5 px, b 0.537 m) with sigma_d 0.5 px and 1 m this gives ~27.7 m. The voxel size
-follows KISS-ICP's own rule (1 % of the range, which for 100 m LiDAR is its 1 m default)
-clamped to 0.1..0.5 m: ~0.28 m on KITTI, which is ~3x the depth noise at 10 m (0.13 m) and
-keeps ~2-5k registration points per frame.
+(fx 721.5 px, b 0.533 m) with sigma_d 0.5 px and 2 m this gives 39.2 m (1 m would give
+27.7 m). The 2 m bound is measured, not assumed: ICP needs structure along the road, and the
+longer range won on both KITTI 0009 with SGBM depth (ATE 0.23 vs 0.36 m, same drift) and the
+synthetic street (ATE 0.07 vs 0.20 m); the far, noisy points weigh little once voxelised. The
+voxel size follows KISS-ICP's own rule (1 % of the range, its 1 m default for 100 m LiDAR)
+clamped to 0.1..0.5 m: 0.39 m on KITTI, ~3x the depth noise at 10 m (0.13 m at 0.5 px), and
+~2-4k registration points per frame.
 
 The initial guess of every registration is ours, not KISS-ICP's internal constant-velocity
 guess: :class:`KissIcpOdometry` drives KISS-ICP's components (voxelisation, adaptive
@@ -51,7 +54,7 @@ class KissIcpConfig:
     """Farthest depth used (m); None derives it from the stereo uncertainty below."""
     disparity_sigma_px: float = 0.5
     """Assumed disparity noise (px) for the derived maximum depth."""
-    max_depth_sigma_m: float = 1.0
+    max_depth_sigma_m: float = 2.0
     """Largest depth noise sigma_z = z^2 sigma_d / (fx b) accepted (m) for the derived range."""
     max_depth_cap_m: float = 80.0
     """Upper bound of the derived maximum depth (m), for very wide baselines."""
@@ -76,8 +79,9 @@ class KissIcpConfig:
     coarse_iterations: int = 60
     """Iteration cap of the coarse pass."""
     max_iterations: int = 8
-    """Iteration cap of the fine pass (~1 us per point and iteration). KISS-ICP's 500 lets it
-    converge (KITTI 0009 with SGBM: drift 3.2 % vs 4.6 %, but ~3x the time per frame)."""
+    """Iteration cap of the fine pass (~1 us per point and iteration). KISS-ICP's own budget
+    (500 iterations, 20 points per voxel, one pass) was no more accurate on KITTI 0009 with
+    SGBM depth (drift 2.8 vs 2.7 %, ATE 0.32 vs 0.23 m) at ~6x the time (245 vs 39 ms)."""
     convergence: float = 1e-4
     """ICP stops when the update's norm falls below this."""
     threads: int = 1

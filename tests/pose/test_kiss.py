@@ -16,8 +16,8 @@ pytest.importorskip("kiss_icp")
 from tsmap.pose.combined import VoKissConfig, VoKissOdometry  # noqa: E402
 from tsmap.pose.kiss import KissIcpConfig, KissIcpOdometry, stereo_max_depth  # noqa: E402
 
-# Exact depth has no matching noise; 0.1 px puts the range at ~39 m for this camera.
-EXACT = dict(disparity_sigma_px=0.1)
+# Exact depth has no matching noise; 0.2 px puts the range at ~39 m for this camera.
+EXACT = dict(disparity_sigma_px=0.2)
 
 
 def test_stereo_max_depth_rule():
@@ -25,6 +25,7 @@ def test_stereo_max_depth_rule():
                         width=1242, height=375)
     z = stereo_max_depth(kitti, 0.5, 1.0)
     assert z == pytest.approx(27.72, abs=0.01)
+    assert stereo_max_depth(kitti, 0.5, 2.0) == pytest.approx(39.21, abs=0.01)
     # At that depth the stereo noise sigma_z = z^2 sigma_d / (fx b) is the bound.
     assert z * z * 0.5 / (kitti.fx * kitti.baseline_m) == pytest.approx(1.0)
     with pytest.raises(ConfigError):
