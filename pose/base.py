@@ -15,7 +15,7 @@ imported inside :func:`make_pose_source`.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 
 import numpy as np
@@ -125,8 +125,6 @@ class PoseConfig:
     """VoKissConfig: the fallback rules of ``vo+kiss`` (None: its defaults)."""
     file_tolerance_s: float = 0.02
     """``file:PATH`` with TUM poses: the largest timestamp gap accepted when matching frames."""
-    extra: dict = field(default_factory=dict)
-    """Free-form notes carried into the resolved run config; not read by any source."""
 
 
 def make_pose_source(spec: str, *, sequence=None, config: PoseConfig | None = None) -> PoseSource:
