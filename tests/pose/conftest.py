@@ -3,15 +3,11 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 import pytest
 from tsmap.core.geometry import disparity_to_depth
 from tsmap.core.types import DepthFrame, StereoFrame
-
-DATA = Path(__file__).resolve().parents[2] / ".." / "shared" / "data"
-KITTI_DRIVE = DATA / "kitti_raw" / "2011_09_26" / "2011_09_26_drive_0009_sync"
 
 
 @dataclass

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -15,6 +16,9 @@ pytest.importorskip("kiss_icp")
 
 from tsmap.pose.combined import VoKissConfig, VoKissOdometry  # noqa: E402
 from tsmap.pose.kiss import KissIcpConfig, KissIcpOdometry, stereo_max_depth  # noqa: E402
+
+KITTI_DRIVE = (Path(__file__).resolve().parents[2] / ".." / "shared" / "data" / "kitti_raw"
+               / "2011_09_26" / "2011_09_26_drive_0009_sync")
 
 # Exact depth has no matching noise; 0.2 px puts the range at ~39 m for this camera.
 EXACT = dict(disparity_sigma_px=0.2)
@@ -134,3 +138,33 @@ def test_vo_kiss_on_synthetic_street(street_run):
     assert src.stats["icp_used"] >= n - 1
     m = trajectory_metrics(np.array([e.world_from_cam for e in est]), street_run.poses[:n])
     assert m["ate"]["rmse"] < 0.2 and m["drift"]["percent"] < 2.0
+
+
+@pytest.mark.slow
+def test_kiss_and_vo_kiss_on_kitti_sgbm():
+    """The real drive (51 frames, ~55 m, OXTS truth) on SGBM depth; see bench/kiss_kitti.py.
+    Measured: KISS drift 2.7 %, ATE 0.23 m; VO+KISS drift 2.4 %, ATE 0.10 m."""
+    if not KITTI_DRIVE.is_dir():
+        pytest.skip(f"KITTI drive not found at {KITTI_DRIVE}")
+    pytest.importorskip("cv2")
+    from tsmap.app.datasets.kitti_raw import KittiRawSequence
+    from tsmap.depth.sgbm import SgbmEstimator
+
+    seq = KittiRawSequence(KITTI_DRIVE)
+    frames = [seq[i] for i in range(len(seq))]
+    sgbm = SgbmEstimator()
+    depths = [sgbm(f) for f in frames]
+    gt = np.asarray(seq.gt_poses())
+    results = {}
+    for name, src in (("kiss", KissIcpOdometry()), ("vo+kiss", VoKissOdometry())):
+        est = []
+        for f, d in zip(frames, depths, strict=True):
+            if src.before_depth:
+                src.update(f, None)
+            est.append(src.update(f, d))
+        assert all(e.valid for e in est)
+        results[name] = trajectory_metrics(np.array([e.world_from_cam for e in est]), gt)
+    assert results["kiss"]["drift"]["percent"] < 4.0
+    assert results["kiss"]["ate"]["rmse"] < 0.4
+    assert results["vo+kiss"]["drift"]["percent"] < 3.5
+    assert results["vo+kiss"]["ate"]["rmse"] < 0.2
