@@ -89,7 +89,11 @@ def test_synthetic_every_pose_source(tmp_path, pose):
     np.testing.assert_allclose(poses[0], np.eye(4)[:3], atol=1e-9)
     traj = metrics["trajectory"]
     if pose == "identity":
-        assert traj["endpoint_drift_pct"] == pytest.approx(100.0, abs=1e-6)
+        # Never moving: the endpoint error is the true straight-line distance travelled.
+        from tsmap.app.datasets.synthetic import SyntheticConfig, make_synthetic
+
+        gt = make_synthetic(SyntheticConfig(frames=6, height=188, width=621, seed=3)).gt_poses()
+        assert traj["endpoint_drift_m"] == pytest.approx(np.linalg.norm(gt[-1][:3, 3]), rel=1e-6)
     else:
         # ~0.5 m per frame over 5 steps: online odometry must stay within decimetres.
         assert traj["ate_rmse_m"] < 0.15, traj
