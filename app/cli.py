@@ -159,6 +159,51 @@ def bench(
     typer.echo(run_bench(size=size, frames=frames, depth=depth, network=network, pose=pose))
 
 
+@app.command()
+def train(
+    out: Path = typer.Option(Path("runs/train"), "--out", help="Training folder."),
+    network: str = typer.Option("small", "--network", help="full | small | tiny"),
+    data: list[str] | None = typer.Option(None, "--data", help="'synthetic' or a dataset "
+                                          "folder / drive name (repeatable)."),
+    teacher: str = typer.Option("none", "--teacher", help="Labels for data without ground "
+                                "truth: none | sgbm | dir:PATH (disparity PNGs)."),
+    steps: int = typer.Option(1000, "--steps"),
+    batch: int = typer.Option(2, "--batch"),
+    crop: str = typer.Option("192x448", "--crop", help="HxW training crop (multiples of 32)."),
+    window: int = typer.Option(4, "--window", help="Temporal window W."),
+    single_fraction: float = typer.Option(0.5, "--single-fraction", help="Share of steps "
+                                          "trained single-pair first."),
+    lr: float = typer.Option(1e-3, "--lr"),
+    init: Path | None = typer.Option(None, "--init", help="Start from these weights."),
+    val_kitti: str | None = typer.Option(None, "--val-kitti", help="KITTI raw drive for "
+                                         "validation against Velodyne."),
+    val_every: int = typer.Option(250, "--val-every"),
+    ckpt_every: int = typer.Option(250, "--ckpt-every"),
+    seed: int = typer.Option(0, "--seed"),
+    device: str = typer.Option("auto", "--device", help="auto | cpu | cuda"),
+    config: Path | None = typer.Option(None, "--config", help="YAML TrainConfig (flags win)."),
+    resume: bool = typer.Option(False, "--resume", help="Continue the run in --out."),
+    debug: bool = _debug_option(),
+) -> None:
+    """Train or fine-tune TemporalStereo (single-pair, then temporal windows)."""
+    _state["debug"] = debug
+    from .train import build_train_config
+    from .train import train as run_training
+
+    cfg = build_train_config(config_file=config, network=network, data=data, teacher=teacher,
+                             steps=steps, batch=batch, crop=crop, window=window,
+                             single_fraction=single_fraction, lr=lr, init=init,
+                             val_kitti=val_kitti, val_every=val_every, ckpt_every=ckpt_every,
+                             seed=seed, device=device)
+    from rich.console import Console
+
+    result = run_training(cfg, out, resume=resume, console=Console(stderr=True))
+    typer.echo(f"weights: {out / 'last.pt'}")
+    for key, value in result.items():
+        if key.endswith("_epe"):
+            typer.echo(f"  {key}: {value:.3f} px")
+
+
 def main(argv: list[str] | None = None) -> int:
     """Console entry point: maps TsmapError and usage errors to one line and exit code 2."""
     from tsmap.core import TsmapError

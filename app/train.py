@@ -24,6 +24,7 @@ Outputs in the training folder: ``train_log.csv`` (a row per logged step), ``val
 from __future__ import annotations
 
 import csv
+import dataclasses
 import logging
 import math
 import time
@@ -88,6 +89,38 @@ class TrainConfig:
     """torch CPU threads (0: torch's default)."""
     save_half: bool = True
     """Store checkpoints in fp16 (half the size)."""
+
+
+def build_train_config(*, config_file, network, data, teacher, steps, batch, crop, window,
+                       single_fraction, lr, init, val_kitti, val_every, ckpt_every, seed,
+                       device) -> TrainConfig:
+    """TrainConfig from the YAML file (when given) and the flags."""
+    from .config import from_dict, load_yaml
+    from .synth import parse_size
+
+    cfg = from_dict(TrainConfig, load_yaml(config_file)) if config_file else TrainConfig()
+    if network not in ("full", "small", "tiny"):
+        raise ConfigError(f"--network {network!r}: expected full, small or tiny")
+    if steps <= 0 or batch <= 0 or window <= 0:
+        raise ConfigError("--steps, --batch and --window must be positive")
+    if not 0.0 <= single_fraction <= 1.0:
+        raise ConfigError(f"--single-fraction {single_fraction}: expected 0..1")
+    if device not in ("auto", "cpu", "cuda"):
+        raise ConfigError(f"--device {device!r}: expected auto, cpu or cuda")
+    h, w = parse_size(crop)
+    if h % 32 or w % 32 or h < 96 or w < 96:
+        raise ConfigError(f"--crop {crop}: expected multiples of 32, at least 96x96")
+    if teacher != "none" and teacher != "sgbm" and not teacher.startswith("dir:"):
+        raise ConfigError(f"--teacher {teacher!r}: expected none, sgbm or dir:PATH")
+    if init is not None and not Path(init).is_file():
+        from tsmap.core import WeightsError
+
+        raise WeightsError(f"{init}: weights file not found")
+    return dataclasses.replace(
+        cfg, network=network, data=list(data) if data else cfg.data, teacher=teacher,
+        steps=steps, batch=batch, crop=(h, w), window=window, single_fraction=single_fraction,
+        lr=lr, init=str(init) if init else cfg.init, val_kitti=val_kitti or cfg.val_kitti,
+        val_every=val_every, ckpt_every=ckpt_every, seed=seed, device=device)
 
 
 # ------------------------------------------------------------------------------- data
@@ -253,12 +286,13 @@ def make_sample(frames: list[StereoFrame], gt: np.ndarray, sparse: bool, crop: t
         left, right = _augment_pair(left, right, rng)
     poses = [f.gt_world_from_cam for f in frames]
     if all(p is not None for p in poses):
-        rel = np.stack([relative_pose(poses[i], poses[i - 1]) for i in range(1, len(frames))])
+        rel = [relative_pose(poses[i], poses[i - 1]) for i in range(1, len(frames))]
     else:
-        rel = np.repeat(np.eye(4)[None], len(frames) - 1, axis=0)
+        rel = [np.eye(4)] * (len(frames) - 1)
+    rel = np.array(rel, dtype=np.float64).reshape(-1, 4, 4)
     return Sample(left=np.ascontiguousarray(left), right=np.ascontiguousarray(right), gt=gtd,
                   sparse=sparse, K=calib.K, baseline=calib.baseline_m,
-                  cur_from_prev=rel.reshape(-1, 4, 4))
+                  cur_from_prev=rel)
 
 
 # ------------------------------------------------------------------------------ trainer
@@ -409,7 +443,9 @@ class Trainer:
         results: dict = {"step": self.step}
         self.model.eval()
         for mode in ("single", "temporal"):
-            est = TemporalStereoEstimator(EstimatorConfig(mode=mode, device=str(self.device)),
+            # Validation runs at the frames' own size (rounded up to a multiple of 32).
+            est = TemporalStereoEstimator(EstimatorConfig(mode=mode, device=self.device.type,
+                                                          network_size=None),
                                           model=self.model)
             for name, seq in self.val_sets:
                 est.reset()
