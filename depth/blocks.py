@@ -57,13 +57,52 @@ class Conv2dNA(_NormAct, nn.Conv2d):
         self._setup(nn.BatchNorm2d if norm else None, cout, act)
 
 
+def _planar(kernel: tuple[int, ...]) -> str | None:
+    """'hw' for (1, k, k) kernels, 'd' for (k, 1, 1) ones, None otherwise."""
+    if kernel[0] == 1:
+        return "hw"
+    if kernel[1] == 1 and kernel[2] == 1:
+        return "d"
+    return None
+
+
+def _to_hw(x: torch.Tensor) -> torch.Tensor:
+    b, c, d, h, w = x.shape
+    return x.transpose(1, 2).reshape(b * d, c, h, w)
+
+
+def _from_hw(y: torch.Tensor, b: int) -> torch.Tensor:
+    bd, c, h, w = y.shape
+    return y.reshape(b, bd // b, c, h, w).transpose(1, 2)
+
+
 class Conv3dNA(_NormAct, nn.Conv3d):
-    """Conv3d with an optional BatchNorm3d child ``.norm`` and activation."""
+    """Conv3d with an optional BatchNorm3d child ``.norm`` and activation.
+
+    Every 3D conv of TemporalStereo is planar, (1, k, k) or (k, 1, 1): it runs as the
+    equivalent 2D convolution (D folded into the batch, or H*W folded into the width), which
+    uses the fast 2D kernels on CPU (PyTorch's 3D CPU paths are the slow reference ones in
+    training) and gives identical results.
+    """
 
     def __init__(self, cin, cout, kernel_size, stride=1, padding=0, dilation=1, bias=False,
                  norm=True, act: str | None = "silu"):
         nn.Conv3d.__init__(self, cin, cout, kernel_size, stride, padding, dilation, bias=bias)
         self._setup(nn.BatchNorm3d if norm else None, cout, act)
+
+    def _conv_forward(self, x, weight, bias):
+        plane = _planar(self.kernel_size) if self.padding_mode == "zeros" else None
+        if plane == "hw" and self.stride[0] == 1 and self.padding[0] == 0:
+            y = F.conv2d(_to_hw(x), weight[:, :, 0], bias, self.stride[1:], self.padding[1:],
+                         self.dilation[1:], self.groups)
+            return _from_hw(y, x.shape[0])
+        if plane == "d" and self.stride[1:] == (1, 1) and self.padding[1:] == (0, 0):
+            b, c, d, h, w = x.shape
+            y = F.conv2d(x.reshape(b, c, d, h * w), weight[..., 0], bias,
+                         (self.stride[0], 1), (self.padding[0], 0), (self.dilation[0], 1),
+                         self.groups)
+            return y.reshape(b, y.shape[1], y.shape[2], h, w)
+        return super()._conv_forward(x, weight, bias)
 
 
 class ConvTranspose2dNA(_NormAct, nn.ConvTranspose2d):
@@ -76,14 +115,43 @@ class ConvTranspose2dNA(_NormAct, nn.ConvTranspose2d):
         self._setup(nn.BatchNorm2d if norm else None, cout, act)
 
 
-class ConvTranspose3dNA(_NormAct, nn.ConvTranspose3d):
+class ConvTranspose3dPlanar(nn.ConvTranspose3d):
+    """ConvTranspose3d whose planar kernels run as the equivalent 2D transposed conv."""
+
+    def planar_forward(self, x: torch.Tensor) -> torch.Tensor:
+        plane = _planar(self.kernel_size)
+        if plane == "hw" and self.stride[0] == 1 and self.padding[0] == 0 \
+                and self.output_padding[0] == 0 and self.dilation == (1, 1, 1):
+            y = F.conv_transpose2d(_to_hw(x), self.weight[:, :, 0], self.bias, self.stride[1:],
+                                   self.padding[1:], self.output_padding[1:], self.groups)
+            return _from_hw(y, x.shape[0])
+        if plane == "d" and self.stride[1:] == (1, 1) and self.padding[1:] == (0, 0) \
+                and self.output_padding[1:] == (0, 0) and self.dilation == (1, 1, 1):
+            b, c, d, h, w = x.shape
+            y = F.conv_transpose2d(x.reshape(b, c, d, h * w), self.weight[..., 0], self.bias,
+                                   (self.stride[0], 1), (self.padding[0], 0),
+                                   (self.output_padding[0], 0), self.groups)
+            return y.reshape(b, y.shape[1], y.shape[2], h, w)
+        return nn.ConvTranspose3d.forward(self, x)
+
+
+class ConvTranspose3dNA(ConvTranspose3dPlanar):
     """ConvTranspose3d with an optional BatchNorm3d child ``.norm`` and activation."""
 
     def __init__(self, cin, cout, kernel_size, stride=1, padding=0, output_padding=0,
                  bias=False, norm=True, act: str | None = "silu"):
         nn.ConvTranspose3d.__init__(self, cin, cout, kernel_size, stride, padding,
                                     output_padding, bias=bias)
-        self._setup(nn.BatchNorm3d if norm else None, cout, act)
+        self.norm = nn.BatchNorm3d(cout) if norm else None
+        self.act = _act(act)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = self.planar_forward(x)
+        if self.norm is not None:
+            x = self.norm(x)
+        if self.act is not None:
+            x = self.act(x)
+        return x
 
 
 class Factorised3d(nn.Module):

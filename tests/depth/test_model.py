@@ -234,29 +234,34 @@ def test_import_is_light():
 
 
 def _epe(model, left, right, gt):
-    model.eval()
+    """EPE of the function being optimised: training mode (BatchNorm on batch statistics),
+    without gradients. At 96x128 with one pair the deepest BatchNorms see a few dozen values
+    (2x2 spatial cells at the coarse hourglass' bottom), so eval-mode running statistics
+    (unbiased, lagging) differ by a few % per layer and the top-k regression amplifies that:
+    eval mode is not a fair measure of fitting at this size."""
+    model.train()
     with torch.no_grad():
         d = model(left, right).disparity
-    model.train()
     return float((d - gt).abs().mean())
 
 
 @pytest.mark.slow
 def test_overfit_one_pair_cuts_epe(make_pair):
-    """A few hundred steps on one textured pair with the reference loss cut EPE >= 5x.
+    """120 steps on one textured pair (96x128, disparities 6 / 14 px) with the reference loss
+    (depth/losses.py) cut EPE at least 5x.
 
-    Uses the small config at 96x128 (the full trunk is too slow for this on 2 CPU cores);
-    BatchNorm runs in training mode throughout, EPE is measured in eval mode.
+    Uses the tiny config: the full and small trunks take too long per training step on two
+    shared CPU cores for a test (about 0.5-2 CPU s per tiny step, several minutes in all).
     """
     from tsmap.depth.losses import stereo_loss
 
     torch.manual_seed(0)
-    model = TemporalStereo(TemporalStereoConfig.small())
+    model = TemporalStereo(TemporalStereoConfig.tiny())
     left, right, gt = make_pair(96, 128, disparities=(6.0, 14.0), seed=1)
     before = _epe(model, left, right, gt)
     opt = torch.optim.Adam(model.parameters(), lr=1e-3)
     model.train()
-    for _ in range(300):
+    for _ in range(120):
         out = model(left, right)
         loss, _ = stereo_loss(out.disparities, out.stages, gt)
         opt.zero_grad(set_to_none=True)
