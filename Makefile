@@ -28,7 +28,7 @@ browser-deps:
 	else echo "not root: chromium not installed, the browser test will skip"; fi
 
 run: setup
-	$(BIN)/tsmap run
+	$(BIN)/tsmap run synthetic --viewer save
 
 test: setup browser-deps
 	$(BIN)/python -m pytest -q

@@ -617,4 +617,11 @@ def _print_summary(run: MappingRun, summary: RunSummary, wall_s: float, console)
                                                    if summary.metrics else [])))
     if summary.status != "complete":
         t.add_row("resume with", f"tsmap run --resume {run.run_dir}")
+    else:
+        look = [f"{run.run_dir / 'report.md'}"]
+        if (run.run_dir / "mesh_perspective.png").is_file():
+            look.append(f"{run.run_dir / 'mesh_perspective.png'}")
+        if (run.run_dir / "recording.rrd").is_file():
+            look.append(f"rerun {run.run_dir / 'recording.rrd'}")
+        t.add_row("look at", "\n".join(look))
     console.print(t)
