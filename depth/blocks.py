@@ -298,13 +298,16 @@ def warp_right(right: torch.Tensor, candidates: torch.Tensor) -> torch.Tensor:
     """
     b, c, h, w = right.shape
     d = candidates.shape[1]
-    xs = torch.arange(w, device=right.device, dtype=right.dtype).view(1, 1, 1, w)
-    ys = torch.arange(h, device=right.device, dtype=right.dtype).view(1, 1, h, 1)
-    gx = (xs - candidates) * (2.0 / max(w - 1, 1)) - 1.0
+    # Sampling positions in float32 even under autocast: bf16 cannot address pixels of a
+    # few-hundred-pixel-wide map.
+    xs = torch.arange(w, device=right.device, dtype=torch.float32).view(1, 1, 1, w)
+    ys = torch.arange(h, device=right.device, dtype=torch.float32).view(1, 1, h, 1)
+    gx = (xs - candidates.float()) * (2.0 / max(w - 1, 1)) - 1.0
     gy = (ys * (2.0 / max(h - 1, 1)) - 1.0).expand(b, d, h, w)
     grid = torch.stack([gx, gy], dim=-1).view(b, d * h, w, 2)
-    out = F.grid_sample(right, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
-    return out.view(b, c, d, h, w)
+    out = F.grid_sample(right.float(), grid, mode="bilinear", padding_mode="zeros",
+                        align_corners=True)
+    return out.view(b, c, d, h, w).to(right.dtype)
 
 
 def shift_right(right: torch.Tensor, n: int) -> torch.Tensor:
@@ -367,7 +370,9 @@ def topk_disparity(score: torch.Tensor, candidates: torch.Tensor, offset: torch.
 
     Returns (disparity B x 1 x H x W, top-k values B x k x H x W, top-k scores B x k x H x W).
     """
+    # float32 regression: candidate values (up to ~100 stage px) need more than bf16's 8 bits.
+    score = score.float()
     top_score, idx = torch.topk(score, k=k, dim=1)
-    values = torch.gather(candidates + offset, 1, idx)
+    values = torch.gather(candidates.float() + offset.float(), 1, idx)
     prob = torch.softmax(top_score, dim=1)
     return (prob * values).sum(dim=1, keepdim=True), values, top_score

@@ -94,7 +94,7 @@ class CoarseStage(_MatchingStage):
     def forward(self, left, right, past_cand=None, past_score=None):
         b, _, h, w = left.shape
         vol = self.init3d(difference_cost(left, right, self.n, self.levels, self.group))
-        cand = torch.arange(self.n, device=left.device, dtype=left.dtype)
+        cand = torch.arange(self.n, device=left.device, dtype=torch.float32)
         cand = cand.view(1, self.n, 1, 1).expand(b, self.n, h, w)
         pv, pc = self._past_volume(past_cand, past_score, cand)
         vol, cand = _append_sorted(vol, cand, pv, pc)
@@ -127,11 +127,11 @@ class FineStage(_MatchingStage):
         init_weights(self)
 
     def forward(self, left, right, disp_up, local_map=(), past_cand=None, past_score=None):
-        cand = disp_up + self.offsets.to(disp_up.dtype)
+        cand = disp_up.float() + self.offsets
         if len(local_map):
-            cand = torch.cat([*[m.to(cand.dtype) for m in local_map], cand], dim=1)
+            cand = torch.cat([*[m.float() for m in local_map], cand], dim=1)
         vol = self.init3d(concat_cost(left, right, cand, self.levels, self.group))
-        pv, pc = self._past_volume(past_cand, past_score, disp_up)
+        pv, pc = self._past_volume(past_cand, past_score, cand[:, :1])
         vol, cand = _append_sorted(vol, cand, pv, pc)
         if self.fuse is not None:
             vol = self.fuse(vol)
@@ -198,7 +198,7 @@ class PreciseStage(nn.Module):
         _, spx4r = self.refinement.encode(right_img)
         left = torch.cat([left, spx4l], dim=1)
         right = torch.cat([right, spx4r], dim=1)
-        cand = disp_up + self.offsets.to(disp_up.dtype)
+        cand = disp_up.float() + self.offsets
         vol = self.init3d(concat_cost(left, right, cand, self.levels, self.group))
         score, off = self.pred_heads(vol)
         disp, top_vals, top_score = topk_disparity(score, cand, off, self.topk)
