@@ -23,22 +23,8 @@ import numpy as np
 from .synth import parse_size
 
 
-def matmul_gflops(n: int = 2048, repeats: int = 5) -> float:
-    """Best-of-``repeats`` float32 matmul throughput in GFLOP/s (2 n^3 flops per product)."""
-    import torch
-
-    a = torch.randn(n, n)
-    b = torch.randn(n, n)
-    torch.matmul(a, b)  # warm-up (thread pool, caches)
-    best = float("inf")
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        torch.matmul(a, b)
-        best = min(best, time.perf_counter() - t0)
-    return 2.0 * n**3 / best / 1e9
-
-
-def _pipeline_timings(size: tuple[int, int], frames: int, depth: str, pose: str) -> dict:
+def _pipeline_timings(size: tuple[int, int], frames: int, depth: str, pose: str,
+                      source: str) -> dict:
     import dataclasses
     import io
 
@@ -50,6 +36,7 @@ def _pipeline_timings(size: tuple[int, int], frames: int, depth: str, pose: str)
 
     cfg = AppConfig()
     h, w = size
+    cfg.source.path = source
     cfg.source.synthetic = dataclasses.replace(cfg.source.synthetic, frames=frames + 1,
                                                height=h, width=w)
     cfg.depth.method = depth
@@ -60,6 +47,11 @@ def _pipeline_timings(size: tuple[int, int], frames: int, depth: str, pose: str)
         manifest = RunManifest(version="bench", source="synthetic",
                                frames_planned=list(range(frames + 1)))
         run = MappingRun(cfg, Path(tmp), manifest, console)
+        if len(run.sequence) < frames + 1:
+            from tsmap.core import RangeError
+
+            raise RangeError(f"{source}: has {len(run.sequence)} frames, the bench needs "
+                             f"--frames + 1 = {frames + 1}")
         run.viewer = _make_viewer(cfg, Path(tmp), run.sequence.calib, console)
         records = []
         for k in range(frames + 1):
@@ -74,7 +66,7 @@ def _pipeline_timings(size: tuple[int, int], frames: int, depth: str, pose: str)
 def _network_report(name: str, size: tuple[int, int], repeats: int = 3) -> dict:
     import torch
     from tsmap.depth.model import TemporalStereo
-    from tsmap.depth.profile import count_macs, parameter_breakdown
+    from tsmap.depth.profile import count_macs
     from tsmap.depth.types import TemporalStereoConfig
 
     h = int(np.ceil(size[0] / 32) * 32)
@@ -87,7 +79,7 @@ def _network_report(name: str, size: tuple[int, int], repeats: int = 3) -> dict:
     base = torch.tensor([0.54], dtype=torch.float64)
     step = torch.eye(4, dtype=torch.float64)[None].clone()
     step[0, 2, 3] = -1.0  # one metre forward per frame
-    params = parameter_breakdown(model)
+    params = model.parameter_counts()
     macs = count_macs(model, left, right)
     with torch.inference_mode():
         state = model(left, right).state
@@ -107,14 +99,20 @@ def _network_report(name: str, size: tuple[int, int], repeats: int = 3) -> dict:
 
 
 def run_bench(size: str = "375x1242", frames: int = 10, depth: str = "sgbm",
-              network: str = "full", pose: str = "vo") -> str:
-    """Run the benchmark and return its report as text."""
+              network: str = "full", pose: str = "vo", source: str = "synthetic") -> str:
+    """Run the benchmark and return its report as text.
+
+    ``source`` other than 'synthetic' times the pipeline on that sequence's own frames (its
+    size then replaces ``size`` for the pipeline; the network is timed at ``size``).
+    """
     hw = parse_size(size)
-    lines = [f"tsmap bench at {hw[0]}x{hw[1]} ({frames} frames, pose {pose}, depth {depth})",
-             ""]
+    lines = [f"tsmap bench: {source}, {frames} frames, pose {pose}, depth {depth}; network "
+             f"at {hw[0]}x{hw[1]}", ""]
+    from tsmap.depth.profile import matmul_gflops
+
     ceiling = matmul_gflops()
     lines.append(f"float32 matmul ceiling: {ceiling:.1f} GFLOP/s (torch, 2048^3)")
-    stages = _pipeline_timings(hw, frames, depth, pose)
+    stages = _pipeline_timings(hw, frames, depth, pose, source)
     lines.append("")
     lines.append("pipeline, median ms per frame:")
     for s, v in stages.items():
@@ -134,7 +132,7 @@ def run_bench(size: str = "375x1242", frames: int = 10, depth: str = "sgbm",
                      f"{100 * net['gflops_single'] / ceiling:.0f} % of the matmul ceiling")
         ratio = non_net_pipeline / net["temporal_ms"]
         lines.append("")
-        lines.append(f"everything but the network: {non_net_pipeline:.0f} ms/frame = "
+        lines.append(f"everything but the depth stage: {non_net_pipeline:.0f} ms/frame = "
                      f"{100 * ratio:.1f} % of the network's temporal forward")
     else:
         lines.append(f"everything but depth: {non_net_pipeline:.0f} ms/frame")

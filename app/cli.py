@@ -150,13 +150,16 @@ def bench(
     network: str = typer.Option("full", "--network", help="TemporalStereo config to count and "
                                 "time: full | small | none."),
     pose: str = typer.Option("vo", "--pose"),
+    source: str = typer.Option("synthetic", "--source", help="Sequence whose frames the "
+                               "pipeline is timed on (default: the synthetic street at --size)."),
     debug: bool = _debug_option(),
 ) -> None:
     """Per-stage timings, the machine's matmul ceiling, network parameters and MACs."""
     _state["debug"] = debug
     from .bench import run_bench
 
-    typer.echo(run_bench(size=size, frames=frames, depth=depth, network=network, pose=pose))
+    typer.echo(run_bench(size=size, frames=frames, depth=depth, network=network, pose=pose,
+                         source=source))
 
 
 @app.command()

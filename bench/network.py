@@ -23,102 +23,14 @@ import time
 
 import torch
 from torch import nn
-from torch.overrides import TorchFunctionMode
 from tsmap.depth.model import TemporalStereo
+from tsmap.depth.profile import count_macs, matmul_gflops, synchronize
 from tsmap.depth.types import TemporalStereoConfig
 
 REFERENCE_PARAMS_M = {"total": 25.83, "trunk": 21.66, "fpn": 3.13, "coarse": 0.63,
                       "fine": 0.22, "precise": 0.19, "precise_unet": 0.15}
 REFERENCE_GMACS = {"backbone": 78.8, "coarse": 5.1, "fine": 3.4, "precise": 14.3,
                    "total": 101.6}
-PARTS = (("aggregation.coarse", "coarse"), ("aggregation.fine", "fine"),
-         ("aggregation.precise", "precise"), ("backbone", "backbone"))
-
-
-def _part(name: str) -> str:
-    for prefix, part in PARTS:
-        if name.startswith(prefix):
-            return part
-    return "other"
-
-
-def _conv_macs(m: nn.Module, inp: torch.Tensor, out: torch.Tensor) -> int:
-    k = 1
-    for s in m.kernel_size:
-        k *= s
-    if isinstance(m, (nn.ConvTranspose2d, nn.ConvTranspose3d)):
-        # Every input element is multiplied into k * out_channels / groups outputs.
-        return inp.numel() * k * m.out_channels // m.groups
-    return out.numel() * k * m.in_channels // m.groups
-
-
-class MacCounter(TorchFunctionMode):
-    """Counts multiply-accumulates of convolutions, linear layers and matmuls per part."""
-
-    def __init__(self, model: nn.Module):
-        super().__init__()
-        self.model = model
-        self.macs: dict[str, int] = {}
-        self._stack: list[str] = []
-        self._handles = []
-
-    def _add(self, n: int) -> None:
-        part = _part(self._stack[-1]) if self._stack else "other"
-        self.macs[part] = self.macs.get(part, 0) + int(n)
-
-    def __enter__(self):
-        for name, m in self.model.named_modules():
-            self._handles.append(m.register_forward_pre_hook(
-                lambda mod, args, name=name: self._stack.append(name)))
-            leaf = isinstance(m, (nn.Conv2d, nn.Conv3d, nn.ConvTranspose2d, nn.ConvTranspose3d,
-                                  nn.Linear))
-
-            def post(mod, args, out, leaf=leaf):
-                if leaf:
-                    if isinstance(mod, nn.Linear):
-                        self._add(out.numel() * mod.in_features)
-                    else:
-                        self._add(_conv_macs(mod, args[0], out))
-                self._stack.pop()
-
-            self._handles.append(m.register_forward_hook(post))
-        return super().__enter__()
-
-    def __exit__(self, *exc):
-        for h in self._handles:
-            h.remove()
-        return super().__exit__(*exc)
-
-    def __torch_function__(self, func, types, args=(), kwargs=None):
-        kwargs = kwargs or {}
-        out = func(*args, **kwargs)
-        if func in (torch.matmul, torch.Tensor.matmul, torch.Tensor.__matmul__, torch.mm,
-                    torch.bmm, torch.Tensor.mm, torch.Tensor.bmm):
-            a = args[0]
-            self._add(out.numel() * a.shape[-1])
-        elif func is torch.einsum:
-            # Not used by the model; counted as the product of all distinct index sizes.
-            eq, ops = args[0], args[1:]
-            sizes = {}
-            for term, t in zip(eq.split("->")[0].split(","), ops, strict=False):
-                for ch, s in zip(term.strip(), t.shape, strict=False):
-                    sizes[ch] = s
-            n = 1
-            for s in sizes.values():
-                n *= s
-            self._add(n)
-        return out
-
-
-def count_macs(model: nn.Module, *inputs, **kw) -> dict[str, int]:
-    counter = MacCounter(model)
-    with torch.no_grad(), counter:
-        model(*inputs, **kw)
-    macs = dict(counter.macs)
-    macs["total"] = sum(macs.values())
-    return macs
-
-
 def flop_counter_macs(model: nn.Module, *inputs) -> float:
     from torch.utils.flop_counter import FlopCounterMode
 
@@ -126,25 +38,6 @@ def flop_counter_macs(model: nn.Module, *inputs) -> float:
     with torch.no_grad(), fc:
         model(*inputs)
     return fc.get_total_flops() / 2
-
-
-def matmul_gflops(device: torch.device, runs: int = 5, n: int = 2048) -> float:
-    a = torch.randn(n, n, device=device)
-    b = torch.randn(n, n, device=device)
-    torch.matmul(a, b)
-    times = []
-    for _ in range(runs):
-        _sync(device)
-        t = time.perf_counter()
-        torch.matmul(a, b)
-        _sync(device)
-        times.append(time.perf_counter() - t)
-    return 2 * n ** 3 / statistics.median(times) / 1e9
-
-
-def _sync(device: torch.device) -> None:
-    if device.type == "cuda":
-        torch.cuda.synchronize()
 
 
 def main() -> None:
@@ -202,12 +95,12 @@ def main() -> None:
     amp_dtype = torch.bfloat16 if args.amp == "bf16" else torch.float16
 
     def run(state):
-        _sync(dev)
+        synchronize(dev)
         t = time.perf_counter()
         with torch.inference_mode(), torch.autocast(dev.type, dtype=amp_dtype,
                                                     enabled=use_amp):
             out = model(left, right, state, T if state else None, K, 0.54)
-        _sync(dev)
+        synchronize(dev)
         return time.perf_counter() - t, out.state
 
     _, _ = run(None)  # warm-up
@@ -233,11 +126,11 @@ def main() -> None:
     warp_times = []
     with torch.inference_mode():
         for _ in range(10):
-            _sync(dev)
+            synchronize(dev)
             t = time.perf_counter()
             temporal_inputs(state, Tb, Kb, bb, (H // 8, W // 8), use_local_map=cfg.local_map,
                             local_map_size=cfg.local_map_size, use_past_costs=cfg.past_costs)
-            _sync(dev)
+            synchronize(dev)
             warp_times.append(time.perf_counter() - t)
     mw = statistics.median(warp_times)
     extra_macs_pct = 100 * (tmacs["total"] / macs["total"] - 1)

@@ -37,8 +37,9 @@ class EstimatorConfig:
 
     weights: str | None = None
     """Checkpoint (ours or the authors' Lightning .ckpt); None = a built model is passed in."""
-    config: str = "full"
-    """Architecture the weights must have ('full', 'small', 'tiny')."""
+    config: str | None = None
+    """Architecture the weights must have ('full', 'small', 'tiny'); None: whatever the
+    checkpoint holds (the authors' files are 'full')."""
     network_size: tuple[int, int] | None = (384, 1248)
     """(height, width) the frames are resized to (multiples of 32); None = the frame size
     rounded up to a multiple of 32. Ignored when padding."""
@@ -97,8 +98,8 @@ class TemporalStereoEstimator:
         if model is None:
             if cfg.weights is None:
                 raise ConfigError("TemporalStereoEstimator needs a model or config.weights")
-            model = load_checkpoint(cfg.weights, expected_config=TemporalStereoConfig.named(
-                cfg.config))
+            expected = TemporalStereoConfig.named(cfg.config) if cfg.config else None
+            model = load_checkpoint(cfg.weights, expected_config=expected)
         self.model = model.to(self.device).eval()
         self._state = None
         self._size: tuple[int, int] | None = None

@@ -1,0 +1,127 @@
+"""Counting what TemporalStereo computes: MACs per part, and the machine's matmul ceiling.
+
+MACs come from forward hooks on Conv2d/Conv3d/ConvTranspose2d/3d/Linear plus a
+TorchFunctionMode for matmul/mm/bmm/einsum, attributed to backbone / coarse / fine / precise
+by the module that runs them. ``tsmap bench`` and bench/network.py both report them.
+"""
+
+from __future__ import annotations
+
+import statistics
+import time
+
+import torch
+from torch import nn
+from torch.overrides import TorchFunctionMode
+
+PARTS = (("aggregation.coarse", "coarse"), ("aggregation.fine", "fine"),
+         ("aggregation.precise", "precise"), ("backbone", "backbone"))
+
+
+def _part(name: str) -> str:
+    for prefix, part in PARTS:
+        if name.startswith(prefix):
+            return part
+    return "other"
+
+
+def _conv_macs(m: nn.Module, inp: torch.Tensor, out: torch.Tensor) -> int:
+    k = 1
+    for s in m.kernel_size:
+        k *= s
+    if isinstance(m, (nn.ConvTranspose2d, nn.ConvTranspose3d)):
+        # Every input element is multiplied into k * out_channels / groups outputs.
+        return inp.numel() * k * m.out_channels // m.groups
+    return out.numel() * k * m.in_channels // m.groups
+
+
+class MacCounter(TorchFunctionMode):
+    """Counts multiply-accumulates of convolutions, linear layers and matmuls per part."""
+
+    def __init__(self, model: nn.Module):
+        super().__init__()
+        self.model = model
+        self.macs: dict[str, int] = {}
+        self._stack: list[str] = []
+        self._handles = []
+
+    def _add(self, n: int) -> None:
+        part = _part(self._stack[-1]) if self._stack else "other"
+        self.macs[part] = self.macs.get(part, 0) + int(n)
+
+    def __enter__(self):
+        for name, m in self.model.named_modules():
+            self._handles.append(m.register_forward_pre_hook(
+                lambda mod, args, name=name: self._stack.append(name)))
+            leaf = isinstance(m, (nn.Conv2d, nn.Conv3d, nn.ConvTranspose2d, nn.ConvTranspose3d,
+                                  nn.Linear))
+
+            def post(mod, args, out, leaf=leaf):
+                if leaf:
+                    if isinstance(mod, nn.Linear):
+                        self._add(out.numel() * mod.in_features)
+                    else:
+                        self._add(_conv_macs(mod, args[0], out))
+                self._stack.pop()
+
+            self._handles.append(m.register_forward_hook(post))
+        return super().__enter__()
+
+    def __exit__(self, *exc):
+        for h in self._handles:
+            h.remove()
+        return super().__exit__(*exc)
+
+    def __torch_function__(self, func, types, args=(), kwargs=None):
+        kwargs = kwargs or {}
+        out = func(*args, **kwargs)
+        if func in (torch.matmul, torch.Tensor.matmul, torch.Tensor.__matmul__, torch.mm,
+                    torch.bmm, torch.Tensor.mm, torch.Tensor.bmm):
+            a = args[0]
+            self._add(out.numel() * a.shape[-1])
+        elif func is torch.einsum:
+            # Not used by the model; counted as the product of all distinct index sizes.
+            eq, ops = args[0], args[1:]
+            sizes = {}
+            for term, t in zip(eq.split("->")[0].split(","), ops, strict=False):
+                for ch, s in zip(term.strip(), t.shape, strict=False):
+                    sizes[ch] = s
+            n = 1
+            for s in sizes.values():
+                n *= s
+            self._add(n)
+        return out
+
+
+def count_macs(model: nn.Module, *inputs, **kw) -> dict[str, int]:
+    """MACs of one forward call per part (backbone, coarse, fine, precise, other) and total."""
+    counter = MacCounter(model)
+    with torch.no_grad(), counter:
+        model(*inputs, **kw)
+    macs = dict(counter.macs)
+    macs["total"] = sum(macs.values())
+    return macs
+
+
+def matmul_gflops(device: torch.device | None = None, runs: int = 5, n: int = 2048) -> float:
+    """Median float32 matmul throughput (GFLOP/s, 2 n^3 flops per n x n product)."""
+    device = device or torch.device("cpu")
+    a = torch.randn(n, n, device=device)
+    b = torch.randn(n, n, device=device)
+    torch.matmul(a, b)
+    times = []
+    for _ in range(runs):
+        synchronize(device)
+        t = time.perf_counter()
+        torch.matmul(a, b)
+        synchronize(device)
+        times.append(time.perf_counter() - t)
+    return 2 * n ** 3 / statistics.median(times) / 1e9
+
+
+def synchronize(device: torch.device) -> None:
+    """Wait for queued GPU work so wall-clock timings measure it (no-op on CPU)."""
+    if device.type == "cuda":
+        torch.cuda.synchronize()
+
+
