@@ -608,11 +608,12 @@ class _Texture:
     """Multi-scale solid noise: a sum of smooth periodic waves along random 3D directions with
     geometrically spaced frequencies, each faded out where its period covers fewer than 4-8
     pixels (no aliasing). The wave is the C1 piecewise-parabolic sine (harmonics fall as
-    1/n^3), several times cheaper than ``np.sin``. Evaluated in cache-sized chunks; components
-    faded out over a whole chunk are skipped (they are exactly zero there)."""
+    1/n^3), several times cheaper than ``np.sin``. Evaluated in cache-sized chunks, all
+    components of a chunk at once (components x pixels rows); components faded out over a
+    whole chunk are skipped (they are exactly zero there)."""
 
     FREQS = (0.2 * 1.62 ** np.arange(11)).astype(np.float32)  # 0.2 .. 25 cycles/m
-    CHUNK = 16384
+    CHUNK = 8192
 
     def __init__(self, seed: int):
         rng = np.random.default_rng([seed, 777])
@@ -623,47 +624,57 @@ class _Texture:
         amp = self.FREQS ** -0.1
         # parabolic wave 4 g (1 - |g|) has std ~0.73; normalise the sum to unit-ish std
         self.amp = (4.0 * amp / np.sqrt((amp ** 2).sum() * 0.53)).astype(np.float32)
+        self._wc = [np.ascontiguousarray(self.w[:, j:j + 1]) for j in range(3)]  # K x 1 each
+        self._fade = np.array([-8.0 * f for f in self.FREQS], np.float32)[:, None]
 
     def __call__(self, X, Y, Z, scale, fp):
         """Noise (about unit std) at points (X, Y, Z) (float32 arrays), frequency multiplier
         ``scale`` and pixel footprint ``fp`` (m) per point."""
         n = len(X)
-        out = np.zeros(n, np.float32)
+        out = np.empty(n, np.float32)
         F = self.FREQS
+        K = len(F)
+        # reused work buffers: fresh ones this size would be page-faulted in on every chunk
+        G, Hb = (np.empty(K * self.CHUNK, np.float32) for _ in range(2))
+        phase, amp = self.phase[:, None], self.amp[:, None]
         for a in range(0, n, self.CHUNK):
             sl = slice(a, min(a + self.CHUNK, n))
+            m = sl.stop - a
             s = scale[sl]
             x, y, z = X[sl] * s, Y[sl] * s, Z[sl] * s
             f = fp[sl] * s  # texture-metres per pixel
             fmin, fmax = float(f.min()), float(f.max())
-            acc = out[sl]
-            ph = np.empty_like(x)
-            tmp = np.empty_like(x)
-            for k in range(len(F)):
-                if F[k] * fmin >= 0.25:
-                    break  # this and every finer component is faded out on the whole chunk
-                w = self.w[k]
-                np.multiply(x, w[0], out=ph)
-                np.multiply(y, w[1], out=tmp)
-                ph += tmp
-                np.multiply(z, w[2], out=tmp)
-                ph += tmp
-                ph += self.phase[k]
-                # g in [-1, 1) over a period, wave = g (1 - |g|)
-                np.floor(ph, out=tmp)
-                ph -= tmp
-                ph *= 2.0
-                ph -= 1.0
-                np.abs(ph, out=tmp)
-                np.subtract(1.0, tmp, out=tmp)
-                ph *= tmp
-                if F[k] * fmax > 0.125:
-                    np.multiply(f, -8.0 * F[k], out=tmp)
-                    tmp += 2.0
-                    np.clip(tmp, 0.0, 1.0, out=tmp)
-                    ph *= tmp
-                ph *= self.amp[k]
-                acc += ph
+            # components from kn on are faded out on the whole chunk; from kf on they fade
+            kn = int(np.count_nonzero(F * np.float32(fmin) < 0.25))
+            if kn == 0:
+                out[sl] = 0.0
+                continue
+            kf = min(int(np.count_nonzero(F * np.float32(fmax) <= 0.125)), kn)
+            g = G[:kn * m].reshape(kn, m)  # components x pixels: long contiguous rows
+            h = Hb[:kn * m].reshape(kn, m)
+            np.multiply(x, self._wc[0][:kn], out=g)
+            np.multiply(y, self._wc[1][:kn], out=h)
+            g += h
+            np.multiply(z, self._wc[2][:kn], out=h)
+            g += h
+            g += phase[:kn]
+            # g in [-1, 1) over a period, wave = g (1 - |g|)
+            np.floor(g, out=h)
+            g -= h
+            g *= 2.0
+            g -= 1.0
+            np.abs(g, out=h)
+            np.subtract(1.0, h, out=h)
+            g *= h
+            if kf < kn:
+                w = h[:kn - kf]
+                np.multiply(f, self._fade[kf:kn], out=w)
+                w += 2.0
+                np.clip(w, 0.0, 1.0, out=w)
+                g[kf:] *= w
+            g *= amp[:kn]
+            # a reduction across rows adds them in order: the same sum as one at a time
+            np.add.reduce(g, axis=0, out=out[sl])
         return out
 
 
@@ -688,6 +699,13 @@ class _Caster:
         self.W, self.H = calib.width, calib.height
         self.dx = ((np.arange(self.W) - calib.cx) / calib.fx).astype(np.float32)
         self.dy = ((np.arange(self.H) - calib.cy) / calib.fy).astype(np.float32)
+        self._flat: tuple[np.ndarray, np.ndarray] | None = None
+
+    def _flat_rays(self):
+        """Per-pixel dx, dy in flat image order (the same values as ``dx``, ``dy``)."""
+        if self._flat is None:
+            self._flat = (np.tile(self.dx, self.H), np.repeat(self.dy, self.W))
+        return self._flat
 
     def windows(self, prims: Primitives, cam_from_w: np.ndarray):
         """Screen window (v0, v1, u0, u1) per primitive (None when it cannot be seen) and the
@@ -758,6 +776,7 @@ class _Caster:
         Rlc32, olc32, size32 = (a.astype(np.float32) for a in (Rlc, olc, prims.size))
         small: list[tuple[int, tuple]] = []
         n_small = 0
+        du_full, dv_full = self._flat_rays()
         for i in order:
             k = kinds[i]
             if k in (BOX, CYL, SPHERE):
@@ -784,8 +803,7 @@ class _Caster:
                     continue
                 for a in range(0, len(flat), _CHUNK):
                     fl = flat[a:a + _CHUNK]
-                    rows, cols = np.divmod(fl, W)
-                    dxs, dys = self.dx[cols], self.dy[rows]
+                    dxs, dys = du_full[fl], dv_full[fl]
                     dl = [R32[m, 0] * dxs + (R32[m, 1] * dys + R32[m, 2]) for m in range(3)]
                     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
                         if k == INNER_BOX:
@@ -933,7 +951,7 @@ def _ray_sphere(o, r, dl):
     h2 = r * r - (o[..., 0] + tc * dl[0]) ** 2 - (o[..., 1] + tc * dl[1]) ** 2 \
         - (o[..., 2] + tc * dl[2]) ** 2
     ok = h2 >= 0
-    np.maximum(h2, 0, out=h2)
+    np.clip(h2, 0, np.inf, out=h2)  # clip: faster than maximum with a scalar
     h2 /= a
     tc -= np.sqrt(h2, out=h2)
     return np.where(ok, tc, np.float32(np.inf))
@@ -950,7 +968,7 @@ def _ray_cyl(o, r, hh, dl, inner):
     np.negative(tc, out=tc)
     h2 = r * r - (o0 + tc * dl[0]) ** 2 - (o1 + tc * dl[1]) ** 2
     ok = h2 >= 0
-    np.maximum(h2, 0, out=h2)
+    np.clip(h2, 0, np.inf, out=h2)  # clip: faster than maximum with a scalar
     h2 /= a
     sq = np.sqrt(h2, out=h2)
     ts = tc + sq if inner else tc - sq
@@ -1067,6 +1085,7 @@ def _shade(scene: SyntheticScene, prims: Primitives, hits: _Hits, w_from_cam, ca
             for dst, src in zip((shade, cosang, mat, ca, cb), outs, strict=True):
                 dst[idx] = src
     M = scene.materials
+    rgb_t = np.ascontiguousarray(M.rgb.T)
     out = np.empty((n, 3), np.float32)
     for a in range(0, n, _CHUNK):
         sl = slice(a, min(a + _CHUNK, n))
@@ -1078,24 +1097,38 @@ def _shade(scene: SyntheticScene, prims: Primitives, hits: _Hits, w_from_cam, ca
         fp /= cs
         x, y, z = X[sl], Y[sl], Z[sl]
         noise = texture(x, y, z, M.noise_scale[m], fp)
-        rgb = np.take(M.rgb, m, axis=0)
+        # channels first (3 x pixels): per-pixel factors broadcast along long rows, which
+        # is several times faster than along rows of 3
+        rgb = np.empty((3, len(m)), np.float32)
+        for ch in range(3):
+            np.take(rgb_t[ch], m, out=rgb[ch])
         pat = M.pattern[m]
-        p0, p1 = pat[0], pat[-1]
-        if p0 == p1 and (pat == p0).all():  # the usual case in primitive order
-            if p0 != PAT_NONE:
-                rgb = _pattern(p0, rgb, ca[sl], cb[sl], x, y, z, fp, scene)
+        cuts = np.flatnonzero(pat[1:] != pat[:-1]) + 1
+        if len(cuts) <= 32:  # the usual case in primitive order: a few constant runs
+            ca_s, cb_s = ca[sl], cb[sl]
+            edges = [0, *cuts.tolist(), len(pat)]
+            for r0, r1 in zip(edges[:-1], edges[1:], strict=True):
+                pk = pat[r0]
+                if pk == PAT_NONE:
+                    continue
+                r = slice(r0, r1)
+                res = _pattern(pk, rgb[:, r], ca_s[r], cb_s[r], x[r], y[r], z[r], fp[r], scene)
+                if r1 - r0 == len(pat):
+                    rgb = res
+                else:
+                    rgb[:, r] = res
         else:
             for pk in np.nonzero(np.bincount(pat, minlength=8))[0]:
                 if pk == PAT_NONE:
                     continue
                 idx = np.nonzero(pat == pk)[0]
-                rgb[idx] = _pattern(pk, rgb[idx], ca[sl][idx], cb[sl][idx], x[idx], y[idx],
+                rgb[:, idx] = _pattern(pk, rgb[:, idx], ca[sl][idx], cb[sl][idx], x[idx], y[idx],
                                     z[idx], fp[idx], scene)
         noise *= M.noise_amp[m]
         noise += 1.0
         noise *= shade[sl]
-        rgb *= noise[:, None]
-        out[sl] = rgb
+        rgb *= noise
+        out[sl] = rgb.T
     return out, order
 
 
@@ -1173,7 +1206,7 @@ def _shade_primitive(k, Ri, c, h, fm, X, Y, Z, rig, L, light, shade, cosang, mat
             rad = np.sqrt(p[0] * p[0] + p[1] * p[1])
             cap = np.abs(np.abs(p[2]) - hh) < np.abs(rad - r)
             mat[:] = _pick(fm, cap.astype(np.int64))
-            inv = np.float32(1.0) / np.maximum(rad, np.float32(1e-6))
+            inv = np.float32(1.0) / np.clip(rad, np.float32(1e-6), np.float32(np.inf))
             side = ~cap
             n0 = p[0] * inv * side
             n1 = p[1] * inv * side
@@ -1185,24 +1218,33 @@ def _shade_primitive(k, Ri, c, h, fm, X, Y, Z, rig, L, light, shade, cosang, mat
             ca[:] = np.where(cap, p[0], np.arctan2(p[1], p[0]) * r)
             cb[:] = np.where(cap, p[1], p[2] + hh)
     lam = nrm[0] * L[0] + nrm[1] * L[1] + nrm[2] * L[2]
-    shade[:] = np.float32(light.ambient) + np.float32(light.diffuse) * np.maximum(lam, 0)
+    shade[:] = np.float32(light.ambient) + np.float32(light.diffuse) * np.clip(lam, 0, np.inf)
     gx += cx - rig[0]
     gy += cy - rig[1]
     gz += cz - rig[2]
     dist = np.sqrt(gx * gx + gy * gy + gz * gz)
-    cosang[:] = np.abs(gx * nrm[0] + gy * nrm[1] + gz * nrm[2]) / np.maximum(dist, 1e-6)
+    cosang[:] = np.abs(gx * nrm[0] + gy * nrm[1] + gz * nrm[2]) / np.clip(dist, 1e-6, np.inf)
 
 
 def _pattern(pk, base, a, b, X, Y, Z, fp, scene):
+    """Surface pattern over base colours ``base`` (3 x n, channels first) at in-face
+    coordinates (a, b), world points (X, Y, Z) and pixel footprints fp; returns 3 x n."""
     if pk == PAT_WINDOWS:
         wa = _periodic_band(a - 1.6, 3.2, 1.7, fp)
         wb = _periodic_band(b - 1.75, 3.5, 1.7, fp) * np.clip((b - 1.2) / (2 * fp) + 0.5, 0.0, 1.0)
         win = wa * wb
-        glass = np.array([55, 70, 95], np.float32) + 50.0 * _cell_hash(
-            np.floor(a / 3.2), np.floor(b / 3.5))[:, None]
+        tint = 50.0 * _cell_hash(np.floor(a / 3.2), np.floor(b / 3.5))
         frame = 0.25 * _periodic_band(b - 1.75 + 0.9, 3.5, 0.12, fp) * wa
-        out = base * (1 - win)[:, None] + glass * win[:, None]
-        return out * (1 - frame)[:, None]
+        keep = 1 - frame
+        out = base * (1 - win)
+        glass = np.empty_like(tint)
+        for ch, g0 in enumerate((55.0, 70.0, 95.0)):
+            # base (1 - win) + glass win, darkened by the frame
+            np.add(np.float32(g0), tint, out=glass)
+            glass *= win
+            out[ch] += glass
+        out *= keep
+        return out
     if pk == PAT_BRICKS:
         row_h, brick_w = 0.3, 0.6
         row = np.floor(b / row_h)
@@ -1212,23 +1254,31 @@ def _pattern(pk, base, a, b, X, Y, Z, fp, scene):
         mortar = np.maximum(mortar_h, mortar_v)
         var = _cell_hash(np.floor(a2 / brick_w), row) - 0.5
         var *= np.clip(2.0 - fp * (8.0 / row_h), 0.0, 1.0)  # fade where a brick is < 4 px
-        brick = base * (1.0 + 0.35 * var)[:, None]
-        return brick * (1 - mortar)[:, None] + np.float32(200.0) * mortar[:, None]
+        out = base * (1.0 + 0.35 * var)
+        out *= 1 - mortar
+        out += np.float32(200.0) * mortar
+        return out
     if pk == PAT_PLANKS:
         gap = _periodic_band(a, 0.2, 0.012, fp)
         var = _cell_hash(np.floor(a / 0.2), np.floor(b / 1.7 + 0.37 * np.floor(a / 0.2))) - 0.5
         var *= np.clip(2.0 - fp * 40.0, 0.0, 1.0)
-        return base * ((1.0 + 0.4 * var) * (1 - 0.6 * gap))[:, None]
+        return base * ((1.0 + 0.4 * var) * (1 - 0.6 * gap))
     if pk == PAT_TILES:
         t = np.maximum(_periodic_band(a, 0.6, 0.03, fp), _periodic_band(b, 0.6, 0.03, fp))
-        return base * (1 - 0.35 * t)[:, None]
+        return base * (1 - 0.35 * t)
     if pk == PAT_SKY:
-        elev = np.clip((Z - 15.0) / 120.0, 0.0, 1.0)[:, None]
-        sky = np.array([120, 165, 225], np.float32) * (1 - elev) + np.array(
-            [60, 105, 200], np.float32) * elev
+        elev = np.clip((Z - 15.0) / 120.0, 0.0, 1.0)
         hill_h = 12.0 + 14.0 * np.sin(a / 57.0) ** 2 + 5.0 * np.sin(a / 13.0 + 1.0) ** 2
         k = np.clip((hill_h - Z) / (2 * fp) + 0.5, 0.0, 1.0)
-        return base * k[:, None] + sky * (1 - k)[:, None]
+        out = base * k
+        low, high = 1 - elev, 1 - k
+        for ch, (c0, c1) in enumerate(((120.0, 60.0), (165.0, 105.0), (225.0, 200.0))):
+            # hills over a sky graded from c0 at the horizon to c1 overhead
+            sky = np.float32(c0) * low
+            sky += np.float32(c1) * elev
+            sky *= high
+            out[ch] += sky
+        return out
     if pk == PAT_GROUND and scene.road is not None:
         road = scene.road
         lat = road.lateral_fast(X, Y)
@@ -1237,14 +1287,17 @@ def _pattern(pk, base, a, b, X, Y, Z, fp, scene):
         on_walk = _smooth_band(alat - 0.5 * (road.kerb + road.sidewalk),
                                0.5 * (road.sidewalk - road.kerb), fp)
         on_grass = np.clip((alat - road.sidewalk) / (2 * fp) + 0.5, 0, 1)
-        col = np.repeat(_ASPHALT[None], len(X), 0)
+        col = np.empty((3, len(X)), np.float32)
+        col[:] = _ASPHALT[:, None]
         sel = np.nonzero(on_walk + on_grass > 0)[0]
         if len(sel):
             w, gr = on_walk[sel], on_grass[sel]
             tiles = 1 - 0.3 * np.maximum(_periodic_band(X[sel], 0.6, 0.03, fp[sel]),
                                          _periodic_band(Y[sel], 0.6, 0.03, fp[sel]))
-            col[sel] = (_ASPHALT[None] * (1 - w - gr)[:, None]
-                        + _SIDEWALK[None] * (tiles * w)[:, None] + _GRASS[None] * gr[:, None])
+            rest = 1 - w - gr
+            tw = tiles * w
+            for ch in range(3):
+                col[ch, sel] = (_ASPHALT[ch] * rest + _SIDEWALK[ch] * tw + _GRASS[ch] * gr)
         # markings: dashed centre line, solid edge lines
         sel = np.nonzero((alat < 0.075 + 2 * fp)
                          | (np.abs(alat - road.lane_edge) < 0.075 + 2 * fp))[0]
@@ -1253,7 +1306,8 @@ def _pattern(pk, base, a, b, X, Y, Z, fp, scene):
             dash = _periodic_band(Y[sel] - 4.5, 9.0, 3.0, f)
             mark = np.maximum(_smooth_band(la, 0.075, f) * dash,
                               _smooth_band(np.abs(la) - road.lane_edge, 0.075, f))
-            col[sel] = col[sel] * (1 - mark)[:, None] + _MARKING * mark[:, None]
+            for ch in range(3):
+                col[ch, sel] = col[ch, sel] * (1 - mark) + _MARKING[ch] * mark
         return col
     return base
 
@@ -1721,8 +1775,11 @@ class SyntheticSequence:
             hits = self._caster.cast(prims, invert(w_from_cam))
             col, order = _shade(self.scene, prims, hits, w_from_cam, cal, rig,
                                 self._world.light, self._texture)
-            img = np.empty((cal.height * cal.width, 3), np.uint8)
-            img[order] = self._sensor(col, gain, i, e)
+            # back to image order by a gather (several times faster than scattering rows)
+            n = len(order)
+            inv = np.empty(n, np.intp)
+            inv[order] = np.arange(n)
+            img = np.take(self._sensor(col, gain, i, e), inv, axis=0)
             return hits, img.reshape(cal.height, cal.width, 3)
 
         if c.threads > 1:
