@@ -1191,13 +1191,26 @@ def _shade_primitive(k, Ri, c, h, fm, X, Y, Z, rig, L, light, shade, cosang, mat
             is1 = ~(is0 | is2)
             pa = np.where(is0, p[0], np.where(is2, p[2], p[1]))
             pos = pa > 0
-            ax = is1.astype(np.int64) + 2 * is2
-            mat[:] = _pick(fm, 2 * ax + pos)
-            sgn = np.where(pos, np.float32(1.0), np.float32(-1.0))
-            if k == INNER_BOX:
-                sgn = -sgn
-            nrm = tuple(np.where(is0, Ri[..., j, 0], np.where(is2, Ri[..., j, 2], Ri[..., j, 1]))
-                        * sgn for j in range(3))
+            if fm.ndim == 1:
+                # one primitive: face index 2 axis + positive side (uint8), material and
+                # signed normal looked up per face (the values the selects would give)
+                face = np.add(is1, is1, dtype=np.uint8)
+                face += is2 * np.uint8(4)
+                face += pos
+                np.take(fm, face, out=mat)
+                sg = np.array([-1.0, 1.0] * 3, np.float32)
+                if k == INNER_BOX:
+                    sg = -sg
+                nrm = tuple(np.take(Ri[j, [0, 0, 1, 1, 2, 2]] * sg, face) for j in range(3))
+            else:
+                ax = is1.astype(np.int64) + 2 * is2
+                mat[:] = _pick(fm, 2 * ax + pos)
+                sgn = np.where(pos, np.float32(1.0), np.float32(-1.0))
+                if k == INNER_BOX:
+                    sgn = -sgn
+                nrm = tuple(np.where(is0, Ri[..., j, 0],
+                                     np.where(is2, Ri[..., j, 2], Ri[..., j, 1])) * sgn
+                            for j in range(3))
             # vertical faces: (along the face, height above the bottom); top/bottom: (x, y)
             ca[:] = np.where(is0, p[1] + h1, p[0] + h0)
             cb[:] = np.where(is2, p[1] + h1, p[2] + h2)
