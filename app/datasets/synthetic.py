@@ -798,7 +798,10 @@ class _Caster:
             if k in (INNER_BOX, INNER_CYL):
                 # the enclosure is nowhere nearer than reach (the camera is inside it)
                 reach = _enclosure_reach(k, o, size)
-                flat = np.nonzero(t.reshape(-1) > np.float32(reach))[0]
+                cand = t > np.float32(reach)
+                if k == INNER_CYL:
+                    cand &= t > self._cyl_exit_bound(R32, o, size)
+                flat = np.flatnonzero(cand)
                 if len(flat) == 0:
                     continue
                 for a in range(0, len(flat), _CHUNK):
@@ -828,6 +831,23 @@ class _Caster:
         if small:
             self._cast_batch(small, kinds, Rlc32, olc32, size32, t, pid)
         return _Hits(t, pid)
+
+    def _cyl_exit_bound(self, R32, o, size):
+        """Per pixel, a depth below which the ray from o (inside the capped cylinder) cannot
+        leave it: the nearer of the cap plane it heads for and the side wall's nearest
+        possible distance (radius minus the axis offset, over the longest ray), with a
+        margin far above float32 rounding. Pixels already nearer skip the exact test."""
+        r, hh = float(size[0]), float(size[2])
+        o0, o1, o2 = (float(v) for v in o)
+        d2 = 1.0 + max(self.dx[0] ** 2, self.dx[-1] ** 2) + max(self.dy[0] ** 2, self.dy[-1] ** 2)
+        side = (r - math.hypot(o0, o1)) / math.sqrt(float(d2))
+        dz = (R32[2, 0] * self.dx)[None, :] + (R32[2, 1] * self.dy + R32[2, 2])[:, None]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            cap = np.where(dz < 0, np.float32(-hh - o2), np.float32(hh - o2))
+            cap /= dz
+        np.clip(cap, -np.inf, np.float32(side), out=cap)
+        cap *= np.float32(0.999)
+        return cap
 
     def _cast_batch(self, items, kinds, Rlc, olc, size, t, pid):
         """Hit-test many small windows at once: (pixel, primitive) pairs with per-pair
