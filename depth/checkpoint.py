@@ -25,12 +25,12 @@ from __future__ import annotations
 
 import os
 import pickle
-import tempfile
 import types
 from pathlib import Path
 from typing import Any
 
 from tsmap.core.errors import ConfigError, WeightsError
+from tsmap.core.io import atomic_write
 
 from .types import TemporalStereoConfig
 
@@ -192,13 +192,5 @@ def save_checkpoint(model, path: str | os.PathLike, half: bool = False) -> Path:
             if v.is_floating_point() else v
     obj = {"format": FORMAT, "version": VERSION, "config": model.cfg.to_dict(),
            "state_dict": sd}
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
-        torch.save(obj, tmp)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+    atomic_write(path, lambda fh: torch.save(obj, fh))
     return path

@@ -13,14 +13,13 @@ from __future__ import annotations
 
 import io
 import json
-import os
-import tempfile
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
 import numpy as np
-from tsmap.core import ConfigError, FrameError, OutputError, StereoCalib, TsmapError
+from tsmap.core import ConfigError, FrameError, StereoCalib, TsmapError
 from tsmap.core.geometry import invert
+from tsmap.core.io import atomic_write
 
 _WEIGHTINGS = ("uniform", "stereo")
 _DEVICES = ("auto", "cpu", "cuda")
@@ -199,22 +198,7 @@ def _set_blocks(grid, name: str, buf: np.ndarray, values) -> None:
 
 def _atomic_write_bytes(path: Path, write) -> None:
     """Call write(fileobj) on a temp file next to path, then rename it onto path."""
-    path = Path(path)
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    except OSError as err:
-        raise OutputError(f"{path}: cannot write there ({err.strerror})") from err
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            write(fh)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    atomic_write(path, write)
 
 
 # ------------------------------------------------------------------------------ the map

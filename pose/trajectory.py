@@ -8,13 +8,12 @@ interrupted run leaves either the old file or the complete new one.
 
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
-from tsmap.core.errors import OutputError, TsmapError
+from tsmap.core.errors import TsmapError
 from tsmap.core.geometry import orthonormalize, quaternion_from_rotation, rotation_from_quaternion
+from tsmap.core.io import write_text
 
 # 17 significant digits round-trip every float64 exactly.
 _FMT = "%.17g"
@@ -28,21 +27,7 @@ def _as_poses(poses) -> np.ndarray:
 
 
 def _write_atomic(path: Path, text: str) -> None:
-    path = Path(path)
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    except OSError as err:
-        raise OutputError(f"cannot write trajectory {path}: {err.strerror or err}") from err
-    try:
-        with os.fdopen(fd, "w") as fh:
-            fh.write(text)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except OSError as err:
-        Path(tmp).unlink(missing_ok=True)
-        raise OutputError(f"cannot write trajectory {path}: {err.strerror or err}") from err
+    write_text(path, text)
 
 
 def _numeric_rows(path: Path, expected: tuple[int, ...], what: str) -> list[tuple[int, np.ndarray]]:

@@ -52,6 +52,7 @@ from pathlib import Path
 
 import numpy as np
 from tsmap.core import OutputError
+from tsmap.core.io import write_text
 
 from .base import disparity_png_bytes
 from .synthetic import SyntheticScene, SyntheticSequence
@@ -65,9 +66,7 @@ def _fmt(values) -> str:
 
 
 def _write_text_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+    write_text(path, text)
 
 
 def _imwrite(path: Path, img: np.ndarray) -> None:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from conftest import PlaneWorld, checker_color, corridor_world, orbit_poses
+from fusion_testlib import PlaneWorld, checker_color, corridor_world, orbit_poses
 from tsmap.core import ConfigError, FrameError, StereoCalib
 from tsmap.core.geometry import make_pose
 from tsmap.fusion import TsdfConfig, TsdfMap
