@@ -1,6 +1,5 @@
 import numpy as np
 import pytest
-
 from tsmap.core import StereoCalib
 from tsmap.core import geometry as g
 
