@@ -526,9 +526,14 @@ def _loop(run: MappingRun, start_at: int) -> RunSummary:
                     run.records.append(rec)
                 n_new += 1
                 every = cfg.viewer.rerun.map_every if cfg.viewer.kind != "none" else 0
-                if every and len(run.records) % every == 0 and run.records:
+                if every and rec is not None and len(run.records) % every == 0:
+                    # The live map is part of the viewer's cost of this frame.
+                    a = time.perf_counter()
                     cloud = run.tsdf.extract_point_cloud()
-                    run.viewer.log_map(cloud.points, cloud.colors, run.records[-1].index)
+                    run.viewer.log_map(cloud.points, cloud.colors, rec.index)
+                    extra = (time.perf_counter() - a) * 1e3
+                    rec.timings_ms["viewer"] += extra
+                    rec.timings_ms["total"] += extra
                 if cfg.pipeline.checkpoint_every and (k + 1) % cfg.pipeline.checkpoint_every == 0:
                     run.save_progress(final=False)
                 bar.update(task, advance=1, fps=n_new / (time.perf_counter() - t_start))
