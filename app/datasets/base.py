@@ -231,3 +231,43 @@ def read_mask_png(path: Path) -> np.ndarray:
     if m is None or m.ndim != 2:
         raise FrameError(f"{path}: expected a single-channel 0/255 mask PNG")
     return m > 127
+
+
+def pair_frame_numbers(left_files: list[Path], right_files: list[Path], where: Path,
+                       left_name: str, right_name: str, right_dir: Path,
+                       pattern: str) -> list[int]:
+    """Frame numbers of a listed stereo pair after checking both sides agree file by file."""
+    if len(left_files) != len(right_files):
+        raise SourceError(
+            f"{where}: {len(left_files)} left images in {left_name} but "
+            f"{len(right_files)} right images in {right_name}; a stereo pair needs both"
+        )
+    for lf, rf in zip(left_files, right_files, strict=True):
+        if lf.stem != rf.stem:
+            raise SourceError(f"{lf}: no right image of the same name in {right_dir}")
+    numbers = [frame_number(p) for p in left_files]
+    if any(n is None for n in numbers):
+        bad = left_files[numbers.index(None)]
+        raise SourceError(f"{bad}: file name is not a frame number ({pattern})")
+    return [int(n) for n in numbers]
+
+
+def calib_from_projections(P_left: np.ndarray, P_right: np.ndarray, path: Path,
+                           keys: tuple[str, str], width: int, height: int) -> StereoCalib:
+    """Rectified StereoCalib from the 3x4 projections of the left and right cameras.
+
+    The baseline is (P_left[0,3] - P_right[0,3]) / fx, positive when the right camera is to
+    the right of the left one; errors name the calibration file and the keys.
+    """
+    fx = float(P_left[0, 0])
+    if fx <= 0:
+        raise CalibrationError(f"{path}: key {keys[0]} has fx <= 0")
+    baseline = (P_left[0, 3] - P_right[0, 3]) / fx
+    if baseline <= 0:
+        raise CalibrationError(
+            f"{path}: {keys[0]}/{keys[1]} give baseline {baseline:.4f} m; expected the right "
+            "camera to the right of the left (> 0)"
+        )
+    return StereoCalib(fx=fx, fy=float(P_left[1, 1]), cx=float(P_left[0, 2]),
+                       cy=float(P_left[1, 2]), baseline_m=float(baseline), width=int(width),
+                       height=int(height))

@@ -11,16 +11,17 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from tsmap.core import CalibrationError, ConfigError, SourceError, StereoCalib, StereoFrame
+from tsmap.core import ConfigError, SourceError, StereoFrame
 
 from .base import (
     SequenceInfo,
     anchor_first,
+    calib_from_projections,
     calib_value,
     check_pair,
-    frame_number,
     image_size,
     list_images,
+    pair_frame_numbers,
     read_calib_txt,
     read_poses_txt,
     read_rgb,
@@ -76,37 +77,17 @@ class KittiOdometrySequence:
                     f"{'gray' if camera == 'color' else 'color'}"
                     if list_images(self.path / other) else "")
             raise SourceError(f"{self.path / left_name}: no images (expected NNNNNN.png){hint}")
-        if len(self.left_files) != len(self.right_files):
-            raise SourceError(
-                f"{self.path}: {len(self.left_files)} left images in {left_name} but "
-                f"{len(self.right_files)} right images in {right_name}; a stereo pair needs both"
-            )
-        for lf, rf in zip(self.left_files, self.right_files, strict=True):
-            if lf.stem != rf.stem:
-                raise SourceError(f"{lf}: no right image of the same name in {right_name}/")
-        numbers = [frame_number(p) for p in self.left_files]
-        if any(n is None for n in numbers):
-            bad = self.left_files[numbers.index(None)]
-            raise SourceError(f"{bad}: file name is not a frame number (NNNNNN.png)")
-        self.frame_numbers: list[int] = [int(n) for n in numbers]
+        self.frame_numbers: list[int] = pair_frame_numbers(
+            self.left_files, self.right_files, self.path, left_name, right_name,
+            Path(right_name), "NNNNNN.png")
 
         self.calib_file = self.path / "calib.txt"
         cc = read_calib_txt(self.calib_file)
         self.P_left = calib_value(cc, p_left_key, 12, self.calib_file).reshape(3, 4)
         self.P_right = calib_value(cc, p_right_key, 12, self.calib_file).reshape(3, 4)
-        fx = float(self.P_left[0, 0])
-        if fx <= 0:
-            raise CalibrationError(f"{self.calib_file}: key {p_left_key} has fx <= 0")
-        baseline = (self.P_left[0, 3] - self.P_right[0, 3]) / fx
-        if baseline <= 0:
-            raise CalibrationError(
-                f"{self.calib_file}: {p_left_key}/{p_right_key} give baseline {baseline:.4f} m; "
-                "expected the right camera to the right of the left (> 0)"
-            )
         w, h = image_size(self.left_files[0])
-        self.calib = StereoCalib(fx=fx, fy=float(self.P_left[1, 1]), cx=float(self.P_left[0, 2]),
-                                 cy=float(self.P_left[1, 2]), baseline_m=float(baseline),
-                                 width=w, height=h)
+        self.calib = calib_from_projections(self.P_left, self.P_right, self.calib_file,
+                                            (p_left_key, p_right_key), w, h)
         self.cam0_from_cam = camera_offset(self.P_left)
 
         self._velo_files: dict[int, Path] = {}

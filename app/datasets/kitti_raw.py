@@ -14,17 +14,18 @@ from datetime import datetime, timezone
 from pathlib import Path
 
 import numpy as np
-from tsmap.core import CalibrationError, FrameError, SourceError, StereoCalib, StereoFrame
+from tsmap.core import CalibrationError, FrameError, SourceError, StereoFrame
 from tsmap.core.geometry import invert, make_pose, orthonormalize, path_length
 
 from .base import (
     SequenceInfo,
     anchor_first,
+    calib_from_projections,
     calib_value,
     check_pair,
-    frame_number,
     image_size,
     list_images,
+    pair_frame_numbers,
     read_calib_txt,
     read_disparity_png,
     read_mask_png,
@@ -212,34 +213,15 @@ class KittiRawSequence:
                     if list_images(_image_folder(self.path, other)) else "")
             raise SourceError(
                 f"{left_dir}: no images (expected {left_name}/data/NNNNNNNNNN.png){hint}")
-        if len(self.left_files) != len(self.right_files):
-            raise SourceError(
-                f"{self.path}: {len(self.left_files)} left images in {left_name} but "
-                f"{len(self.right_files)} right images in {right_name}; a stereo pair needs both"
-            )
-        for lf, rf in zip(self.left_files, self.right_files, strict=True):
-            if lf.stem != rf.stem:
-                raise SourceError(f"{lf}: no right image of the same name in {right_dir}")
-        numbers = [frame_number(p) for p in self.left_files]
-        if any(n is None for n in numbers):
-            bad = self.left_files[numbers.index(None)]
-            raise SourceError(f"{bad}: file name is not a frame number (NNNNNNNNNN.png)")
-        self.frame_numbers: list[int] = [int(n) for n in numbers]
+        self.frame_numbers: list[int] = pair_frame_numbers(
+            self.left_files, self.right_files, self.path, left_name, right_name, right_dir,
+            "NNNNNNNNNN.png")
 
         # --- calibration
         self.cam_to_cam_file = self.calib_dir / "calib_cam_to_cam.txt"
         cc = read_calib_txt(self.cam_to_cam_file)
         self.P_left = calib_value(cc, p_left_key, 12, self.cam_to_cam_file).reshape(3, 4)
         self.P_right = calib_value(cc, p_right_key, 12, self.cam_to_cam_file).reshape(3, 4)
-        fx = float(self.P_left[0, 0])
-        if fx <= 0:
-            raise CalibrationError(f"{self.cam_to_cam_file}: key {p_left_key} has fx <= 0")
-        baseline = (self.P_left[0, 3] - self.P_right[0, 3]) / fx
-        if baseline <= 0:
-            raise CalibrationError(
-                f"{self.cam_to_cam_file}: {p_left_key}/{p_right_key} give baseline "
-                f"{baseline:.4f} m; expected the right camera to the right of the left (> 0)"
-            )
         # One decode at open catches a calibration of another resolution before any frame
         # is skipped for it; a broken first image is left to __getitem__ (a FrameError the
         # pipeline can skip) when S_rect gives the size.
@@ -258,9 +240,8 @@ class KittiRawSequence:
                     f"{self.cam_to_cam_file}: key {size_key} says {cw}x{ch} but "
                     f"{self.left_files[0]} is {w}x{h}"
                 )
-        self.calib = StereoCalib(fx=fx, fy=float(self.P_left[1, 1]), cx=float(self.P_left[0, 2]),
-                                 cy=float(self.P_left[1, 2]), baseline_m=float(baseline),
-                                 width=w, height=h)
+        self.calib = calib_from_projections(self.P_left, self.P_right, self.cam_to_cam_file,
+                                            (p_left_key, p_right_key), w, h)
         self._cc = cc
         self.rectcam0_from_cam = camera_offset(self.P_left)
 
