@@ -271,3 +271,33 @@ def calib_from_projections(P_left: np.ndarray, P_right: np.ndarray, path: Path,
     return StereoCalib(fx=fx, fy=float(P_left[1, 1]), cx=float(P_left[0, 2]),
                        cy=float(P_left[1, 2]), baseline_m=float(baseline), width=int(width),
                        height=int(height))
+
+
+class ImagePairSequence:
+    """What every file-backed loader shares: a list of left/right image files (same length,
+    matched by name), the sequence protocol's length and iteration, and reading one pair.
+
+    Subclasses set ``path``, ``calib``, ``left_files`` and ``right_files``.
+    """
+
+    path: Path
+    calib: StereoCalib
+    left_files: list[Path]
+    right_files: list[Path]
+
+    def __len__(self) -> int:
+        return len(self.left_files)
+
+    def __iter__(self):
+        return (self[i] for i in range(len(self)))
+
+    def _read_pair(self, index) -> tuple[int, np.ndarray, np.ndarray]:
+        """(index as int, left RGB, right RGB) after checking the index and the pair."""
+        if not isinstance(index, (int, np.integer)) or not 0 <= index < len(self):
+            raise IndexError(f"{self.path}: frame {index} out of range 0..{len(self) - 1}")
+        index = int(index)
+        lf = self.left_files[index]
+        left = read_rgb(lf, "left image")
+        right = read_rgb(self.right_files[index], "right image")
+        check_pair(left, right, self.calib, f"{self.path.name} frame {index} ({lf.name})")
+        return index, left, right

@@ -14,7 +14,14 @@ from pathlib import Path
 import numpy as np
 from tsmap.core import CalibrationError, SourceError, StereoCalib, StereoFrame
 
-from .base import SequenceInfo, anchor_first, check_pair, list_images, read_poses_txt, read_rgb
+from .base import (
+    ImagePairSequence,
+    SequenceInfo,
+    anchor_first,
+    list_images,
+    read_poses_txt,
+    read_rgb,
+)
 
 
 @dataclass
@@ -52,7 +59,7 @@ def _number(data: dict, key: str, path: Path, default: float | None = None) -> f
         raise CalibrationError(f"{path}: key {key} is {data[key]!r}, expected a number") from None
 
 
-class GenericSequence:
+class GenericSequence(ImagePairSequence):
     """A ``left/`` + ``right/`` + ``calib.yaml`` folder as a rectified stereo sequence."""
 
     format = "generic"
@@ -119,12 +126,6 @@ class GenericSequence:
             raise SourceError(f"{f}: {len(poses)} poses for {len(self.left_files)} frames")
         return anchor_first(poses[: len(self.left_files)])
 
-    def __len__(self) -> int:
-        return len(self.left_files)
-
-    def __iter__(self):
-        return (self[i] for i in range(len(self)))
-
     def timestamps(self) -> np.ndarray:
         return self._timestamps.copy()
 
@@ -132,13 +133,7 @@ class GenericSequence:
         return None if self._poses is None else self._poses.copy()
 
     def __getitem__(self, index: int) -> StereoFrame:
-        if not isinstance(index, (int, np.integer)) or not 0 <= index < len(self):
-            raise IndexError(f"{self.path}: frame {index} out of range 0..{len(self) - 1}")
-        index = int(index)
-        lf = self.left_files[index]
-        left = read_rgb(lf, "left image")
-        right = read_rgb(self.right_files[index], "right image")
-        check_pair(left, right, self.calib, f"{self.path.name} frame {index} ({lf.name})")
+        index, left, right = self._read_pair(index)
         return StereoFrame(
             index=index, timestamp_s=float(self._timestamps[index]), left=left, right=right,
             calib=self.calib,

@@ -14,17 +14,16 @@ import numpy as np
 from tsmap.core import ConfigError, SourceError, StereoFrame
 
 from .base import (
+    ImagePairSequence,
     SequenceInfo,
     anchor_first,
     calib_from_projections,
     calib_value,
-    check_pair,
     image_size,
     list_images,
     pair_frame_numbers,
     read_calib_txt,
     read_poses_txt,
-    read_rgb,
 )
 from .kitti_raw import camera_offset, lidar_disparity, read_velodyne_bin
 
@@ -49,7 +48,7 @@ class KittiOdometryConfig:
     """Frame rate used for timestamps when ``times.txt`` is absent."""
 
 
-class KittiOdometrySequence:
+class KittiOdometrySequence(ImagePairSequence):
     """A KITTI odometry sequence as a rectified stereo sequence."""
 
     format = "kitti_odometry"
@@ -133,12 +132,6 @@ class KittiOdometrySequence:
             )
         return anchor_first(world_from_cam0[self.frame_numbers] @ self.cam0_from_cam)
 
-    def __len__(self) -> int:
-        return len(self.left_files)
-
-    def __iter__(self):
-        return (self[i] for i in range(len(self)))
-
     def timestamps(self) -> np.ndarray:
         return self._timestamps.copy()
 
@@ -146,13 +139,7 @@ class KittiOdometrySequence:
         return None if self._poses is None else self._poses.copy()
 
     def __getitem__(self, index: int) -> StereoFrame:
-        if not isinstance(index, (int, np.integer)) or not 0 <= index < len(self):
-            raise IndexError(f"{self.path}: frame {index} out of range 0..{len(self) - 1}")
-        index = int(index)
-        lf, rf = self.left_files[index], self.right_files[index]
-        left = read_rgb(lf, "left image")
-        right = read_rgb(rf, "right image")
-        check_pair(left, right, self.calib, f"{self.path.name} frame {index} ({lf.name})")
+        index, left, right = self._read_pair(index)
         disp = None
         if index in self._velo_files:
             disp = lidar_disparity(read_velodyne_bin(self._velo_files[index]),

@@ -18,11 +18,11 @@ from tsmap.core import CalibrationError, FrameError, SourceError, StereoFrame
 from tsmap.core.geometry import invert, make_pose, orthonormalize, path_length
 
 from .base import (
+    ImagePairSequence,
     SequenceInfo,
     anchor_first,
     calib_from_projections,
     calib_value,
-    check_pair,
     image_size,
     list_images,
     pair_frame_numbers,
@@ -30,7 +30,6 @@ from .base import (
     read_disparity_png,
     read_mask_png,
     read_poses_txt,
-    read_rgb,
 )
 
 DRIVE_NAME = re.compile(r"^(\d{4}_\d{2}_\d{2})_drive_(\d{4})(_sync)?$")
@@ -177,7 +176,7 @@ def _image_folder(drive: Path, name: str) -> Path:
 # ------------------------------------------------------------------------------ loader
 
 
-class KittiRawSequence:
+class KittiRawSequence(ImagePairSequence):
     """A KITTI raw drive as a rectified stereo sequence (see module docstring)."""
 
     format = "kitti_raw"
@@ -301,12 +300,6 @@ class KittiRawSequence:
 
     # -------------------------------------------------------------------------- protocol
 
-    def __len__(self) -> int:
-        return len(self.left_files)
-
-    def __iter__(self):
-        return (self[i] for i in range(len(self)))
-
     def timestamps(self) -> np.ndarray:
         return self._timestamps.copy()
 
@@ -357,13 +350,7 @@ class KittiRawSequence:
         return sorted(self._velo_files)
 
     def __getitem__(self, index: int) -> StereoFrame:
-        if not isinstance(index, (int, np.integer)) or not 0 <= index < len(self):
-            raise IndexError(f"{self.path}: frame {index} out of range 0..{len(self) - 1}")
-        index = int(index)
-        lf, rf = self.left_files[index], self.right_files[index]
-        left = read_rgb(lf, "left image")
-        right = read_rgb(rf, "right image")
-        check_pair(left, right, self.calib, f"{self.path.name} frame {index} ({lf.name})")
+        index, left, right = self._read_pair(index)
         n = self.frame_numbers[index]
         disp = occ = dyn = None
         if self._has_gt_disp_dir:

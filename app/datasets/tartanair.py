@@ -13,7 +13,14 @@ import numpy as np
 from tsmap.core import FrameError, SourceError, StereoCalib, StereoFrame
 from tsmap.core.geometry import make_pose, rotation_from_quaternion
 
-from .base import SequenceInfo, anchor_first, check_pair, frame_number, list_images, read_rgb
+from .base import (
+    ImagePairSequence,
+    SequenceInfo,
+    anchor_first,
+    frame_number,
+    list_images,
+    read_rgb,
+)
 
 NED_FROM_CAM = make_pose(np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]))
 """Camera axes in NED: cam x = NED y (right), cam y = NED z (down), cam z = NED x (forward)."""
@@ -62,7 +69,7 @@ def read_tartanair_poses(path: Path) -> np.ndarray:
     return np.array(out).reshape(-1, 4, 4)
 
 
-class TartanAirSequence:
+class TartanAirSequence(ImagePairSequence):
     """A TartanAir trajectory folder as a rectified stereo sequence."""
 
     format = "tartanair"
@@ -108,12 +115,6 @@ class TartanAirSequence:
     def _depth_file(self, index: int) -> Path:
         return self.depth_dir / f"{self.frame_numbers[index]:06d}_left_depth.npy"
 
-    def __len__(self) -> int:
-        return len(self.left_files)
-
-    def __iter__(self):
-        return (self[i] for i in range(len(self)))
-
     def timestamps(self) -> np.ndarray:
         n = np.asarray(self.frame_numbers, dtype=np.float64)
         return (n - n[0]) / self.config.fps
@@ -122,13 +123,7 @@ class TartanAirSequence:
         return None if self._poses is None else self._poses.copy()
 
     def __getitem__(self, index: int) -> StereoFrame:
-        if not isinstance(index, (int, np.integer)) or not 0 <= index < len(self):
-            raise IndexError(f"{self.path}: frame {index} out of range 0..{len(self) - 1}")
-        index = int(index)
-        lf = self.left_files[index]
-        left = read_rgb(lf, "left image")
-        right = read_rgb(self.right_files[index], "right image")
-        check_pair(left, right, self.calib, f"{self.path.name} frame {index} ({lf.name})")
+        index, left, right = self._read_pair(index)
         disp = None
         df = self._depth_file(index)
         if df.is_file():
