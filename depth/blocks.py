@@ -3,6 +3,17 @@ disparity regression and upsampling.
 
 Layer classes are named and nested so their state_dict names equal the released checkpoint's
 (a conv owns its BatchNorm as ``.norm``; factorised convs are ``.conv.0`` / ``.conv.1``).
+
+Memory layout: the 5D volumes (B x C x D x H x W) are built channels-last
+(``torch.channels_last_3d``, i.e. stored B, D, H, W, C). Every 3D conv here is planar, so it
+runs as a 2D conv over a view of the volume, and with that layout the view is a free,
+channels-last 2D tensor: the layout oneDNN's fast (AMX / AVX-512) kernels want. Results do
+not depend on the layout; only speed does.
+
+Precision: under bf16 autocast the convolutions run in bf16; the layers whose outputs are
+compared, exponentiated or turned into pixels (the heads' last convs, the convex-upsampling
+mask logits) are ``Float32*`` classes that always run in float32, and sampling positions,
+candidates and softmax weights stay float32.
 """
 
 from __future__ import annotations
@@ -13,6 +24,7 @@ from torch import nn
 
 __all__ = [
     "Conv2dNA", "Conv3dNA", "ConvTranspose2dNA", "ConvTranspose3dNA", "Factorised3d",
+    "Float32Conv2d", "Float32Conv3dNA", "Float32ConvTranspose2d", "box_pool3d",
     "FactorisedTranspose3d", "Hourglass3d", "StatisticalFusion", "PredictionHeads",
     "ConvexUpsample", "difference_cost", "concat_cost", "groupwise_cost", "multi_level_cost",
     "warp_right", "topk_disparity",
@@ -27,6 +39,23 @@ def _act(name: str | None) -> nn.Module | None:
     if name == "relu":
         return nn.ReLU(inplace=True)
     raise ValueError(f"activation {name!r}: expected 'silu', 'relu' or None")
+
+
+def at_least_fp32(t: torch.Tensor) -> torch.Tensor:
+    """``t`` in float32, or as it is when already float32 / float64."""
+    return t if t.dtype in (torch.float32, torch.float64) else t.float()
+
+
+class _Float32:
+    """Mixin: run the layer in float32 whatever the autocast state (input cast up first).
+
+    Its weights are never cast down either (see depth/precision.py), so the layer computes
+    exactly what it computes in an fp32 model (a float64 model stays float64).
+    """
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        with torch.autocast(x.device.type, enabled=False):
+            return super().forward(at_least_fp32(x))  # type: ignore[misc]
 
 
 class _NormAct:
@@ -55,6 +84,14 @@ class Conv2dNA(_NormAct, nn.Conv2d):
                  norm=True, act: str | None = "silu"):
         nn.Conv2d.__init__(self, cin, cout, kernel_size, stride, padding, dilation, bias=bias)
         self._setup(nn.BatchNorm2d if norm else None, cout, act)
+
+
+class Float32Conv2d(_Float32, nn.Conv2d):
+    """nn.Conv2d that always runs in float32 (logits whose small differences matter)."""
+
+
+class Float32ConvTranspose2d(_Float32, nn.ConvTranspose2d):
+    """nn.ConvTranspose2d that always runs in float32."""
 
 
 def _planar(kernel: tuple[int, ...]) -> str | None:
@@ -103,6 +140,10 @@ class Conv3dNA(_NormAct, nn.Conv3d):
                          self.groups)
             return y.reshape(b, y.shape[1], y.shape[2], h, w)
         return super()._conv_forward(x, weight, bias)
+
+
+class Float32Conv3dNA(_Float32, Conv3dNA):
+    """Conv3dNA that always runs in float32 (the prediction heads' last convolution)."""
 
 
 class ConvTranspose2dNA(_NormAct, nn.ConvTranspose2d):
@@ -208,14 +249,64 @@ class Hourglass3d(nn.Module):
         self.shortcut6 = Factorised3d(c, c, act=None)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = as_volume_layout(x)
         pre = self.conv2(self.conv1(x))
         out = F.silu(self.conv4(self.conv3(pre)))
-        out = F.interpolate(self.conv5(out), size=pre.shape[-3:], mode="trilinear",
-                            align_corners=True)
+        out = _resize3d(self.conv5(out), pre.shape[-3:])
         out = F.silu(out + self.shortcut5(pre))
-        out = F.interpolate(self.conv6(out), size=x.shape[-3:], mode="trilinear",
-                            align_corners=True)
+        out = _resize3d(self.conv6(out), x.shape[-3:])
         return F.silu(out + self.shortcut6(x))
+
+
+def _resize3d(x: torch.Tensor, size) -> torch.Tensor:
+    """Trilinear (align_corners) resize to ``size``; the identity when the size already fits
+    (a transposed conv often lands exactly on its skip's size)."""
+    if tuple(x.shape[-3:]) == tuple(size):
+        return x
+    return F.interpolate(x, size=tuple(size), mode="trilinear", align_corners=True)
+
+
+def as_volume_layout(x: torch.Tensor) -> torch.Tensor:
+    """``x`` (B x C x D x H x W) stored channels-last (a no-op when it already is)."""
+    return x.contiguous(memory_format=torch.channels_last_3d)
+
+
+def _ndhwc(x: torch.Tensor) -> torch.Tensor:
+    """B x C x D x H x W -> B x D x H x W x C (a plain view of a channels-last volume)."""
+    return x.permute(0, 2, 3, 4, 1)
+
+
+def _ncdhw(x: torch.Tensor) -> torch.Tensor:
+    """B x D x H x W x C -> B x C x D x H x W (channels-last when ``x`` is contiguous)."""
+    return x.permute(0, 4, 1, 2, 3)
+
+
+def box_pool3d(x: torch.Tensor, k: int, mode: str) -> torch.Tensor:
+    """k x k x k box pooling, stride 1, padding k // 2, of a B x C x D x H x W volume.
+
+    ``mode`` 'avg' equals ``F.avg_pool3d(x, k, 1, k // 2)`` (zero padding counted) and 'max'
+    equals ``F.max_pool3d(x, k, 1, k // 2)``. Computed separably as k shifted slices per axis:
+    a few vectorised passes instead of k^3 reads per output (PyTorch's 3D pooling on CPU is a
+    scalar loop and has no bf16 average). Averages accumulate in float32.
+    """
+    if mode not in ("avg", "max"):
+        raise ValueError(f"box_pool3d mode {mode!r}: expected 'avg' or 'max'")
+    p = k // 2
+    t = _ndhwc(x)
+    if mode == "avg":
+        t = at_least_fp32(t)
+    fill = 0.0 if mode == "avg" else float("-inf")
+    t = F.pad(t, (0, 0, p, p, p, p, p, p), value=fill)
+    for dim in (1, 2, 3):
+        n = t.shape[dim] - 2 * p
+        parts = [t.narrow(dim, i, n) for i in range(k)]
+        acc = parts[0]
+        for part in parts[1:]:
+            acc = acc + part if mode == "avg" else torch.maximum(acc, part)
+        t = acc
+    if mode == "avg":
+        t = (t / float(k ** 3)).to(x.dtype)
+    return _ncdhw(t.contiguous())
 
 
 class StatisticalFusion(nn.Module):
@@ -227,11 +318,13 @@ class StatisticalFusion(nn.Module):
         self.conv_fuse = Factorised3d(4 * c, c, act=None)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.conv_fuse(torch.cat([
-            x, self.conv_5x5(x),
-            F.avg_pool3d(x, kernel_size=5, stride=1, padding=2),
-            F.max_pool3d(x, kernel_size=5, stride=1, padding=2),
-        ], dim=1))
+        x = as_volume_layout(x)
+        conv = self.conv_5x5(x)
+        parts = [x, conv, box_pool3d(x, 5, "avg"), box_pool3d(x, 5, "max")]
+        # Concatenated along C in the B, D, H, W, C storage, so the result stays
+        # channels-last; under autocast the parts may differ in dtype (the conv's is bf16).
+        dtype = conv.dtype
+        return self.conv_fuse(_ncdhw(torch.cat([_ndhwc(p).to(dtype) for p in parts], dim=-1)))
 
 
 class PredictionHeads(nn.Module):
@@ -246,13 +339,17 @@ class PredictionHeads(nn.Module):
         self.delta = float(delta)
 
         def head() -> nn.Sequential:
+            # The last conv gives the scores the top-k softmax compares and the offsets added
+            # to candidates: float32, as bf16's 8 bits would move the disparity.
             return nn.Sequential(Conv3dNA(c, c, (3, 1, 1), 1, (1, 0, 0)),
-                                 Conv3dNA(c, 1, (1, 3, 3), 1, (0, 1, 1), norm=False, act=None))
+                                 Float32Conv3dNA(c, 1, (1, 3, 3), 1, (0, 1, 1), norm=False,
+                                                 act=None))
 
         self.cost_head = head()
         self.off_head = head() if with_offset else None
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        x = as_volume_layout(x)
         score = self.cost_head(x).squeeze(1)
         if self.off_head is None:
             return score, torch.zeros_like(score)
@@ -269,7 +366,7 @@ class ConvexUpsample(nn.Module):
         self.factor, self.window = factor, window
         self.mask = nn.Sequential(
             nn.Conv2d(cin, 64, 3, 1, 1, bias=True), nn.BatchNorm2d(64), nn.SiLU(inplace=True),
-            nn.Conv2d(64, window * window * factor * factor, 1, 1, 0, bias=True),
+            Float32Conv2d(64, window * window * factor * factor, 1, 1, 0, bias=True),
         )
 
     def forward(self, feat: torch.Tensor, disp: torch.Tensor) -> torch.Tensor:
@@ -281,7 +378,9 @@ def convex_combine(mask: torch.Tensor, disp: torch.Tensor, factor: int = 2,
     """Upsample ``disp`` (B x 1 x h x w) by ``factor`` with logits ``mask`` (B x w^2 f^2 x h x w,
     channel = neighbour * f^2 + row * f + col); values scale by ``factor``."""
     b, _, h, w = disp.shape
-    m = torch.softmax(mask.view(b, 1, window * window, factor, factor, h, w), dim=2)
+    m = torch.softmax(at_least_fp32(mask).reshape(b, 1, window * window, factor, factor, h, w),
+                      dim=2)
+    disp = at_least_fp32(disp)
     nb = F.unfold(disp * factor, kernel_size=window, padding=window // 2)
     nb = nb.view(b, 1, window * window, 1, 1, h, w)
     up = (m * nb).sum(dim=2)  # b, 1, f, f, h, w
@@ -289,36 +388,101 @@ def convex_combine(mask: torch.Tensor, disp: torch.Tensor, factor: int = 2,
 
 
 # ----------------------------------------------------------------------------- cost volumes
+# The volumes are assembled in B, D, H, W, C storage (``_ndhwc`` views), so every term is
+# written once, straight into the channels-last layout the 3D convs read.
 
-def warp_right(right: torch.Tensor, candidates: torch.Tensor) -> torch.Tensor:
-    """Sample right features at x - d for every candidate: B x C x D x H x W.
+def _right_nhwc(right: torch.Tensor) -> torch.Tensor:
+    """B x C x H x W right features as B*H*W rows of C, plus one zero row at the end."""
+    b, c, h, w = right.shape
+    rows = right.permute(0, 2, 3, 1).reshape(b * h * w, c)
+    return torch.cat([rows, rows.new_zeros(1, c)])
 
-    Bilinear, zero padding, pixel centres at integers (align_corners=True), as a single 2D
-    grid_sample over a D*H-row grid (no D-fold copy of the input).
-    """
+
+def _warp_rows(right: torch.Tensor, candidates: torch.Tensor) -> torch.Tensor:
+    """``warp_right`` as B x D x H x W x C (the storage order of its channels-last result)."""
     b, c, h, w = right.shape
     d = candidates.shape[1]
     # Sampling positions in float32 even under autocast: bf16 cannot address pixels of a
     # few-hundred-pixel-wide map.
-    xs = torch.arange(w, device=right.device, dtype=torch.float32).view(1, 1, 1, w)
-    ys = torch.arange(h, device=right.device, dtype=torch.float32).view(1, 1, h, 1)
-    gx = (xs - candidates.float()) * (2.0 / max(w - 1, 1)) - 1.0
-    gy = (ys * (2.0 / max(h - 1, 1)) - 1.0).expand(b, d, h, w)
-    grid = torch.stack([gx, gy], dim=-1).view(b, d * h, w, 2)
-    out = F.grid_sample(right.float(), grid, mode="bilinear", padding_mode="zeros",
-                        align_corners=True)
-    return out.view(b, c, d, h, w).to(right.dtype)
+    cand = at_least_fp32(candidates)
+    x = torch.arange(w, device=right.device, dtype=cand.dtype) - cand
+    x0 = torch.floor(x)
+    frac = (x - x0).reshape(b * d * h * w, 1)
+    x0 = x0.long()
+    row = (torch.arange(b, device=right.device).view(b, 1, 1, 1) * h
+           + torch.arange(h, device=right.device).view(1, 1, h, 1)) * w
+    zero_row = b * h * w  # taps outside the image read the appended zero row
+    i0 = torch.where((x0 >= 0) & (x0 < w), row + x0, zero_row).reshape(-1)
+    i1 = torch.where((x0 >= -1) & (x0 < w - 1), row + x0 + 1, zero_row).reshape(-1)
+    table = _right_nhwc(right)
+    out = torch.lerp(table.index_select(0, i0), table.index_select(0, i1),
+                     frac.to(table.dtype))
+    return out.view(b, d, h, w, c)
+
+
+def warp_right(right: torch.Tensor, candidates: torch.Tensor) -> torch.Tensor:
+    """Sample right features at x - d for every candidate: B x C x D x H x W.
+
+    Linear along x between the two neighbouring columns, zero outside the image, pixel
+    centres at integers: what ``grid_sample`` (bilinear, zeros, align_corners=True) gives
+    for these purely horizontal, integer-row positions, computed as two row gathers and a
+    lerp, written channels-last. Positions are float32; the features keep their dtype.
+    """
+    return _ncdhw(_warp_rows(right, candidates))
+
+
+def _shift_rows(right: torch.Tensor, n: int) -> torch.Tensor:
+    """``shift_right`` as B x n x H x W x C."""
+    b, c, h, w = right.shape
+    rt = right.permute(0, 2, 3, 1)
+    out = rt.new_zeros(b, n, h, w, c)
+    for d in range(min(n, w)):
+        out[:, d, :, d:] = rt[:, :, :w - d]
+    return out
 
 
 def shift_right(right: torch.Tensor, n: int) -> torch.Tensor:
     """Right features at x - d for integer d = 0..n-1 (zero outside): B x C x n x H x W."""
-    b, c, h, w = right.shape
-    out = right.new_zeros(b, c, n, h, w)
-    for d in range(n):
-        if d == 0:
-            out[:, :, 0] = right
-        elif d < w:
-            out[:, :, d, :, d:] = right[:, :, :, :-d]
+    return _ncdhw(_shift_rows(right, n))
+
+
+def _group_sum(sq: torch.Tensor, group: int) -> torch.Tensor:
+    """Sum of B x D x H x W x C squared differences over groups of ``group`` channels."""
+    return sq.unflatten(-1, (sq.shape[-1] // group, group)).sum(dim=-1)
+
+
+def _pool_hw(t: torch.Tensor, kh: int, kw: int) -> torch.Tensor:
+    """Average-pool B x D x H x W x C (or B x 1 x ...) over kh x kw windows of H, W."""
+    b, d, h, w, c = t.shape
+    planes = t.reshape(b * d, h, w, c).permute(0, 3, 1, 2)  # channels-last 2D view
+    pooled = F.avg_pool2d(planes, (kh, kw), (kh, kw))
+    return pooled.permute(0, 2, 3, 1).reshape(b, d, *pooled.shape[-2:], c)
+
+
+def _resize_hw(t: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+    """Bilinear (align_corners) resize of B x D x h x w x C over h, w: the trilinear resize
+    of the volume when D does not change."""
+    b, d, h, w, c = t.shape
+    planes = t.reshape(b * d, h, w, c).permute(0, 3, 1, 2)
+    up = F.interpolate(planes, size=size, mode="bilinear", align_corners=True)
+    return up.permute(0, 2, 3, 1).reshape(b, d, *size, c)
+
+
+def _level_terms(lt: torch.Tensor, rt: torch.Tensor, sq: torch.Tensor, levels: int,
+                 group: int) -> list[torch.Tensor]:
+    """The multi-level group-wise terms (B x D x H x W x C/group each, sign included) from
+    B x {1|D} x H x W x C left rows ``lt``, right rows ``rt`` and their squared difference."""
+    h, w = rt.shape[2:4]
+    out = []
+    for s in range(levels):
+        kh, kw = min(2 ** s, h), min(2 ** s, w)
+        if kh == 1 and kw == 1:
+            out.append(-_group_sum(sq, group))
+            continue
+        # Pooling the D copies of an expanded left map equals expanding the pooled map.
+        lp, rp = _pool_hw(lt, kh, kw), _pool_hw(rt, kh, kw)
+        g = -_group_sum((lp - rp).pow(2), group)
+        out.append(_resize_hw(g, (h, w)))
     return out
 
 
@@ -334,34 +498,27 @@ def multi_level_cost(left5: torch.Tensor, right5: torch.Tensor, levels: int = 3,
     """The multi-level group-wise term: at level s features are average-pooled over 2^s x 2^s
     (H, W) windows, compared group-wise and resized (trilinear) back: ``levels`` tensors of
     B x C/group x D x H x W. ``left5``/``right5`` are B x C x D x H x W."""
-    d, h, w = left5.shape[-3:]
-    out = []
-    for s in range(levels):
-        kh, kw = min(2 ** s, h), min(2 ** s, w)
-        if kh == 1 and kw == 1:
-            out.append(groupwise_cost(left5, right5, group))
-            continue
-        lp = F.avg_pool3d(left5, (1, kh, kw), (1, kh, kw))
-        rp = F.avg_pool3d(right5, (1, kh, kw), (1, kh, kw))
-        g = groupwise_cost(lp, rp, group)
-        out.append(F.interpolate(g, size=(d, h, w), mode="trilinear", align_corners=True))
-    return out
+    lt, rt = _ndhwc(left5), _ndhwc(right5)
+    return [_ncdhw(t) for t in _level_terms(lt, rt, (lt - rt).pow(2), levels, group)]
 
 
 def difference_cost(left: torch.Tensor, right: torch.Tensor, n: int, levels: int = 3,
                     group: int = 8) -> torch.Tensor:
     """Coarse-stage cost for integer candidates 0..n-1: [-(fL - fR)^2 (C), group-wise terms]."""
-    r5 = shift_right(right, n)
-    l5 = left.unsqueeze(2).expand_as(r5)
-    return torch.cat([-(l5 - r5).pow(2), *multi_level_cost(l5, r5, levels, group)], dim=1)
+    rt = _shift_rows(right, n)
+    lt = left.permute(0, 2, 3, 1).unsqueeze(1)
+    sq = (lt - rt).pow(2)
+    terms = _level_terms(lt, rt, sq, levels, group)
+    return _ncdhw(torch.cat([-sq, *terms], dim=-1))
 
 
 def concat_cost(left: torch.Tensor, right: torch.Tensor, candidates: torch.Tensor,
                 levels: int = 3, group: int = 8) -> torch.Tensor:
     """Fine/precise cost for per-pixel candidates: [fL, fR(x - d)] (2C) + group-wise terms."""
-    r5 = warp_right(right, candidates)
-    l5 = left.unsqueeze(2).expand_as(r5)
-    return torch.cat([l5, r5, *multi_level_cost(l5, r5, levels, group)], dim=1)
+    rt = _warp_rows(right, candidates)
+    lt = left.permute(0, 2, 3, 1).unsqueeze(1)
+    terms = _level_terms(lt, rt, (lt - rt).pow(2), levels, group) if levels else []
+    return _ncdhw(torch.cat([lt.expand_as(rt), rt, *terms], dim=-1))
 
 
 def topk_disparity(score: torch.Tensor, candidates: torch.Tensor, offset: torch.Tensor,
@@ -371,8 +528,8 @@ def topk_disparity(score: torch.Tensor, candidates: torch.Tensor, offset: torch.
     Returns (disparity B x 1 x H x W, top-k values B x k x H x W, top-k scores B x k x H x W).
     """
     # float32 regression: candidate values (up to ~100 stage px) need more than bf16's 8 bits.
-    score = score.float()
+    score = at_least_fp32(score)
     top_score, idx = torch.topk(score, k=k, dim=1)
-    values = torch.gather(candidates.float() + offset.float(), 1, idx)
+    values = torch.gather(at_least_fp32(candidates) + at_least_fp32(offset), 1, idx)
     prob = torch.softmax(top_score, dim=1)
     return (prob * values).sum(dim=1, keepdim=True), values, top_score

@@ -184,7 +184,12 @@ def save_checkpoint(model, path: str | os.PathLike, half: bool = False) -> Path:
     """Write ``model`` in our format (atomically: temp file + rename). Returns the path."""
     import torch
 
+    from .precision import PREPARED_ATTR
+
     path = Path(path)
+    if getattr(model, PREPARED_ATTR, None):
+        raise WeightsError(f"{path}: this model was prepared for inference (BatchNorm folded, "
+                           "weights cast); save the model as loaded or trained instead")
     sd = {}
     for k, v in model.state_dict().items():
         v = v.detach().cpu()

@@ -3,8 +3,9 @@ calls.
 
 Per frame: the pair is resized (default, as the authors' evaluation does; KITTI network
 size 384 x 1248) or padded (bottom/right, edge values) to a multiple of 32; intrinsics follow
-(``StereoCalib.resized`` / ``cropped``); the network runs under ``torch.inference_mode``
-(optionally autocast bf16/fp16 on CUDA); the disparity comes back at the frame's resolution
+(``StereoCalib.resized`` / ``cropped``); the network runs under ``torch.inference_mode`` at
+the configured precision (depth/precision.py: fp32, or bf16 autocast where the CPU or GPU
+has native bf16; fp16 on CUDA on request); the disparity comes back at the frame's resolution
 with values scaled by the width ratio (resize) or cropped (pad). Valid pixels have
 0 < d < max_disp (scaled to the frame) and, optionally, pass a left-right consistency check
 against a second run on the mirrored, swapped pair.
@@ -27,7 +28,7 @@ log = logging.getLogger(__name__)
 
 _MODES = ("temporal", "single")
 _RESIZE = ("resize", "pad")
-_AMP = ("none", "bf16", "fp16")
+_PRECISIONS = ("auto", "fp32", "bf16", "fp16")
 _DEVICES = ("auto", "cpu", "cuda")
 
 
@@ -49,8 +50,11 @@ class EstimatorConfig:
     """'temporal' (state carried between frames) or 'single' (every frame a single pair)."""
     device: str = "auto"
     """'auto' (CUDA when present), 'cpu' or 'cuda'."""
-    amp: str = "none"
-    """Autocast dtype on CUDA: 'none', 'bf16' or 'fp16' (ignored on CPU)."""
+    precision: str = "auto"
+    """'auto' (bf16 on a CPU with AMX/AVX512-BF16 or a CUDA device with bf16, else fp32),
+    'fp32', 'bf16', or 'fp16' (CUDA only). Weights the estimator loads are prepared for it
+    (BatchNorm folded, channels-last, bf16 conv weights); a model passed in runs as it is,
+    under autocast for bf16/fp16."""
     max_disp: float = 192.0
     """Disparities at or above this (network px, scaled to the frame) are invalid."""
     lr_check: bool = False
@@ -61,7 +65,8 @@ class EstimatorConfig:
     def __post_init__(self) -> None:
         for name, value, allowed in (("mode", self.mode, _MODES),
                                      ("resize_mode", self.resize_mode, _RESIZE),
-                                     ("amp", self.amp, _AMP), ("device", self.device, _DEVICES)):
+                                     ("precision", self.precision, _PRECISIONS),
+                                     ("device", self.device, _DEVICES)):
             if value not in allowed:
                 raise ConfigError(f"estimator {name}={value!r}: expected one of {allowed}")
         if self.network_size is not None:
@@ -87,6 +92,7 @@ class TemporalStereoEstimator:
         import torch
 
         from .checkpoint import load_checkpoint
+        from .precision import prepare_for_inference, resolve_precision
         from .types import TemporalStereoConfig
 
         self.config = cfg = config or EstimatorConfig()
@@ -95,11 +101,14 @@ class TemporalStereoEstimator:
         dev = "cuda" if (cfg.device == "cuda" or (cfg.device == "auto" and
                                                   torch.cuda.is_available())) else "cpu"
         self.device = torch.device(dev)
+        self.precision = resolve_precision(cfg.precision, self.device)
+        """The precision the network runs at: 'fp32', 'bf16' or 'fp16' ('auto' resolved)."""
         if model is None:
             if cfg.weights is None:
                 raise ConfigError("TemporalStereoEstimator needs a model or config.weights")
             expected = TemporalStereoConfig.named(cfg.config) if cfg.config else None
             model = load_checkpoint(cfg.weights, expected_config=expected)
+            model = prepare_for_inference(model.to(self.device), self.precision)
         self.model = model.to(self.device).eval()
         self._state = None
         self._size: tuple[int, int] | None = None
@@ -190,12 +199,9 @@ class TemporalStereoEstimator:
         return d[0, 0].float().cpu().numpy()
 
     def _run(self, left, right, state, T, K, b):
-        import torch
+        from .precision import autocast
 
-        cfg = self.config
-        use_amp = self.device.type == "cuda" and cfg.amp != "none"
-        dtype = torch.bfloat16 if cfg.amp == "bf16" else torch.float16
-        with torch.autocast(device_type=self.device.type, dtype=dtype, enabled=use_amp):
+        with autocast(self.device, self.precision):
             out = self.model(left, right, state, T, K, b)
         out.disparity = out.disparity.float()
         return out

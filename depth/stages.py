@@ -14,6 +14,7 @@ from .blocks import (
     ConvexUpsample,
     ConvTranspose2dNA,
     Factorised3d,
+    Float32ConvTranspose2d,
     Hourglass3d,
     PredictionHeads,
     StatisticalFusion,
@@ -160,7 +161,7 @@ class RGBUNet(nn.Module):
                                   Conv2dNA(c, c, 3, 1, 1, act="relu"))
         self.deconv4 = ConvTranspose2dNA(c, c, 4, 2, 1, bias=True, act="relu")
         self.concat = Conv2dNA(2 * c, c, 3, 1, 1, act="relu")
-        self.deconv2 = nn.ConvTranspose2d(c, 9, 4, 2, 1)
+        self.deconv2 = Float32ConvTranspose2d(c, 9, 4, 2, 1)  # softmax logits: float32
 
     def encode(self, img: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         spx2 = self.conv2(img)

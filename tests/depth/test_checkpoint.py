@@ -165,3 +165,41 @@ def test_not_a_checkpoint_names_file(tmp_path):
         load_checkpoint(other)
     with pytest.raises(WeightsError, match="absent.pt"):
         load_checkpoint(tmp_path / "absent.pt")
+
+
+def test_official_checkpoint_same_answer_after_folding(official_ckpt, make_pair):
+    """The inference form (BatchNorm folded, channels-last weights) of a released-format
+    checkpoint gives the loaded model's disparity, single-pair and temporal.
+
+    Run in float64: random weights make an ill-conditioned network (cost-head scores near
+    1e4 whose top-k choice moves with any reordering of fp32 sums, channels-last alone
+    shifts its fp32 output by tenths of a pixel), so fp32 cannot tell a folding error from
+    rounding there. float64 checks the folding itself; the fp32 agreement of folded and
+    unfolded trained weights is measured by bench/network.py --agreement, and on random but
+    well-conditioned networks by tests/depth/test_precision.py.
+    """
+    from tsmap.depth.precision import prepare_for_inference
+
+    def as_float64(model):
+        # The coarse stage builds its candidates (and so its past-cost embedding's input)
+        # in float32 whatever the features' dtype: that one layer stays float32.
+        model.double()
+        model.aggregation.coarse.past_conv.float()
+        return model
+
+    path, _ = official_ckpt
+    ref = as_float64(load_checkpoint(path))
+    fast = prepare_for_inference(as_float64(load_checkpoint(path)), "fp32")
+    assert not any(isinstance(m, torch.nn.modules.batchnorm._BatchNorm)
+                   for m in fast.modules())
+    left, right, _ = make_pair(96, 128)
+    left, right = left.double(), right.double()
+    K = torch.tensor([[90.0, 0, 64], [0, 90, 48], [0, 0, 1]])
+    T = torch.eye(4, dtype=torch.float64)
+    T[2, 3] = -0.4
+    with torch.inference_mode():
+        a, b = ref(left, right), fast(left, right)
+        a2 = ref(left, right, a.state, T, K, 0.54).disparity
+        b2 = fast(left, right, b.state, T, K, 0.54).disparity
+    assert float((a.disparity - b.disparity).abs().max()) <= 1e-3
+    assert float((a2 - b2).abs().max()) <= 1e-3
