@@ -68,6 +68,9 @@ def run(
     save_disparity: bool = typer.Option(False, "--save-disparity", help="Write "
                                         "disparity/NNNNNN.png (uint16, x256)."),
     device: str = typer.Option("auto", "--device", help="auto | cpu | cuda"),
+    precision: str = typer.Option("auto", "--precision", help="Network precision: auto | "
+                                  "fp32 | bf16 (auto: bf16 on a CPU with AMX/AVX512-BF16 or a "
+                                  "bf16 GPU, else fp32)."),
     config: Path | None = typer.Option(None, "--config", help="YAML config file."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Allow writing into an existing "
                                    "folder."),
@@ -89,7 +92,7 @@ def run(
             source=source, frames=frames, start=start, pose=pose, depth=depth,
             weights=weights, mode=mode, viewer=viewer, viewer_url=viewer_url, voxel=voxel,
             max_depth=max_depth, save_disparity=save_disparity, device=device,
-            config_file=config, data_roots=data_root,
+            config_file=config, data_roots=data_root, precision=precision,
         )
         summary = run_mapping(cfg, out=out, overwrite=overwrite)
     if summary.status != "complete":
@@ -184,6 +187,9 @@ def train(
     ckpt_every: int = typer.Option(250, "--ckpt-every"),
     seed: int = typer.Option(0, "--seed"),
     device: str = typer.Option("auto", "--device", help="auto | cpu | cuda"),
+    precision: str = typer.Option("auto", "--precision", help="auto | fp32 | bf16 (bf16 "
+                                  "autocast steps, fp32 master weights; auto: bf16 where the "
+                                  "CPU/GPU has it natively)."),
     config: Path | None = typer.Option(None, "--config", help="YAML TrainConfig (flags win)."),
     resume: bool = typer.Option(False, "--resume", help="Continue the run in --out."),
     debug: bool = _debug_option(),
@@ -197,7 +203,7 @@ def train(
                              steps=steps, batch=batch, crop=crop, window=window,
                              single_fraction=single_fraction, lr=lr, init=init,
                              val_kitti=val_kitti, val_every=val_every, ckpt_every=ckpt_every,
-                             seed=seed, device=device)
+                             seed=seed, device=device, precision=precision)
     from rich.console import Console
 
     result = run_training(cfg, out, resume=resume, console=Console(stderr=True))

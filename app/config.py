@@ -145,6 +145,7 @@ DEPTH_METHODS = ("auto", "temporalstereo", "sgbm", "gt")
 VIEWER_KINDS = ("none", "save", "spawn", "connect", "serve")
 MODES = ("temporal", "single")
 DEVICES = ("auto", "cpu", "cuda")
+PRECISIONS = ("auto", "fp32", "bf16")
 
 
 def _demo_synthetic() -> SyntheticConfig:
@@ -263,13 +264,14 @@ def build_run_config(*, source: str, frames: int | None, start: int, pose: str, 
                      weights: Path | None, mode: str, viewer: str, viewer_url: str | None,
                      voxel: float | None, max_depth: float | None, save_disparity: bool,
                      device: str, config_file: Path | None,
-                     data_roots: list[str] | None) -> AppConfig:
+                     data_roots: list[str] | None, precision: str = "auto") -> AppConfig:
     """AppConfig from defaults, then the YAML file, then the flags (flags win)."""
     cfg = AppConfig.from_yaml_file(config_file) if config_file is not None else AppConfig()
     _choice(depth, DEPTH_METHODS, "--depth")
     _choice(mode, MODES, "--mode")
     _choice(viewer, VIEWER_KINDS, "--viewer")
     _choice(device, DEVICES, "--device")
+    _choice(precision, PRECISIONS, "--precision")
     from tsmap.pose.base import POSE_SPECS
 
     if not (pose in POSE_SPECS or pose.startswith("file:")):
@@ -299,6 +301,8 @@ def build_run_config(*, source: str, frames: int | None, start: int, pose: str, 
         if cfg.depth.method == "auto":
             cfg.depth.method = "temporalstereo"
     cfg.depth.network = dataclasses.replace(cfg.depth.network, mode=mode)
+    if precision != "auto" or config_file is None:
+        cfg.depth.network = dataclasses.replace(cfg.depth.network, precision=precision)
     if viewer != "none" or config_file is None:
         cfg.viewer.kind = viewer
     if viewer_url is not None:

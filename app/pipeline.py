@@ -166,6 +166,7 @@ class MappingRun:
         manifest.depth = self.depth_method
         est_cfg = getattr(self.estimator, "config", None)
         manifest.weights = str(getattr(est_cfg, "weights", None) or "")
+        manifest.precision = str(getattr(self.estimator, "precision", "") or "")
         tsdf_cfg = cfg.tsdf
         if cfg.pipeline.device != "auto" and hasattr(tsdf_cfg, "device"):
             tsdf_cfg = dataclasses.replace(tsdf_cfg, device=cfg.pipeline.device)
@@ -508,9 +509,10 @@ def _loop(run: MappingRun, start_at: int) -> RunSummary:
     status = "complete"
     error: BaseException | None = None
     run.viewer = _make_viewer(cfg, run.run_dir, run.sequence.calib, console)
+    precision = f" ({manifest.precision})" if manifest.precision else ""
     console.print(f"tsmap: {run.sequence.format} source {cfg.source.path} | "
                   f"{len(planned)} frames | pose {cfg.pose.source} | depth {run.depth_method}"
-                  f" | run folder {run.run_dir}")
+                  f"{precision} | run folder {run.run_dir}")
     columns = (TextColumn("[bold]mapping"), BarColumn(), MofNCompleteColumn(),
                TextColumn("{task.fields[fps]:.2f} fr/s"), TimeElapsedColumn(),
                TextColumn("eta"), TimeRemainingColumn())
@@ -591,6 +593,9 @@ def _print_summary(run: MappingRun, summary: RunSummary, wall_s: float, console)
     title = {"complete": "run complete", "interrupted": "run PARTIAL (interrupted)",
              "failed": "run PARTIAL (failed)"}[summary.status]
     t = Table(title=f"tsmap: {title}", show_header=False, box=None)
+    depth_txt = run.depth_method + (f", {run.manifest.precision}" if run.manifest.precision
+                                    else "")
+    t.add_row("depth", depth_txt)
     t.add_row("frames", f"{len(recs)} mapped, {sum(r.fused for r in recs)} fused, "
               f"{len(run.manifest.skipped)} skipped, "
               f"{sum(not r.pose_valid for r in recs)} with an invalid pose")

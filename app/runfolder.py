@@ -46,6 +46,9 @@ class RunManifest:
     """The depth method that ran (``--depth auto`` resolved)."""
     weights: str = ""
     """The network weights file it ran with (empty for SGBM and ground truth)."""
+    precision: str = ""
+    """The network's precision (fp32 / bf16, ``--precision auto`` resolved; empty for SGBM
+    and ground truth)."""
 
     def save(self, run_dir: Path) -> None:
         write_json(Path(run_dir) / MANIFEST, self.__dict__)

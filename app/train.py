@@ -15,6 +15,20 @@ SGBM with a left-right check) or ``dir:PATH``, a folder of KITTI-convention disp
 named ``NNNNNN.png`` by frame index. Any depth source becomes a teacher that way, e.g.
 ``tsmap run SEQ --depth ... --save-disparity`` writes exactly such a folder.
 
+Precision (``--precision``): 'auto' trains with bf16 autocast where the CPU has AMX/AVX512-BF16
+or the GPU supports bf16 (fp32 elsewhere): convolutions run in bf16 while the weights, the
+optimiser, BatchNorm statistics, the losses and every float32 layer of the network (heads,
+softmax logits, sampling positions; depth/blocks.py) stay float32. The model's weights are
+stored channels-last, the layout the fast CPU kernels want.
+
+Synthetic frames: rendering costs about 260 ms of CPU a frame, more than a small network's
+step, so each rendered frame is stored once in an on-disk cache (``cache_dir``, keyed by
+scene, seed, size and the other render settings) and read back whenever a window needs it
+again; augmentation is drawn anew on every read. Training draws from ``synthetic_scenes``
+scenes (seeds fixed by ``--seed``), so frames are reused across epochs. The cache stops
+growing at ``cache_max_gb`` or when the disk has less than ``CACHE_MIN_FREE_GB`` free (one
+message says which), and training goes on rendering what is not stored.
+
 Outputs in the training folder: ``train_log.csv`` (a row per logged step), ``val_log.csv``,
 ``curve.png``, checkpoints ``step_NNNNNN.pt`` and ``last.pt`` (tsmap format, loadable with
 ``--weights``), ``trainer_state.pt`` (optimiser, scheduler, RNG: ``--resume``), and
@@ -65,6 +79,15 @@ class TrainConfig:
     synthetic_pool: int = 4
     """Synthetic scenes kept at once; one is replaced every ``synthetic_refresh`` samples."""
     synthetic_refresh: int = 8
+    """Samples between two replacements in the scene pool."""
+    synthetic_scenes: int = 256
+    """Distinct synthetic scenes training draws from (their seeds follow from ``seed``), so
+    cached frames are reused across epochs; 0: a new random scene at every refresh."""
+    cache_dir: str | None = None
+    """Folder of the rendered-frame cache (default: $TSMAP_CACHE or ~/.cache/tsmap, then
+    synthetic/); 'none' renders every frame on the fly."""
+    cache_max_gb: float = 8.0
+    """Size cap of the frame cache (GB); past it, frames are rendered and not stored."""
     batch: int = 2
     steps: int = 1000
     single_fraction: float = 0.5
@@ -87,8 +110,9 @@ class TrainConfig:
     """A KITTI raw drive for validation against Velodyne (frames with a scan)."""
     seed: int = 0
     device: str = "auto"
-    amp: bool = True
-    """bf16 autocast on CUDA (ignored on CPU)."""
+    precision: str = "auto"
+    """auto | fp32 | bf16: bf16 autocast steps (fp32 master weights) or plain fp32; auto is
+    bf16 on a CPU with AMX/AVX512-BF16 or a CUDA device with bf16, else fp32."""
     threads: int = 0
     """torch CPU threads (0: torch's default)."""
     save_half: bool = True
@@ -97,7 +121,7 @@ class TrainConfig:
 
 def build_train_config(*, config_file, network, data, teacher, steps, batch, crop, window,
                        single_fraction, lr, init, val_kitti, val_every, ckpt_every, seed,
-                       device) -> TrainConfig:
+                       device, precision: str = "auto") -> TrainConfig:
     """TrainConfig from the YAML file (when given) and the flags."""
     from .config import from_dict, load_yaml
     from .synth import parse_size
@@ -111,6 +135,8 @@ def build_train_config(*, config_file, network, data, teacher, steps, batch, cro
         raise ConfigError(f"--single-fraction {single_fraction}: expected 0..1")
     if device not in ("auto", "cpu", "cuda"):
         raise ConfigError(f"--device {device!r}: expected auto, cpu or cuda")
+    if precision not in ("auto", "fp32", "bf16"):
+        raise ConfigError(f"--precision {precision!r}: expected auto, fp32 or bf16")
     h, w = parse_size(crop)
     if h % 32 or w % 32 or h < 96 or w < 96:
         raise ConfigError(f"--crop {crop}: expected multiples of 32, at least 96x96")
@@ -124,7 +150,8 @@ def build_train_config(*, config_file, network, data, teacher, steps, batch, cro
         cfg, network=network, data=list(data) if data else cfg.data, teacher=teacher,
         steps=steps, batch=batch, crop=(h, w), window=window, single_fraction=single_fraction,
         lr=lr, init=str(init) if init else cfg.init, val_kitti=val_kitti or cfg.val_kitti,
-        val_every=val_every, ckpt_every=ckpt_every, seed=seed, device=device)
+        val_every=val_every, ckpt_every=ckpt_every, seed=seed, device=device,
+        precision=precision if precision != "auto" or not config_file else cfg.precision)
 
 
 # ------------------------------------------------------------------------------- data
@@ -191,13 +218,153 @@ class _SequenceSource:
         return frames, self.label(frames[-1])
 
 
-class _SyntheticSource:
-    """Random synthetic scenes rendered on the fly, a small pool refreshed as training goes."""
+CACHE_MIN_FREE_GB = 2.0
+"""The frame cache stops growing when its disk has less than this free (GB)."""
 
-    def __init__(self, cfg: TrainConfig, rng: np.random.Generator, seed_base: int):
+
+def default_cache_dir() -> Path:
+    """$TSMAP_CACHE/synthetic, or ~/.cache/tsmap/synthetic."""
+    import os
+
+    root = os.environ.get("TSMAP_CACHE") or str(Path.home() / ".cache" / "tsmap")
+    return Path(root) / "synthetic"
+
+
+class FrameCache:
+    """Rendered synthetic frames on disk, one ``.npz`` per frame under a folder per scene.
+
+    The folder name holds the scene, seed and size, plus a digest of every other render
+    setting and of the renderer's source (a changed renderer never serves stale frames).
+    Files are written atomically; an unreadable one is rendered again. Storing stops, with
+    one message, at ``max_gb``, when the disk runs short, or on a write error: frames are
+    then rendered on the fly, training goes on.
+    """
+
+    def __init__(self, root: Path | None, max_gb: float = 8.0, notify=None):
+        self.root = Path(root) if root is not None else None
+        self.max_bytes = int(max_gb * 1e9)
+        self.notify = notify or (lambda msg: log.warning("%s", msg))
+        self.hits = self.misses = 0
+        self.stored = True
+        self._size = None
+        self._renderer = None
+
+    def _used(self) -> int:
+        if self._size is None:
+            self._size = sum(f.stat().st_size for f in self.root.rglob("*.npz")) \
+                if self.root.is_dir() else 0
+        return self._size
+
+    def _stop(self, why: str) -> None:
+        if self.stored:
+            self.stored = False
+            self.notify(f"synthetic frame cache {self.root}: {why}; frames not cached yet "
+                        "are rendered on the fly from now on")
+
+    def key(self, config) -> str:
+        """The folder name of the frames of one synthetic sequence config."""
+        import hashlib
+        import json
+
+        from .datasets import synthetic
+
+        if self._renderer is None:
+            self._renderer = hashlib.sha1(Path(synthetic.__file__).read_bytes()).hexdigest()
+        fields = {k: v for k, v in dataclasses.asdict(config).items() if k != "threads"}
+        digest = hashlib.sha1((json.dumps(fields, sort_keys=True, default=str)
+                               + self._renderer).encode()).hexdigest()[:12]
+        return (f"{config.scene}-seed{config.seed}-{config.height}x{config.width}-"
+                f"n{config.frames}-{digest}")
+
+    def wrap(self, seq):
+        """``seq`` (a SyntheticSequence) read through this cache (as is without a root)."""
+        return seq if self.root is None else _CachedSequence(seq, self)
+
+    def load(self, folder: Path, index: int):
+        path = folder / f"{index:06d}.npz"
+        if not path.is_file():
+            return None
+        try:
+            with np.load(path) as z:
+                return {k: z[k] for k in z.files}
+        except (OSError, ValueError, KeyError, EOFError) as err:
+            log.warning("frame cache: %s unreadable (%s); rendering it again", path, err)
+            return None
+
+    def store(self, folder: Path, index: int, arrays: dict) -> None:
+        import io
+        import shutil
+
+        if not self.stored:
+            return
+        buf = io.BytesIO()
+        np.savez(buf, **arrays)
+        data = buf.getvalue()
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+            free = shutil.disk_usage(folder).free
+            if free - len(data) < CACHE_MIN_FREE_GB * 1e9:
+                self._stop(f"only {free / 1e9:.1f} GB free on its disk (it keeps "
+                           f"{CACHE_MIN_FREE_GB:.0f} GB free)")
+                return
+            if self._used() + len(data) > self.max_bytes:
+                self._stop(f"reached its cap of {self.max_bytes / 1e9:.3g} GB (raise "
+                           "cache_max_gb, or clear the folder)")
+                return
+            from .io import write_bytes
+
+            write_bytes(folder / f"{index:06d}.npz", data)
+            self._size = self._used() + len(data)
+        except OSError as err:
+            self._stop(f"cannot be written ({err})")
+
+
+class _CachedSequence:
+    """A SyntheticSequence whose frames come from a FrameCache when stored there."""
+
+    format = "synthetic"
+
+    def __init__(self, seq, cache: FrameCache):
+        self.seq = seq
+        self.cache = cache
+        self.calib = seq.calib
+        self.folder = cache.root / cache.key(seq.config)
+
+    def __len__(self) -> int:
+        return len(self.seq)
+
+    def gt_poses(self):
+        return self.seq.gt_poses()
+
+    def __getitem__(self, index: int) -> StereoFrame:
+        i = int(index) % len(self.seq)
+        arrays = self.cache.load(self.folder, i)
+        if arrays is not None:
+            self.cache.hits += 1
+            return StereoFrame(index=i, timestamp_s=float(arrays["timestamp_s"]),
+                               left=arrays["left"], right=arrays["right"], calib=self.calib,
+                               gt_world_from_cam=arrays["world_from_cam"],
+                               gt_disparity=arrays["disparity"],
+                               gt_occlusion=arrays["occlusion"], gt_dynamic=arrays["dynamic"])
+        self.cache.misses += 1
+        f = self.seq[i]
+        self.cache.store(self.folder, i, {
+            "left": f.left, "right": f.right, "disparity": f.gt_disparity,
+            "occlusion": f.gt_occlusion, "dynamic": f.gt_dynamic,
+            "world_from_cam": f.gt_world_from_cam, "timestamp_s": np.float64(f.timestamp_s)})
+        return f
+
+
+class _SyntheticSource:
+    """Synthetic scenes from a fixed set of ``synthetic_scenes`` (or new random ones), a small
+    pool refreshed as training goes, their frames read through the frame cache."""
+
+    def __init__(self, cfg: TrainConfig, rng: np.random.Generator, seed_base: int,
+                 cache: FrameCache | None = None):
         self.cfg = cfg
         self.rng = rng
         self.seed_base = seed_base
+        self.cache = cache or FrameCache(None)
         self.pool: list = []
         self.served = 0
         self.sparse = False
@@ -207,10 +374,18 @@ class _SyntheticSource:
         from .datasets.synthetic import SyntheticConfig, make_synthetic
 
         h, w = self.cfg.synthetic_size
-        scene = "street" if self.rng.random() < 0.7 else "handheld"
-        seed = self.seed_base + int(self.rng.integers(0, 1_000_000))
-        return make_synthetic(SyntheticConfig(scene=scene, frames=self.cfg.synthetic_frames,
-                                              height=h, width=w, seed=seed))
+        n = self.cfg.synthetic_scenes
+        if n > 0:
+            k = int(self.rng.integers(0, n))
+            # The kind of scene k is a property of k, so its cached frames stay valid.
+            street = np.random.default_rng([self.seed_base, k]).random() < 0.7
+            seed = self.seed_base + k
+        else:
+            street = self.rng.random() < 0.7
+            seed = self.seed_base + int(self.rng.integers(0, 1_000_000))
+        cfg = SyntheticConfig(scene="street" if street else "handheld",
+                              frames=self.cfg.synthetic_frames, height=h, width=w, seed=seed)
+        return self.cache.wrap(make_synthetic(cfg))
 
     def window(self, w: int) -> tuple[list[StereoFrame], np.ndarray | None]:
         if len(self.pool) < self.cfg.synthetic_pool:
@@ -366,8 +541,9 @@ def _build_model(cfg: TrainConfig):
 class Trainer:
     """The training loop; see the module docstring."""
 
-    def __init__(self, cfg: TrainConfig, out: Path):
+    def __init__(self, cfg: TrainConfig, out: Path, console=None):
         import torch
+        from tsmap.depth.precision import resolve_precision, to_channels_last
 
         self.cfg = cfg
         self.out = Path(out)
@@ -376,7 +552,9 @@ class Trainer:
         torch.manual_seed(cfg.seed)
         self.rng = np.random.default_rng(cfg.seed)
         self.device = _device(cfg.device)
-        self.model = _build_model(cfg).to(self.device)
+        self.precision = resolve_precision(cfg.precision, self.device)
+        """'fp32' or 'bf16' ('auto' resolved)."""
+        self.model = to_channels_last(_build_model(cfg).to(self.device))
         for h, w in (cfg.crop,):
             if h % 32 or w % 32:
                 raise ConfigError(f"--crop {h}x{w}: height and width must be multiples of 32")
@@ -384,18 +562,38 @@ class Trainer:
         milestones = sorted({max(1, int(f * cfg.steps)) for f in cfg.decay_at})
         self.sched = torch.optim.lr_scheduler.MultiStepLR(self.opt, milestones, gamma=0.1)
         self.step = 0
+        self.cache = self._frame_cache(console)
         self.sources = self._sources()
         self.val_sets = self._validation_sets()
         # Only now: every check of the config and the data above leaves no folder behind.
         self.out.mkdir(parents=True, exist_ok=True)
 
+    def _frame_cache(self, console) -> FrameCache:
+        spec = self.cfg.cache_dir
+        if spec is not None and str(spec).lower() == "none":
+            return FrameCache(None)
+        if self.cfg.cache_max_gb <= 0:
+            raise ConfigError(f"cache_max_gb={self.cfg.cache_max_gb}: expected a positive "
+                              "size in GB (or cache_dir: none to switch the cache off)")
+        root = Path(spec) if spec else default_cache_dir()
+
+        def notify(msg: str) -> None:
+            log.warning("%s", msg)
+            if console is not None:
+                console.print(f"[yellow]{msg}[/yellow]")
+
+        return FrameCache(root, self.cfg.cache_max_gb, notify)
+
     def _sources(self):
         from .datasets.detect import open_sequence
 
+        if self.cfg.synthetic_scenes < 0:
+            raise ConfigError(f"synthetic_scenes={self.cfg.synthetic_scenes}: expected >= 0")
         out = []
         for i, spec in enumerate(self.cfg.data):
             if spec == "synthetic":
-                out.append(_SyntheticSource(self.cfg, self.rng, seed_base=10_000 * (i + 1)))
+                out.append(_SyntheticSource(self.cfg, self.rng, seed_base=10_000 * (i + 1),
+                                            cache=self.cache))
             else:
                 out.append(_SequenceSource(open_sequence(spec), self.cfg.teacher, self.rng))
         if not out:
@@ -407,7 +605,7 @@ class Trainer:
         return out
 
     def _validation_sets(self):
-        sets = [("synthetic", seq) for seq in held_out_synthetic(
+        sets = [("synthetic", self.cache.wrap(seq)) for seq in held_out_synthetic(
             self.cfg.val_synthetic, self.cfg.val_frames, self.cfg.synthetic_size)]
         if self.cfg.val_kitti:
             from .datasets.detect import open_sequence
@@ -437,7 +635,7 @@ class Trainer:
         temporal = self.step >= int(cfg.single_fraction * cfg.steps) and cfg.window > 1
         samples = self._batch(temporal)
         left, right, gt, K, base, rel = _to_tensors(samples, self.device)
-        amp = cfg.amp and self.device.type == "cuda"
+        amp = self.precision == "bf16"
         state = None
         if temporal:
             # Warm-up frames: eval mode, no gradient, only the state is kept.
@@ -480,7 +678,8 @@ class Trainer:
         for mode in ("single", "temporal"):
             # Validation runs at the frames' own size (rounded up to a multiple of 32).
             est = TemporalStereoEstimator(EstimatorConfig(mode=mode, device=self.device.type,
-                                                          network_size=None),
+                                                          network_size=None,
+                                                          precision=self.precision),
                                           model=self.model)
             per_set: dict[str, list] = {}
             for name, seq in self.val_sets:  # sequences of one name are pooled
@@ -604,7 +803,7 @@ def train(cfg: TrainConfig, out: Path, resume: bool = False, console=None) -> di
 
         raise OutputError(f"{out}: training folder exists and is not empty; pass --resume to "
                           "continue it or choose another --out")
-    trainer = Trainer(cfg, out)
+    trainer = Trainer(cfg, out, console=console)
     if resume:
         trainer.restore()
     write_text(out / "train_config.yaml", yaml.safe_dump(to_dict(cfg), sort_keys=False))
@@ -633,4 +832,5 @@ def train(cfg: TrainConfig, out: Path, resume: bool = False, console=None) -> di
     return last_val
 
 
-__all__ = ["TrainConfig", "Trainer", "held_out_synthetic", "make_sample", "train"]
+__all__ = ["FrameCache", "TrainConfig", "Trainer", "default_cache_dir", "held_out_synthetic",
+           "make_sample", "train"]

@@ -192,7 +192,7 @@ def save_checkpoint(model, path: str | os.PathLike, half: bool = False) -> Path:
                            "weights cast); save the model as loaded or trained instead")
     sd = {}
     for k, v in model.state_dict().items():
-        v = v.detach().cpu()
+        v = v.detach().cpu().contiguous()  # channels-last training weights: plain files
         sd[k] = v.half() if (half and v.is_floating_point()) else v.float() \
             if v.is_floating_point() else v
     obj = {"format": FORMAT, "version": VERSION, "config": model.cfg.to_dict(),

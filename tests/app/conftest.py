@@ -245,3 +245,10 @@ def real_drive() -> Path:
     if not REAL_DRIVE.is_dir():
         pytest.skip(f"real KITTI drive not available at {REAL_DRIVE} (../shared/data absent)")
     return REAL_DRIVE
+
+
+@pytest.fixture(autouse=True)
+def _frame_cache_in_tmp(tmp_path_factory, monkeypatch):
+    """Training tests cache rendered synthetic frames in a per-session temporary folder,
+    never in the user's ~/.cache."""
+    monkeypatch.setenv("TSMAP_CACHE", str(tmp_path_factory.getbasetemp() / "tsmap-cache"))

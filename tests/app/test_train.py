@@ -53,7 +53,8 @@ def test_train_refuses_a_non_empty_folder_without_resume(tmp_path):
 @pytest.mark.parametrize("args,culprit", [(["--crop", "100x128"], "--crop"),
                                           (["--network", "huge"], "--network"),
                                           (["--teacher", "oracle"], "--teacher"),
-                                          (["--init", "missing.pt"], "missing.pt")])
+                                          (["--init", "missing.pt"], "missing.pt"),
+                                          (["--precision", "fp8"], "--precision")])
 def test_train_flag_errors(capsys, tmp_path, args, culprit):
     code = main(["train", "--out", str(tmp_path / "t"), *args])
     err = capsys.readouterr().err.strip().splitlines()
@@ -104,3 +105,74 @@ def test_train_model_overrides_reach_the_checkpoint_and_init(tmp_path):
     assert not (tmp_path / "bad").exists()  # nothing half-made
     with pytest.raises(ConfigError, match="unknown"):
         train(dataclasses.replace(cfg, model={"no_such_switch": True}), tmp_path / "bad2")
+
+
+def _cache_frames(root):
+    return sorted(p.relative_to(root) for p in root.rglob("*.npz"))
+
+
+def test_frame_cache_serves_what_the_renderer_gives(tmp_path):
+    import numpy as np
+    from tsmap.app.datasets.synthetic import make_synthetic
+    from tsmap.app.train import FrameCache
+
+    cache = FrameCache(tmp_path / "c", max_gb=1.0)
+    seq = make_synthetic(scene="street", frames=2, height=96, width=160, seed=3)
+    cached = cache.wrap(seq)
+    first = cached[1]
+    assert (cache.hits, cache.misses) == (0, 1)
+    again = cached[1]
+    assert (cache.hits, cache.misses) == (1, 1)
+    ref = seq[1]
+    for name in ("left", "right", "gt_disparity", "gt_occlusion", "gt_dynamic",
+                 "gt_world_from_cam"):
+        assert np.array_equal(getattr(again, name), getattr(ref, name)), name
+        assert np.array_equal(getattr(first, name), getattr(ref, name)), name
+    assert again.timestamp_s == ref.timestamp_s and again.calib == ref.calib
+    # Another seed or size is another folder; an unreadable file is rendered again.
+    other = cache.wrap(make_synthetic(scene="street", frames=2, height=96, width=192, seed=3))
+    assert other.folder != cached.folder
+    bad = cached.folder / "000001.npz"
+    bad.write_bytes(b"truncated")
+    assert np.array_equal(cached[1].left, ref.left)
+    assert cache.misses == 2
+
+
+def test_frame_cache_stops_growing_with_one_message(tmp_path, monkeypatch):
+    import shutil
+    from collections import namedtuple
+
+    from tsmap.app.datasets.synthetic import make_synthetic
+    from tsmap.app.train import FrameCache
+
+    messages = []
+    seq = make_synthetic(scene="street", frames=3, height=96, width=160, seed=4)
+    capped = FrameCache(tmp_path / "cap", max_gb=3e-4, notify=messages.append)  # 300 kB
+    cached = capped.wrap(seq)
+    for i in range(3):
+        cached[i]
+    assert len(messages) == 1 and "cap of 0.0003 GB" in messages[0]
+    assert len(_cache_frames(tmp_path / "cap")) == 1  # one frame (~190 kB) fitted
+    # A disk that is nearly full: nothing is stored, one message names the free space.
+    usage = namedtuple("usage", "total used free")
+    monkeypatch.setattr(shutil, "disk_usage", lambda p: usage(10**12, 10**12, 10**9))
+    messages.clear()
+    short = FrameCache(tmp_path / "short", max_gb=10.0, notify=messages.append)
+    sc = short.wrap(seq)
+    sc[0], sc[1]
+    assert len(messages) == 1 and "1.0 GB free" in messages[0]
+    assert _cache_frames(tmp_path / "short") == []
+
+
+def test_training_reuses_cached_frames(tmp_path):
+    import dataclasses
+
+    cfg = dataclasses.replace(tiny_config(2), val_synthetic=0, ckpt_every=0, synthetic_scenes=1,
+                              cache_dir=str(tmp_path / "cache"))
+    train(cfg, tmp_path / "a")
+    stored = _cache_frames(tmp_path / "cache")
+    assert stored  # one scene's frames, rendered once
+    train(dataclasses.replace(cfg, seed=1), tmp_path / "b")
+    assert _cache_frames(tmp_path / "cache") == stored  # the same scene: nothing new
+    train(dataclasses.replace(cfg, cache_dir="none"), tmp_path / "c")
+    assert _cache_frames(tmp_path / "cache") == stored
