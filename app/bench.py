@@ -1,10 +1,13 @@
 """``tsmap bench``: where the time goes on this machine.
 
-1. The machine's ceiling: float32 matmul GFLOP/s (torch, 2048^3, best of a few runs).
+1. The machine's ceiling: float32 matmul GFLOP/s (torch, 2048^3, best of a few runs), and
+   that of the network's precision when it is not fp32.
 2. The pipeline's per-stage timings (load, pose, depth, fusion, viewer, write) over a short
    synthetic street run at the requested size, with the viewer in save mode.
-3. TemporalStereo (the chosen config, random weights): parameters and MACs per part, CPU
-   time of single-pair and temporal forwards measured side by side, achieved GFLOP/s.
+3. TemporalStereo (the chosen config, random weights, in its inference form at
+   ``--precision``, and fp32 beside a bf16 network): parameters and MACs per part, CPU time
+   of single-pair and temporal forwards measured side by side, achieved GFLOP/s against the
+   matmul ceiling of the same dtype.
 4. The ratio of everything but the network to the network, per frame.
 
 All timings come from one process, measured back to back, so ratios are meaningful even on
@@ -24,7 +27,7 @@ from .synth import parse_size
 
 
 def _pipeline_timings(size: tuple[int, int], frames: int, depth: str, pose: str,
-                      source: str) -> dict:
+                      source: str, precision: str = "fp32") -> dict:
     import dataclasses
     import io
 
@@ -40,6 +43,7 @@ def _pipeline_timings(size: tuple[int, int], frames: int, depth: str, pose: str,
     cfg.source.synthetic = dataclasses.replace(cfg.source.synthetic, frames=frames + 1,
                                                height=h, width=w)
     cfg.depth.method = depth
+    cfg.depth.network = dataclasses.replace(cfg.depth.network, precision=precision)
     cfg.pose.source = pose
     cfg.viewer.kind = "save"
     with tempfile.TemporaryDirectory(prefix="tsmap-bench-") as tmp:
@@ -63,10 +67,14 @@ def _pipeline_timings(size: tuple[int, int], frames: int, depth: str, pose: str,
     return {s: statistics.median(r.timings_ms[s] for r in records) for s in stages}
 
 
-def _network_report(name: str, size: tuple[int, int], repeats: int = 3) -> dict:
+def _network_report(name: str, size: tuple[int, int], precisions: list[str],
+                    repeats: int = 3) -> dict:
+    import copy
+
     import torch
     from tsmap.depth.model import TemporalStereo
-    from tsmap.depth.profile import count_macs
+    from tsmap.depth.precision import autocast, prepare_for_inference
+    from tsmap.depth.profile import count_macs, matmul_gflops
     from tsmap.depth.types import TemporalStereoConfig
 
     h = int(np.ceil(size[0] / 32) * 32)
@@ -81,59 +89,92 @@ def _network_report(name: str, size: tuple[int, int], repeats: int = 3) -> dict:
     step[0, 2, 3] = -1.0  # one metre forward per frame
     params = model.parameter_counts()
     macs = count_macs(model, left, right)
+    nets = {p: prepare_for_inference(copy.deepcopy(model), p) for p in precisions}
+    dtypes = {"fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}
+    ceilings = {p: matmul_gflops(dtype=dtypes[p]) for p in precisions}
+    single = {p: [] for p in precisions}
+    temporal = {p: [] for p in precisions}
     with torch.inference_mode():
-        state = model(left, right).state
-        state = model(left, right, state=state, cur_from_prev=step, K=K, baseline=base).state
-        single, temporal = [], []
-        for _ in range(repeats):  # interleaved, so drift in machine load hits both alike
-            t0 = time.perf_counter()
-            model(left, right)
-            single.append(time.perf_counter() - t0)
-            t0 = time.perf_counter()
-            model(left, right, state=state, cur_from_prev=step, K=K, baseline=base)
-            temporal.append(time.perf_counter() - t0)
-    s, t = statistics.median(single), statistics.median(temporal)
-    return {"config": name, "input": f"{h}x{w}", "params": params, "macs": macs,
-            "single_ms": s * 1e3, "temporal_ms": t * 1e3, "temporal_overhead_pct":
-            100.0 * (t - s) / s, "gflops_single": 2.0 * macs["total"] / s / 1e9}
+        states = {}
+        for p, net in nets.items():
+            with autocast("cpu", p):
+                st = net(left, right).state
+                states[p] = net(left, right, state=st, cur_from_prev=step, K=K,
+                                baseline=base).state
+        for _ in range(repeats):  # interleaved, so drift in machine load hits all alike
+            for p, net in nets.items():
+                with autocast("cpu", p):
+                    t0 = time.perf_counter()
+                    net(left, right)
+                    single[p].append(time.perf_counter() - t0)
+                    t0 = time.perf_counter()
+                    net(left, right, state=states[p], cur_from_prev=step, K=K, baseline=base)
+                    temporal[p].append(time.perf_counter() - t0)
+    rows = {}
+    for p in precisions:
+        s, t = statistics.median(single[p]), statistics.median(temporal[p])
+        rows[p] = {"single_ms": s * 1e3, "temporal_ms": t * 1e3,
+                   "temporal_overhead_pct": 100.0 * (t - s) / s,
+                   "gflops_single": 2.0 * macs["total"] / s / 1e9, "ceiling": ceilings[p]}
+    return {"config": name, "input": f"{h}x{w}", "params": params, "macs": macs, "rows": rows}
 
 
 def run_bench(size: str = "375x1242", frames: int = 10, depth: str = "sgbm",
-              network: str = "full", pose: str = "vo", source: str = "synthetic") -> str:
+              network: str = "full", pose: str = "vo", source: str = "synthetic",
+              precision: str = "auto") -> str:
     """Run the benchmark and return its report as text.
 
     ``source`` other than 'synthetic' times the pipeline on that sequence's own frames (its
     size then replaces ``size`` for the pipeline; the network is timed at ``size``).
+    ``precision`` is the network's (auto | fp32 | bf16); a bf16 network is timed beside fp32.
     """
+    import os
+
+    from tsmap.core import ConfigError
+    from tsmap.depth.precision import PRECISIONS, resolve_precision
+
+    if precision not in PRECISIONS:
+        raise ConfigError(f"--precision {precision!r}: expected one of {', '.join(PRECISIONS)}")
+    resolved = resolve_precision(precision, "cpu")
     hw = parse_size(size)
+    load = os.getloadavg()[0]
     lines = [f"tsmap bench: {source}, {frames} frames, pose {pose}, depth {depth}; network "
-             f"at {hw[0]}x{hw[1]}", ""]
+             f"at {hw[0]}x{hw[1]}, {resolved} (--precision {precision}); load average "
+             f"{load:.2f}", ""]
     from tsmap.depth.profile import matmul_gflops
 
     ceiling = matmul_gflops()
     lines.append(f"float32 matmul ceiling: {ceiling:.1f} GFLOP/s (torch, 2048^3)")
-    stages = _pipeline_timings(hw, frames, depth, pose, source)
+    stages = _pipeline_timings(hw, frames, depth, pose, source, resolved)
     lines.append("")
     lines.append("pipeline, median ms per frame:")
     for s, v in stages.items():
         lines.append(f"  {s:7s} {v:8.1f}")
     non_net_pipeline = stages["total"] - stages["depth"]
     if network != "none":
-        net = _network_report(network, hw)
+        precisions = [resolved] + (["fp32"] if resolved != "fp32" else [])
+        net = _network_report(network, hw, precisions)
         lines += ["", f"TemporalStereo '{net['config']}' at {net['input']} (random weights):"]
         p = net["params"]
         lines.append("  parameters: " + ", ".join(f"{k} {v / 1e6:.2f} M" for k, v in p.items()))
         m = net["macs"]
         lines.append("  MACs: " + ", ".join(f"{k} {v / 1e9:.1f} G" for k, v in m.items()))
-        lines.append(f"  CPU forward: single-pair {net['single_ms']:.0f} ms, temporal "
-                     f"{net['temporal_ms']:.0f} ms (temporal adds "
-                     f"{net['temporal_overhead_pct']:+.1f} %)")
-        lines.append(f"  achieved {net['gflops_single']:.1f} GFLOP/s = "
-                     f"{100 * net['gflops_single'] / ceiling:.0f} % of the matmul ceiling")
-        ratio = non_net_pipeline / net["temporal_ms"]
+        for prec, row in net["rows"].items():
+            lines.append(f"  CPU forward {prec}: single-pair {row['single_ms']:.0f} ms, temporal "
+                         f"{row['temporal_ms']:.0f} ms (temporal adds "
+                         f"{row['temporal_overhead_pct']:+.1f} %); achieved "
+                         f"{row['gflops_single']:.1f} GFLOP/s = "
+                         f"{100 * row['gflops_single'] / row['ceiling']:.0f} % of the {prec} "
+                         f"matmul ceiling ({row['ceiling']:.0f} GFLOP/s)")
+        rows = net["rows"]
+        if len(rows) > 1:
+            lines.append(f"  {resolved} against fp32: x"
+                         f"{rows['fp32']['single_ms'] / rows[resolved]['single_ms']:.2f} "
+                         "single-pair")
+        ratio = non_net_pipeline / rows[resolved]["temporal_ms"]
         lines.append("")
         lines.append(f"everything but the depth stage: {non_net_pipeline:.0f} ms/frame = "
-                     f"{100 * ratio:.1f} % of the network's temporal forward")
+                     f"{100 * ratio:.1f} % of the network's {resolved} temporal forward")
     else:
         lines.append(f"everything but depth: {non_net_pipeline:.0f} ms/frame")
     return "\n".join(lines)

@@ -155,6 +155,8 @@ def bench(
     pose: str = typer.Option("vo", "--pose"),
     source: str = typer.Option("synthetic", "--source", help="Sequence whose frames the "
                                "pipeline is timed on (default: the synthetic street at --size)."),
+    precision: str = typer.Option("auto", "--precision", help="Network precision: auto | fp32 "
+                                  "| bf16 (a bf16 network is timed beside fp32)."),
     debug: bool = _debug_option(),
 ) -> None:
     """Per-stage timings, the machine's matmul ceiling, network parameters and MACs."""
@@ -162,7 +164,7 @@ def bench(
     from .bench import run_bench
 
     typer.echo(run_bench(size=size, frames=frames, depth=depth, network=network, pose=pose,
-                         source=source))
+                         source=source, precision=precision))
 
 
 @app.command()

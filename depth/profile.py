@@ -7,7 +7,6 @@ by the module that runs them. ``tsmap bench`` and bench/network.py both report t
 
 from __future__ import annotations
 
-import statistics
 import time
 
 import torch
@@ -103,11 +102,13 @@ def count_macs(model: nn.Module, *inputs, **kw) -> dict[str, int]:
     return macs
 
 
-def matmul_gflops(device: torch.device | None = None, runs: int = 5, n: int = 2048) -> float:
-    """Median float32 matmul throughput (GFLOP/s, 2 n^3 flops per n x n product)."""
-    device = device or torch.device("cpu")
-    a = torch.randn(n, n, device=device)
-    b = torch.randn(n, n, device=device)
+def matmul_gflops(device: torch.device | None = None, runs: int = 5, n: int = 2048,
+                  dtype: torch.dtype = torch.float32) -> float:
+    """Best matmul throughput of ``runs`` (GFLOP/s, 2 n^3 flops per n x n product) in
+    ``dtype``: the machine's ceiling for that dtype (the best run is the least disturbed)."""
+    device = torch.device(device or "cpu")
+    a = torch.randn(n, n, device=device).to(dtype)
+    b = torch.randn(n, n, device=device).to(dtype)
     torch.matmul(a, b)
     times = []
     for _ in range(runs):
@@ -116,7 +117,7 @@ def matmul_gflops(device: torch.device | None = None, runs: int = 5, n: int = 20
         torch.matmul(a, b)
         synchronize(device)
         times.append(time.perf_counter() - t)
-    return 2 * n ** 3 / statistics.median(times) / 1e9
+    return 2 * n ** 3 / min(times) / 1e9
 
 
 def synchronize(device: torch.device) -> None:

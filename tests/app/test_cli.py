@@ -86,7 +86,7 @@ def test_frames_beyond_sequence_says_valid_range(capsys, tmp_path, fake):
 
 @pytest.mark.parametrize("flag,value", [("--pose", "slam"), ("--depth", "magic"),
                                         ("--viewer", "vr"), ("--mode", "batch"),
-                                        ("--device", "tpu")])
+                                        ("--device", "tpu"), ("--precision", "fp8")])
 def test_unknown_flag_values(capsys, tmp_path, flag, value):
     code, _, err = run_cli(capsys, "run", "synthetic", flag, value, "--out", str(tmp_path / "o"))
     line = one_line_error(err)
@@ -143,6 +143,20 @@ def test_bundled_weights_load_and_auto_stays_sgbm(tmp_path):
     manifest = json.loads((tmp_path / "o" / "run.json").read_text())
     assert manifest["depth"] == "temporalstereo"
     assert manifest["weights"] == str(BUNDLED_WEIGHTS)
+    from tsmap.depth.precision import resolve_precision
+
+    assert manifest["precision"] == resolve_precision("auto", "cpu")  # auto, resolved
+    code = main(["run", "synthetic", "--depth", "temporalstereo", "--frames", "2",
+                 "--precision", "fp32", "--out", str(tmp_path / "o2"), "--viewer", "none"])
+    assert code == 0
+    assert json.loads((tmp_path / "o2" / "run.json").read_text())["precision"] == "fp32"
+    assert "precision: fp32" in (tmp_path / "o2" / "config.yaml").read_text()
+
+
+def test_bench_precision_flag_error(capsys):
+    code, _, err = run_cli(capsys, "bench", "--precision", "fp8")
+    line = one_line_error(err)
+    assert code == 2 and "--precision" in line and "fp8" in line
 
 
 def test_bad_config_file(capsys, tmp_path):
