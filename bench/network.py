@@ -2,7 +2,8 @@
 agreement of bf16 with fp32 on trained weights and real frames.
 
     .venv/bin/python bench/network.py [--config full] [--height 384] [--width 1248]
-        [--runs 3] [--threads 2] [--precision fp32,bf16] [--baseline] [--json out.json]
+        [--runs 3] [--threads 2] [--precision fp32,bf16] [--baseline] [--compile]
+        [--json out.json]
     .venv/bin/python bench/network.py --agreement [--weights depth/weights/default.pt]
         [--drive ../shared/data/kitti_raw/2011_09_26/2011_09_26_drive_0009_sync]
         [--frames 51] [--threads 2] [--json out.json]
@@ -21,7 +22,8 @@ Timing (random weights, the speed does not depend on them):
   after a warm-up, median of ``--runs``. Achieved GFLOP/s (2 x MACs / time) next to the
   torch.matmul 2048 x 2048 ceiling of the same dtype, measured in the same run (before and
   after the timings, best of both). The load average is printed: the absolute numbers are
-  this machine's at that load; the ratios are the robust part.
+  this machine's at that load; the ratios are the robust part. ``--compile`` adds each
+  precision with a torch.compile'd backbone (its warm-up, compilation included, is printed).
 
 Agreement (``--agreement``, trained weights, real frames): the drive's frames through
 TemporalStereoEstimator at fp32 as loaded (BatchNorm unfolded), fp32 prepared (folded) and
@@ -45,7 +47,7 @@ import numpy as np
 import torch
 from torch import nn
 from tsmap.depth.model import TemporalStereo
-from tsmap.depth.precision import autocast, prepare_for_inference
+from tsmap.depth.precision import autocast, compile_backbone, prepare_for_inference
 from tsmap.depth.profile import count_macs, matmul_gflops, synchronize
 from tsmap.depth.types import TemporalStereoConfig
 
@@ -117,6 +119,10 @@ def timing(args, report: dict) -> None:
         variants["fp32 as loaded"] = (model, "fp32")
     for p in args.precision.split(","):
         variants[p] = (prepare_for_inference(copy.deepcopy(model), p), p)
+        if args.compile:
+            net = prepare_for_inference(copy.deepcopy(model), p)
+            compile_backbone(net)
+            variants[p + " compiled"] = (net, p)
     dtypes = {p: {"fp32": torch.float32, "bf16": torch.bfloat16,
                   "fp16": torch.float16}[p] for _, p in variants.values()}
     ceiling = {p: [matmul_gflops(dev, dtype=dt)] for p, dt in dtypes.items()}
@@ -131,11 +137,16 @@ def timing(args, report: dict) -> None:
 
     states = {}
     for name, (m, prec) in variants.items():  # warm-up, then a steady temporal state
+        t0 = time.perf_counter()
         run(m, prec, None)
         _, s = run(m, prec, None)
         for _ in range(3):
             _, s = run(m, prec, s)
         states[name] = s
+        if name.endswith("compiled"):
+            warm = time.perf_counter() - t0
+            report.setdefault("compile_warmup_s", {})[name] = round(warm, 1)
+            print(f"  {name}: warm-up with compilation {warm:.0f} s")
     load_before = _load()
     single = {k: [] for k in variants}
     temporal = {k: [] for k in variants}
@@ -277,6 +288,8 @@ def main() -> None:
                     help="comma-separated precisions to time (fp32, bf16; fp16 on CUDA)")
     ap.add_argument("--baseline", action="store_true",
                     help="also time the model as loaded (fp32, BatchNorm unfolded)")
+    ap.add_argument("--compile", action="store_true",
+                    help="also time each precision with a torch.compile'd backbone")
     ap.add_argument("--agreement", action="store_true",
                     help="bf16 against fp32 on trained weights and real frames instead")
     ap.add_argument("--weights", type=Path, default=DEFAULT_WEIGHTS)

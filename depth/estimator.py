@@ -55,6 +55,10 @@ class EstimatorConfig:
     'fp32', 'bf16', or 'fp16' (CUDA only). Weights the estimator loads are prepared for it
     (BatchNorm folded, channels-last, bf16 conv weights); a model passed in runs as it is,
     under autocast for bf16/fp16."""
+    compile: bool = False
+    """torch.compile the backbone of the weights the estimator loads (depth/precision.py):
+    faster frames after minutes of compilation on the first ones, so for long sequences;
+    falls back to eager mode when it cannot compile."""
     max_disp: float = 192.0
     """Disparities at or above this (network px, scaled to the frame) are invalid."""
     lr_check: bool = False
@@ -92,7 +96,7 @@ class TemporalStereoEstimator:
         import torch
 
         from .checkpoint import load_checkpoint
-        from .precision import prepare_for_inference, resolve_precision
+        from .precision import compile_backbone, prepare_for_inference, resolve_precision
         from .types import TemporalStereoConfig
 
         self.config = cfg = config or EstimatorConfig()
@@ -109,6 +113,8 @@ class TemporalStereoEstimator:
             expected = TemporalStereoConfig.named(cfg.config) if cfg.config else None
             model = load_checkpoint(cfg.weights, expected_config=expected)
             model = prepare_for_inference(model.to(self.device), self.precision)
+            if cfg.compile:
+                compile_backbone(model)
         self.model = model.to(self.device).eval()
         self._state = None
         self._size: tuple[int, int] | None = None

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import logging
 from pathlib import Path
 
 from tsmap.core.errors import ConfigError
@@ -29,6 +30,8 @@ from tsmap.core.errors import ConfigError
 PRECISIONS = ("auto", "fp32", "bf16")
 """What ``--precision`` accepts."""
 _ALL = (*PRECISIONS, "fp16")
+
+log = logging.getLogger(__name__)
 
 PREPARED_ATTR = "tsmap_inference_precision"
 """Attribute set on a model by ``prepare_for_inference`` (its value: 'fp32' or 'bf16')."""
@@ -223,3 +226,36 @@ def prepare_for_inference(model, precision: str):
         _cast_conv_weights(model, torch.bfloat16 if precision == "bf16" else torch.float16)
     setattr(model, PREPARED_ATTR, precision)
     return model
+
+
+def compile_backbone(model) -> None:
+    """Compile the prepared model's backbone with torch.compile (inductor, frozen weights).
+
+    The trunk is most of the frame and has static shapes, so it compiles into a few fused
+    kernels (convolutions with their activations, the squeeze-excite glue); the stages keep
+    eager mode, as their candidate count changes with the temporal state. Compilation
+    happens on the first frame (minutes on a small CPU; inductor caches it on disk for the
+    next process) and once more for the first frame with shift caches. If it fails (no C
+    compiler, an unsupported operation) the backbone runs eagerly from then on, with one
+    warning: the answer does not depend on it.
+    """
+    import torch
+
+    bb = model.backbone
+    eager = bb.forward
+    compiled = torch.compile(eager, dynamic=False, options={"freezing": True})
+    current = {"fn": compiled}
+
+    def forward(*args, **kwargs):
+        fn = current["fn"]
+        if fn is eager:
+            return eager(*args, **kwargs)
+        try:
+            return fn(*args, **kwargs)
+        except Exception as err:  # noqa: BLE001 - any compiler failure: fall back
+            first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+            log.warning("torch.compile of the backbone failed (%s); running it eagerly", first)
+            current["fn"] = eager
+            return eager(*args, **kwargs)
+
+    bb.forward = forward

@@ -185,3 +185,26 @@ def test_cpu_flags_parsing(tmp_path):
         assert cpu_bf16_flags(str(tmp_path / "missing")) == ()
     finally:
         cpu_bf16_flags.cache_clear()
+
+
+def test_compile_failure_falls_back_to_eager(monkeypatch, caplog, make_pair):
+    from tsmap.depth.precision import compile_backbone
+
+    def broken_compile(fn, **kwargs):
+        def run(*args, **kw):
+            raise RuntimeError("C compiler not found\nlong traceback")
+        return run
+
+    monkeypatch.setattr(torch, "compile", broken_compile)
+    torch.manual_seed(6)
+    model = prepare_for_inference(TemporalStereo(TemporalStereoConfig.tiny()), "fp32")
+    left, right, _ = make_pair(96, 128)
+    with torch.inference_mode():
+        ref = model(left, right).disparity
+        compile_backbone(model)
+        with caplog.at_level("WARNING"):
+            out = model(left, right).disparity
+            again = model(left, right).disparity
+    assert torch.equal(out, ref) and torch.equal(again, ref)
+    warnings = [r for r in caplog.records if "torch.compile" in r.getMessage()]
+    assert len(warnings) == 1 and "C compiler not found" in warnings[0].getMessage()
