@@ -28,7 +28,8 @@ Timing (random weights, the speed does not depend on them):
 Agreement (``--agreement``, trained weights, real frames): the drive's frames through
 TemporalStereoEstimator at fp32 as loaded (BatchNorm unfolded), fp32 prepared (folded) and
 bf16, in lockstep, single-pair and temporal (ground-truth poses, as bench/depth_eval.py):
-mean / max |disparity difference| against the unfolded fp32 run over every pixel, and EPE
+mean / max |disparity difference| against the unfolded fp32 run over every pixel (single
+pairs: of the frames with a scan; temporal: of every frame), and EPE
 and D1 against the Velodyne disparity of the frames that have a scan (depth/metrics.py, the
 scoring of bench/depth_eval.py).
 """
@@ -220,6 +221,7 @@ def agreement(args, report: dict) -> None:
     seq = KittiRawSequence(args.drive)
     n = min(args.frames, len(seq)) if args.frames else len(seq)
     poses = seq.gt_poses()
+    scanned = set(seq.gt_disparity_frames())
     report.update(weights=str(args.weights), drive=str(args.drive), frames=n)
     unfolded = load_checkpoint(args.weights)
     print(f"agreement on {args.drive} ({n} frames), weights {args.weights} "
@@ -237,6 +239,8 @@ def agreement(args, report: dict) -> None:
         per = {k: [] for k in ests}
         times = {k: [] for k in ests}
         for i in range(n):
+            if mode == "single" and i not in scanned:
+                continue  # single pairs need no history: only the scored frames run
             f = seq[i]
             rel = None if i == 0 or mode == "single" else relative_pose(poses[i], poses[i - 1])
             out = {}
