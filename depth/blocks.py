@@ -292,6 +292,10 @@ def box_pool3d(x: torch.Tensor, k: int, mode: str) -> torch.Tensor:
     if mode not in ("avg", "max"):
         raise ValueError(f"box_pool3d mode {mode!r}: expected 'avg' or 'max'")
     p = k // 2
+    if mode == "max" and x.requires_grad and torch.is_grad_enabled():
+        # Backward through the shifted maxima costs 5-7x PyTorch's pooling (which routes
+        # gradients by its argmax indices): training keeps F.max_pool3d, channels-last.
+        return F.max_pool3d(as_volume_layout(x), k, 1, p)
     t = _ndhwc(x)
     if mode == "avg":
         t = at_least_fp32(t)

@@ -52,17 +52,28 @@ view. What is carried and how it is moved: depth/temporal.py.
 
 from __future__ import annotations
 
+import contextlib
+
 import torch
 import torch.nn.functional as F
 from torch import nn
 
 from .backbone import Backbone
+from .blocks import at_least_fp32
 from .stages import CoarseStage, FineStage, PreciseStage, truncated_normal_offsets
 from .temporal import next_keyframe, resize_disparity, temporal_inputs
 from .types import StageOutput, StereoOutput, StereoState, TemporalStereoConfig
 
 __all__ = ["TemporalStereo", "StereoOutput", "StereoState", "StageOutput",
            "TemporalStereoConfig", "MIN_HEIGHT", "MIN_WIDTH"]
+
+FLOAT32_IN_EVAL = ("aggregation.coarse", "aggregation.fine")
+"""Stages that run in float32 at inference even under bf16/fp16 autocast. Their top-k picks
+whole-pixel candidates (coarse) and near-integer offsets (fine) from scores a 3D volume
+aggregates: bf16's rounding of those volumes flips choices by whole pixels (on KITTI 0009
+with the bundled weights: 0.19 px mean change all bf16, 0.045 px with these two in fp32),
+for about 8 % of the network's MACs. Training keeps them under autocast (speed; the loss
+does not care about rare flips)."""
 
 MIN_HEIGHT = 96
 """Smallest input height (px) with statistical fusion: its 5x5x5 pooling needs H/16 >= 5
@@ -196,8 +207,9 @@ class TemporalStereo(nn.Module):
             past_s16 = F.interpolate(past_s8, size=size16, mode="bilinear", align_corners=False)
 
         agg = self.aggregation
-        d8, st_coarse = agg.coarse(f16l, f16r, past_c16, past_s16)
-        d4, st_fine = agg.fine(f8l, f8r, d8, local_map, past_c8, past_s8)
+        with self._float32_stages(left.device) as up:
+            d8, st_coarse = agg.coarse(up(f16l), up(f16r), past_c16, past_s16)
+            d4, st_fine = agg.fine(up(f8l), up(f8r), d8, local_map, past_c8, past_s8)
         full, d4p, st_precise, top_vals, top_score = agg.precise(
             f4l, f4r, d4, imgs[:B], imgs[B:])
 
@@ -224,6 +236,16 @@ class TemporalStereo(nn.Module):
             out.disparities = [full, *[resize_disparity(d, (H, W)) for d in (d4p, d4, d8)]]
             out.stages = [st_precise, st_fine, st_coarse]
         return out
+
+    @contextlib.contextmanager
+    def _float32_stages(self, device):
+        """In eval mode, the FLOAT32_IN_EVAL stages run in float32 even under autocast;
+        yields the cast their inputs need (the identity otherwise)."""
+        if self.training or not torch.is_autocast_enabled(device.type):
+            yield lambda t: t
+            return
+        with torch.autocast(device.type, enabled=False):
+            yield at_least_fp32
 
     def parameter_counts(self) -> dict[str, int]:
         """Parameters per part: trunk, fpn, coarse, fine, precise, precise_unet, total."""

@@ -8,7 +8,9 @@ emulated in software is slower than fp32.
 bf16 runs the network under ``torch.autocast``: convolutions in bf16, everything that
 decides where a pixel lands in float32 (sampling positions, candidate disparities, top-k,
 the softmax regressions, the heads' last convolutions, the temporal reprojection; see
-depth/blocks.py and depth/warp.py).
+depth/blocks.py and depth/warp.py), and at inference the coarse and fine stages whole
+(depth/model.py FLOAT32_IN_EVAL): the trunk, the FPN, the precise stage and its RGB UNet,
+over 90 % of the MACs, run in bf16.
 
 ``prepare_for_inference`` turns a loaded, eval-mode network into the fast form, for either
 precision: BatchNorm folded into the preceding convolution (a frozen BatchNorm is an affine
@@ -195,8 +197,11 @@ def _cast_conv_weights(model, dtype) -> None:
     from torch import nn
 
     from .blocks import _Float32
+    from .model import FLOAT32_IN_EVAL
 
-    for mod in model.modules():
+    for name, mod in model.named_modules():
+        if any(name == p or name.startswith(p + ".") for p in FLOAT32_IN_EVAL):
+            continue
         if isinstance(mod, (nn.Conv2d, nn.Conv3d, nn.ConvTranspose2d, nn.ConvTranspose3d,
                             nn.Linear)) and not isinstance(mod, _Float32):
             for p in mod.parameters(recurse=False):

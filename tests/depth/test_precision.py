@@ -208,3 +208,19 @@ def test_compile_failure_falls_back_to_eager(monkeypatch, caplog, make_pair):
     assert torch.equal(out, ref) and torch.equal(again, ref)
     warnings = [r for r in caplog.records if "torch.compile" in r.getMessage()]
     assert len(warnings) == 1 and "C compiler not found" in warnings[0].getMessage()
+
+
+def test_box_pool3d_max_gradients_match_pytorch():
+    torch.manual_seed(7)
+    x = torch.randn(1, 3, 6, 7, 8, requires_grad=True)
+    F.max_pool3d(x, 5, 1, 2).pow(2).sum().backward()
+    ref = x.grad.clone()
+    x.grad = None
+    box_pool3d(x, 5, "max").pow(2).sum().backward()
+    assert torch.allclose(x.grad, ref)
+    y = torch.randn(1, 3, 6, 7, 8, requires_grad=True)
+    F.avg_pool3d(y, 5, 1, 2).pow(2).sum().backward()
+    ref = y.grad.clone()
+    y.grad = None
+    box_pool3d(y, 5, "avg").pow(2).sum().backward()
+    assert torch.allclose(y.grad, ref, atol=1e-6)
