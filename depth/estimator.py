@@ -125,8 +125,7 @@ class TemporalStereoEstimator:
         """
         import torch
 
-        from .temporal import warp_entries
-        from .warp import scale_intrinsics
+        from .temporal import reanchor_local_map
 
         st = self._state
         corr = np.asarray(correction, dtype=np.float64)
@@ -137,11 +136,8 @@ class TemporalStereoEstimator:
         B = st.prev_disparity.shape[0]
         T = torch.as_tensor(corr, device=self.device).expand(B, 4, 4).clone()
         if st.local_map:
-            H, W = st.image_size
-            h8, w8 = st.local_map[0].shape[-2:]
-            K8 = scale_intrinsics(st.K, w8 / W, h8 / H)
             with torch.inference_mode():
-                st.local_map = warp_entries(st.local_map, T, K8, st.baseline)
+                st.local_map = reanchor_local_map(st, T)
         if st.key_from_prev is not None:
             st.key_from_prev = st.key_from_prev @ torch.linalg.inv(T)
 

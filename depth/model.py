@@ -53,12 +53,11 @@ view. What is carried and how it is moved: depth/temporal.py.
 from __future__ import annotations
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 
 from .backbone import Backbone
 from .stages import CoarseStage, FineStage, PreciseStage, truncated_normal_offsets
-from .temporal import next_keyframe, resize_disparity, temporal_inputs
+from .temporal import next_keyframe, past_at_coarse, past_memory, resize_disparity, temporal_inputs
 from .types import StageOutput, StereoOutput, StereoState, TemporalStereoConfig
 
 __all__ = ["TemporalStereo", "StereoOutput", "StereoState", "StageOutput",
@@ -192,8 +191,7 @@ class TemporalStereo(nn.Module):
                 local_map_size=cfg.local_map_size, use_past_costs=cfg.past_costs)
         past_c16 = past_s16 = None
         if past_c8 is not None:
-            past_c16 = resize_disparity(past_c8, size16)
-            past_s16 = F.interpolate(past_s8, size=size16, mode="bilinear", align_corners=False)
+            past_c16, past_s16 = past_at_coarse(past_c8, past_s8, size16)
 
         agg = self.aggregation
         d8, st_coarse = agg.coarse(f16l, f16r, past_c16, past_s16)
@@ -202,9 +200,7 @@ class TemporalStereo(nn.Module):
             f4l, f4r, d4, imgs[:B], imgs[B:])
 
         # The next frame's past costs: precise top-k at H/8 (values halved) and their scores.
-        nxt_c = resize_disparity(top_vals.detach(), size8)
-        nxt_s = F.interpolate(top_score.detach(), size=size8, mode="bilinear",
-                              align_corners=False)
+        nxt_c, nxt_s = past_memory(top_vals.detach(), top_score.detach(), size8)
         is_key, key_from_cur = next_keyframe(state if temporal else None, T,
                                              cfg.keyframe_translation_m,
                                              cfg.keyframe_rotation_deg, B, dev)

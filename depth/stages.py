@@ -62,6 +62,31 @@ def _append_sorted(volume: torch.Tensor, candidates: torch.Tensor, extra_volume:
     return torch.gather(vol, 2, idx), cand
 
 
+class _Candidates(nn.Module):
+    """Per-pixel candidates around a disparity, formed the way the released code forms them.
+
+    With lo/hi the smallest/largest offset: ``|hi' - lo'| * (offsets - lo) / (hi - lo) +
+    min(lo', hi')`` where lo' = d + lo, hi' = d + hi. Equal to d + offsets up to rounding, but
+    the rounding matters: where d is within rounding of 0 the middle candidate is exactly 0.0
+    and ties with the zero past candidates, and the sort along D then orders the volume like
+    the released code does.
+    """
+
+    def __init__(self, offsets: tuple[float, ...]):
+        super().__init__()
+        lo, hi = min(offsets), max(offsets)
+        span = hi - lo
+        frac = [(o - lo) / span if span else 0.0 for o in offsets]
+        self.lo, self.hi = float(lo), float(hi)
+        self.register_buffer("fractions", torch.tensor(frac, dtype=torch.float32).view(
+            1, -1, 1, 1), persistent=False)
+
+    def forward(self, disp: torch.Tensor) -> torch.Tensor:
+        d = disp.float()
+        low, high = d + self.lo, d + self.hi
+        return (high - low).abs() * self.fractions + torch.minimum(low, high)
+
+
 class _MatchingStage(nn.Module):
     """Shared pieces: past-cost embedding, fusion, heads."""
 
@@ -115,8 +140,7 @@ class FineStage(_MatchingStage):
                  adaptive: bool = True, delta: float = 1.0):
         super().__init__()
         self.topk, self.levels, self.group, self.c = topk, levels, group, c
-        self.register_buffer("offsets", torch.tensor(offsets, dtype=torch.float32).view(
-            1, -1, 1, 1), persistent=False)
+        self.candidates = _Candidates(offsets)
         # In the released checkpoints but never used by their forward pass.
         self.register_buffer("phi", torch.zeros(1))
         self.init3d = _init3d(2 * in_ch + levels * in_ch // group, c)
@@ -127,9 +151,14 @@ class FineStage(_MatchingStage):
         init_weights(self)
 
     def forward(self, left, right, disp_up, local_map=(), past_cand=None, past_score=None):
-        cand = disp_up.float() + self.offsets
+        cand = self.candidates(disp_up)
         if len(local_map):
-            cand = torch.cat([*[m.float() for m in local_map], cand], dim=1)
+            h, w = cand.shape[-2:]
+            # The released rescale (m * w) / w_m moves values by an ulp even at equal sizes;
+            # kept so that the sort along D sees the same candidates.
+            lm = [F.interpolate(m.float() * w / m.shape[-1], size=(h, w), mode="bilinear",
+                                align_corners=True) for m in local_map]
+            cand = torch.cat([*lm, cand], dim=1)
         vol = self.init3d(concat_cost(left, right, cand, self.levels, self.group))
         pv, pc = self._past_volume(past_cand, past_score, cand[:, :1])
         vol, cand = _append_sorted(vol, cand, pv, pc)
@@ -185,8 +214,7 @@ class PreciseStage(nn.Module):
                  delta: float = 1.0):
         super().__init__()
         self.topk, self.levels, self.group = topk, levels, group
-        self.register_buffer("offsets", torch.tensor(offsets, dtype=torch.float32).view(
-            1, -1, 1, 1), persistent=False)
+        self.candidates = _Candidates(offsets)
         feat = 2 * in_ch
         self.init3d = _init3d(2 * feat + levels * feat // group, c)
         self.pred_heads = PredictionHeads(c, delta, with_offset=adaptive)
@@ -198,7 +226,7 @@ class PreciseStage(nn.Module):
         _, spx4r = self.refinement.encode(right_img)
         left = torch.cat([left, spx4l], dim=1)
         right = torch.cat([right, spx4r], dim=1)
-        cand = disp_up.float() + self.offsets
+        cand = self.candidates(disp_up)
         vol = self.init3d(concat_cost(left, right, cand, self.levels, self.group))
         score, off = self.pred_heads(vol)
         disp, top_vals, top_score = topk_disparity(score, cand, off, self.topk)

@@ -28,7 +28,7 @@ import torch
 import torch.nn.functional as F
 
 from .types import StereoState
-from .warp import reproject_disparity, scale_intrinsics, softmax_splat, splat_metric
+from .warp import METRIC_CLAMP, downscale_intrinsics, project_depths, softmax_splat_plain
 
 
 def resize_disparity(disp: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
@@ -39,35 +39,64 @@ def resize_disparity(disp: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
         size[1] / disp.shape[-1])
 
 
-def _warp_one(disp: torch.Tensor, T: torch.Tensor, K: torch.Tensor, baseline: torch.Tensor,
-              extra: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor | None]:
-    flow, new_d = reproject_disparity(disp, T, K, baseline)
-    valid = (disp > 0) & (new_d > 0)
-    metric = splat_metric(disp.to(new_d.dtype), valid)
-    vals = new_d if extra is None else torch.cat([new_d, extra.to(new_d.dtype)], dim=1)
-    out = softmax_splat(vals, flow, metric, valid=valid).to(disp.dtype)
-    return out[:, :1], (None if extra is None else out[:, 1:])
+def _carry(source8: torch.Tensor, disparities: list[torch.Tensor], extra: torch.Tensor | None,
+           T: torch.Tensor, K: torch.Tensor, baseline: torch.Tensor,
+           image_size: tuple[int, int]) -> torch.Tensor:
+    """Move H/8 maps into the current camera along the flow of ``source8``, as released.
+
+    ``source8`` (B x 1) gives the flow and the splat metric (its value minus its mean over
+    every pixel, clamped to +-50). Each map of ``disparities`` is reprojected on its own depth
+    (``b fx / (d + 1e-5)`` there and back, negative values included), ``extra`` (scores) is
+    carried unchanged; all of them are splatted along that one flow. Returns B x (n + e).
+    """
+    B = source8.shape[0]
+    h8, w8 = source8.shape[-2:]
+    H, W = image_size
+    K8 = downscale_intrinsics(K, W / w8, H / h8)
+    bf = baseline.float().reshape(B, 1, 1, 1) * K8[:, 0, 0].reshape(B, 1, 1, 1)
+    stack = torch.cat([source8.float(), *[d.float() for d in disparities]], dim=1)
+    flow, z = project_depths(bf / (stack + 1e-5), K8, T.float())
+    moved = bf / (z[:, 1:] + 1e-5)
+    # Per image (the released code takes one mean over the whole batch; equal at batch 1).
+    mean = source8.float().reshape(B, -1).mean(dim=1).reshape(B, 1, 1, 1)
+    metric = (source8.float() - mean).clamp(-METRIC_CLAMP, METRIC_CLAMP)
+    vals = moved if extra is None else torch.cat([moved, extra.float()], dim=1)
+    return softmax_splat_plain(vals, flow, metric)
 
 
-def warp_past_costs(prev_disp8: torch.Tensor, cand8: torch.Tensor, score8: torch.Tensor,
-                    T: torch.Tensor, K8: torch.Tensor, baseline: torch.Tensor):
-    """Carry the past top-k candidates (H/8 px) and scores along the previous disparity's
-    flow, each candidate value reprojected on its own depth. Returns (candidates, scores)."""
-    flow, new_d = reproject_disparity(prev_disp8, T, K8, baseline)
-    valid = (prev_disp8 > 0) & (new_d > 0)
-    metric = splat_metric(prev_disp8.to(new_d.dtype), valid)
-    new_c = [reproject_disparity(cand8[:, i:i + 1].clamp_min(0), T, K8, baseline)[1]
-             for i in range(cand8.shape[1])]
-    vals = torch.cat([*new_c, score8.to(new_d.dtype)], dim=1)
-    out = softmax_splat(vals, flow, metric, valid=valid).to(cand8.dtype)
-    k = cand8.shape[1]
-    return out[:, :k], out[:, k:]
+def _entries(t: torch.Tensor | list[torch.Tensor]) -> list[torch.Tensor]:
+    if isinstance(t, torch.Tensor):
+        return [t[:, i:i + 1] for i in range(t.shape[1])]
+    return list(t)
 
 
-def warp_entries(entries: list[torch.Tensor], T: torch.Tensor, K: torch.Tensor,
-                 baseline: torch.Tensor) -> list[torch.Tensor]:
-    """Reproject each B x 1 x h x w disparity of ``entries`` into the current view."""
-    return [_warp_one(e, T, K, baseline)[0] for e in entries]
+def past_at_coarse(cand8: torch.Tensor, score8: torch.Tensor,
+                   size16: tuple[int, int]) -> tuple[torch.Tensor, torch.Tensor]:
+    """The past candidates (H/8 px) and scores resized to the coarse stage (H/16)."""
+    c = F.interpolate(cand8 * size16[1] / cand8.shape[-1], size=size16, mode="bilinear",
+                      align_corners=True)
+    s = F.interpolate(score8, size=size16, mode="bilinear", align_corners=True)
+    return c, s
+
+
+def past_memory(top_vals: torch.Tensor, top_score: torch.Tensor,
+                size8: tuple[int, int]) -> tuple[torch.Tensor, torch.Tensor]:
+    """The next frame's past costs from the precise stage's top-k at H/4: values in H/8 px
+    and their scores, both resized to ``size8`` (bilinear, align_corners=True)."""
+    c = F.interpolate(top_vals / (top_vals.shape[-1] / size8[1]), size=size8, mode="bilinear",
+                      align_corners=True)
+    s = F.interpolate(top_score, size=size8, mode="bilinear", align_corners=True)
+    return c, s
+
+
+def reanchor_local_map(state: StereoState, T: torch.Tensor) -> list[torch.Tensor]:
+    """The local map moved by ``T`` (B x 4 x 4), the way a frame moves it: every entry on its
+    own depth along the newest entry's flow."""
+    if not state.local_map:
+        return []
+    first, *rest = state.local_map
+    out = _carry(first, [first, *rest], None, T, state.K, state.baseline, state.image_size)
+    return _entries(out)
 
 
 def motion_exceeds(T: torch.Tensor, translation_m: float, rotation_deg: float) -> bool:
@@ -85,26 +114,30 @@ def motion_exceeds(T: torch.Tensor, translation_m: float, rotation_deg: float) -
 def temporal_inputs(state: StereoState, T: torch.Tensor, K: torch.Tensor,
                     baseline: torch.Tensor, size8: tuple[int, int], *, use_local_map: bool,
                     local_map_size: int, use_past_costs: bool):
-    """What stages 1-2 get from the past at frame t.
+    """What stages 1-2 get from the past at frame t (the released ``update_map``).
 
     Returns (local_map list of B x 1 x H/8 x W/8 in the current view, past candidates
     B x k x H/8 x W/8 or None, past scores or None).
     """
-    h8, w8 = size8
     H, W = state.image_size
-    K8 = scale_intrinsics(K, w8 / W, h8 / H)
-    prev8 = resize_disparity(state.prev_disparity, size8)
-    local: list[torch.Tensor] = []
-    if use_local_map and local_map_size > 0:
-        entries = list(state.local_map)
-        if state.prev_is_keyframe:
-            entries = [prev8, *entries]
-        local = warp_entries(entries[:local_map_size], T, K8, baseline)
-    past_c = past_s = None
-    if use_past_costs and state.past_candidates is not None:
-        past_c, past_s = warp_past_costs(prev8, state.past_candidates, state.past_costs, T, K8,
-                                         baseline)
-    return local, past_c, past_s
+    with torch.autocast(device_type=state.prev_disparity.device.type, enabled=False):
+        prev = state.prev_disparity.float()
+        prev8 = F.interpolate(prev * size8[1] / W, size=size8, mode="bilinear",
+                              align_corners=True)
+        local: list[torch.Tensor] = []
+        if use_local_map and local_map_size > 0:
+            local = ([prev8] if state.prev_is_keyframe else []) + list(state.local_map)
+            local = local[:local_map_size]
+        past = use_past_costs and state.past_candidates is not None
+        if not local and not past:
+            return [], None, None
+        disps = [*local, *(_entries(state.past_candidates) if past else [])]
+        out = _carry(prev8, disps, state.past_costs if past else None, T, K, baseline, (H, W))
+        n = len(local)
+        if not past:
+            return _entries(out[:, :n]), None, None
+        k = state.past_candidates.shape[1]
+        return _entries(out[:, :n]), out[:, n:n + k], out[:, n + k:]
 
 
 def next_keyframe(state: StereoState | None, T: torch.Tensor | None, translation_m: float,

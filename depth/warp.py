@@ -194,3 +194,87 @@ def scale_intrinsics(K: Tensor, sx: float, sy: float) -> Tensor:
     out[..., 0, 2] = (K[..., 0, 2] + 0.5) * sx - 0.5
     out[..., 1, 2] = (K[..., 1, 2] + 0.5) * sy - 0.5
     return out
+
+
+def downscale_intrinsics(K: Tensor, factor_x: float, factor_y: float) -> Tensor:
+    """Bx4x4 float32 intrinsics of an image downscaled ``factor`` times, the released way.
+
+    Rows 0 and 1 of the homogeneous K are divided by the factors, so cx' = cx / f rather
+    than the pixel-centre (cx + 0.5) / f - 0.5: the released weights learned with this.
+    """
+    K = torch.as_tensor(K)
+    Kb = K.reshape(-1, K.shape[-2], K.shape[-1]).float()
+    out = torch.eye(4, dtype=torch.float32, device=K.device).repeat(Kb.shape[0], 1, 1)
+    out[:, :3, :3] = Kb[:, :3, :3]
+    return torch.cat([out[:, 0:1] / factor_x, out[:, 1:2] / factor_y, out[:, 2:]], dim=1)
+
+
+def project_depths(depth: Tensor, K: Tensor, cur_from_prev: Tensor) -> tuple[Tensor, Tensor]:
+    """Move C stacked depth maps (BxCxHxW, metres, previous camera) into the current camera.
+
+    ``K`` is Bx4x4 at this resolution, ``cur_from_prev`` Bx4x4. Returns ``(flow Bx2xHxW,
+    depth Bx C x H x W)``: the flow (target minus source pixel) of the first map only, and
+    every map's depth seen from the current camera. float32 with the released code's
+    operations and epsilon (pixel = s_xy / (s_z + 1e-7)), so results match it to the ulp.
+    """
+    with torch.autocast(device_type=depth.device.type, enabled=False):
+        d = depth.float()
+        B, C, H, W = d.shape
+        dev = d.device
+        K4 = K.float().expand(B, 4, 4)
+        T = cur_from_prev.float().expand(B, 4, 4)
+        v, u = torch.meshgrid(torch.arange(H, dtype=torch.float32, device=dev),
+                              torch.arange(W, dtype=torch.float32, device=dev), indexing="ij")
+        pix = torch.stack([u, v, torch.ones_like(u)]).reshape(1, 3, H * W)
+        homo = pix.repeat(B, 1, C)
+        pts = torch.matmul(torch.inverse(K4)[:, :3, :3], homo) * d.reshape(B, 1, C * H * W)
+        pts = torch.cat([pts, torch.ones_like(pts[:, :1])], dim=1)
+        s = torch.matmul(torch.matmul(K4, T)[:, :3, :], pts)
+        first = s[:, :, :H * W]
+        flow = first[:, :2] / (first[:, 2:3] + 1e-7) - pix[:, :2]
+        return flow.reshape(B, 2, H, W), s[:, 2].reshape(B, C, H, W)
+
+
+def splat_sum(values: Tensor, flow: Tensor) -> Tensor:
+    """Summation splatting: every source pixel adds ``value * w`` to the (up to) 4 pixels
+    around ``(u, v) + flow`` that lie inside the image, w the bilinear weights from the floor
+    corner. Sources whose landing point is not finite contribute nothing. float32."""
+    with torch.autocast(device_type=values.device.type, enabled=False):
+        vals = values.float()
+        fl = flow.float()
+        B, C, H, W = vals.shape
+        dev = vals.device
+        n = B * H * W
+        v, u = torch.meshgrid(torch.arange(H, dtype=torch.float32, device=dev),
+                              torch.arange(W, dtype=torch.float32, device=dev), indexing="ij")
+        x = u + fl[:, 0]
+        y = v + fl[:, 1]
+        ok = torch.isfinite(x) & torch.isfinite(y)
+        # Beyond [-2, size + 1] no corner is inside; the clamp keeps the integer cast defined.
+        x = torch.where(ok, x, torch.full_like(x, -2.0)).clamp(-2.0, W + 1.0)
+        y = torch.where(ok, y, torch.full_like(y, -2.0)).clamp(-2.0, H + 1.0)
+        x0 = torch.floor(x)
+        y0 = torch.floor(y)
+        x1 = x0 + 1
+        y1 = y0 + 1
+        xi = x0.long()
+        yi = y0.long()
+        base = (torch.arange(B, device=dev) * (H * W)).reshape(B, 1, 1)
+        src = vals.permute(0, 2, 3, 1).reshape(n, C)
+        out = torch.zeros((n, C), dtype=torch.float32, device=dev)
+        for dx, dy, wgt in ((0, 0, (x1 - x) * (y1 - y)), (1, 0, (x - x0) * (y1 - y)),
+                            (0, 1, (x1 - x) * (y - y0)), (1, 1, (x - x0) * (y - y0))):
+            cx, cy = xi + dx, yi + dy
+            inside = (ok & (cx >= 0) & (cx < W) & (cy >= 0) & (cy < H)).reshape(n)
+            idx = (base + cy * W + cx).reshape(n)[inside]
+            out.index_add_(0, idx, src[inside] * wgt.reshape(n, 1)[inside])
+        return out.reshape(B, H, W, C).permute(0, 3, 1, 2).contiguous()
+
+
+def softmax_splat_plain(values: Tensor, flow: Tensor, metric: Tensor) -> Tensor:
+    """Softmax splatting as released: sum(v e^m w) / (sum(e^m w) + 1e-22), no stabilising
+    shift (the metric is clamped to +-50 by the caller), holes 0."""
+    with torch.autocast(device_type=values.device.type, enabled=False):
+        e = metric.float().exp()
+        out = splat_sum(torch.cat([values.float() * e, e], dim=1), flow)
+        return out[:, :-1] / (out[:, -1:] + 1e-22)

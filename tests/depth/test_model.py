@@ -157,8 +157,24 @@ def test_gaussian_candidates():
     cfg = TemporalStereoConfig.tiny()
     cfg.candidate_sampling = "gaussian"
     m = TemporalStereo(cfg)
-    assert torch.allclose(m.aggregation.fine.offsets.flatten(),
-                          torch.tensor(offs, dtype=torch.float32))
+    d = torch.full((1, 1, 2, 3), 7.25)
+    for stage in (m.aggregation.fine, m.aggregation.precise):
+        got = stage.candidates(d)[0, :, 1, 2]
+        assert torch.allclose(got, 7.25 + torch.tensor(offs, dtype=torch.float32), atol=1e-5)
+
+
+def test_candidates_are_formed_as_released():
+    # |hi - lo| * [0, 3, 4, 5, 8] / 8 + min(lo, hi) with lo, hi = d -+ 4: near d = 0 the middle
+    # candidate is exactly 0.0 (d + 0 would keep d's tiny value and sort after a zero).
+    m = TemporalStereo(TemporalStereoConfig.tiny())
+    d = torch.tensor([3e-27, -2e-8, 1.5, 63.3]).view(1, 1, 1, 4)
+    got = m.aggregation.fine.candidates(d)
+    lo, hi = d - 4, d + 4
+    ref = (hi - lo).abs() * (torch.tensor([0.0, 3, 4, 5, 8]) / 8).view(1, 5, 1, 1) + lo
+    assert torch.equal(got, ref)
+    assert got[0, 2, 0, 0].item() == 0.0 and got[0, 2, 0, 1].item() == 0.0
+    assert torch.allclose(got, d + torch.tensor([-4.0, -1, 0, 1, 4]).view(1, 5, 1, 1),
+                          atol=1e-5)
 
 
 def test_single_pair_equals_empty_state(tiny):

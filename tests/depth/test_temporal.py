@@ -6,9 +6,10 @@ import math
 
 import pytest
 import torch
+import torch.nn.functional as F
 from tsmap.depth.backbone import Backbone, _shifted_inverted_residual
 from tsmap.depth.model import TemporalStereo
-from tsmap.depth.temporal import motion_exceeds, next_keyframe, resize_disparity, temporal_inputs
+from tsmap.depth.temporal import motion_exceeds, next_keyframe, temporal_inputs
 from tsmap.depth.types import StereoState, TemporalStereoConfig
 
 
@@ -116,7 +117,8 @@ def test_temporal_needs_intrinsics(tiny_eval):
 
 def test_identity_motion_keeps_the_past():
     # With no motion the reprojected previous disparity at H/8 is the previous disparity
-    # resized, and past candidates keep their values where the splat lands on the grid.
+    # resized (bilinear, align_corners=True, as released), and past candidates keep their
+    # values where the splat lands on the grid.
     h, w = 96, 128
     disp = torch.full((1, 1, h, w), 16.0)
     disp[..., 40:70, 50:90] = 32.0
@@ -128,7 +130,7 @@ def test_identity_motion_keeps_the_past():
                                     K[None].double(), torch.tensor([0.5], dtype=torch.float64),
                                     (h // 8, w // 8), use_local_map=True, local_map_size=3,
                                     use_past_costs=True)
-    ref = resize_disparity(disp, (h // 8, w // 8))
+    ref = F.interpolate(disp / 8, size=(h // 8, w // 8), mode="bilinear", align_corners=True)
     assert len(local) == 1
     assert torch.allclose(local[0], ref, atol=1e-4)
     assert torch.allclose(pc, state.past_candidates, atol=1e-4)
