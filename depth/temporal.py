@@ -1,25 +1,30 @@
 """Temporal bookkeeping of TemporalStereo: moving the carried state into the current view,
 building the next state, and the keyframe rule of the local map.
 
-Semantics implemented (per frame t, given ``cur_from_prev`` = T):
+The released weights learned to read the inputs the released code builds, so this follows its
+``update_map`` operation for operation (bench/official_parity.py reproduces it to the bit on
+the reference states). Per frame t, given ``cur_from_prev`` = T:
 
-* Past costs: the previous frame's precise top-k (candidate + offset) values and raw cost-head
-  scores at H/8 (values in H/8 px) are carried along the flow of the previous final disparity
-  (resized to H/8): each candidate value is itself reprojected (its depth moved by T and
-  re-projected gives the new disparity) and splatted with the previous disparity's softmax
-  metric; scores are splatted along. Holes get candidate 0 and score 0. Stage 2 uses them at
-  H/8, stage 1 resized to H/16 with values halved.
-* Local map (stage 2 only): if the previous frame is a keyframe its disparity (resized to
-  H/8) is pushed to the front of the FIFO (at most ``local_map_size`` entries, oldest dropped);
-  every entry, already in the previous camera, is reprojected into the current camera with
-  its own depth and splatted with its own metric (the public code splats all entries with one
-  flow; per-entry reprojection is the geometrically consistent version).
+* The previous final disparity is resized to H/8 as ``interpolate(d * w8 / W,
+  align_corners=True)``; intrinsics at H/8 are K with rows 0 and 1 divided by 8 (cx / 8).
+* Everything moves along one flow, that of the previous disparity at H/8, and is softmax
+  splatted with its metric (disparity minus its mean over all pixels, clamped to +-50); each
+  disparity-valued map is reprojected on its own depth (depth/warp.py).
+* Past costs: the previous frame's precise top-k (candidate + offset) values at H/8 px and
+  their raw scores; candidates are reprojected (negative ones too), scores carried. Stage 2
+  uses them at H/8, stage 1 resized to H/16 with values halved (:func:`past_at_coarse`).
+* Local map (stage 2 only): if the previous frame is a keyframe, its disparity at H/8 is pushed
+  to the front of the FIFO (at most ``local_map_size`` entries, oldest dropped); every entry
+  is moved into the current camera.
 * Keyframes (paper): frame t is a keyframe when it moved more than ``keyframe_translation_m``
   or rotated more than ``keyframe_rotation_deg`` from the last keyframe (largest motion over the
-  batch); the first frame always is; thresholds 0 and 0 make every frame a keyframe (the public
-  code). Only the local map is gated; past costs and shift caches always come from frame t-1.
-* Resampling between resolutions uses bilinear interpolation with align_corners=False (pixel
-  centres), which is what the intrinsics scaling ``cx' = (cx + 0.5) s - 0.5`` assumes.
+  batch); the first frame always is; thresholds 0 and 0 make every frame a keyframe (the
+  released code). Only the local map is gated; past costs and shift caches always come from
+  frame t-1.
+* Resizes between stages and frames are bilinear with align_corners=True, as released.
+
+One deliberate difference: the splat metric's mean is taken per image, where the released code
+takes one mean over the batch (the same at batch 1, its inference batch).
 """
 
 from __future__ import annotations
@@ -28,7 +33,7 @@ import torch
 import torch.nn.functional as F
 
 from .types import StereoState
-from .warp import METRIC_CLAMP, downscale_intrinsics, project_depths, softmax_splat_plain
+from .warp import downscale_intrinsics, warp_maps
 
 
 def resize_disparity(disp: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
@@ -39,29 +44,15 @@ def resize_disparity(disp: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
         size[1] / disp.shape[-1])
 
 
-def _carry(source8: torch.Tensor, disparities: list[torch.Tensor], extra: torch.Tensor | None,
-           T: torch.Tensor, K: torch.Tensor, baseline: torch.Tensor,
-           image_size: tuple[int, int]) -> torch.Tensor:
-    """Move H/8 maps into the current camera along the flow of ``source8``, as released.
-
-    ``source8`` (B x 1) gives the flow and the splat metric (its value minus its mean over
-    every pixel, clamped to +-50). Each map of ``disparities`` is reprojected on its own depth
-    (``b fx / (d + 1e-5)`` there and back, negative values included), ``extra`` (scores) is
-    carried unchanged; all of them are splatted along that one flow. Returns B x (n + e).
-    """
-    B = source8.shape[0]
-    h8, w8 = source8.shape[-2:]
+def _moved(stack: list[torch.Tensor], extra: torch.Tensor | None, T: torch.Tensor,
+           K: torch.Tensor, baseline: torch.Tensor, image_size: tuple[int, int]) -> torch.Tensor:
+    """``stack`` (B x 1 maps at H/8, the first giving the flow) and ``extra`` in the current
+    view, with the released intrinsics at H/8."""
+    h8, w8 = stack[0].shape[-2:]
     H, W = image_size
-    K8 = downscale_intrinsics(K, W / w8, H / h8)
-    bf = baseline.float().reshape(B, 1, 1, 1) * K8[:, 0, 0].reshape(B, 1, 1, 1)
-    stack = torch.cat([source8.float(), *[d.float() for d in disparities]], dim=1)
-    flow, z = project_depths(bf / (stack + 1e-5), K8, T.float())
-    moved = bf / (z[:, 1:] + 1e-5)
-    # Per image (the released code takes one mean over the whole batch; equal at batch 1).
-    mean = source8.float().reshape(B, -1).mean(dim=1).reshape(B, 1, 1, 1)
-    metric = (source8.float() - mean).clamp(-METRIC_CLAMP, METRIC_CLAMP)
-    vals = moved if extra is None else torch.cat([moved, extra.float()], dim=1)
-    return softmax_splat_plain(vals, flow, metric)
+    K8 = downscale_intrinsics(torch.as_tensor(K).float(), W / w8, H / h8)
+    return warp_maps(torch.cat([m.float() for m in stack], dim=1), T, K8, baseline,
+                     None if extra is None else extra.float())
 
 
 def _entries(t: torch.Tensor | list[torch.Tensor]) -> list[torch.Tensor]:
@@ -94,9 +85,9 @@ def reanchor_local_map(state: StereoState, T: torch.Tensor) -> list[torch.Tensor
     own depth along the newest entry's flow."""
     if not state.local_map:
         return []
-    first, *rest = state.local_map
-    out = _carry(first, [first, *rest], None, T, state.K, state.baseline, state.image_size)
-    return _entries(out)
+    with torch.autocast(device_type=state.local_map[0].device.type, enabled=False):
+        return _entries(_moved(state.local_map, None, T, state.K, state.baseline,
+                               state.image_size))
 
 
 def motion_exceeds(T: torch.Tensor, translation_m: float, rotation_deg: float) -> bool:
@@ -122,22 +113,25 @@ def temporal_inputs(state: StereoState, T: torch.Tensor, K: torch.Tensor,
     H, W = state.image_size
     with torch.autocast(device_type=state.prev_disparity.device.type, enabled=False):
         prev = state.prev_disparity.float()
+        # (d * w8) / W, the released order of operations, then the resize.
         prev8 = F.interpolate(prev * size8[1] / W, size=size8, mode="bilinear",
                               align_corners=True)
-        local: list[torch.Tensor] = []
+        push = use_local_map and local_map_size > 0 and state.prev_is_keyframe
+        older: list[torch.Tensor] = []
         if use_local_map and local_map_size > 0:
-            local = ([prev8] if state.prev_is_keyframe else []) + list(state.local_map)
-            local = local[:local_map_size]
+            older = list(state.local_map)[:local_map_size - int(push)]
         past = use_past_costs and state.past_candidates is not None
-        if not local and not past:
+        if not (push or older or past):
             return [], None, None
-        disps = [*local, *(_entries(state.past_candidates) if past else [])]
-        out = _carry(prev8, disps, state.past_costs if past else None, T, K, baseline, (H, W))
-        n = len(local)
+        # prev8 first: its flow moves everything. It is the newest local-map entry when pushed.
+        stack = [prev8, *older, *(_entries(state.past_candidates) if past else [])]
+        out = _moved(stack, state.past_costs if past else None, T, K, baseline, (H, W))
+        n = 1 + len(older)
+        local = _entries(out[:, (0 if push else 1):n])
         if not past:
-            return _entries(out[:, :n]), None, None
+            return local, None, None
         k = state.past_candidates.shape[1]
-        return _entries(out[:, :n]), out[:, n:n + k], out[:, n + k:]
+        return local, out[:, n:n + k], out[:, n + k:]
 
 
 def next_keyframe(state: StereoState | None, T: torch.Tensor | None, translation_m: float,

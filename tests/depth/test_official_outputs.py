@@ -1,0 +1,144 @@
+"""The authors' checkpoint format computes what the released code computes, stage by stage.
+
+Against ``../shared/reference/official_outputs`` (a seeded random full model in the released
+format and the released code's own arrays; its README lists them). Each stage is fed that
+stage's reference inputs (bench/official_parity.py does the feeding and prints the table):
+end-to-end comparison of a random network is chaos, one ulp on the input moves the released
+code's own output by tens of pixels.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+ROOT = Path(__file__).resolve().parents[2]
+BUNDLE = ROOT / ".." / "shared" / "reference" / "official_outputs"
+
+pytestmark = pytest.mark.skipif(
+    not (BUNDLE / "official_random_fp16.ckpt").is_file(),
+    reason=f"reference bundle {BUNDLE} is absent (it comes with ../shared)")
+
+
+def _parity():
+    spec = importlib.util.spec_from_file_location("official_parity",
+                                                  ROOT / "bench" / "official_parity.py")
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod  # its dataclasses look their module up there
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.fixture(scope="module")
+def run():
+    par = _parity()
+    bundle = par.Bundle(BUNDLE)
+    model = bundle.model()
+    frames = par.run_backbone(model, bundle)
+    rows = {r.name: r for r in par.stage_rows(model, frames, bundle) + par.realistic_rows(bundle)}
+    return par, bundle, model, frames, rows
+
+
+def _rows(rows, *, contains: str, prefix: str = ""):
+    got = [r for name, r in rows.items() if contains in name and name.startswith(prefix)]
+    assert got, f"no row matches {prefix!r}...{contains!r}"
+    return got
+
+
+def test_checkpoint_loads_strictly_with_every_tensor_equal(run):
+    _, bundle, model, _, _ = run
+    raw = torch.load(bundle.path / "official_random_fp16.ckpt", map_location="cpu",
+                     weights_only=True)["state_dict"]
+    own = model.state_dict()
+    assert list(raw) == list(own)  # the released names, in the released order
+    assert all(torch.equal(own[k], v.to(own[k].dtype)) for k, v in raw.items())
+
+
+def test_backbone_is_bit_identical(run):
+    _, _, _, frames, _ = run
+    for fr in frames:
+        assert fr["features_identical"]
+        assert fr["caches_identical"]  # frames 1 and 2 ran on the previous frame's caches
+
+
+@pytest.mark.parametrize("stage", ["coarse", "fine", "precise"])
+def test_stage_outputs(run, stage):
+    rows = run[4]
+    for t in range(3):
+        p = f"f{t} {stage} "
+        for r in _rows(rows, prefix=p, contains="disp"):
+            assert r.max < 1e-3, r  # stage pixels of that resolution
+        for r in _rows(rows, prefix=p, contains="cost"):
+            assert r.max < 1e-4, r  # relative to the largest cost
+        for r in _rows(rows, prefix=p, contains="offset"):
+            assert r.max < 1e-4, r
+        if stage != "precise":
+            # Same formula, same ties: the sorted candidates are equal to the bit.
+            assert rows[p + "candidates"].max == 0.0
+
+
+def test_final_single_pair_disparity(run):
+    r = run[4]["f0 precise full"]
+    assert r.frac_over <= 1e-3 and r.max < 4e-3, r  # full-resolution px
+
+
+def test_resizes_between_stages_and_frames(run):
+    rows = run[4]
+    for r in _rows(rows, contains="next past") + _rows(rows, contains="past -> H/16"):
+        assert r.max < 1e-5, r
+
+
+@pytest.mark.parametrize("which", ["f1 state", "f2 state", "real"])
+def test_bookkeeping_state(run, which):
+    rows = _rows(run[4], prefix=which, contains="")
+    n_local = sum("local map" in r.name for r in rows)
+    assert n_local == {"f1 state": 1, "f2 state": 2, "real": 1 + 2 + 3 + 3}[which]
+    for r in rows:
+        assert r.max < (1e-4 if r.unit == "rel" else 1e-3), r
+
+
+def test_forward_wires_the_reference_state_into_the_stages(run):
+    # Frame 2 through TemporalStereo.forward from frame 1's reference state: the past and the
+    # local map reaching the coarse and fine stages are the released code's.
+    par, bundle, model, frames, _ = run
+    from tsmap.depth.types import StereoState
+
+    z1, z2 = bundle.frames[1], bundle.frames[2]
+    seen = {}
+    hooks = [model.aggregation.coarse.register_forward_pre_hook(
+                 lambda m, a: seen.setdefault("coarse", a)),
+             model.aggregation.fine.register_forward_pre_hook(
+                 lambda m, a: seen.setdefault("fine", a))]
+    state = StereoState(shift_caches=frames[1]["caches"],
+                        prev_disparity=par._t(z1["precise.full"]),
+                        past_candidates=par._t(z1["precise.memory_out.disp_sample"]),
+                        past_costs=par._t(z1["precise.memory_out.cost_volume"]),
+                        local_map=par._split(z1["update_map.out.local_map"]),
+                        K=bundle.K(), baseline=bundle.baseline(), image_size=par.SIZE, frames=2)
+    left, right = bundle.pair(2)
+    T = np.asarray(bundle.inputs["cur_from_prev"]["2"])
+    try:
+        with torch.inference_mode():
+            out = model(left, right, state, T, bundle.K(), bundle.baseline())
+    finally:
+        for h in hooks:
+            h.remove()
+    _, _, c16, s16 = seen["coarse"]
+    _, _, _, local, c8, s8 = seen["fine"]
+
+    def close(got, ref, tol=1e-3):
+        return np.abs(got.float().numpy() - ref).max() < tol * max(1.0, np.abs(ref).max())
+
+    assert close(c16, z2["coarse.in.past_candidates_h16"])
+    assert close(s16, z2["coarse.in.past_costs_h16"], 1e-4)
+    assert close(c8, z2["update_map.out.past_candidates"])
+    assert close(s8, z2["update_map.out.past_costs"], 1e-4)
+    assert close(torch.cat(list(local), dim=1), z2["update_map.out.local_map"])
+    # The local map handed on is the one the fine stage read (prev_info['local_map']).
+    assert close(torch.cat(out.state.local_map, dim=1), z2["update_map.out.local_map"])
+    assert torch.isfinite(out.disparity).all() and out.disparity.shape == (1, 1, 384, 1248)
