@@ -166,8 +166,9 @@ def bookkeeping_rows(tag: str, state, z: dict, prefix: str, bundle: Bundle) -> l
     return rows
 
 
-def stage_rows(model, frames: list[dict], bundle: Bundle) -> list[Row]:
-    """Every stage of every frame fed the reference inputs (see the module docstring)."""
+def stage_rows(model, frames: list[dict], bundle: Bundle, chained: bool = True) -> list[Row]:
+    """Every stage of every frame fed the reference inputs (see the module docstring);
+    ``chained`` adds the single pair end to end."""
     import torch
     from tsmap.depth.blocks import topk_disparity
     from tsmap.depth.temporal import past_at_coarse, past_memory
@@ -219,7 +220,7 @@ def stage_rows(model, frames: list[dict], bundle: Bundle) -> list[Row]:
             if t:
                 state = _state(bundle.frames[t - 1]["precise.full"], z, "update_map.", bundle)
                 rows += bookkeeping_rows(f"{tag} state", state, z, "update_map.", bundle)
-            if t == 0:
+            if t == 0 and chained:
                 # The single pair end to end from our own stage outputs.
                 d8c, _ = agg.coarse(f16[:1], f16[1:], None, None)
                 d4c, _ = agg.fine(f8[:1], f8[1:], d8c, [], None, None)

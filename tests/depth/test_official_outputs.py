@@ -40,7 +40,9 @@ def run():
     bundle = par.Bundle(BUNDLE)
     model = bundle.model()
     frames = par.run_backbone(model, bundle)
-    rows = {r.name: r for r in par.stage_rows(model, frames, bundle) + par.realistic_rows(bundle)}
+    # Not chained: end to end, stage-level float noise meets the top-2 / sort chaos.
+    rows = par.stage_rows(model, frames, bundle, chained=False) + par.realistic_rows(bundle)
+    rows = {r.name: r for r in rows}
     return par, bundle, model, frames, rows
 
 

@@ -195,3 +195,35 @@ def test_keyframe_gates_local_map():
             sizes.append(len(state.local_map))
     # Frame 0 is a keyframe (pushed at frame 1); frames 2 and 4 are the next ones.
     assert sizes == [0, 1, 1, 2, 2]
+
+
+def test_switches_and_keyframe_gate_of_temporal_inputs():
+    # Everything moves along the previous disparity's flow; the switches only choose what.
+    h, w = 96, 128
+    g = torch.Generator().manual_seed(4)
+    prev = 8 + torch.rand(1, 1, h, w, generator=g)
+    older = [torch.full((1, 1, h // 8, w // 8), 0.5), torch.full((1, 1, h // 8, w // 8), 0.25)]
+    state = StereoState(prev_disparity=prev, image_size=(h, w), frames=3, local_map=older,
+                        past_candidates=torch.full((1, 2, h // 8, w // 8), 1.0),
+                        past_costs=torch.randn(1, 2, h // 8, w // 8, generator=g))
+    T = torch.eye(4, dtype=torch.float64)[None]
+    T[0, 2, 3] = -0.5
+    K, b = _K(h, w)[None].double(), torch.tensor([0.5], dtype=torch.float64)
+
+    def run(**kw):
+        args = dict(use_local_map=True, local_map_size=3, use_past_costs=True) | kw
+        return temporal_inputs(state, T, K, b, (h // 8, w // 8), **args)
+
+    local, pc, ps = run()
+    assert len(local) == 3 and pc.shape == (1, 2, h // 8, w // 8)
+    local2, pc2, ps2 = run(use_local_map=False)
+    assert local2 == [] and torch.equal(pc2, pc) and torch.equal(ps2, ps)
+    local3, pc3, ps3 = run(use_past_costs=False)
+    assert pc3 is None and ps3 is None
+    assert all(torch.equal(a, b) for a, b in zip(local3, local, strict=True))
+    assert len(run(local_map_size=2)[0]) == 2  # the oldest entry is dropped
+    # Not a keyframe: the previous disparity is not pushed, the older entries still move.
+    state.prev_is_keyframe = False
+    local4, _, _ = run()
+    assert len(local4) == 2
+    assert all(torch.equal(a, b) for a, b in zip(local4, local[1:], strict=True))
