@@ -55,15 +55,14 @@ def _moved(stack: list[torch.Tensor], extra: torch.Tensor | None, T: torch.Tenso
                      None if extra is None else extra.float())
 
 
-def _entries(t: torch.Tensor | list[torch.Tensor]) -> list[torch.Tensor]:
-    if isinstance(t, torch.Tensor):
-        return [t[:, i:i + 1] for i in range(t.shape[1])]
-    return list(t)
+def _entries(t: torch.Tensor) -> list[torch.Tensor]:
+    return [t[:, i:i + 1] for i in range(t.shape[1])]
 
 
 def past_at_coarse(cand8: torch.Tensor, score8: torch.Tensor,
                    size16: tuple[int, int]) -> tuple[torch.Tensor, torch.Tensor]:
-    """The past candidates (H/8 px) and scores resized to the coarse stage (H/16)."""
+    """The past candidates (H/8 px) and scores resized to the coarse stage (H/16): bilinear,
+    align_corners=True, candidates rescaled first as (c * w16) / w8, as released."""
     c = F.interpolate(cand8 * size16[1] / cand8.shape[-1], size=size16, mode="bilinear",
                       align_corners=True)
     s = F.interpolate(score8, size=size16, mode="bilinear", align_corners=True)
