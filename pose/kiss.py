@@ -1,103 +1,181 @@
-"""KISS-ICP odometry on back-projected stereo depth.
+"""KISS-ICP odometry on back-projected stereo depth, made fit for stereo noise.
 
-Each frame's DepthFrame is back-projected (valid pixels, every ``stride``-th pixel, closer
-than a maximum depth) into camera-frame points (x right, y down, z forward) and registered
-against KISS-ICP's local voxel map. KISS-ICP is axis-agnostic: its pose output is
-world_from_sensor = world_from_cam with world = the first camera.
+Each frame's DepthFrame is back-projected (valid pixels on a ``stride`` grid, inside a range
+window) into camera-frame points (x right, y down, z forward) and registered against a local
+map of the frames before it; the pose is world_from_cam with world = the first camera.
 
-Stereo is not LiDAR: depth noise grows with the square of depth,
-sigma_z = z^2 * sigma_d / (fx * b), so the range is cut where sigma_z exceeds
-``max_depth_sigma_m``: z_max = sqrt(max_depth_sigma_m * fx * b / disparity_sigma_px). On KITTI
-(fx 721.5 px, b 0.533 m) with sigma_d 0.5 px and 2 m this gives 39.2 m (1 m would give
-27.7 m). The 2 m bound is measured, not assumed: ICP needs structure along the road, and the
-longer range won on both KITTI 0009 with SGBM depth (ATE 0.23 vs 0.36 m, same drift) and the
-synthetic street (ATE 0.07 vs 0.20 m); the far, noisy points weigh little once voxelised. The
-voxel size follows KISS-ICP's own rule (1 % of the range, its 1 m default for 100 m LiDAR)
-clamped to 0.1..0.5 m: 0.39 m on KITTI, ~3x the depth noise at 10 m (0.13 m at 0.5 px), and
-~2-4k registration points per frame.
+Stereo clouds are not LiDAR clouds. A disparity error of sigma_d pixels moves a point along
+its viewing ray by sigma_z = z^2 sigma_d / (fx b): millimetres at 2 m, decimetres at 20 m, a
+metre at 40 m on KITTI. Two parts of the ``kiss_icp`` package fail on such clouds, measured
+on the synthetic street (exact depth plus 0.3 px of Gaussian disparity noise, 40 frames):
 
-The initial guess of every registration is ours, not KISS-ICP's internal constant-velocity
-guess: :class:`KissIcpOdometry` drives KISS-ICP's components (voxelisation, adaptive
-threshold, registration, local map) itself so that ``vo+kiss`` can start ICP from the
-visual-odometry pose. Without an external guess it uses the same constant-velocity model.
+- Its registration is point-to-point with one isotropic kernel: nearest neighbours inside
+  clouds that are thick along the rays hold the estimate near its start, and the forward
+  motion along a street, which only a few surfaces facing the camera constrain, comes out
+  13 % short (KISS-ICP's own pipeline with these clouds: 13.6 % drift).
+- Its voxel map keeps the first points that reach a voxel. For a surface ahead these are the
+  farthest, noisiest observations, and where the range window cuts them they are biased
+  towards the camera; better views as the camera approaches are dropped. A noise-free map
+  with the same noisy frames drifts 0.4 %, the noisy map 3.4 %.
+
+So ``registration="stereo"`` (the default) keeps what serves from ``kiss_icp`` (its voxel
+filter for the registration points) and replaces the two parts by hand:
+
+- :class:`StereoSurfelMap`: per voxel the information-weighted moments of every point that
+  fell into it (each point weighs 1 / its stereo variance), so the nearest views dominate;
+  the voxel's mean, normal and thickness come from them. A voxel is used once it was seen in
+  two frames (a car driving along leaves single-frame voxels behind it), and a point enters
+  the map only when it agrees with the surface already there (3 sigma) or falls where there
+  is none (SGBM's streaks and moving objects do not).
+- Point-to-plane Gauss-Newton where each residual is weighed by its own variance: the
+  source point's stereo covariance (sigma_z along its ray, sigma_px laterally) projected on
+  the surface normal, plus the surfel's own thickness, under a Cauchy kernel.
+
+``registration="kiss"`` runs the package's own pipeline (``kiss_icp.kiss_icp.KissICP``, its
+defaults except the range window, the voxel size and deskewing), for comparison.
+
+Shared by both: the range window from the stereo uncertainty (points whose sigma_z exceeds
+``max_depth_sigma_m`` are dropped: 39 m on KITTI), no motion compensation (deskewing models a
+spinning LiDAR's sweep; a stereo pair exposes both images at once), a constant-velocity guess
+of the next pose, and on the first registration, where no velocity is known yet, a search
+over forward motions (a stereo street cloud slides along the road, so ICP started at rest
+stays at rest).
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from tsmap.core.errors import ConfigError
 from tsmap.core.geometry import (
+    axis_angle_from_rotation,
     backproject,
     invert,
     make_pose,
+    orthonormalize,
     rotation_angle,
-    transform_points,
+    rotation_from_axis_angle,
     translation_norm,
 )
 from tsmap.core.types import DepthFrame, PoseEstimate, StereoCalib, StereoFrame
 from tsmap.pose.base import new_stats
 
+REGISTRATIONS = ("stereo", "kiss")
+
 
 @dataclass
 class KissIcpConfig:
-    """KISS-ICP on stereo depth: which points, which range, how to register."""
+    """KISS-ICP on stereo depth: which points, which range, which map, how to register."""
 
+    registration: str = "stereo"
+    """``stereo``: the stereo-weighted point-to-plane registration against the surfel map (see
+    the module docstring); ``kiss``: the ``kiss_icp`` package's own pipeline."""
     stride: int = 3
     """Pixel stride of the back-projection (3: a ninth of the pixels, ~35k points at
-    1242x375, before voxelisation; the map voxels are coarser than the stride anyway)."""
+    1242x375, before voxelisation; the voxels are coarser than the stride anyway)."""
     min_depth_m: float = 1.0
     """Points closer than this are dropped (bonnet, stereo blind zone)."""
     max_depth_m: float | None = None
     """Farthest depth used (m); None derives it from the stereo uncertainty below."""
-    disparity_sigma_px: float = 0.5
-    """Assumed disparity noise (px) for the derived maximum depth."""
-    max_depth_sigma_m: float = 2.0
-    """Largest depth noise sigma_z = z^2 sigma_d / (fx b) accepted (m) for the derived range."""
+    disparity_sigma_px: float = 0.3
+    """Disparity noise (px) of the depth: the range rule and every point's weight. Measured
+    for SGBM against exact disparity: 0.28-0.32 px standard deviation of the errors below
+    1 px on the synthetic street and room."""
+    lateral_sigma_px: float = 0.5
+    """Image-plane noise of a point (px), sigma_x = z * this / fx."""
+    max_depth_sigma_m: float = 1.2
+    """Largest depth noise sigma_z = z^2 sigma_d / (fx b) kept (m) for the derived range: 39 m
+    on KITTI (fx 721.5 px, b 0.533 m). Shorter windows lose the structure that fixes the
+    forward motion (measured with KISS-ICP's pipeline: 0.5 m sigma, 28 m, doubled the
+    drift); the far, noisy points weigh little."""
     max_depth_cap_m: float = 80.0
     """Upper bound of the derived maximum depth (m), for very wide baselines."""
+    disparity_offset_px: float = 0.0
+    """Added to every disparity before back-projection. A rectified pair whose disparities are
+    short by a constant (KITTI raw: ~0.45 px, which StereoVO's bundle adjustment estimates)
+    makes every depth too long, more so far away, and the path too long (measured on KITTI
+    0009: 2.8 % without, against the Velodyne chain). ``vo+kiss`` passes VO's estimate."""
     voxel_size_m: float | None = None
-    """Voxel size of KISS-ICP's map (m); None: 1 % of the maximum depth clamped to 0.1..0.5."""
-    max_points_per_voxel: int = 2
-    """Points kept per map voxel. KISS-ICP's LiDAR default is 20; every ICP iteration scans
-    27 voxels x this many points per registration point, and dense stereo fills voxels at
-    once, so 2 is ~5x faster per iteration and measured no less accurate on KITTI."""
-    initial_threshold_m: float = 1.0
-    """Correspondence threshold before the adaptive threshold has seen motion (m)."""
-    min_motion_m: float = 0.1
-    """Motion below which the adaptive threshold is not updated (KISS-ICP min_motion_th)."""
-    fixed_threshold_m: float | None = None
-    """A fixed correspondence threshold (m) instead of the adaptive one."""
-    source_voxel_factor: float = 1.5
-    """Registration points are voxelised at this multiple of the voxel size (KISS-ICP: 1.5)."""
-    coarse_voxel_factor: float | None = 4.0
-    """A first, cheap ICP pass on points voxelised at this multiple of the voxel size brings
-    the guess near the optimum (stereo ICP converges slowly along the street), so the fine
-    pass needs few iterations; None: one pass only."""
-    coarse_iterations: int = 60
-    """Iteration cap of the coarse pass."""
-    max_iterations: int = 8
-    """Iteration cap of the fine pass (~1 us per point and iteration). KISS-ICP's own budget
-    (500 iterations, 20 points per voxel, one pass) was no more accurate on KITTI 0009 with
-    SGBM depth (drift 2.8 vs 2.7 %, ATE 0.32 vs 0.23 m) at ~6x the time (245 vs 39 ms)."""
-    convergence: float = 1e-4
-    """ICP stops when the update's norm falls below this."""
-    threads: int = 1
-    """Threads for KISS-ICP's registration (0 = all cores). One keeps the ~45 ms per KITTI
-    frame predictable while the depth network and fusion compete for the cores."""
-    bootstrap_forward_m: tuple[float, ...] = (0.0, 0.4, 0.8, 1.2, 1.6, 2.0, 2.5)
-    """Camera-forward (z) motions tried as initial guesses on the first registration, when no
-    velocity is known yet and no external guess is given: stereo point clouds of streets slide
-    along the road, so ICP started at rest stays at rest; the hypothesis whose result has the
-    most points near the map wins. Empty: start at rest only."""
+    """Map voxel size (m); None: 1 % of the maximum depth (KISS-ICP's rule) clamped to
+    0.2..0.5 m (0.39 m on KITTI). A surfel needs a voxel wider than the depth noise of the
+    surfaces it holds; below 0.2 m the room's surfels (sigma_z 0.1 m at 4 m) lose their
+    normals."""
+    source_voxel_factor: float = 1.0
+    """Registration points: one per voxel of this multiple of the voxel size (KISS-ICP: 1.5;
+    1.0 gives the stereo registration ~1.7x more points at no loss)."""
+    max_correspondence_voxels: float = 2.5
+    """Largest distance (in voxels) from a registration point to its surfel's mean."""
+    min_sigma_m: float = 0.02
+    """Floor of every residual's sigma (m): the surfaces are not exactly flat."""
+    robust_sigmas: float = 2.5
+    """Scale of the Cauchy kernel on residuals in units of their own sigma."""
+    grids: int = 2
+    """Surfel maps on voxel grids shifted by 1/grids of a voxel along every axis; each point
+    gets a residual from each. One grid makes the drift depend on where the voxel borders
+    fall (voxel 0.38 vs 0.40 m moved the synthetic streets' drift by up to 2 points)."""
+    min_surfel_points: int = 3
+    """Points a voxel needs before its surfel is used."""
+    min_surfel_frames: int = 2
+    """Frames a voxel must have been seen in before its surfel is used (from the third frame
+    on): an object moving along leaves voxels seen once."""
+    max_planarity: float = 0.3
+    """A surfel is used when its smallest covariance eigenvalue is below this fraction of the
+    middle one (flat enough to have a normal)."""
+    map_gate_sigmas: float = 3.0
+    """A point enters the map only if it lies within this many sigma of the surfel it falls
+    on, or has none near it; 0: every point enters."""
+    max_iterations: int = 15
+    """Gauss-Newton iterations per registration."""
+    convergence: float = 1e-5
+    """Iterations stop when the update (m and rad) is smaller than this."""
+    motion_prior_m: float | None = None
+    """Standard deviation (m) of a Gaussian prior of each camera position around the
+    constant-velocity guess; None: no prior. Measured: it steadies the room but costs KITTI
+    0009 1.2 points of drift (its speed changes), so it is off for ``kiss``; ``vo+kiss``
+    uses VO's measured uncertainty instead."""
+    motion_prior_deg: float | None = None
+    """Standard deviation (deg) of the rotation prior around the guess; None: no prior."""
+    bootstrap_forward_m: tuple[float, ...] = (0.0, 0.5, 1.0, 1.5, 2.0, 2.5)
+    """Camera-forward (z) motions tried as starts of the first registration when no velocity
+    is known and no guess is given; the one with the most residuals inside 2 sigma wins.
+    Empty: start at rest only. Without it the first step on the synthetic street came out
+    0.9 m short and the constant-velocity guess kept the error."""
     min_points: int = 200
     """Fewer registration points than this: the frame keeps the initial guess, marked invalid."""
+    min_inlier_fraction: float = 0.2
+    """Fewer registration points than this fraction with a surfel inside 2 sigma: invalid."""
     max_deviation_m: float = 2.0
     """ICP result farther than this from the initial guess (m) counts as diverged."""
     max_deviation_deg: float = 10.0
     """ICP result rotated more than this from the initial guess (deg) counts as diverged."""
+    kiss_max_points_per_voxel: int = 20
+    """``registration="kiss"``: KISS-ICP's points per map voxel (its default)."""
+    kiss_max_iterations: int = 500
+    """``registration="kiss"``: KISS-ICP's ICP iteration cap (its default)."""
+    threads: int = 1
+    """``registration="kiss"``: KISS-ICP's registration threads (0 = all cores). One keeps the
+    time predictable while the depth network and fusion compete for the cores."""
+
+    def check(self) -> None:
+        """ConfigError naming the field when a value cannot work."""
+        if self.registration not in REGISTRATIONS:
+            raise ConfigError(f"KissIcpConfig.registration={self.registration!r}; expected one of "
+                              f"{', '.join(REGISTRATIONS)}")
+        for name in ("stride", "max_iterations", "min_points", "min_surfel_points",
+                     "min_surfel_frames", "kiss_max_points_per_voxel", "kiss_max_iterations"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"KissIcpConfig.{name}={getattr(self, name)}; expected >= 1")
+        for name in ("disparity_sigma_px", "lateral_sigma_px", "max_depth_sigma_m",
+                     "source_voxel_factor", "max_correspondence_voxels", "robust_sigmas",
+                     "min_sigma_m"):
+            if not getattr(self, name) > 0:
+                raise ConfigError(f"KissIcpConfig.{name}={getattr(self, name)}; expected > 0")
+        for name in ("voxel_size_m", "max_depth_m", "motion_prior_m", "motion_prior_deg"):
+            v = getattr(self, name)
+            if v is not None and not v > 0:
+                raise ConfigError(f"KissIcpConfig.{name}={v}; expected > 0 or null")
 
 
 def stereo_max_depth(calib: StereoCalib, disparity_sigma_px: float, max_sigma_m: float) -> float:
@@ -119,11 +197,154 @@ def _downsample(points: np.ndarray, voxel: float) -> np.ndarray:
     return np.asarray(voxel_down_sample(points, voxel), dtype=np.float64).reshape(-1, 3)
 
 
+def _outer6(v: np.ndarray) -> np.ndarray:
+    """Upper triangle (xx, yy, zz, xy, xz, yz) of v v^T for N x 3 vectors."""
+    x, y, z = v[:, 0], v[:, 1], v[:, 2]
+    return np.stack([x * x, y * y, z * z, x * y, x * z, y * z], axis=1)
+
+
+def _full3(a: np.ndarray) -> np.ndarray:
+    """N x 3 x 3 symmetric matrices from their N x 6 upper triangles."""
+    m = np.empty((len(a), 3, 3))
+    m[:, 0, 0], m[:, 1, 1], m[:, 2, 2] = a[:, 0], a[:, 1], a[:, 2]
+    m[:, 0, 1] = m[:, 1, 0] = a[:, 3]
+    m[:, 0, 2] = m[:, 2, 0] = a[:, 4]
+    m[:, 1, 2] = m[:, 2, 1] = a[:, 5]
+    return m
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+@dataclass
+class Surfels:
+    """The usable surfels of a :class:`StereoSurfelMap`, with a k-d tree of their means."""
+
+    mean: np.ndarray
+    """M x 3 weighted means (world)."""
+    normal: np.ndarray
+    """M x 3 unit normals (eigenvector of the smallest covariance eigenvalue)."""
+    variance: np.ndarray
+    """M variances along the normal (m^2): the surfel's thickness plus its mean's noise."""
+    tree: object = field(repr=False, default=None)
+    """scipy cKDTree over ``mean``."""
+
+    def __len__(self) -> int:
+        return len(self.mean)
+
+
+class StereoSurfelMap:
+    """Voxel map of information-weighted point moments (see the module docstring).
+
+    Each voxel accumulates, over every point that fell into it, the weight sum, the weighted
+    first and second moments of the positions and the weighted sum of the points' own noise
+    covariances, the point count and the number of frames that reached it.
+    """
+
+    def __init__(self, voxel_size_m: float, offset: float = 0.0) -> None:
+        if not voxel_size_m > 0:
+            raise ConfigError(f"surfel map voxel size must be > 0, got {voxel_size_m}")
+        self.voxel = float(voxel_size_m)
+        self.offset = float(offset)
+        self.keys = np.zeros(0, np.int64)  # sorted
+        self.w = np.zeros(0)
+        self.m1 = np.zeros((0, 3))
+        self.m2 = np.zeros((0, 6))
+        self.noise = np.zeros((0, 6))
+        self.count = np.zeros(0)
+        self.frames = np.zeros(0)
+
+    def __len__(self) -> int:
+        return len(self.keys)
+
+    def _keys(self, points: np.ndarray) -> np.ndarray:
+        c = np.floor((points + self.offset) / self.voxel).astype(np.int64) + (1 << 20)
+        return (c[:, 0] << 42) | (c[:, 1] << 21) | c[:, 2]
+
+    def add(self, points: np.ndarray, weights: np.ndarray, noise6: np.ndarray) -> None:
+        """Accumulate world points with their weights and noise covariances (N x 6)."""
+        if len(points) == 0:
+            return
+        k = self._keys(points)
+        uk, inv = np.unique(k, return_inverse=True)
+        n = len(uk)
+
+        def acc(values: np.ndarray) -> np.ndarray:
+            if values.ndim == 1:
+                return np.bincount(inv, weights=values, minlength=n)
+            return np.stack([np.bincount(inv, weights=values[:, j], minlength=n)
+                             for j in range(values.shape[1])], axis=1)
+
+        w = weights
+        parts = (acc(w), acc(w[:, None] * points), acc(w[:, None] * _outer6(points)),
+                 acc(w[:, None] * noise6), np.bincount(inv, minlength=n).astype(np.float64),
+                 np.ones(n))
+        pos = np.searchsorted(self.keys, uk)
+        hit = np.zeros(n, dtype=bool)
+        inside = pos < len(self.keys)
+        hit[inside] = self.keys[pos[inside]] == uk[inside]
+        names = ("w", "m1", "m2", "noise", "count", "frames")
+        at = pos[hit]
+        for name, part in zip(names, parts, strict=True):
+            getattr(self, name)[at] += part[hit]
+        if (~hit).any():
+            keys = np.concatenate([self.keys, uk[~hit]])
+            order = np.argsort(keys, kind="stable")
+            self.keys = keys[order]
+            for name, part in zip(names, parts, strict=True):
+                setattr(self, name, np.concatenate([getattr(self, name), part[~hit]])[order])
+
+    def remove_far(self, origin: np.ndarray, radius: float) -> None:
+        """Drop voxels whose mean is farther than ``radius`` from ``origin`` (KISS-ICP keeps
+        its local map the same way)."""
+        if len(self.keys) == 0:
+            return
+        mean = self.m1 / self.w[:, None]
+        keep = np.linalg.norm(mean - np.asarray(origin)[None, :3], axis=1) <= radius
+        for name in ("keys", "w", "m1", "m2", "noise", "count", "frames"):
+            setattr(self, name, getattr(self, name)[keep])
+
+    def surfels(self, min_points: int, min_frames: int, max_planarity: float) -> Surfels:
+        """The voxels with enough points and frames that are flat enough to have a normal."""
+        from scipy.spatial import cKDTree
+
+        use = (self.count >= min_points) & (self.frames >= min_frames)
+        w = self.w[use]
+        mean = self.m1[use] / w[:, None]
+        cov = _full3(self.m2[use] / w[:, None] - _outer6(mean))
+        evals, evecs = np.linalg.eigh(cov)
+        flat = evals[:, 0] < max_planarity * evals[:, 1]
+        normal = evecs[flat, :, 0]
+        # The mean's own noise along the normal: the points' mean noise / their count.
+        noise = _full3(self.noise[use][flat] / w[flat, None])
+        mean_var = np.einsum("ni,nij,nj->n", normal, noise, normal) / self.count[use][flat]
+        variance = np.maximum(evals[flat, 0], 0.0) + mean_var
+        mean = mean[flat]
+        return Surfels(mean=mean, normal=normal, variance=variance,
+                       tree=cKDTree(mean) if len(mean) else None)
+
+
+@dataclass
+class Registration:
+    """The outcome of one stereo registration (see :meth:`KissIcpOdometry.align`)."""
+
+    world_from_cam: np.ndarray
+    """The registered pose."""
+    inliers: int
+    """Registration points with a surfel whose residual is inside 2 sigma."""
+    points: int
+    """Registration points used."""
+    information: np.ndarray
+    """6 x 6 Gauss-Newton information of the map residuals in the final iteration, over the
+    left perturbation (translation, rotation) of world_from_cam (excluding any prior)."""
+    iterations: int
+
+
 class KissIcpOdometry:
     """PoseSource: KISS-ICP registration of each frame's back-projected depth.
 
-    The KISS-ICP pipeline is created on the first frame, when the calibration (and with it the
-    range and voxel size) is known.
+    The map and the range are set up on the first frame, when the calibration is known.
     """
 
     name = "kiss"
@@ -132,24 +353,25 @@ class KissIcpOdometry:
 
     def __init__(self, config: KissIcpConfig | None = None) -> None:
         self.config = config or KissIcpConfig()
-        if self.config.stride < 1:
-            raise ConfigError(f"kiss stride must be >= 1, got {self.config.stride}")
+        self.config.check()
+        self.disparity_offset_px = float(self.config.disparity_offset_px)
+        self._calib: StereoCalib | None = None
         self._kiss = None
-        self._coarse = None
+        self.maps: list[StereoSurfelMap] = []
         self.max_depth_m: float | None = None
         self.voxel_size_m: float | None = None
         self.last_pose = np.eye(4)
         self.last_delta = np.eye(4)  # prev_from_cur of the last frame (KISS-ICP convention)
+        self.last_registration: Registration | None = None
         self._frames = 0
-        self._registered = 0  # frames added to the map
+        self._committed = 0  # frames added to the map
+        self._surfels: list[Surfels] = []
         self.stats = new_stats()
-        self.stats.update(points=0, diverged=0, too_few_points=0)
+        self.stats.update(points=0, diverged=0, too_few_points=0, too_few_inliers=0,
+                          map_rejected_points=0)
 
     # -- setup ----------------------------------------------------------------------------
     def _setup(self, calib: StereoCalib) -> None:
-        from kiss_icp.config import KISSConfig
-        from kiss_icp.kiss_icp import KissICP
-
         c = self.config
         if c.max_depth_m is not None:
             max_depth = float(c.max_depth_m)
@@ -160,26 +382,24 @@ class KissIcpOdometry:
             raise ConfigError(
                 f"kiss max depth {max_depth:.2f} m must exceed min depth {c.min_depth_m} m"
             )
-        voxel = c.voxel_size_m if c.voxel_size_m is not None else min(max(max_depth / 100, 0.1),
-                                                                       0.5)
-        kcfg = KISSConfig()
-        kcfg.data.max_range = max_depth
-        kcfg.data.min_range = c.min_depth_m
-        kcfg.data.deskew = False
-        kcfg.mapping.voxel_size = voxel
-        kcfg.mapping.max_points_per_voxel = c.max_points_per_voxel
-        kcfg.adaptive_threshold.initial_threshold = c.initial_threshold_m
-        kcfg.adaptive_threshold.min_motion_th = c.min_motion_m
-        kcfg.adaptive_threshold.fixed_threshold = c.fixed_threshold_m
-        kcfg.registration.max_num_iterations = c.max_iterations
-        kcfg.registration.convergence_criterion = c.convergence
-        kcfg.registration.max_num_threads = c.threads
-        self._kiss = KissICP(kcfg)
-        if c.coarse_voxel_factor is not None:
-            from kiss_icp.registration import Registration
+        voxel = (c.voxel_size_m if c.voxel_size_m is not None
+                 else min(max(max_depth / 100.0, 0.2), 0.5))
+        self.max_depth_m, self.voxel_size_m, self._calib = max_depth, voxel, calib
+        if c.registration == "kiss":
+            from kiss_icp.config import KISSConfig
+            from kiss_icp.kiss_icp import KissICP
 
-            self._coarse = Registration(c.coarse_iterations, c.convergence, c.threads)
-        self.max_depth_m, self.voxel_size_m = max_depth, voxel
+            kcfg = KISSConfig()
+            kcfg.data.max_range = max_depth
+            kcfg.data.min_range = c.min_depth_m
+            kcfg.data.deskew = False
+            kcfg.mapping.voxel_size = voxel
+            kcfg.mapping.max_points_per_voxel = c.kiss_max_points_per_voxel
+            kcfg.registration.max_num_iterations = c.kiss_max_iterations
+            kcfg.registration.max_num_threads = c.threads
+            self._kiss = KissICP(kcfg)
+        else:
+            self.maps = [StereoSurfelMap(voxel, voxel * k / c.grids) for k in range(c.grids)]
 
     # -- protocol ---------------------------------------------------------------------------
     def prior(self, index: int) -> np.ndarray:
@@ -187,16 +407,22 @@ class KissIcpOdometry:
         return invert(self.last_delta)
 
     def predicted_world_from_cam(self) -> np.ndarray:
-        """KISS-ICP's own initial guess for the next frame: last_pose @ last_delta."""
+        """The constant-velocity guess for the next frame: last_pose @ last_delta."""
         return self.last_pose @ self.last_delta
 
     def points(self, frame: StereoFrame, depth: DepthFrame) -> np.ndarray:
         """Camera-frame points (N x 3 float64) this source registers for ``frame``."""
-        if self._kiss is None:
+        if self._calib is None:
             self._setup(frame.calib)
-        pts, _ = backproject(depth.depth_m, frame.calib.K, valid=depth.valid,
-                             max_depth=self.max_depth_m, min_depth=self.config.min_depth_m,
-                             stride=self.config.stride)
+        c = self.config
+        z = depth.depth_m
+        if self.disparity_offset_px:
+            fb = frame.calib.fx * frame.calib.baseline_m
+            d = np.where(depth.valid, depth.disparity, 0.0).astype(np.float64)
+            d = d + self.disparity_offset_px
+            z = np.where(depth.valid & (d > 0), fb / np.maximum(d, 1e-6), 0.0)
+        pts, _ = backproject(z, frame.calib.K, valid=depth.valid, max_depth=self.max_depth_m,
+                             min_depth=c.min_depth_m, stride=c.stride)
         return np.ascontiguousarray(pts, dtype=np.float64)
 
     def update(self, frame: StereoFrame, depth: DepthFrame | None,
@@ -210,90 +436,226 @@ class KissIcpOdometry:
     def register(self, points_cam: np.ndarray, initial_guess: np.ndarray | None = None
                  ) -> PoseEstimate:
         """Register camera-frame points against the local map, starting from ``initial_guess``
-        (world_from_cam; None: constant velocity). On too few points or divergence the guess
-        is returned with ``valid=False`` and the map is left untouched."""
-        if self._kiss is None:
+        (world_from_cam; None: constant velocity), and add them to the map. On too few points,
+        too few inliers or divergence the guess is returned with ``valid=False`` and the map
+        is left untouched."""
+        if self._calib is None:
             raise RuntimeError("register() before the first update(): the range is not set")
-        kiss = self._kiss
+        if self.config.registration == "kiss":
+            return self._register_kiss(points_cam, initial_guess)
         guess = (self.predicted_world_from_cam() if initial_guess is None
                  else np.asarray(initial_guess, dtype=np.float64).reshape(4, 4))
-        self.stats["frames"] += 1
-        first = self._frames == 0
-        self._frames += 1
         pts = np.ascontiguousarray(points_cam, dtype=np.float64).reshape(-1, 3)
-        frame_down = _downsample(pts, self.voxel_size_m * 0.5)
-        source = _downsample(frame_down, self.voxel_size_m * self.config.source_voxel_factor)
-        self.stats["points"] += int(len(source))
-        if len(source) < self.config.min_points:
-            self.stats["too_few_points"] += 1
-            return self._fail(guess)
-        if first or kiss.local_map.empty():
-            new_pose = guess
-        else:
-            sigma = kiss.adaptive_threshold.get_threshold()
-            # One frame in the map: no velocity is known yet.
-            if self._registered == 1 and initial_guess is None and self.config.bootstrap_forward_m:
-                guess = self._bootstrap(frame_down, source, guess, sigma)
-            new_pose = self._align(frame_down, source, guess, sigma)
-            deviation = invert(guess) @ new_pose
-            if (not np.all(np.isfinite(new_pose))
-                    or translation_norm(deviation) > self.config.max_deviation_m
-                    or math.degrees(rotation_angle(deviation)) > self.config.max_deviation_deg):
-                self.stats["diverged"] += 1
+        if self._committed == 0:
+            self.stats["frames"] += 1
+            self._frames += 1
+            if len(_downsample(pts, self.voxel_size_m)) < self.config.min_points:
+                self.stats["too_few_points"] += 1
                 return self._fail(guess)
-            kiss.adaptive_threshold.update_model_deviation(deviation)
-        kiss.local_map.update(frame_down, new_pose)
-        self._registered += 1
-        self._advance(new_pose)
-        return PoseEstimate(world_from_cam=new_pose.copy(), valid=True, source=self.name)
+            self.commit(pts, guess)
+            return PoseEstimate(world_from_cam=guess.copy(), valid=True, source=self.name)
+        bootstrap = (self._committed == 1 and initial_guess is None
+                     and bool(self.config.bootstrap_forward_m))
+        reg = self.align(pts, guess, bootstrap=bootstrap)
+        valid = self.check(reg, guess)
+        if not valid:
+            return self._fail(guess)
+        self.commit(pts, reg.world_from_cam)
+        return PoseEstimate(world_from_cam=reg.world_from_cam.copy(), valid=True,
+                            source=self.name)
 
-    def _align(self, frame_down: np.ndarray, source: np.ndarray, guess: np.ndarray,
-               sigma: float) -> np.ndarray:
-        """Coarse pass (when configured) then KISS-ICP's fine pass, from ``guess``."""
-        kiss = self._kiss
-        start = guess
-        if self._coarse is not None:
-            coarse = _downsample(frame_down, self.voxel_size_m * self.config.coarse_voxel_factor)
-            start = np.asarray(self._coarse.align_points_to_map(
-                points=coarse, voxel_map=kiss.local_map, initial_guess=guess,
-                max_correspondance_distance=3.0 * sigma, kernel=sigma), dtype=np.float64)
-        return np.asarray(kiss.registration.align_points_to_map(
-            points=source, voxel_map=kiss.local_map, initial_guess=start,
-            max_correspondance_distance=3.0 * sigma, kernel=sigma), dtype=np.float64)
+    def reset(self) -> None:
+        """Drop the map, the motion model and the counters; the next frame is the new origin."""
+        self.__init__(self.config)
 
-    def _bootstrap(self, frame_down: np.ndarray, source: np.ndarray, guess: np.ndarray,
-                   sigma: float) -> np.ndarray:
-        """The best start among forward-motion hypotheses (see ``bootstrap_forward_m``)."""
-        from scipy.spatial import cKDTree
+    # -- the stereo registration -------------------------------------------------------------
+    def _noise(self, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Per point: the along-ray sigma per metre of range, and the lateral sigma (m)."""
+        c, calib = self.config, self._calib
+        z = np.maximum(pts[:, 2], 1e-6)
+        along_per_m = z * c.disparity_sigma_px / (calib.fx * calib.baseline_m)
+        lateral = z * c.lateral_sigma_px / calib.fx
+        return along_per_m, lateral
 
-        tree = cKDTree(self._kiss.local_map.point_cloud())
-        radius = self.voxel_size_m
-        best, best_score = guess, -1.0
-        for dz in self.config.bootstrap_forward_m:
-            start = guess @ make_pose(translation=[0.0, 0.0, dz])
-            pose = self._align(frame_down, source, start, sigma)
-            if not np.all(np.isfinite(pose)):
-                continue
-            dist, _ = tree.query(transform_points(pose, source), distance_upper_bound=radius)
-            score = float(np.mean(dist < radius))
-            if score > best_score:
-                best, best_score = pose, score
-        self.stats["bootstrap_inliers"] = best_score
+    def align(self, points_cam: np.ndarray, guess: np.ndarray, *, bootstrap: bool = False,
+              prior_information: np.ndarray | None = None) -> Registration:
+        """Register points against the map from ``guess`` without changing the map.
+
+        ``prior_information`` (6 x 6, over the camera position and rotation in world axes)
+        adds a Gaussian prior around ``guess``; None uses the configured motion prior (if
+        any). ``bootstrap`` tries the forward starts of ``bootstrap_forward_m``.
+        """
+        if not self.maps:
+            raise RuntimeError("align() needs registration='stereo' and a first frame")
+        self.stats["frames"] += 1
+        self._frames += 1
+        source = _downsample(np.ascontiguousarray(points_cam, dtype=np.float64).reshape(-1, 3),
+                             self.voxel_size_m * self.config.source_voxel_factor)
+        self.stats["points"] += int(len(source))
+        c = self.config
+        self._surfels = [m.surfels(c.min_surfel_points, min(c.min_surfel_frames, self._committed),
+                                   c.max_planarity) for m in self.maps]
+        if prior_information is None and c.motion_prior_m is not None and self._committed >= 2:
+            rot = c.motion_prior_deg if c.motion_prior_deg is not None else 1e6
+            prior_information = np.diag([c.motion_prior_m ** -2] * 3
+                                        + [math.radians(rot) ** -2] * 3)
+        if len(source) < c.min_points or min(map(len, self._surfels)) < c.min_points // 4:
+            return Registration(guess.copy(), 0, int(len(source)), np.zeros((6, 6)), 0)
+        if not bootstrap:
+            return self._gauss_newton(source, guess, prior_information)
+        best = None
+        for dz in c.bootstrap_forward_m:
+            start = guess @ make_pose(translation=[0.0, 0.0, float(dz)])
+            reg = self._gauss_newton(source, start, None)
+            if best is None or reg.inliers > best.inliers:
+                best = reg
         return best
 
+    def _residuals(self, surf: Surfels, world: np.ndarray, ray: np.ndarray,
+                   along_per_m: np.ndarray, lateral: np.ndarray):
+        """Point-to-plane residuals of world points against their nearest surfel.
+
+        Returns (index of the points with a surfel, their normals, residuals, variances).
+        ``ray`` is each point's viewing ray (|p| long) in world axes.
+        """
+        c = self.config
+        dist, idx = surf.tree.query(world, k=1,
+                                    distance_upper_bound=c.max_correspondence_voxels
+                                    * self.voxel_size_m)
+        ok = np.flatnonzero(np.isfinite(dist))
+        j = idx[ok]
+        n = surf.normal[j]
+        r = np.einsum("ni,ni->n", n, world[ok] - surf.mean[j])
+        var = ((along_per_m[ok] * np.einsum("ni,ni->n", n, ray[ok])) ** 2 + lateral[ok] ** 2
+               + surf.variance[j] + c.min_sigma_m ** 2)
+        return ok, n, r, var
+
+    def _gauss_newton(self, source: np.ndarray, guess: np.ndarray,
+                      prior_information: np.ndarray | None) -> Registration:
+        c = self.config
+        along_per_m, lateral = self._noise(source)
+        share = 1.0 / len(self._surfels)  # every grid gives each point one residual
+        T = guess.copy()
+        info = np.zeros((6, 6))
+        inliers = 0
+        it = 0
+        for it in range(1, c.max_iterations + 1):  # noqa: B007 - the count is reported
+            R, t = T[:3, :3], T[:3, 3]
+            world = source @ R.T + t
+            ray = source @ R.T
+            H, g = np.zeros((6, 6)), np.zeros(6)
+            close = np.zeros(len(source))
+            for surf in self._surfels:
+                ok, n, r, var = self._residuals(surf, world, ray, along_per_m, lateral)
+                z = r / np.sqrt(var)
+                w = share / (var * (1.0 + (z / c.robust_sigmas) ** 2))
+                J = np.concatenate([n, np.cross(world[ok], n)], axis=1)  # d r / d(t, rotation)
+                Jw = J * w[:, None]
+                H += Jw.T @ J
+                g += Jw.T @ r
+                close[ok] += share * (np.abs(z) < 2.0)
+            info = H.copy()
+            inliers = int(np.sum(close >= 0.5))
+            if inliers < 6:
+                break
+            if prior_information is not None:
+                # Prior on the camera position and rotation around the guess (world axes).
+                Jp = np.zeros((6, 6))
+                Jp[:3, :3] = np.eye(3)
+                Jp[:3, 3:] = -_skew(t)
+                Jp[3:, 3:] = np.eye(3)
+                e = np.r_[t - guess[:3, 3], axis_angle_from_rotation(R @ guess[:3, :3].T)]
+                H += Jp.T @ prior_information @ Jp
+                g += Jp.T @ prior_information @ e
+            try:
+                step = -np.linalg.solve(H + 1e-9 * np.eye(6), g)
+            except np.linalg.LinAlgError:
+                break
+            T = make_pose(rotation_from_axis_angle(step[3:]), step[:3]) @ T
+            T[:3, :3] = orthonormalize(T[:3, :3])
+            if np.linalg.norm(step) < c.convergence:
+                break
+        return Registration(world_from_cam=T, inliers=inliers, points=int(len(source)),
+                            information=info, iterations=it)
+
+    def check(self, reg: Registration, guess: np.ndarray) -> bool:
+        """Whether a registration is usable; counts the reason when it is not."""
+        c = self.config
+        if reg.points < c.min_points:
+            self.stats["too_few_points"] += 1
+            return False
+        if reg.inliers < c.min_inlier_fraction * reg.points:
+            self.stats["too_few_inliers"] += 1
+            return False
+        deviation = invert(guess) @ reg.world_from_cam
+        if (not np.all(np.isfinite(reg.world_from_cam))
+                or translation_norm(deviation) > c.max_deviation_m
+                or math.degrees(rotation_angle(deviation)) > c.max_deviation_deg):
+            self.stats["diverged"] += 1
+            return False
+        self.last_registration = reg
+        return True
+
+    def commit(self, points_cam: np.ndarray, world_from_cam: np.ndarray) -> None:
+        """Add a frame's points to the map at ``world_from_cam`` and make it the last pose."""
+        c = self.config
+        # Every point enters the moments (not one per voxel): the surfels' statistics need them.
+        pts = np.ascontiguousarray(points_cam, dtype=np.float64).reshape(-1, 3)
+        R, t = world_from_cam[:3, :3], world_from_cam[:3, 3]
+        world = pts @ R.T + t
+        ray = pts @ R.T  # the viewing ray, |p| long, in world axes
+        along_per_m, lateral = self._noise(pts)
+        noise6 = _outer6(ray) * (along_per_m ** 2)[:, None]
+        noise6[:, :3] += (lateral ** 2)[:, None]
+        weights = 1.0 / ((along_per_m ** 2) * np.sum(pts ** 2, axis=1) + lateral ** 2)
+        gate = c.map_gate_sigmas > 0 and len(self._surfels) == len(self.maps)
+        for k, grid in enumerate(self.maps):
+            keep = np.ones(len(pts), dtype=bool)
+            if gate and len(self._surfels[k]):
+                ok, _, r, var = self._residuals(self._surfels[k], world, ray, along_per_m,
+                                                lateral)
+                keep[ok] = np.abs(r) <= c.map_gate_sigmas * np.sqrt(var)
+                self.stats["map_rejected_points"] += int((~keep).sum())
+            grid.add(world[keep], weights[keep], noise6[keep])
+            grid.remove_far(t, 1.2 * self.max_depth_m)
+        self._committed += 1
+        self._advance(world_from_cam)
+
+    # -- the kiss_icp package's own pipeline --------------------------------------------------
+    def _register_kiss(self, points_cam: np.ndarray, initial_guess: np.ndarray | None
+                       ) -> PoseEstimate:
+        kiss = self._kiss
+        self.stats["frames"] += 1
+        self._frames += 1
+        guess = (self.predicted_world_from_cam() if initial_guess is None
+                 else np.asarray(initial_guess, dtype=np.float64).reshape(4, 4))
+        pts = np.ascontiguousarray(points_cam, dtype=np.float64).reshape(-1, 3)
+        if len(_downsample(pts, 1.5 * self.voxel_size_m)) < self.config.min_points:
+            self.stats["too_few_points"] += 1
+            return self._fail(guess)
+        # KISS-ICP predicts last_pose @ last_delta: make that our guess.
+        kiss.last_pose = self.last_pose.copy()
+        kiss.last_delta = invert(self.last_pose) @ guess
+        kiss.register_frame(pts, np.zeros(len(pts)))
+        pose = np.asarray(kiss.last_pose, dtype=np.float64)
+        deviation = invert(guess) @ pose
+        valid = bool(np.all(np.isfinite(pose))
+                     and translation_norm(deviation) <= self.config.max_deviation_m
+                     and math.degrees(rotation_angle(deviation)) <= self.config.max_deviation_deg)
+        if not valid:
+            # KISS-ICP has already added the frame to its map; only the pose is withheld.
+            self.stats["diverged"] += 1
+            return self._fail(guess)
+        self._committed += 1
+        self._advance(pose)
+        return PoseEstimate(world_from_cam=pose.copy(), valid=True, source=self.name)
+
+    # -- shared -----------------------------------------------------------------------------
     def _advance(self, pose: np.ndarray) -> None:
         self.last_delta = invert(self.last_pose) @ pose
         self.last_pose = pose.copy()
-        if self._kiss is not None:
-            # Keep KISS-ICP's own state coherent for anyone calling its register_frame.
-            self._kiss.last_pose = self.last_pose.copy()
-            self._kiss.last_delta = self.last_delta.copy()
 
     def _fail(self, guess: np.ndarray) -> PoseEstimate:
         self.stats["invalid"] += 1
         self._advance(guess)
         return PoseEstimate(world_from_cam=guess.copy(), valid=False, source=self.name)
-
-    def reset(self) -> None:
-        """Drop the map, the motion model and the counters; the next frame is the new origin."""
-        self.__init__(self.config)
