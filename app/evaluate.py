@@ -92,6 +92,11 @@ def evaluate_run(run_dir: Path, sequence=None, data_roots=None, quiet: bool = Fa
     metrics: dict = {"run": str(run_dir), "source": manifest.source, "status": manifest.status,
                      "frames": len(rows), "invalid_pose_frames": int((~valid).sum()),
                      "skipped_frames": len(manifest.skipped)}
+    if rows[0].get("pose_source"):
+        # Which source gave each frame's pose (vo+kiss: vo, fused, kiss or prior).
+        per_frame = [r["pose_source"] for r in rows]
+        counts = {k: per_frame.count(k) for k in sorted(set(per_frame))}
+        metrics["pose_sources"] = {"counts": counts, "per_frame": per_frame}
 
     gt_all = sequence.gt_poses()
     gt = None

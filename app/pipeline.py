@@ -53,6 +53,9 @@ class FrameRecord:
     gt_world_from_cam: np.ndarray | None = None
     rss_mib: float = 0.0
     """Resident memory after the frame (frames.csv): long runs must stay flat."""
+    pose_source: str = ""
+    """What gave the frame's pose (frames.csv, metrics.json): the source's name, or for
+    ``vo+kiss`` the frame's winner (``vo``, ``fused``, ``kiss``, ``prior``)."""
 
 
 @dataclass
@@ -222,6 +225,7 @@ class MappingRun:
                 self.estimator.reanchor(relative_pose(refined, used_world_from_cam))
         timings["pose"] = pose_ms
         world_from_cam = self.world_from_source @ est.world_from_cam
+        pose_source = str(getattr(self.pose, "frame_info", {}).get("winner", est.source))
 
         a = time.perf_counter()
         fused = False
@@ -246,7 +250,7 @@ class MappingRun:
 
         a = time.perf_counter()
         if self.viewer is not None and fuse_allowed and depth is not None:
-            shown = dataclasses.replace(est, world_from_cam=world_from_cam)
+            shown = dataclasses.replace(est, world_from_cam=world_from_cam, source=pose_source)
             self.viewer.log_frame(frame, depth, shown, timings,
                                   pose_error=_pose_error(world_from_cam, gt_rel),
                                   gt_world_from_cam=gt_rel)
@@ -269,7 +273,8 @@ class MappingRun:
                            timestamp_s=float(frame.timestamp_s),
                            world_from_cam=world_from_cam, pose_valid=bool(est.valid),
                            fused=fused, timings_ms=timings, disparity_metrics=metrics,
-                           gt_world_from_cam=gt_rel, rss_mib=_rss_mib())
+                           gt_world_from_cam=gt_rel, rss_mib=_rss_mib(),
+                           pose_source=pose_source)
 
     def _keep_sample(self, frame, depth) -> None:
         # A few evenly spread frames for the report's disparity/error strip.
@@ -328,12 +333,12 @@ class MappingRun:
         out = io.StringIO()
         w = csv.writer(out)
         w.writerow(["frame", "position", "timestamp_s", "pose_valid", "fused", "epe", "d1",
-                    "density", "rss_mib"])
+                    "density", "rss_mib", "pose_source"])
         for r in self.records:
             m = (r.disparity_metrics or {}).get("all", {})
             w.writerow([r.index, r.position, f"{r.timestamp_s:.6f}", int(r.pose_valid),
                         int(r.fused), _fmt(m.get("epe")), _fmt(m.get("d1")),
-                        _fmt(m.get("density")), f"{r.rss_mib:.1f}"])
+                        _fmt(m.get("density")), f"{r.rss_mib:.1f}", r.pose_source])
         write_text(d / "frames.csv", out.getvalue())
         write_json(d / "disparity_metrics.json",
                    [{"index": r.index, **r.disparity_metrics} for r in self.records
@@ -389,7 +394,8 @@ class MappingRun:
                 world_from_cam=T,
                 pose_valid=bool(int(row["pose_valid"])), fused=bool(int(row["fused"])),
                 timings_ms={s: float(t.get(s, 0.0)) for s in (*STAGES, "total")},
-                disparity_metrics=metrics.get(idx), rss_mib=float(row.get("rss_mib") or 0)))
+                disparity_metrics=metrics.get(idx), rss_mib=float(row.get("rss_mib") or 0),
+                pose_source=row.get("pose_source") or ""))
         self.tsdf = TsdfMap.load(d / "tsdf.npz")
         return done
 

@@ -1,47 +1,74 @@
-"""Stereo VO before depth, KISS-ICP refinement after depth (``--pose vo+kiss``).
+"""Stereo VO fused with KISS-ICP (``--pose vo+kiss``).
 
 Per frame the pipeline calls ``update(frame, None)`` (StereoVO on the images: the depth network
-gets VO's motion) and then ``update(frame, depth)`` (KISS-ICP on the back-projected depth,
-started from VO's motion). The output trajectory is this source's own: VO's relative motion
-since the previous frame is composed onto the previous *output* pose, so the ICP guess never
-carries VO's accumulated drift and the two estimators can disagree globally without harm.
-ICP that fails (too few points) or jumps away from VO's motion by more than the configured
-bounds is discarded for that frame and VO's motion is kept.
+gets VO's motion) and then ``update(frame, depth)``. The second call registers the
+back-projected depth against the KISS-ICP map with VO's motion as a Gaussian prior: the
+result is the maximum a posteriori pose of the two measurements, each weighed by its
+measured uncertainty (VO: its per-frame error; ICP: its Gauss-Newton information scaled to
+its measured per-frame error). A consistency test then decides the frame:
+
+- ``fused``: the fused pose moved less than ``gate_sigmas`` of VO's uncertainty away from VO's
+  pose: both agree, the fused pose is kept;
+- ``vo``: ICP failed (too few points or inliers) or pulled the pose further than the test
+  allows (a moving object, a map error): VO's pose is kept;
+- ``kiss``: VO lost track; ICP alone, started from the constant-velocity guess, carries the
+  frame (invalid when it fails too).
+
+The output trajectory is this source's own: VO's relative motion since the previous frame is
+composed onto the previous output pose, so the prior never carries VO's accumulated drift.
+The frame's decision is ``frame_info["winner"]`` (frames.csv's ``pose_source``); the map
+always grows at the output pose. VO's running estimate of the pair's disparity offset is
+handed to the ICP half, whose depth would otherwise be too long (KITTI raw: ~0.45 px).
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, replace
 
 import numpy as np
-from tsmap.core.geometry import invert
+from tsmap.core.errors import ConfigError
+from tsmap.core.geometry import axis_angle_from_rotation, invert
 from tsmap.core.types import DepthFrame, PoseEstimate, StereoFrame
 from tsmap.pose.base import ConstantVelocityPrior, new_stats
+
+WINNERS = ("vo", "fused", "kiss", "prior")
 
 
 @dataclass
 class VoKissConfig:
-    """How KISS-ICP refines the visual odometry."""
+    """How KISS-ICP and the visual odometry are weighed and when ICP's correction is refused."""
 
+    vo_sigma_m: float = 0.01
+    """Per-frame error of VO's relative motion (m, each axis). Measured: RMS of the per-frame
+    translation error 0.004-0.006 m on the synthetic streets, ~0.01 m on KITTI 0009 against
+    OXTS (whose own noise is part of it)."""
+    vo_sigma_deg: float = 0.02
+    """Per-frame rotation error of VO (deg, each axis): 0.01-0.02 deg measured likewise."""
+    icp_sigma_scale: float = 5.0
+    """ICP's real per-frame error over the sigma of its Gauss-Newton covariance (which treats
+    every point as independent while SGBM's errors come in patches): measured 3x laterally,
+    6x forward on the synthetic street."""
+    gate_sigmas: float = 3.0
+    """ICP's correction is refused when the fused pose lies further than this from VO's, in
+    VO's sigmas (Mahalanobis over position and rotation)."""
     max_deviation_m: float = 0.5
-    """ICP ending farther than this from VO's pose for the frame (m) is discarded."""
+    """ICP ending farther than this from VO's pose for the frame (m) is refused outright."""
     max_deviation_deg: float = 3.0
-    """ICP ending rotated more than this from VO's pose for the frame (deg) is discarded."""
-    icp_weight: float = 0.25
-    """Fraction of ICP's translation correction applied to VO's pose (1: ICP's translation,
-    0: VO's). The information-weighted mean of two estimates with per-frame errors s_vo and
-    s_icp takes s_vo^2 / (s_vo^2 + s_icp^2), ~0.3 for KITTI's s_vo ~0.06-0.09 m and
-    s_icp ~0.11-0.13 m; the map keeps pulling, so the output follows it with a lag instead of
-    absorbing each frame's ICP noise. KITTI 0009 with SGBM: ATE 0.11 m at 0.25 vs 0.22 m at 1
-    (VO alone 0.12 m)."""
-    keep_vo_rotation: bool = True
-    """Take the rotation from VO and only the translation from ICP. Feature bearings fix the
-    rotation far better than ICP on noisy stereo points (KITTI 0009, SGBM: per-frame rotation
-    error 0.02 deg for VO vs 0.2-0.3 deg for ICP), while ICP anchors translation to the map."""
+    """ICP ending rotated more than this from VO's pose for the frame (deg) is refused."""
+    use_vo_disparity_offset: bool = True
+    """Give the ICP half VO's running estimate of the disparity offset of the pair."""
+
+    def check(self) -> None:
+        """ConfigError naming the field when a value cannot work."""
+        for name in ("vo_sigma_m", "vo_sigma_deg", "icp_sigma_scale", "gate_sigmas",
+                     "max_deviation_m", "max_deviation_deg"):
+            if not getattr(self, name) > 0:
+                raise ConfigError(f"VoKissConfig.{name}={getattr(self, name)}; expected > 0")
 
 
 class VoKissOdometry:
-    """PoseSource: StereoVO (before depth) refined by KISS-ICP (after depth)."""
+    """PoseSource: StereoVO (before depth) fused with KISS-ICP (after depth)."""
 
     name = "vo+kiss"
     before_depth = True
@@ -53,8 +80,12 @@ class VoKissOdometry:
         from tsmap.pose.stereo_vo import StereoVO, StereoVOConfig
 
         self.config = config or VoKissConfig()
+        self.config.check()
         kcfg = kiss_config if kiss_config is not None else KissIcpConfig()
-        # The ICP guess is VO's pose, so the divergence test of KISS-ICP is the VO jump test.
+        if kcfg.registration != "stereo":
+            raise ConfigError("vo+kiss fuses the stereo registration: pose.kiss.registration "
+                              f"must be 'stereo', got {kcfg.registration!r}")
+        # The ICP guess is VO's pose, so KISS-ICP's divergence test is the VO jump test.
         kcfg = replace(kcfg, max_deviation_m=self.config.max_deviation_m,
                        max_deviation_deg=self.config.max_deviation_deg)
         self.vo = StereoVO(vo_config if vo_config is not None else StereoVOConfig())
@@ -66,8 +97,10 @@ class VoKissOdometry:
         self._last_out: np.ndarray | None = None  # output world_from_cam of the previous frame
         self._vo_prev: np.ndarray | None = None  # VO world_from_cam of the previous frame
         self._pending: tuple[int, np.ndarray, PoseEstimate] | None = None
+        self.frame_info: dict = {}
         self.stats = new_stats()
-        self.stats.update(vo_invalid=0, icp_rejected=0, icp_used=0)
+        self.stats.update({f"winner_{w}": 0 for w in WINNERS})
+        self.stats.update(vo_invalid=0, icp_refused=0)
 
     def prior(self, index: int) -> np.ndarray:
         return self._prior.predict()
@@ -83,8 +116,12 @@ class VoKissOdometry:
             self.stats["vo_invalid"] += 1
         return guess, vo_est
 
+    def _vo_information(self) -> np.ndarray:
+        c = self.config
+        return np.diag([c.vo_sigma_m ** -2] * 3 + [math.radians(c.vo_sigma_deg) ** -2] * 3)
+
     def update(self, frame: StereoFrame, depth: DepthFrame | None) -> PoseEstimate:
-        """``depth`` None: VO's pose for the frame; with depth: the ICP-refined pose."""
+        """``depth`` None: VO's pose for the frame; with depth: the fused pose."""
         if depth is None:
             guess, vo_est = self._vo_step(frame)
             self._pending = (frame.index, guess, vo_est)
@@ -96,26 +133,55 @@ class VoKissOdometry:
         else:
             _, guess, vo_est = self._pending
         self._pending = None
-        icp = self.kiss.update(frame, depth, initial_guess=guess)
+        if self.config.use_vo_disparity_offset:
+            self.kiss.disparity_offset_px = float(
+                self.vo.stats.get("disparity_offset_px", self.kiss.disparity_offset_px))
+        pose, valid, info = self._decide(self.kiss.points(frame, depth), guess, vo_est)
         self.stats["frames"] += 1
-        if icp.valid:
-            # ICP anchored to the map is a valid measurement even when VO lost track.
-            pose, valid = icp.world_from_cam.copy(), True
-            w = self.config.icp_weight
-            pose[:3, 3] = guess[:3, 3] + w * (pose[:3, 3] - guess[:3, 3])
-            if self.config.keep_vo_rotation:
-                pose[:3, :3] = guess[:3, :3]
-            self.stats["icp_used"] += 1
-        else:
-            pose, valid = guess, vo_est.valid
-            if self._last_out is not None:
-                self.stats["icp_rejected"] += 1
+        self.stats[f"winner_{info['winner']}"] += 1
         if not valid:
             self.stats["invalid"] += 1
         self.stats["reinitialisations"] = self.vo.stats.get("reinitialisations", 0)
+        self.frame_info = info
         self._last_out = pose.copy()
         self._prior.push(pose)
         return PoseEstimate(world_from_cam=pose.copy(), valid=bool(valid), source=self.name)
+
+    def _decide(self, points: np.ndarray, guess: np.ndarray, vo_est: PoseEstimate
+                ) -> tuple[np.ndarray, bool, dict]:
+        """(output pose, valid, frame_info) of one frame; adds the frame to the ICP map."""
+        kiss, c = self.kiss, self.config
+        if self._last_out is None:
+            kiss.register(points, guess)  # the first frame starts the map at the origin
+            return guess, vo_est.valid, {"winner": "vo"}
+        if not vo_est.valid:
+            start = self._prior.predict_world_from_cam()
+            reg = kiss.align(points, start)
+            if kiss.check(reg, start):
+                kiss.commit(points, reg.world_from_cam)
+                return reg.world_from_cam, True, {"winner": "kiss", "icp_inliers": reg.inliers}
+            kiss.commit(points, start)
+            return start, False, {"winner": "prior"}
+        reg = kiss.align(points, guess, prior_information=self._vo_information(),
+                         data_weight=c.icp_sigma_scale ** -2)
+        info = {"winner": "vo", "icp_inliers": reg.inliers}
+        pose = guess
+        if kiss.check(reg, guess):
+            delta = reg.world_from_cam
+            e = np.r_[delta[:3, 3] - guess[:3, 3],
+                      axis_angle_from_rotation(delta[:3, :3] @ guess[:3, :3].T)]
+            sigmas = float(np.sqrt(e @ self._vo_information() @ e))
+            info["correction_m"] = float(np.linalg.norm(e[:3]))
+            info["correction_sigmas"] = sigmas
+            if sigmas <= c.gate_sigmas:
+                pose = reg.world_from_cam
+                info["winner"] = "fused"
+            else:
+                self.stats["icp_refused"] += 1
+        else:
+            self.stats["icp_refused"] += 1
+        kiss.commit(points, pose)
+        return pose, True, info
 
     def reset(self) -> None:
         self.vo.reset()

@@ -53,6 +53,10 @@ POSE_ERROR = "pose_error"
 POSE_VALID = "pose/valid"
 """1 when the pose source reported a valid pose for the frame, else 0 (``Scalars``)."""
 
+POSE_SOURCE = "pose/source"
+"""What gave the frame's pose (``TextLog``): the source's name, or for ``vo+kiss`` the
+frame's winner (vo, fused, kiss, prior)."""
+
 METRICS = "metrics"
 """Final metrics as a Markdown ``TextDocument``."""
 

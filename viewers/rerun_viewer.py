@@ -133,6 +133,7 @@ def build_blueprint() -> Any:
         rrb.TimeSeriesView(name="Stage timings (ms)", origin=paths.TIMINGS),
         rrb.TimeSeriesView(name="Pose error", origin=paths.POSE_ERROR),
         rrb.TimeSeriesView(name="Pose valid", origin=paths.POSE_VALID),
+        rrb.TextLogView(name="Pose source", origin=paths.POSE_SOURCE),
         rrb.TextDocumentView(name="Metrics", origin=paths.METRICS),
     )
     layout = rrb.Horizontal(
@@ -484,6 +485,7 @@ class RerunViewer:
             self._log_strip(paths.TRAJECTORY_GROUND_TRUTH, self._gt_positions, (40, 200, 80))
 
         rec.log(paths.POSE_VALID, rr.Scalars(1.0 if pose.valid else 0.0))
+        rec.log(paths.POSE_SOURCE, rr.TextLog(str(pose.source)))
         for stage, ms in timings_ms.items():
             value = _as_float(ms)
             if value is not None:

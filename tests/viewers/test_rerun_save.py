@@ -46,12 +46,12 @@ def test_entities_and_counts(recording):
     expected = {paths.WORLD, paths.CAMERA, paths.CAMERA_IMAGE, paths.LEFT_IMAGE,
                 paths.DEPTH_CAMERA, paths.DEPTH_IMAGE, paths.DISPARITY_IMAGE,
                 paths.TRAJECTORY_ESTIMATED, paths.TRAJECTORY_GROUND_TRUTH, paths.MAP_CLOUD,
-                paths.MAP_MESH, paths.METRICS, paths.POSE_VALID, "timings/depth",
+                paths.MAP_MESH, paths.METRICS, paths.POSE_VALID, paths.POSE_SOURCE, "timings/depth",
                 "timings/pose_estimate", "pose_error/translation_m"}
     assert expected <= set(rows)
     assert "timings/skipped" not in rows  # a non-number is dropped, not fatal
     for entity in (paths.LEFT_IMAGE, paths.DEPTH_IMAGE, paths.DISPARITY_IMAGE, paths.CAMERA,
-                   paths.POSE_VALID, "timings/depth"):
+                   paths.POSE_VALID, paths.POSE_SOURCE, "timings/depth"):
         assert [r["frame"] for r in rows[entity]] == list(range(N_FRAMES)), entity
     assert rows[paths.WORLD][0]["_static"]
     assert rows[paths.WORLD][0]["ViewCoordinates:xyz"] == [[3, 2, 5]]  # Right, Down, Forward
@@ -85,6 +85,7 @@ def test_trajectories_and_scalars(recording):
                                atol=1e-6)
     assert [r["Scalars:scalars"][0] for r in rows["timings/depth"]] == [10.0, 11.0, 12.0, 13.0]
     assert [r["Scalars:scalars"][0] for r in rows[paths.POSE_VALID]] == [1.0, 0.0, 1.0, 1.0]
+    assert [r["TextLog:text"][0] for r in rows[paths.POSE_SOURCE]] == ["test"] * N_FRAMES
     np.testing.assert_allclose([r["Scalars:scalars"][0] for r in rows["pose_error/translation_m"]],
                                [0.0, 0.01, 0.02, 0.03])
 
