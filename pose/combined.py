@@ -7,8 +7,8 @@ result is the maximum a posteriori pose of the two measurements, each weighed by
 measured uncertainty (VO: its per-frame error; ICP: its Gauss-Newton information scaled to
 its measured per-frame error). A consistency test then decides the frame:
 
-- ``fused``: the fused pose moved less than ``gate_sigmas`` of VO's uncertainty away from VO's
-  pose: both agree, the fused pose is kept;
+- ``fused``: the fused position moved less than ``gate_sigmas`` of VO's uncertainty away from
+  VO's: both agree, the fused pose is kept;
 - ``vo``: ICP failed (too few points or inliers) or pulled the pose further than the test
   allows (a moving object, a map error): VO's pose is kept;
 - ``kiss``: VO lost track; ICP alone, started from the constant-velocity guess, carries the
@@ -39,12 +39,21 @@ WINNERS = ("vo", "fused", "kiss", "prior")
 class VoKissConfig:
     """How KISS-ICP and the visual odometry are weighed and when ICP's correction is refused."""
 
-    vo_sigma_m: float = 0.01
-    """Per-frame error of VO's relative motion (m, each axis). Measured: RMS of the per-frame
-    translation error 0.004-0.006 m on the synthetic streets, ~0.01 m on KITTI 0009 against
-    OXTS (whose own noise is part of it)."""
-    vo_sigma_deg: float = 0.02
-    """Per-frame rotation error of VO (deg, each axis): 0.01-0.02 deg measured likewise."""
+    vo_sigma_m: float = 0.002
+    """Uncertainty (m, each axis) of VO's motion for a frame with ``vo_reference_inliers``
+    inliers, against which ICP's correction is weighed. Not VO's per-frame error (measured
+    0.003-0.019 m on the synthetic streets): VO's errors largely cancel over its bundle
+    adjustment window (drift 0.07-0.2 %), ICP's do not (0.8-1.6 %), so VO's weight reflects
+    its drift. Measured on three synthetic streets and KITTI 0009: 0.005 m made the drift
+    0.07-0.15 points worse than VO's, 0.003 m 0.003-0.065 worse."""
+    vo_sigma_deg: float | None = None
+    """Rotation uncertainty of VO (deg); None keeps VO's rotation. Feature bearings fix the
+    rotation far better than ICP on stereo points (per-frame 0.006-0.015 deg for VO on the
+    synthetic streets, 0.1-0.3 deg for ICP): weighing the rotation at 0.01 deg still made the
+    drift 0.04 points worse than with VO's rotation."""
+    vo_reference_inliers: int = 300
+    """VO's uncertainty grows as sqrt(this / the frame's tracked inliers) when fewer are
+    tracked (blur, texture-poor views): ICP's weight grows where VO weakens."""
     icp_sigma_scale: float = 5.0
     """ICP's real per-frame error over the sigma of its Gauss-Newton covariance (which treats
     every point as independent while SGBM's errors come in patches): measured 3x laterally,
@@ -61,10 +70,13 @@ class VoKissConfig:
 
     def check(self) -> None:
         """ConfigError naming the field when a value cannot work."""
-        for name in ("vo_sigma_m", "vo_sigma_deg", "icp_sigma_scale", "gate_sigmas",
-                     "max_deviation_m", "max_deviation_deg"):
+        for name in ("vo_sigma_m", "icp_sigma_scale", "gate_sigmas", "max_deviation_m",
+                     "max_deviation_deg", "vo_reference_inliers"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"VoKissConfig.{name}={getattr(self, name)}; expected > 0")
+        if self.vo_sigma_deg is not None and not self.vo_sigma_deg > 0:
+            raise ConfigError(f"VoKissConfig.vo_sigma_deg={self.vo_sigma_deg}; expected > 0 "
+                              "or null")
 
 
 class VoKissOdometry:
@@ -117,8 +129,14 @@ class VoKissOdometry:
         return guess, vo_est
 
     def _vo_information(self) -> np.ndarray:
+        """Information of VO's pose for this frame (position, rotation; world axes)."""
         c = self.config
-        return np.diag([c.vo_sigma_m ** -2] * 3 + [math.radians(c.vo_sigma_deg) ** -2] * 3)
+        state = getattr(self.vo, "state", None)
+        tracked = len(state.track_uv) if state is not None else 0
+        scale = max(1.0, c.vo_reference_inliers / max(tracked, 1))  # variance ratio
+        rot = (math.radians(c.vo_sigma_deg) ** -2 / scale if c.vo_sigma_deg is not None
+               else 1e12)  # None: VO's rotation stands
+        return np.diag([c.vo_sigma_m ** -2 / scale] * 3 + [rot] * 3)
 
     def update(self, frame: StereoFrame, depth: DepthFrame | None) -> PoseEstimate:
         """``depth`` None: VO's pose for the frame; with depth: the fused pose."""
@@ -170,7 +188,7 @@ class VoKissOdometry:
             delta = reg.world_from_cam
             e = np.r_[delta[:3, 3] - guess[:3, 3],
                       axis_angle_from_rotation(delta[:3, :3] @ guess[:3, :3].T)]
-            sigmas = float(np.sqrt(e @ self._vo_information() @ e))
+            sigmas = float(np.sqrt(e[:3] @ self._vo_information()[:3, :3] @ e[:3]))
             info["correction_m"] = float(np.linalg.norm(e[:3]))
             info["correction_sigmas"] = sigmas
             if sigmas <= c.gate_sigmas:
