@@ -2,17 +2,19 @@
 
 Per frame the pipeline calls ``update(frame, None)`` (StereoVO on the images: the depth network
 gets VO's motion) and then ``update(frame, depth)``. The second call registers the
-back-projected depth against the KISS-ICP map with VO's motion as a Gaussian prior: the
-result is the maximum a posteriori pose of the two measurements, each weighed by its
-measured uncertainty (VO: its per-frame error; ICP: its Gauss-Newton information scaled to
-its measured per-frame error). A consistency test then decides the frame:
+back-projected depth against the KISS-ICP map with VO's pose as a Gaussian prior: the result
+is the maximum a posteriori pose of the two, each weighed by its measured uncertainty. ICP's
+information is its Gauss-Newton information scaled down to its measured per-frame error; VO's
+is set by how little VO drifts (its per-frame errors cancel over its bundle adjustment
+window), loosened when VO tracks few inliers, and VO's rotation is kept. A consistency test
+then decides the frame:
 
-- ``fused``: the fused position moved less than ``gate_sigmas`` of VO's uncertainty away from
-  VO's: both agree, the fused pose is kept;
-- ``vo``: ICP failed (too few points or inliers) or pulled the pose further than the test
-  allows (a moving object, a map error): VO's pose is kept;
+- ``fused``: the fused position lies within ``gate_sigmas`` of VO's uncertainty from VO's: both
+  agree, the fused pose is kept;
+- ``vo``: ICP failed (too few points or inliers, a jump) or pulled the pose further than the
+  test allows (a moving object, a map error): VO's pose is kept;
 - ``kiss``: VO lost track; ICP alone, started from the constant-velocity guess, carries the
-  frame (invalid when it fails too).
+  frame; ``prior``: both failed, the constant-velocity guess (marked invalid).
 
 The output trajectory is this source's own: VO's relative motion since the previous frame is
 composed onto the previous output pose, so the prior never carries VO's accumulated drift.

@@ -478,12 +478,15 @@ class KissIcpOdometry:
         return along_per_m, lateral
 
     def align(self, points_cam: np.ndarray, guess: np.ndarray, *, bootstrap: bool = False,
-              prior_information: np.ndarray | None = None) -> Registration:
+              prior_information: np.ndarray | None = None,
+              data_weight: float = 1.0) -> Registration:
         """Register points against the map from ``guess`` without changing the map.
 
         ``prior_information`` (6 x 6, over the camera position and rotation in world axes)
         adds a Gaussian prior around ``guess``; None uses the configured motion prior (if
-        any). ``bootstrap`` tries the forward starts of ``bootstrap_forward_m``.
+        any). ``data_weight`` scales the information of the map residuals against it (1 /
+        the square of how much larger ICP's real errors are than its formal ones).
+        ``bootstrap`` tries the forward starts of ``bootstrap_forward_m``.
         """
         if not self.maps:
             raise RuntimeError("align() needs registration='stereo' and a first frame")
@@ -502,11 +505,11 @@ class KissIcpOdometry:
         if len(source) < c.min_points or min(map(len, self._surfels)) < c.min_points // 4:
             return Registration(guess.copy(), 0, int(len(source)), np.zeros((6, 6)), 0)
         if not bootstrap:
-            return self._gauss_newton(source, guess, prior_information)
+            return self._gauss_newton(source, guess, prior_information, data_weight)
         best = None
         for dz in c.bootstrap_forward_m:
             start = guess @ make_pose(translation=[0.0, 0.0, float(dz)])
-            reg = self._gauss_newton(source, start, None)
+            reg = self._gauss_newton(source, start, None, data_weight)
             if best is None or reg.inliers > best.inliers:
                 best = reg
         return best
@@ -531,10 +534,11 @@ class KissIcpOdometry:
         return ok, n, r, var
 
     def _gauss_newton(self, source: np.ndarray, guess: np.ndarray,
-                      prior_information: np.ndarray | None) -> Registration:
+                      prior_information: np.ndarray | None,
+                      data_weight: float = 1.0) -> Registration:
         c = self.config
         along_per_m, lateral = self._noise(source)
-        share = 1.0 / len(self._surfels)  # every grid gives each point one residual
+        share = data_weight / len(self._surfels)  # every grid gives each point one residual
         T = guess.copy()
         info = np.zeros((6, 6))
         inliers = 0
@@ -553,7 +557,7 @@ class KissIcpOdometry:
                 Jw = J * w[:, None]
                 H += Jw.T @ J
                 g += Jw.T @ r
-                close[ok] += share * (np.abs(z) < 2.0)
+                close[ok] += (np.abs(z) < 2.0) / len(self._surfels)
             info = H.copy()
             inliers = int(np.sum(close >= 0.5))
             if inliers < 6:
