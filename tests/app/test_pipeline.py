@@ -95,9 +95,19 @@ def test_synthetic_every_pose_source(tmp_path, pose):
         gt = make_synthetic(SyntheticConfig(frames=6, height=188, width=621, seed=3)).gt_poses()
         assert traj["endpoint_drift_m"] == pytest.approx(np.linalg.norm(gt[-1][:3, 3]), rel=1e-6)
     else:
-        # ~0.5 m per frame over 5 steps: online odometry must stay within decimetres.
-        assert traj["ate_rmse_m"] < 0.15, traj
-        assert traj["endpoint_drift_pct"] < 5.0, traj
+        # Measured (6 frames, ~5 m, SGBM): vo ATE 0.012 m, drift 0.75 %; kiss 0.047 m, 0.95 %;
+        # vo+kiss 0.012 m, 0.75 % (VO's pose with ICP's gated correction).
+        ate_max, drift_max = {"vo": (0.03, 1.5), "kiss": (0.1, 2.0), "vo+kiss": (0.03, 1.5)}[pose]
+        assert traj["ate_rmse_m"] < ate_max, traj
+        assert traj["endpoint_drift_pct"] < drift_max, traj
+    # Which source gave each frame's pose: frames.csv and metrics.json agree.
+    column = [r["pose_source"] for r in read_csv(out / "frames.csv")]
+    counts = metrics["pose_sources"]["counts"]
+    assert metrics["pose_sources"]["per_frame"] == column and sum(counts.values()) == 6
+    if pose == "vo+kiss":
+        assert set(counts) <= {"vo", "fused", "kiss", "prior"} and counts.get("fused", 0) >= 3
+    else:
+        assert counts == {pose: 6}
 
 
 def test_file_pose_source_reproduces_the_file(tmp_path):

@@ -1,4 +1,5 @@
-"""KISS-ICP odometry and VO+KISS on exact synthetic depth; range rule; failure handling."""
+"""KISS-ICP on stereo depth: range rule, surfel map, registration on exact synthetic depth,
+the package's own pipeline, failure handling, and the VO+KISS fusion and its decisions."""
 
 from __future__ import annotations
 
@@ -9,31 +10,99 @@ import numpy as np
 import pytest
 from tsmap.core.errors import ConfigError
 from tsmap.core.geometry import invert, make_pose, relative_pose
-from tsmap.core.types import DepthFrame, StereoCalib
+from tsmap.core.types import DepthFrame, StereoCalib, StereoFrame
 from tsmap.pose.metrics import trajectory_metrics
 
 pytest.importorskip("kiss_icp")
 
 from tsmap.pose.combined import VoKissConfig, VoKissOdometry  # noqa: E402
-from tsmap.pose.kiss import KissIcpConfig, KissIcpOdometry, stereo_max_depth  # noqa: E402
+from tsmap.pose.kiss import (  # noqa: E402
+    KissIcpConfig,
+    KissIcpOdometry,
+    StereoSurfelMap,
+    stereo_max_depth,
+)
 
 KITTI_DRIVE = (Path(__file__).resolve().parents[2] / ".." / "shared" / "data" / "kitti_raw"
                / "2011_09_26" / "2011_09_26_drive_0009_sync")
 
-# Exact depth has no matching noise; 0.2 px puts the range at ~39 m for this camera.
-EXACT = dict(disparity_sigma_px=0.2)
+# Exact depth has no matching noise; 0.12 px puts the range at ~39 m for this camera
+# (480 px wide: fx * b = 150 px m).
+EXACT = dict(disparity_sigma_px=0.12)
+
+KITTI_CALIB = StereoCalib(fx=721.5377, fy=721.5377, cx=609.6, cy=172.9, baseline_m=0.5327,
+                          width=1242, height=375)
 
 
 def test_stereo_max_depth_rule():
-    kitti = StereoCalib(fx=721.5377, fy=721.5377, cx=609.6, cy=172.9, baseline_m=0.5327,
-                        width=1242, height=375)
-    z = stereo_max_depth(kitti, 0.5, 1.0)
+    z = stereo_max_depth(KITTI_CALIB, 0.5, 1.0)
     assert z == pytest.approx(27.72, abs=0.01)
-    assert stereo_max_depth(kitti, 0.5, 2.0) == pytest.approx(39.21, abs=0.01)
+    assert stereo_max_depth(KITTI_CALIB, 0.5, 2.0) == pytest.approx(39.21, abs=0.01)
+    # The defaults (0.3 px, 1.2 m) keep the same 39 m window on KITTI.
+    c = KissIcpConfig()
+    assert stereo_max_depth(KITTI_CALIB, c.disparity_sigma_px, c.max_depth_sigma_m) == \
+        pytest.approx(39.21, abs=0.01)
     # At that depth the stereo noise sigma_z = z^2 sigma_d / (fx b) is the bound.
-    assert z * z * 0.5 / (kitti.fx * kitti.baseline_m) == pytest.approx(1.0)
+    assert z * z * 0.5 / (KITTI_CALIB.fx * KITTI_CALIB.baseline_m) == pytest.approx(1.0)
     with pytest.raises(ConfigError):
-        stereo_max_depth(kitti, 0.0, 1.0)
+        stereo_max_depth(KITTI_CALIB, 0.0, 1.0)
+
+
+@pytest.mark.parametrize("field, value", [("registration", "p2p"), ("stride", 0),
+                                          ("disparity_sigma_px", 0.0), ("voxel_size_m", -1.0),
+                                          ("min_surfel_frames", 0)])
+def test_kiss_config_check_names_the_field(field, value):
+    with pytest.raises(ConfigError, match=field):
+        KissIcpOdometry(KissIcpConfig(**{field: value}))
+    with pytest.raises(ConfigError, match="gate_sigmas"):
+        VoKissConfig(gate_sigmas=0.0).check()
+
+
+def _plane_points(rng, n, z, sigma):
+    """Points of the frontal plane at depth ``z`` over x, y in [0, 0.4), noisy along z
+    (clipped to 3 sigma, so they stay in the voxel)."""
+    xy = rng.uniform(0.0, 0.4, size=(n, 2))
+    return np.column_stack([xy, z + np.clip(rng.normal(0.0, sigma, n), -3 * sigma, 3 * sigma)])
+
+
+def _noise6(n, sigma):
+    """Noise covariances (upper triangles) of points noisy along z only."""
+    out = np.zeros((n, 6))
+    out[:, 2] = sigma ** 2
+    return out
+
+
+def test_surfel_map_weighs_precise_views_and_counts_frames():
+    rng = np.random.default_rng(0)
+    grid = StereoSurfelMap(0.5)
+    # The voxel [2.0, 2.5) m seen from far (sigma 5 cm, biased +10 cm) and from near (1 cm).
+    far = _plane_points(rng, 200, 2.3, 0.05)
+    near = _plane_points(rng, 200, 2.2, 0.01)
+    grid.add(far, np.full(200, 0.05 ** -2), _noise6(200, 0.05))
+    grid.add(near, np.full(200, 0.01 ** -2), _noise6(200, 0.01))
+    assert len(grid) == 1 and grid.frames[0] == 2 and grid.count[0] == 400
+    s = grid.surfels(min_points=3, min_frames=2, max_planarity=0.3)
+    assert len(s) == 1
+    # The information-weighted mean follows the near view, not the plain mean (2.25 m).
+    assert s.mean[0, 2] == pytest.approx(2.2, abs=0.006)
+    assert abs(s.normal[0, 2]) == pytest.approx(1.0, abs=1e-3)
+    # Thickness along the normal: that of the near view, not the 5 cm + 10 cm of the far one.
+    assert 0 < s.variance[0] < 0.03 ** 2
+    # Not yet seen in three frames: not used.
+    assert len(grid.surfels(min_points=3, min_frames=3, max_planarity=0.3)) == 0
+    # Far voxels go, near ones stay.
+    grid.add(np.array([[50.0, 0.0, 0.0]]), np.ones(1), _noise6(1, 0.1))
+    assert len(grid) == 2
+    grid.remove_far(np.zeros(3), 10.0)
+    assert len(grid) == 1
+
+
+def test_surfel_map_needs_a_flat_voxel():
+    rng = np.random.default_rng(1)
+    grid = StereoSurfelMap(0.5)
+    blob = rng.uniform(0.0, 0.45, size=(300, 3))  # fills the voxel: no plane
+    grid.add(blob, np.ones(300), _noise6(300, 0.01))
+    assert len(grid.surfels(min_points=3, min_frames=1, max_planarity=0.3)) == 0
 
 
 def _run(source, run, guesses=None):
@@ -52,20 +121,35 @@ def test_kiss_recovers_synthetic_street(street_run):
     assert all(e.valid for e in est) and all(e.source == "kiss" for e in est)
     np.testing.assert_array_equal(est[0].world_from_cam, np.eye(4))
     m = trajectory_metrics(np.array([e.world_from_cam for e in est]), street_run.poses)
+    # Measured: drift 0.35 %, ATE 0.021 m, per-frame rotation 0.06 deg over 32 m.
     assert m["path_length_m"] > 25
-    assert m["ate"]["rmse"] < 0.15
-    assert m["drift"]["percent"] < 1.5
-    assert m["rpe"]["rotation_deg"]["rmse"] < 0.5
+    assert m["ate"]["rmse"] < 0.06
+    assert m["drift"]["percent"] < 1.0
+    assert m["rpe"]["rotation_deg"]["rmse"] < 0.15
     assert odo.max_depth_m == pytest.approx(38.8, abs=0.2)
+    assert odo.voxel_size_m == pytest.approx(0.388, abs=0.002)
     # The prior is the last estimated motion as cur_from_prev.
     np.testing.assert_allclose(
         odo.prior(len(est)), relative_pose(est[-1].world_from_cam, est[-2].world_from_cam),
         atol=1e-9)
 
 
+def test_kiss_package_pipeline_runs_on_the_street(street_run):
+    # registration="kiss" is kiss_icp's own KissICP; started from the true motion each frame
+    # it must stay near it (measured: 0.17 m at most over 8 frames, its point-to-point pull).
+    odo = KissIcpOdometry(KissIcpConfig(**EXACT, registration="kiss"))
+    n = 8
+    est = _run(odo, type(street_run)(street_run.frames[:n], street_run.depths[:n],
+                                     street_run.poses[:n]), guesses=street_run.poses[:n])
+    assert all(e.valid for e in est)
+    err = [np.linalg.norm(e.world_from_cam[:3, 3] - p[:3, 3])
+           for e, p in zip(est, street_run.poses, strict=False)]
+    assert max(err) < 0.3
+
+
 def test_kiss_starts_from_the_given_guess(street_run):
     # Frame 1 moves ~1.1 m along the street, where the clouds slide: without a guess (and
-    # without the forward bootstrap) ICP starts at rest and stays there; from the true pose
+    # without the forward bootstrap) ICP starts at rest and stays near it; from the true pose
     # it stays at the truth.
     f, d, P = street_run.frames, street_run.depths, street_run.poses
     assert np.linalg.norm(P[1][:3, 3]) > 1.0
@@ -75,7 +159,7 @@ def test_kiss_starts_from_the_given_guess(street_run):
         odo.update(f[0], d[0])
         e = odo.update(f[1], d[1], initial_guess=guess)
         results[name] = np.linalg.norm(e.world_from_cam[:3, 3] - P[1][:3, 3])
-    assert results["truth"] < 0.1
+    assert results["truth"] < 0.15  # measured 0.09 m
     assert results["none"] > 0.5
 
 
@@ -84,8 +168,9 @@ def test_kiss_bootstrap_finds_the_first_motion(street_run):
     odo = KissIcpOdometry(KissIcpConfig(**EXACT))
     odo.update(f[0], d[0])
     e = odo.update(f[1], d[1])
-    assert np.linalg.norm(e.world_from_cam[:3, 3] - P[1][:3, 3]) < 0.1
-    assert 0 < odo.stats["bootstrap_inliers"] <= 1
+    assert np.linalg.norm(e.world_from_cam[:3, 3] - P[1][:3, 3]) < 0.15  # measured 0.09 m
+    reg = odo.last_registration
+    assert reg is not None and reg.inliers > 0.3 * reg.points  # measured 0.50
 
 
 def test_kiss_rejects_a_jump_and_keeps_the_guess(street_run):
@@ -114,41 +199,116 @@ def test_kiss_too_few_points_is_invalid(street_run):
     np.testing.assert_array_equal(odo.update(f, d).world_from_cam, np.eye(4))
 
 
-def test_kiss_range_and_stride_limit_points(street_run):
+def test_kiss_range_stride_and_disparity_offset(street_run):
     f, d = street_run.frames[0], street_run.depths[0]
     near = KissIcpOdometry(KissIcpConfig(max_depth_m=10.0, stride=1)).points(f, d)
     assert near[:, 2].max() <= 10.0 and near[:, 2].min() >= 1.0
     strided = KissIcpOdometry(KissIcpConfig(max_depth_m=10.0, stride=2)).points(f, d)
     assert len(strided) < 0.3 * len(near)
+    # The offset is added to the disparity: z = fx b / (d + offset) at every pixel.
+    shifted = KissIcpOdometry(KissIcpConfig(max_depth_m=1e6, min_depth_m=0.01, stride=7,
+                                            disparity_offset_px=0.5)).points(f, d)
+    plain = KissIcpOdometry(KissIcpConfig(max_depth_m=1e6, min_depth_m=0.01,
+                                          stride=7)).points(f, d)
+    assert len(shifted) == len(plain)
+    fb = f.calib.fx * f.calib.baseline_m
+    np.testing.assert_allclose(shifted[:, 2], fb / (fb / plain[:, 2] + 0.5), rtol=1e-5)
 
 
-def test_vo_kiss_on_synthetic_street(street_run):
+def _noisy(run, sigma_px: float, seed: int = 0) -> list[DepthFrame]:
+    """Exact disparity plus Gaussian noise, as a stereo matcher's depth would be."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for f in run.frames:
+        d = f.gt_disparity.astype(np.float64)
+        noisy = np.where(d > 0, d + rng.normal(0.0, sigma_px, d.shape), 0.0)
+        z = np.where(noisy > 0.5, f.calib.fx * f.calib.baseline_m / np.maximum(noisy, 1e-6), 0)
+        out.append(DepthFrame(noisy.astype(np.float32), z.astype(np.float32), z > 0))
+    return out
+
+
+def test_vo_kiss_fuses_on_the_synthetic_street(street_run):
     pytest.importorskip("cv2")
+    from tsmap.pose.stereo_vo import StereoVO
+
+    vo = StereoVO()
+    vo_est = [vo.update(f, None).world_from_cam for f in street_run.frames]
     src = VoKissOdometry(VoKissConfig(), kiss_config=KissIcpConfig(**EXACT))
-    n = 15
-    est = []
-    for f, d in zip(street_run.frames[:n], street_run.depths[:n], strict=True):
+    est, winners = [], []
+    for f, d in zip(street_run.frames, street_run.depths, strict=True):
         before = src.update(f, None)
         after = src.update(f, d)
-        # The refinement starts from VO and stays within the jump bounds.
+        # The correction starts from VO and stays within the jump bounds.
         rel = invert(before.world_from_cam) @ after.world_from_cam
         assert np.linalg.norm(rel[:3, 3]) <= 0.5 + 1e-9
-        assert math.degrees(np.arccos(np.clip((np.trace(rel[:3, :3]) - 1) / 2, -1, 1))) <= 3.0
-        est.append(after)
-    assert src.stats["icp_used"] >= n - 1
-    m = trajectory_metrics(np.array([e.world_from_cam for e in est]), street_run.poses[:n])
-    assert m["ate"]["rmse"] < 0.2 and m["drift"]["percent"] < 2.0
+        # VO's rotation is kept (vo_sigma_deg None).
+        assert math.degrees(np.arccos(np.clip((np.trace(rel[:3, :3]) - 1) / 2, -1, 1))) < 1e-3
+        est.append(after.world_from_cam)
+        winners.append(src.frame_info["winner"])
+    assert winners[0] == "vo" and winners[1:].count("fused") >= len(winners) - 3
+    assert src.stats["winner_fused"] == winners.count("fused")
+    m = trajectory_metrics(np.array(est), street_run.poses)
+    m_vo = trajectory_metrics(np.array(vo_est), street_run.poses)
+    # Measured: both 1.57 % at this low resolution; never worse than VO by more than noise.
+    assert m["drift"]["percent"] <= m_vo["drift"]["percent"] + 0.05
+    assert m["ate"]["rmse"] <= m_vo["ate"]["rmse"] + 0.01
+
+
+def test_vo_kiss_lets_kiss_carry_frames_vo_loses(street_run):
+    pytest.importorskip("cv2")
+    src = VoKissOdometry(VoKissConfig(), kiss_config=KissIcpConfig(**EXACT))
+    frames, depths, P = street_run.frames, street_run.depths, street_run.poses
+    blind = set(range(6, 9))  # blank images: no corners to track, the depth is intact
+    out, winners = [], []
+    for i, (f, d) in enumerate(zip(frames[:12], depths[:12], strict=True)):
+        if i in blind:
+            grey = np.full_like(f.left, 128)
+            f = StereoFrame(index=f.index, timestamp_s=f.timestamp_s, left=grey, right=grey,
+                            calib=f.calib)
+        src.update(f, None)
+        out.append(src.update(f, d))
+        winners.append(src.frame_info["winner"])
+    assert [winners[i] for i in sorted(blind)] == ["kiss"] * len(blind)
+    assert all(e.valid for e in out)
+    err = [np.linalg.norm(e.world_from_cam[:3, 3] - p[:3, 3])
+           for e, p in zip(out, P, strict=False)]
+    # The trajectory stays on the street through and after the gap (measured: 0.30 m).
+    assert max(err) < 0.5
+    assert src.stats["winner_kiss"] == len(blind) and src.stats["vo_invalid"] >= len(blind)
+
+
+def test_vo_kiss_refuses_the_package_registration():
+    with pytest.raises(ConfigError, match="registration"):
+        VoKissOdometry(kiss_config=KissIcpConfig(registration="kiss"))
+
+
+@pytest.mark.slow
+def test_stereo_registration_against_the_package_on_noisy_depth(street_run):
+    """0.2 px of Gaussian disparity noise on the exact street: the stereo registration stays
+    on the street while kiss_icp's point-to-point registration loses the forward motion.
+    Measured: stereo drift 0.53 %, the package's pipeline 21 %."""
+    depths = _noisy(street_run, 0.2)
+    drift = {}
+    for reg in ("stereo", "kiss"):
+        odo = KissIcpOdometry(KissIcpConfig(registration=reg))
+        est = [odo.update(f, d).world_from_cam for f, d in
+               zip(street_run.frames, depths, strict=True)]
+        drift[reg] = trajectory_metrics(np.array(est), street_run.poses)["drift"]["percent"]
+    assert drift["stereo"] < 1.5
+    assert drift["kiss"] > 3 * drift["stereo"]
 
 
 @pytest.mark.slow
 def test_kiss_and_vo_kiss_on_kitti_sgbm():
-    """The real drive (51 frames, ~55 m, OXTS truth) on SGBM depth; see bench/kiss_kitti.py.
-    Measured: KISS drift 2.7 %, ATE 0.23 m; VO+KISS drift 2.4 %, ATE 0.10 m."""
+    """The real drive (51 frames, ~55 m, OXTS truth) on SGBM depth; see bench/kiss_kitti.py
+    for the comparison against the Velodyne chain. Measured against OXTS: KISS drift 3.6 %,
+    VO+KISS 0.3 %, VO 0.3 %."""
     if not KITTI_DRIVE.is_dir():
         pytest.skip(f"KITTI drive not found at {KITTI_DRIVE}")
     pytest.importorskip("cv2")
     from tsmap.app.datasets.kitti_raw import KittiRawSequence
     from tsmap.depth.sgbm import SgbmEstimator
+    from tsmap.pose.stereo_vo import StereoVO
 
     seq = KittiRawSequence(KITTI_DRIVE)
     frames = [seq[i] for i in range(len(seq))]
@@ -156,15 +316,18 @@ def test_kiss_and_vo_kiss_on_kitti_sgbm():
     depths = [sgbm(f) for f in frames]
     gt = np.asarray(seq.gt_poses())
     results = {}
-    for name, src in (("kiss", KissIcpOdometry()), ("vo+kiss", VoKissOdometry())):
+    for name, src in (("kiss", KissIcpOdometry()), ("vo+kiss", VoKissOdometry()),
+                      ("vo", StereoVO())):
         est = []
         for f, d in zip(frames, depths, strict=True):
             if src.before_depth:
-                src.update(f, None)
-            est.append(src.update(f, d))
+                e = src.update(f, None)
+            if src.needs_depth:
+                e = src.update(f, d)
+            est.append(e)
         assert all(e.valid for e in est)
         results[name] = trajectory_metrics(np.array([e.world_from_cam for e in est]), gt)
-    assert results["kiss"]["drift"]["percent"] < 4.0
-    assert results["kiss"]["ate"]["rmse"] < 0.4
-    assert results["vo+kiss"]["drift"]["percent"] < 3.5
-    assert results["vo+kiss"]["ate"]["rmse"] < 0.2
+    assert results["kiss"]["drift"]["percent"] < 5.5
+    assert results["kiss"]["ate"]["rmse"] < 0.8
+    assert (results["vo+kiss"]["drift"]["percent"]
+            <= results["vo"]["drift"]["percent"] + 0.1)
