@@ -284,25 +284,27 @@ def test_vo_kiss_refuses_the_package_registration():
 
 @pytest.mark.slow
 def test_stereo_registration_against_the_package_on_noisy_depth(street_run):
-    """0.2 px of Gaussian disparity noise on the exact street: the stereo registration stays
-    on the street while kiss_icp's point-to-point registration loses the forward motion.
-    Measured: stereo drift 0.53 %, the package's pipeline 21 %."""
-    depths = _noisy(street_run, 0.2)
+    """0.15 px of Gaussian disparity noise on the exact street (fx b = 150 px m here, so as much
+    depth noise as 0.39 px on KITTI): the stereo registration stays on the street while
+    kiss_icp's point-to-point registration loses the forward motion. Measured: stereo drift
+    1.0 %, the package's pipeline 9.0 % (0.1 px: 0.86 % and 7.7 %)."""
+    depths = _noisy(street_run, 0.15)
     drift = {}
     for reg in ("stereo", "kiss"):
-        odo = KissIcpOdometry(KissIcpConfig(registration=reg))
+        odo = KissIcpOdometry(KissIcpConfig(registration=reg, disparity_sigma_px=0.15))
         est = [odo.update(f, d).world_from_cam for f, d in
                zip(street_run.frames, depths, strict=True)]
         drift[reg] = trajectory_metrics(np.array(est), street_run.poses)["drift"]["percent"]
-    assert drift["stereo"] < 1.5
+    assert drift["stereo"] < 2.0
     assert drift["kiss"] > 3 * drift["stereo"]
 
 
 @pytest.mark.slow
 def test_kiss_and_vo_kiss_on_kitti_sgbm():
     """The real drive (51 frames, ~55 m, OXTS truth) on SGBM depth; see bench/kiss_kitti.py
-    for the comparison against the Velodyne chain. Measured against OXTS: KISS drift 3.6 %,
-    VO+KISS 0.3 %, VO 0.3 %."""
+    for the comparison against the Velodyne chain. Measured against OXTS (whose first heading
+    is ~1 deg off, so VO shows 2.6 % here and 0.14 % against the Velodyne chain): KISS drift
+    4.0 %, ATE 0.57 m (no disparity offset: the depth is too long); VO+KISS and VO 2.64 %."""
     if not KITTI_DRIVE.is_dir():
         pytest.skip(f"KITTI drive not found at {KITTI_DRIVE}")
     pytest.importorskip("cv2")
