@@ -1,23 +1,31 @@
-"""KISS-ICP on SGBM depth of a real KITTI raw drive, alone and refining StereoVO.
+"""Pose sources on SGBM depth: KITTI raw against its Velodyne ICP chain, and held-out streets.
 
-Usage: python bench/kiss_kitti.py [DRIVE_DIR] [--frames N] [--repeat R] [--sources LIST]
-                                  [--converged] [--json PATH]
+Usage: python bench/kiss_kitti.py [DRIVE_DIR] [--frames N] [--sources LIST] [--synthetic N]
+                                  [--synthetic-frames N] [--disparity-offset PX] [--json PATH]
 
-SGBM depth (tsmap.depth.sgbm, 192 disparities, block 5, 3-way, left-right check) is computed
-once for all frames; then every pose source in ``--sources`` (default ``kiss,vo+kiss``) runs
-over the same depth. Printed per source: endpoint drift (% of the OXTS path length, both
-trajectories anchored at the first frame, no alignment), the same drift after aligning the
-first 10 camera centres (OXTS's first heading is ~1 deg off the direction of travel on drive
-0009, which alone is ~1.7 % over 55 m), ATE RMSE after rigid Umeyama alignment, per-frame
-RPE, and the median time of the depth-side update (KISS-ICP) and of the image-side update
-(StereoVO), the minimum over ``--repeat`` runs per frame (a shared machine's other processes
-only ever add time). ``--converged`` adds KISS-ICP with KISS-ICP's own iteration budget.
+SGBM depth (tsmap.depth.sgbm defaults) is computed once per sequence; then every pose source
+in ``--sources`` (default ``vo,kiss,vo+kiss``; ``kiss-package`` is KISS-ICP's own pipeline,
+``registration=kiss``) runs over the same frames, interleaved: on each frame every source
+takes its turn, so the machine's load falls on all of them alike. Printed per source and
+sequence: endpoint drift (% of the path, both trajectories anchored at the first frame, no
+alignment), ATE RMSE after rigid alignment, invalid frames, and the median time per frame of
+the source's updates (wall and CPU; the first frame, which sets up the map, left out), with
+the time relative to ``vo``'s.
+
+KITTI: the reference is the chain of point-to-plane ICP between consecutive Velodyne scans
+(every 5th frame, seeded by OXTS; bench/vo_kitti.py ``lidar_icp_trajectory``): OXTS's first
+heading is ~1 deg off the drive's direction, which alone is ~1.7 % over 55 m. Drift against
+OXTS is printed beside it. ``--synthetic N``: the first N held-out streets of the trainer
+(tsmap.app.train.held_out_synthetic, full KITTI size), against their exact poses.
+``--disparity-offset PX`` gives ``kiss`` a known disparity offset (``vo+kiss`` takes VO's).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
+import sys
 import time
 from pathlib import Path
 
@@ -27,117 +35,145 @@ DEFAULT_DRIVE = (Path(__file__).resolve().parents[1] / ".." / "shared" / "data" 
                  / "2011_09_26" / "2011_09_26_drive_0009_sync")
 
 
-def start_aligned_drift(est: np.ndarray, gt: np.ndarray, frames: int = 10) -> float:
-    """Endpoint error in % of path length after rigidly aligning the first ``frames`` centres."""
-    from tsmap.core.geometry import path_length
-    from tsmap.pose.metrics import umeyama_alignment
-
-    R, t, _ = umeyama_alignment(est[:frames, :3, 3], gt[:frames, :3, 3])
-    end = R @ est[-1, :3, 3] + t
-    return float(100.0 * np.linalg.norm(end - gt[-1, :3, 3]) / path_length(gt))
-
-
-def make_source(spec: str):
+def make_source(spec: str, disparity_offset_px: float = 0.0):
     from tsmap.pose.base import PoseConfig, make_pose_source
     from tsmap.pose.kiss import KissIcpConfig
 
-    if spec == "kiss-converged":
-        # KISS-ICP's own budget: 500 iterations, one pass, 20 points per voxel.
-        cfg = KissIcpConfig(max_iterations=500, coarse_voxel_factor=None,
-                            max_points_per_voxel=20)
-        return make_pose_source("kiss", config=PoseConfig(kiss=cfg))
+    if spec == "kiss-package":
+        return make_pose_source("kiss", config=PoseConfig(kiss=KissIcpConfig(
+            registration="kiss", disparity_offset_px=disparity_offset_px)))
+    if spec == "kiss":
+        return make_pose_source("kiss", config=PoseConfig(kiss=KissIcpConfig(
+            disparity_offset_px=disparity_offset_px)))
     return make_pose_source(spec)
 
 
-def run_source(spec: str, frames, depths, repeat: int):
-    """Poses, validity, per-frame minima of (image-side ms, depth-side ms, depth-side CPU ms),
-    stats. CPU time (process_time) is what the update itself consumed, less sensitive to
-    the other processes of a shared machine than wall time."""
-    shape = (max(repeat, 1), len(frames))
-    before_ms, after_ms, after_cpu = np.full(shape, np.inf), np.full(shape, np.inf), \
-        np.full(shape, np.inf)
-    for r in range(max(repeat, 1)):
-        src = make_source(spec)
-        est, valid = [], []
-        for i, (f, d) in enumerate(zip(frames, depths, strict=True)):
+def run_interleaved(specs: list[str], frames, depths, disparity_offset_px: float = 0.0):
+    """{spec: (poses N x 4 x 4, valid N, wall ms N, cpu ms N, winners N or None)}."""
+    sources = {s: make_source(s, disparity_offset_px) for s in specs}
+    n = len(frames)
+    est = {s: [] for s in specs}
+    valid = {s: [] for s in specs}
+    wall = {s: np.zeros(n) for s in specs}
+    cpu = {s: np.zeros(n) for s in specs}
+    winners = {s: [] for s in specs}
+    for i, (f, d) in enumerate(zip(frames, depths, strict=True)):
+        for s, src in sources.items():
+            t0, c0 = time.perf_counter(), time.process_time()
             if src.before_depth:
-                t0 = time.perf_counter()
                 e = src.update(f, None)
-                before_ms[r, i] = 1000.0 * (time.perf_counter() - t0)
             if src.needs_depth:
-                t0, c0 = time.perf_counter(), time.process_time()
                 e = src.update(f, d)
-                after_ms[r, i] = 1000.0 * (time.perf_counter() - t0)
-                after_cpu[r, i] = 1000.0 * (time.process_time() - c0)
-            est.append(e.world_from_cam)
-            valid.append(e.valid)
-    return (np.stack(est), np.array(valid), before_ms.min(axis=0), after_ms.min(axis=0),
-            after_cpu.min(axis=0), src.stats)
+            wall[s][i] = 1000.0 * (time.perf_counter() - t0)
+            cpu[s][i] = 1000.0 * (time.process_time() - c0)
+            est[s].append(e.world_from_cam)
+            valid[s].append(e.valid)
+            winners[s].append(getattr(src, "frame_info", {}).get("winner", e.source))
+    return {s: (np.stack(est[s]), np.array(valid[s]), wall[s], cpu[s], winners[s])
+            for s in specs}
+
+
+def endpoint_pct(est_end: np.ndarray, ref_end: np.ndarray, length_m: float) -> float:
+    return float(100.0 * np.linalg.norm(est_end[:3, 3] - ref_end[:3, 3]) / length_m)
+
+
+def report(title: str, results: dict, scores: dict) -> list[dict]:
+    """Print one table; returns its rows."""
+    rows = []
+    base = results.get("vo")
+    base_ms = float(np.median(base[3][1:])) if base is not None else None
+    print(f"\n{title}")
+    print(f"{'source':14s} {'drift %':>8s} {'ATE m':>7s} {'inv':>4s} {'wall ms':>8s} "
+          f"{'cpu ms':>7s} {'x vo':>5s}  winners")
+    for s, (_, valid, wall, cpu, winners) in results.items():
+        drift, ate = scores[s]
+        cpu_ms = float(np.median(cpu[1:]))
+        counts = {k: winners.count(k) for k in sorted(set(winners))}
+        ratio = cpu_ms / base_ms if base_ms else float("nan")
+        print(f"{s:14s} {drift:8.3f} {ate:7.3f} {int((~valid).sum()):4d} "
+              f"{float(np.median(wall[1:])):8.1f} {cpu_ms:7.1f} {ratio:5.2f}  {counts}")
+        rows.append({"source": s, "drift_pct": drift, "ate_m": ate,
+                     "invalid": int((~valid).sum()), "wall_ms_median": float(np.median(wall[1:])),
+                     "cpu_ms_median": cpu_ms, "cpu_vs_vo": ratio, "winners": counts})
+    return rows
+
+
+def kitti(args, specs) -> dict:
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from tsmap.app.datasets.kitti_raw import KittiRawSequence
+    from tsmap.depth.sgbm import SgbmEstimator
+    from tsmap.pose.metrics import ate, endpoint_drift
+    from vo_kitti import lidar_icp_trajectory
+
+    drive = Path(args.drive)
+    seq = KittiRawSequence(drive)
+    n = len(seq) if args.frames is None else min(args.frames, len(seq))
+    gt = np.asarray(seq.gt_poses())[:n]
+    frames = [seq[i] for i in range(n)]
+    sgbm = SgbmEstimator()
+    depths = [sgbm(f) for f in frames]
+    scans = sorted(int(p.stem) for p in (drive / "velodyne_points" / "data").glob("*.bin"))
+    scans = [i for i in scans if i < n]
+    lidar = lidar_icp_trajectory(drive, gt, scans)
+    length = endpoint_drift(gt, gt)["path_length_m"]
+    results = run_interleaved(specs, frames, depths, args.disparity_offset)
+    scores, oxts = {}, {}
+    for s, (est, *_rest) in results.items():
+        scores[s] = (endpoint_pct(est[scans[-1]], lidar[-1], length),
+                     ate(est[scans], lidar)["rmse"])
+        oxts[s] = endpoint_drift(est, gt)["percent"]
+    rows = report(f"KITTI {drive.name}: {n} frames, {length:.1f} m; against the Velodyne ICP "
+                  f"chain (frames {scans[0]}..{scans[-1]}, every 5th)", results, scores)
+    for r in rows:
+        r["drift_vs_oxts_pct"] = oxts[r["source"]]
+    print("drift against OXTS: " + ", ".join(f"{s} {v:.2f} %" for s, v in oxts.items()))
+    return {"sequence": drive.name, "frames": n, "path_m": length, "rows": rows}
+
+
+def synthetic(args, specs) -> list[dict]:
+    from tsmap.app.train import held_out_synthetic
+    from tsmap.depth.sgbm import SgbmEstimator
+    from tsmap.pose.metrics import ate, endpoint_drift
+
+    sgbm = SgbmEstimator()
+    out = []
+    for k, seq in enumerate(held_out_synthetic(args.synthetic, args.synthetic_frames,
+                                               (375, 1242))):
+        frames = [seq[i] for i in range(len(seq))]
+        depths = [sgbm(f) for f in frames]
+        gt = np.asarray(seq.gt_poses())
+        results = run_interleaved(specs, frames, depths, args.disparity_offset)
+        scores = {s: (endpoint_drift(r[0], gt)["percent"], ate(r[0], gt)["rmse"])
+                  for s, r in results.items()}
+        length = endpoint_drift(gt, gt)["path_length_m"]
+        rows = report(f"held-out street {k} (seed {90_000_000 + k}): {len(frames)} frames, "
+                      f"{length:.1f} m; against the exact poses", results, scores)
+        out.append({"sequence": f"street {90_000_000 + k}", "path_m": length, "rows": rows})
+    return out
 
 
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("drive", nargs="?", default=str(DEFAULT_DRIVE))
     ap.add_argument("--frames", type=int, default=None)
-    ap.add_argument("--repeat", type=int, default=1)
-    ap.add_argument("--sources", default="kiss,vo+kiss")
-    ap.add_argument("--converged", action="store_true")
+    ap.add_argument("--sources", default="vo,kiss,vo+kiss")
+    ap.add_argument("--synthetic", type=int, default=0,
+                    help="also run the first N held-out synthetic streets")
+    ap.add_argument("--synthetic-frames", type=int, default=40)
+    ap.add_argument("--no-kitti", action="store_true")
+    ap.add_argument("--disparity-offset", type=float, default=0.0,
+                    help="disparity offset (px) given to kiss")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
-
-    from tsmap.app.datasets.kitti_raw import KittiRawSequence
-    from tsmap.depth.sgbm import SgbmEstimator
-    from tsmap.pose.metrics import trajectory_metrics
-
-    seq = KittiRawSequence(Path(args.drive))
-    n = len(seq) if args.frames is None else min(args.frames, len(seq))
-    gt = np.asarray(seq.gt_poses())[:n]
-    frames = [seq[i] for i in range(n)]
-    sgbm = SgbmEstimator()
-    t0 = time.perf_counter()
-    depths = [sgbm(f) for f in frames]
-    sgbm_ms = 1000.0 * (time.perf_counter() - t0) / n
-    density = float(np.mean([d.valid.mean() for d in depths]))
-    print(f"{n} frames {frames[0].calib.width}x{frames[0].calib.height}, OXTS path "
-          f"{trajectory_metrics(gt, gt)['path_length_m']:.1f} m; SGBM {sgbm_ms:.0f} ms/frame, "
-          f"{100 * density:.0f} % valid")
-
     specs = [s.strip() for s in args.sources.split(",") if s.strip()]
-    if args.converged:
-        specs.append("kiss-converged")
-    results = {"frames": n, "sgbm_ms_per_frame": sgbm_ms, "sgbm_valid_fraction": density,
-               "sources": {}}
-    for spec in specs:
-        est, valid, before, after, after_cpu, stats = run_source(spec, frames, depths,
-                                                                 args.repeat)
-        m = trajectory_metrics(est, gt, valid)
-        # Frame 0 sets KISS-ICP up (imports, first map) and is left out of the median.
-        after_med = float(np.median(after[1:])) if np.isfinite(after).all() else None
-        cpu_med = float(np.median(after_cpu[1:])) if np.isfinite(after_cpu).all() else None
-        before_med = float(np.median(before[1:])) if np.isfinite(before).all() else None
-        row = {
-            "drift_pct": m["drift"]["percent"],
-            "drift_start_aligned_pct": start_aligned_drift(est, gt),
-            "ate_rmse_m": m["ate"]["rmse"],
-            "rpe_trans_rmse_m": m["rpe"]["translation_m"]["rmse"],
-            "rpe_rot_rmse_deg": m["rpe"]["rotation_deg"]["rmse"],
-            "invalid": int((~valid).sum()),
-            "depth_side_ms_median": after_med,
-            "depth_side_cpu_ms_median": cpu_med,
-            "image_side_ms_median": before_med,
-            "stats": {k: v for k, v in stats.items() if isinstance(v, (int, float))},
-            "metrics": m,
-        }
-        results["sources"][spec] = row
-        times = []
-        if before_med is not None:
-            times.append(f"VO {before_med:.0f} ms")
-        if after_med is not None:
-            times.append(f"ICP {after_med:.0f} ms (CPU {cpu_med:.0f} ms)")
-        print(f"{spec:15s} drift {row['drift_pct']:.2f} % (start-aligned "
-              f"{row['drift_start_aligned_pct']:.2f} %)  ATE {row['ate_rmse_m']:.3f} m  "
-              f"RPE {row['rpe_trans_rmse_m']:.3f} m / {row['rpe_rot_rmse_deg']:.3f} deg  "
-              f"invalid {row['invalid']}  median {', '.join(times)}")
+    print(f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores; sources run "
+          "interleaved frame by frame")
+    results: dict = {"sources": specs}
+    if not args.no_kitti:
+        results["kitti"] = kitti(args, specs)
+    if args.synthetic:
+        results["synthetic"] = synthetic(args, specs)
+    print(f"load average at the end {os.getloadavg()[0]:.1f}")
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=2, allow_nan=False))
     return results
