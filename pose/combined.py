@@ -5,9 +5,9 @@ gets VO's motion) and then ``update(frame, depth)``. The second call registers t
 back-projected depth against the KISS-ICP map with VO's pose as a Gaussian prior: the result
 is the maximum a posteriori pose of the two, each weighed by its measured uncertainty. ICP's
 information is its Gauss-Newton information scaled down to its measured per-frame error; VO's
-is set by how little VO drifts (its per-frame errors cancel over its bundle adjustment
-window), loosened when VO tracks few inliers, and VO's rotation is kept. A consistency test
-then decides the frame:
+is set by how little VO drifts per metre (its per-frame errors cancel over its bundle
+adjustment window), loosened when VO tracks few inliers, and VO's rotation is kept. A
+consistency test then decides the frame:
 
 - ``fused``: the fused position lies within ``gate_sigmas`` of VO's uncertainty from VO's: both
   agree, the fused pose is kept;
@@ -41,13 +41,17 @@ WINNERS = ("vo", "fused", "kiss", "prior")
 class VoKissConfig:
     """How KISS-ICP and the visual odometry are weighed and when ICP's correction is refused."""
 
-    vo_sigma_m: float = 0.002
-    """Uncertainty (m, each axis) of VO's motion for a frame with ``vo_reference_inliers``
-    inliers, against which ICP's correction is weighed. Not VO's per-frame error (measured
-    0.003-0.019 m on the synthetic streets): VO's errors largely cancel over its bundle
-    adjustment window (drift 0.07-0.2 %), ICP's do not (0.8-1.6 %), so VO's weight reflects
-    its drift. Measured on three synthetic streets and KITTI 0009: 0.005 m made the drift
-    0.07-0.15 points worse than VO's, 0.003 m 0.003-0.065 worse."""
+    vo_sigma_per_m: float = 0.002
+    """Uncertainty of VO's position for a frame, per metre VO moved in it (at
+    ``vo_reference_inliers`` inliers), against which ICP's correction is weighed. Not VO's
+    per-frame error (measured 0.003-0.019 m on the synthetic streets): VO's errors largely
+    cancel over its bundle adjustment window (drift 0.07-0.2 %), ICP's do not (0.8-1.7 %),
+    so VO's weight reflects its drift, which grows with the distance travelled. Measured on
+    three synthetic streets and KITTI 0009 (~1 m per frame): 0.005 m made the drift 0.07-0.15
+    points worse than VO's, 0.003 m 0.003-0.065 worse, 0.002 m 0.02-0.03 (KITTI: 0.02 better).
+    A fixed 0.002 m cost the room (3 cm per frame) 0.9 points."""
+    vo_sigma_min_m: float = 0.0002
+    """Floor of VO's position uncertainty (m) for frames that barely move."""
     vo_sigma_deg: float | None = None
     """Rotation uncertainty of VO (deg); None keeps VO's rotation. Feature bearings fix the
     rotation far better than ICP on stereo points (per-frame 0.006-0.015 deg for VO on the
@@ -72,8 +76,8 @@ class VoKissConfig:
 
     def check(self) -> None:
         """ConfigError naming the field when a value cannot work."""
-        for name in ("vo_sigma_m", "icp_sigma_scale", "gate_sigmas", "max_deviation_m",
-                     "max_deviation_deg", "vo_reference_inliers"):
+        for name in ("vo_sigma_per_m", "vo_sigma_min_m", "icp_sigma_scale", "gate_sigmas",
+                     "max_deviation_m", "max_deviation_deg", "vo_reference_inliers"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"VoKissConfig.{name}={getattr(self, name)}; expected > 0")
         if self.vo_sigma_deg is not None and not self.vo_sigma_deg > 0:
@@ -130,15 +134,17 @@ class VoKissOdometry:
             self.stats["vo_invalid"] += 1
         return guess, vo_est
 
-    def _vo_information(self) -> np.ndarray:
-        """Information of VO's pose for this frame (position, rotation; world axes)."""
+    def _vo_information(self, step_m: float) -> np.ndarray:
+        """Information of VO's pose for a frame in which VO moved ``step_m`` (position,
+        rotation; world axes)."""
         c = self.config
         state = getattr(self.vo, "state", None)
         tracked = len(state.track_uv) if state is not None else 0
         scale = max(1.0, c.vo_reference_inliers / max(tracked, 1))  # variance ratio
+        sigma = max(c.vo_sigma_per_m * step_m, c.vo_sigma_min_m)
         rot = (math.radians(c.vo_sigma_deg) ** -2 / scale if c.vo_sigma_deg is not None
                else 1e12)  # None: VO's rotation stands
-        return np.diag([c.vo_sigma_m ** -2 / scale] * 3 + [rot] * 3)
+        return np.diag([sigma ** -2 / scale] * 3 + [rot] * 3)
 
     def update(self, frame: StereoFrame, depth: DepthFrame | None) -> PoseEstimate:
         """``depth`` None: VO's pose for the frame; with depth: the fused pose."""
@@ -182,7 +188,9 @@ class VoKissOdometry:
                 return reg.world_from_cam, True, {"winner": "kiss", "icp_inliers": reg.inliers}
             kiss.commit(points, start)
             return start, False, {"winner": "prior"}
-        reg = kiss.align(points, guess, prior_information=self._vo_information(),
+        vo_info = self._vo_information(float(np.linalg.norm(guess[:3, 3]
+                                                             - self._last_out[:3, 3])))
+        reg = kiss.align(points, guess, prior_information=vo_info,
                          data_weight=c.icp_sigma_scale ** -2)
         info = {"winner": "vo", "icp_inliers": reg.inliers}
         pose = guess
@@ -190,7 +198,7 @@ class VoKissOdometry:
             delta = reg.world_from_cam
             e = np.r_[delta[:3, 3] - guess[:3, 3],
                       axis_angle_from_rotation(delta[:3, :3] @ guess[:3, :3].T)]
-            sigmas = float(np.sqrt(e[:3] @ self._vo_information()[:3, :3] @ e[:3]))
+            sigmas = float(np.sqrt(e[:3] @ vo_info[:3, :3] @ e[:3]))
             info["correction_m"] = float(np.linalg.norm(e[:3]))
             info["correction_sigmas"] = sigmas
             if sigmas <= c.gate_sigmas:
