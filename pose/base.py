@@ -9,6 +9,11 @@ of the run (so the first frame is identity). The pipeline (app/pipeline.py) call
 3. ``update(frame, depth)`` when ``needs_depth`` (e.g. KISS-ICP registers the back-projected
    depth). A source with both flags (``vo+kiss``) sees both calls for the same frame.
 
+A source may also keep ``frame_info``, a dict about its last frame; its ``winner`` (for
+``vo+kiss``: ``vo``, ``fused``, ``kiss`` or ``prior``) is what the pipeline records as the
+frame's ``pose_source`` (frames.csv, metrics.json, the Rerun timeline); without it the
+estimate's ``source`` is recorded.
+
 This module is light (numpy and tsmap.core only); the sources that need kiss_icp or cv2 are
 imported inside :func:`make_pose_source`.
 """
@@ -122,7 +127,7 @@ class PoseConfig:
     kiss: KissIcpConfig | None = None
     """KissIcpConfig for ``kiss`` and the ICP half of ``vo+kiss`` (None: its defaults)."""
     combined: VoKissConfig | None = None
-    """VoKissConfig: the fallback rules of ``vo+kiss`` (None: its defaults)."""
+    """VoKissConfig: how ``vo+kiss`` weighs and gates the two (None: its defaults)."""
     file_tolerance_s: float = 0.02
     """``file:PATH`` with TUM poses: the largest timestamp gap accepted when matching frames."""
 
