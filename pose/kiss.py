@@ -12,11 +12,12 @@ on the synthetic street (exact depth plus 0.3 px of Gaussian disparity noise, 40
 - Its registration is point-to-point with one isotropic kernel: nearest neighbours inside
   clouds that are thick along the rays hold the estimate near its start, and the forward
   motion along a street, which only a few surfaces facing the camera constrain, comes out
-  13 % short (KISS-ICP's own pipeline with these clouds: 13.6 % drift).
+  13 % short (drift 13.6 %, with the package's voxel map, threshold and registration).
 - Its voxel map keeps the first points that reach a voxel. For a surface ahead these are the
   farthest, noisiest observations, and where the range window cuts them they are biased
-  towards the camera; better views as the camera approaches are dropped. A noise-free map
-  with the same noisy frames drifts 0.4 %, the noisy map 3.4 %.
+  towards the camera; better views as the camera approaches are dropped. Even with a
+  point-to-plane registration against that map, exact frames against the noisy map drift
+  3.4 %, the noisy frames against a noise-free map 0.4 %.
 
 So ``registration="stereo"`` (the default) keeps what serves from ``kiss_icp`` (its voxel
 filter for the registration points) and replaces the two parts by hand:
@@ -88,15 +89,17 @@ class KissIcpConfig:
     max_depth_sigma_m: float = 1.2
     """Largest depth noise sigma_z = z^2 sigma_d / (fx b) kept (m) for the derived range: 39 m
     on KITTI (fx 721.5 px, b 0.533 m). Shorter windows lose the structure that fixes the
-    forward motion (measured with KISS-ICP's pipeline: 0.5 m sigma, 28 m, doubled the
-    drift); the far, noisy points weigh little."""
+    forward motion (measured with point-to-point ICP on the synthetic street: 8.6 % drift at
+    20 m against 4.8 % at 39 m); the far, noisy points weigh little."""
     max_depth_cap_m: float = 80.0
     """Upper bound of the derived maximum depth (m), for very wide baselines."""
     disparity_offset_px: float = 0.0
     """Added to every disparity before back-projection. A rectified pair whose disparities are
     short by a constant (KITTI raw: ~0.45 px, which StereoVO's bundle adjustment estimates)
     makes every depth too long, more so far away, and the path too long (measured on KITTI
-    0009: 2.8 % without, against the Velodyne chain). ``vo+kiss`` passes VO's estimate."""
+    0009 against the Velodyne chain: 3.6 % drift without, 1.5 % with 0.45 px). ICP cannot
+    estimate it (tried: the estimate wandered to 0.35 px on exact depth with 0.3 px of
+    noise); ``vo+kiss`` passes VO's estimate."""
     voxel_size_m: float | None = None
     """Map voxel size (m); None: 1 % of the maximum depth (KISS-ICP's rule) clamped to
     0.2..0.5 m (0.39 m on KITTI). A surfel needs a voxel wider than the depth noise of the
@@ -104,7 +107,7 @@ class KissIcpConfig:
     normals."""
     source_voxel_factor: float = 1.0
     """Registration points: one per voxel of this multiple of the voxel size (KISS-ICP: 1.5;
-    1.0 gives the stereo registration ~1.7x more points at no loss)."""
+    1.0 gives (1.5)^3 = 3.4x more points, which the per-point weights can use)."""
     max_correspondence_voxels: float = 2.5
     """Largest distance (in voxels) from a registration point to its surfel's mean."""
     min_sigma_m: float = 0.02
@@ -132,9 +135,9 @@ class KissIcpConfig:
     """Iterations stop when the update (m and rad) is smaller than this."""
     motion_prior_m: float | None = None
     """Standard deviation (m) of a Gaussian prior of each camera position around the
-    constant-velocity guess; None: no prior. Measured: it steadies the room but costs KITTI
-    0009 1.2 points of drift (its speed changes), so it is off for ``kiss``; ``vo+kiss``
-    uses VO's measured uncertainty instead."""
+    constant-velocity guess; None: no prior. Measured with one grid: 0.01 m and 0.1 deg took
+    the room from 61 % to 22 % drift but KITTI 0009 (offset given) from 0.8 % to 1.9 % (its
+    speed changes), so it is off for ``kiss``; ``vo+kiss`` uses VO's uncertainty instead."""
     motion_prior_deg: float | None = None
     """Standard deviation (deg) of the rotation prior around the guess; None: no prior."""
     bootstrap_forward_m: tuple[float, ...] = (0.0, 0.5, 1.0, 1.5, 2.0, 2.5)
@@ -363,7 +366,6 @@ class KissIcpOdometry:
         self.last_pose = np.eye(4)
         self.last_delta = np.eye(4)  # prev_from_cur of the last frame (KISS-ICP convention)
         self.last_registration: Registration | None = None
-        self._frames = 0
         self._committed = 0  # frames added to the map
         self._surfels: list[Surfels] = []
         self.stats = new_stats()
@@ -448,7 +450,6 @@ class KissIcpOdometry:
         pts = np.ascontiguousarray(points_cam, dtype=np.float64).reshape(-1, 3)
         if self._committed == 0:
             self.stats["frames"] += 1
-            self._frames += 1
             if len(_downsample(pts, self.voxel_size_m)) < self.config.min_points:
                 self.stats["too_few_points"] += 1
                 return self._fail(guess)
@@ -491,7 +492,6 @@ class KissIcpOdometry:
         if not self.maps:
             raise RuntimeError("align() needs registration='stereo' and a first frame")
         self.stats["frames"] += 1
-        self._frames += 1
         source = _downsample(np.ascontiguousarray(points_cam, dtype=np.float64).reshape(-1, 3),
                              self.voxel_size_m * self.config.source_voxel_factor)
         self.stats["points"] += int(len(source))
@@ -630,7 +630,6 @@ class KissIcpOdometry:
                        ) -> PoseEstimate:
         kiss = self._kiss
         self.stats["frames"] += 1
-        self._frames += 1
         guess = (self.predicted_world_from_cam() if initial_guess is None
                  else np.asarray(initial_guess, dtype=np.float64).reshape(4, 4))
         pts = np.ascontiguousarray(points_cam, dtype=np.float64).reshape(-1, 3)
