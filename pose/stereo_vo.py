@@ -169,9 +169,24 @@ class Keyframe:
     """Right column of each observation, NaN without a stereo match (N)."""
 
 
+class VOStateError(RuntimeError):
+    """The VO state broke one of its invariants (a bug in StereoVO, never bad input)."""
+
+
 @dataclass
 class VOState:
-    """Everything StereoVO carries from one frame to the next."""
+    """Everything StereoVO carries from one frame to the next.
+
+    Invariants (``check_state``, run by StereoVO after every kind of update):
+    - ``track_uv`` and ``track_lm`` have one row per track; track landmark ids are unique
+      and index ``points``.
+    - ``points`` is a finite M x 3 table; landmark ids are row numbers of it, so any step
+      that compacts or replaces it remaps every id held anywhere in the state.
+    - ``keyframes`` is non-empty and at most the window long; each keyframe has one
+      ``uv``/``ur`` row per landmark id, ids unique and valid for ``points``.
+    - When the current frame is the newest keyframe, every track is one of its observations
+      at the same pixel (the tracks are what the keyframe saw, minus culled ones).
+    """
 
     index: int
     """Index of the frame whose image the tracks live in."""
@@ -193,6 +208,59 @@ class VOState:
     """Frames since the last keyframe."""
     valid_run: int = 0
     """Consecutive valid frames (the prior is trusted after two)."""
+
+
+def check_state(st: VOState, window: int) -> str:
+    """The first invariant of ``st`` that does not hold ('' when all hold; see VOState)."""
+    n_pts = len(st.points)
+    if st.points.ndim != 2 or st.points.shape[1] != 3:
+        return f"points has shape {st.points.shape}, expected M x 3"
+    if not np.all(np.isfinite(st.points)):
+        return "points holds non-finite positions"
+    problem = _check_ids(st.track_lm, n_pts, "track_lm")
+    if problem:
+        return problem
+    if st.track_uv.shape != (len(st.track_lm), 2):
+        return (f"track_uv has shape {st.track_uv.shape} for {len(st.track_lm)} track "
+                "landmarks")
+    if not st.keyframes:
+        return "no keyframe"
+    if len(st.keyframes) > max(window, 1):
+        return f"{len(st.keyframes)} keyframes in a window of {max(window, 1)}"
+    for kf in st.keyframes:
+        what = f"keyframe {kf.index} landmarks"
+        problem = _check_ids(kf.landmarks, n_pts, what)
+        if problem:
+            return problem
+        if kf.uv.shape != (len(kf.landmarks), 2) or kf.ur.shape != (len(kf.landmarks),):
+            return (f"keyframe {kf.index}: uv {kf.uv.shape} / ur {kf.ur.shape} for "
+                    f"{len(kf.landmarks)} landmarks")
+    newest = st.keyframes[-1]
+    if newest.index == st.index and len(st.track_lm):
+        order = np.argsort(newest.landmarks, kind="stable")
+        ids = newest.landmarks[order]
+        pos = np.searchsorted(ids, st.track_lm)
+        seen = pos < len(ids)
+        seen[seen] = ids[pos[seen]] == st.track_lm[seen]
+        if not np.all(seen):
+            return (f"{int((~seen).sum())} tracks are not observations of the current "
+                    f"keyframe {newest.index}")
+        if not np.allclose(newest.uv[order[pos]], st.track_uv, atol=1e-3):
+            return f"tracks disagree with the pixels of keyframe {newest.index}"
+    return ""
+
+
+def _check_ids(ids: np.ndarray, n_points: int, what: str) -> str:
+    if ids.ndim != 1 or ids.dtype.kind not in "iu":
+        return f"{what}: expected a 1-D integer array, got {ids.dtype} {ids.shape}"
+    if len(ids) == 0:
+        return ""
+    lo, hi = int(ids.min()), int(ids.max())
+    if lo < 0 or hi >= n_points:
+        return f"{what}: ids {lo}..{hi} outside the {n_points} landmarks"
+    if len(np.unique(ids)) != len(ids):
+        return f"{what}: repeated landmark ids"
+    return ""
 
 
 class StereoVO:
@@ -249,6 +317,7 @@ class StereoVO:
         if self.state is None:
             cfw = np.eye(4)
             self.state = self._new_map(frame, gl, gr, cfw, disp)
+            self._checked("initialisation", frame.index)
             self.stats["keyframes"] += 1
             valid = True
         else:
@@ -393,17 +462,18 @@ class StereoVO:
         self._tracked_frames += 1
         self.stats["mean_inliers"] = self._inlier_sum / self._tracked_frames
         self.stats["mean_tracks"] = self._track_sum / self._tracked_frames
-        uv, lm, ur = uv[inl], lm[inl], ur[inl]
-        if is_kf:
-            new = self._triangulate(nuv, nd, calib, cfw, disp)
-            cfw, uv, lm = self._add_keyframe(frame, cfw, uv, lm, ur, new)
+        # The frame is accepted: its inlier tracks become the state's tracks before anything
+        # else touches the map, so every later step sees (and remaps) the current ids.
         st.index = frame.index
         st.cam_from_world = cfw
         st.image = gl
-        st.track_uv = np.ascontiguousarray(uv, dtype=np.float32)
-        st.track_lm = lm
+        st.track_uv = np.ascontiguousarray(uv[inl], dtype=np.float32)
+        st.track_lm = lm[inl]
         st.valid_run += 1
-        return cfw, True
+        self._checked("tracking", frame.index)
+        if is_kf:
+            self._add_keyframe(frame, ur[inl], self._triangulate(nuv, nd, calib, cfw, disp))
+        return st.cam_from_world, True
 
     def _pnp(self, pts: np.ndarray, uv: np.ndarray, K: np.ndarray, pred: np.ndarray):
         """PnP-RANSAC seeded by the predicted pose: (cam_from_world or None, inlier mask)."""
@@ -461,6 +531,7 @@ class StereoVO:
             self.stats["reinitialisations"] += 1
             self.stats["keyframes"] += 1
             self.state = fresh
+            self._checked("re-initialisation", frame.index)
             action = f"re-initialised the map from this pair ({len(fresh.track_lm)} points)"
         else:
             # A blank or unusable pair: keep the old map and track the next frame from the
@@ -474,34 +545,44 @@ class StereoVO:
                     frame.index, reason, action)
         return pred
 
-    def _add_keyframe(self, frame, cfw, uv, lm, ur, new):
-        """The keyframe's observations (tracks + ``new`` landmarks), windowed BA."""
+    def _add_keyframe(self, frame: StereoFrame, track_ur: np.ndarray, new) -> None:
+        """Make the current frame a keyframe: its tracks (right columns ``track_ur``) plus
+        the ``new`` landmarks (uv, raw right column, world points), then the windowed BA,
+        the culling of tracks the adjusted map no longer explains, and compaction.
+
+        Works on the state in place; each step leaves it satisfying ``check_state``.
+        """
         cfg = self.config
         st = self.state
         calib = frame.calib
         nuv, nur, npw = new
         new_ids = len(st.points) + np.arange(len(npw), dtype=np.int64)
-        st.points = np.concatenate([st.points, npw]) if len(npw) else st.points
-        kf = Keyframe(frame.index, cfw.copy(), np.concatenate([lm, new_ids]),
-                      np.concatenate([uv, nuv]).astype(np.float64),
-                      np.concatenate([ur, nur]))
+        if len(npw):
+            st.points = np.concatenate([st.points, npw])
+        st.track_uv = np.ascontiguousarray(np.concatenate([st.track_uv, nuv]), dtype=np.float32)
+        st.track_lm = np.concatenate([st.track_lm, new_ids])
+        kf = Keyframe(frame.index, st.cam_from_world.copy(), st.track_lm.copy(),
+                      st.track_uv.astype(np.float64), np.concatenate([track_ur, nur]))
         st.keyframes.append(kf)
         if len(st.keyframes) > max(cfg.ba_window, 1):
             st.keyframes = st.keyframes[-max(cfg.ba_window, 1):]
         self.stats["keyframes"] += 1
-        all_uv = np.concatenate([uv, nuv]).astype(np.float32)
-        all_lm = np.concatenate([lm, new_ids])
+        self._checked("new landmarks", frame.index)
         if cfg.ba_window >= 2 and len(st.keyframes) >= 2:
-            cfw = self._bundle_adjust(calib)
-            # Drop tracks the adjusted map no longer explains.
-            err = bundle.stereo_errors(cfw, st.points[all_lm], all_uv.astype(np.float64),
-                                       kf.ur - self._offset, calib.K, calib.baseline_m)
+            st.cam_from_world = self._bundle_adjust(calib)
+            self._checked("window adjustment", frame.index)
+            # Drop tracks the adjusted map no longer explains (the keyframe keeps them as
+            # observations; they only stop being tracked).
+            err = bundle.stereo_errors(st.cam_from_world, st.points[st.track_lm],
+                                       st.track_uv.astype(np.float64), kf.ur - self._offset,
+                                       calib.K, calib.baseline_m)
             keep = err < 2.0 * cfg.inlier_px
-            all_uv, all_lm = all_uv[keep], all_lm[keep]
-        st.keyframe_tracks = len(all_lm)
+            st.track_uv, st.track_lm = st.track_uv[keep], st.track_lm[keep]
+            self._checked("culling", frame.index)
+        st.keyframe_tracks = len(st.track_lm)
         st.since_keyframe = 0
         self._compact()
-        return cfw, all_uv, all_lm
+        self._checked("compaction", frame.index)
 
     def _bundle_adjust(self, calib: StereoCalib) -> np.ndarray:
         """BA over the keyframe window; returns the newest keyframe's adjusted pose."""
@@ -543,17 +624,29 @@ class StereoVO:
         return new_poses[-1]
 
     def _compact(self) -> None:
-        """Drop landmarks nothing refers to any more, so the point table stays small."""
+        """Drop the landmarks nothing refers to any more and renumber the rest.
+
+        Runs on every keyframe (a few thousand ids: microseconds), so the table stays the
+        size of the window and the renumbering is exercised all the time rather than once
+        in a long drive. Renumbering keeps the order of ids, so results do not change.
+        """
         st = self.state
-        if len(st.points) < 20000:
-            return
         used = np.unique(np.concatenate([st.track_lm] + [k.landmarks for k in st.keyframes]))
+        if len(used) == len(st.points):
+            return
         remap = np.full(len(st.points), -1, np.int64)
         remap[used] = np.arange(len(used))
         st.points = st.points[used]
         st.track_lm = remap[st.track_lm]
         for k in st.keyframes:
             k.landmarks = remap[k.landmarks]
+
+    def _checked(self, step: str, index: int) -> None:
+        """Raise VOStateError when ``step`` left the state breaking an invariant."""
+        problem = check_state(self.state, self.config.ba_window)
+        if problem:
+            raise VOStateError(f"StereoVO state broken after {step} at frame {index}: "
+                               f"{problem}")
 
 
 def _inside(uv: np.ndarray, calib: StereoCalib, margin: int) -> np.ndarray:
