@@ -258,7 +258,9 @@ def _check_ids(ids: np.ndarray, n_points: int, what: str) -> str:
     lo, hi = int(ids.min()), int(ids.max())
     if lo < 0 or hi >= n_points:
         return f"{what}: ids {lo}..{hi} outside the {n_points} landmarks"
-    if len(np.unique(ids)) != len(ids):
+    marks = np.zeros(n_points, bool)  # a table of marks: 10x cheaper than np.unique here
+    marks[ids] = True
+    if int(np.count_nonzero(marks)) != len(ids):
         return f"{what}: repeated landmark ids"
     return ""
 
@@ -284,6 +286,7 @@ class StereoVO:
         """Forget the map and motion; the next frame becomes the world origin."""
         self.state = None
         self._last: PoseEstimate | None = None
+        self._last_index: int | None = None
         self._motion.reset()
         self.stats = new_stats()
         self.stats.update({"keyframes": 0, "mean_inliers": 0.0, "mean_tracks": 0.0,
@@ -303,8 +306,10 @@ class StereoVO:
 
     def update(self, frame: StereoFrame, depth: DepthFrame | None = None) -> PoseEstimate:
         """world_from_cam of the left camera of ``frame`` (identity on the first frame)."""
-        if self.state is not None and self._last is not None and frame.index == self.state.index:
+        if self._last is not None and frame.index == self._last_index:
             # The same frame again (e.g. a second call with its DepthFrame): the pose stands.
+            # Compared with the last frame handed over, not the state's: after a failed frame
+            # that kept the old map the state still sits on the last good one.
             return self._last
         t0 = time.perf_counter()
         cfg = self.config
@@ -328,6 +333,7 @@ class StereoVO:
         self._time_sum += dt
         self.stats["time_ms_mean"] = 1000.0 * self._time_sum / self.stats["frames"]
         self._last = PoseEstimate(world_from_cam=world_from_cam, valid=valid, source=self.name)
+        self._last_index = frame.index
         return self._last
 
     # ------------------------------------------------------------------ map building
