@@ -104,6 +104,17 @@ class ConstantVelocityPrior:
         self._cur_from_prev = np.eye(4)
         self._count = 0
 
+    def snapshot(self) -> dict[str, np.ndarray]:
+        """The model as plain arrays (for a run's resume file); ``restore`` reads them back."""
+        return {"last": np.zeros((0, 4)) if self._last is None else self._last.copy(),
+                "cur_from_prev": self._cur_from_prev.copy(), "count": np.array(self._count)}
+
+    def restore(self, arrays: dict[str, np.ndarray]) -> None:
+        last = np.asarray(arrays["last"], dtype=np.float64)
+        self._last = last.reshape(4, 4).copy() if last.size else None
+        self._cur_from_prev = np.asarray(arrays["cur_from_prev"], dtype=np.float64).copy()
+        self._count = int(arrays["count"])
+
 
 def new_stats() -> dict:
     """The counters every pose source keeps (sources may add their own keys)."""

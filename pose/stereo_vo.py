@@ -20,6 +20,7 @@ Choices measured on KITTI raw 2011_09_26_drive_0009 (1242x375, one core):
 
 from __future__ import annotations
 
+import json
 import logging
 import time
 from dataclasses import dataclass, field
@@ -335,6 +336,76 @@ class StereoVO:
         self._last = PoseEstimate(world_from_cam=world_from_cam, valid=valid, source=self.name)
         self._last_index = frame.index
         return self._last
+
+    # ------------------------------------------------------------------ resume
+
+    def snapshot(self) -> dict[str, np.ndarray]:
+        """Everything the next ``update`` depends on, as plain arrays (copies).
+
+        A run folder stores it so ``tsmap run --resume`` continues with the very state an
+        uninterrupted run would have had (the poses after the resume point are identical).
+        """
+        out: dict[str, np.ndarray] = {
+            "stats": np.array(json.dumps(self.stats)),
+            "sums": np.array([self._inlier_sum, self._track_sum, self._tracked_frames,
+                              self._time_sum], dtype=np.float64),
+            "offset": np.array(self._offset),
+            "last_index": np.array(-1 if self._last_index is None else self._last_index),
+        }
+        if self._last is not None:
+            out["last_world_from_cam"] = self._last.world_from_cam.copy()
+            out["last_valid"] = np.array(self._last.valid)
+        out.update({f"motion.{k}": v for k, v in self._motion.snapshot().items()})
+        st = self.state
+        if st is None:
+            return out
+        out.update({
+            "state.ints": np.array([st.index, st.keyframe_tracks, st.since_keyframe,
+                                    st.valid_run], dtype=np.int64),
+            "state.cam_from_world": st.cam_from_world.copy(),
+            "state.image": np.asarray(st.image).copy(),
+            "state.track_uv": st.track_uv.copy(), "state.track_lm": st.track_lm.copy(),
+            "state.points": st.points.copy(),
+            "state.keyframes": np.array(len(st.keyframes)),
+        })
+        for i, kf in enumerate(st.keyframes):
+            out.update({f"kf{i}.index": np.array(kf.index),
+                        f"kf{i}.cam_from_world": kf.cam_from_world.copy(),
+                        f"kf{i}.landmarks": kf.landmarks.copy(), f"kf{i}.uv": kf.uv.copy(),
+                        f"kf{i}.ur": kf.ur.copy()})
+        return out
+
+    def restore(self, arrays: dict[str, np.ndarray]) -> None:
+        """Continue from a ``snapshot`` (of a StereoVO with the same config)."""
+        self.reset()
+        a = arrays
+        self.stats = json.loads(str(a["stats"]))
+        sums = np.asarray(a["sums"], dtype=np.float64)
+        self._inlier_sum, self._track_sum = int(sums[0]), int(sums[1])
+        self._tracked_frames, self._time_sum = int(sums[2]), float(sums[3])
+        self._offset = float(a["offset"])
+        last_index = int(a["last_index"])
+        self._last_index = None if last_index < 0 else last_index
+        if "last_world_from_cam" in a:
+            self._last = PoseEstimate(world_from_cam=np.array(a["last_world_from_cam"]),
+                                      valid=bool(a["last_valid"]), source=self.name)
+        self._motion.restore({k[len("motion."):]: v for k, v in a.items()
+                              if k.startswith("motion.")})
+        if "state.ints" not in a:
+            return
+        index, kf_tracks, since_kf, valid_run = (int(v) for v in a["state.ints"])
+        keyframes = [Keyframe(int(a[f"kf{i}.index"]), np.array(a[f"kf{i}.cam_from_world"]),
+                              np.array(a[f"kf{i}.landmarks"]), np.array(a[f"kf{i}.uv"]),
+                              np.array(a[f"kf{i}.ur"]))
+                     for i in range(int(a["state.keyframes"]))]
+        self.state = VOState(index=index, cam_from_world=np.array(a["state.cam_from_world"]),
+                             image=np.array(a["state.image"]),
+                             track_uv=np.array(a["state.track_uv"]),
+                             track_lm=np.array(a["state.track_lm"]),
+                             points=np.array(a["state.points"]), keyframes=keyframes,
+                             keyframe_tracks=kf_tracks, since_keyframe=since_kf,
+                             valid_run=valid_run)
+        self._checked("restore", index)
 
     # ------------------------------------------------------------------ map building
 

@@ -324,3 +324,25 @@ def test_kitti_full_drive_matches_velodyne_icp():
     assert 100.0 * end_err / length < 0.5
     assert _ate_rmse(est[scans], lidar) < 0.15
     assert _ate_rmse(est, gt) < 0.5
+
+
+def test_snapshot_restored_from_a_file_continues_bitwise(street, tmp_path):
+    """A resumed run's VO, restored from the arrays a run folder stores, matches the VO that
+    never stopped: same poses to the last bit, same statistics."""
+    frames, _ = street
+    whole = StereoVO()
+    ref = [whole.update(f, None).world_from_cam for f in frames]
+    first = StereoVO()
+    for f in frames[:9]:
+        first.update(f, None)
+    np.savez(tmp_path / "vo.npz", **first.snapshot())
+    with np.load(tmp_path / "vo.npz", allow_pickle=False) as z:
+        arrays = {k: z[k] for k in z.files}
+    resumed = StereoVO()
+    resumed.restore(arrays)
+    # The last frame handed over again (as a resumed pipeline's warm-up does) keeps its pose.
+    np.testing.assert_array_equal(resumed.update(frames[8], None).world_from_cam, ref[8])
+    rest = [resumed.update(f, None).world_from_cam for f in frames[9:]]
+    np.testing.assert_array_equal(np.stack(rest), np.stack(ref[9:]))
+    assert resumed.stats["keyframes"] == whole.stats["keyframes"]
+    assert resumed.stats["frames"] == whole.stats["frames"]
