@@ -208,9 +208,15 @@ def train(
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Console entry point: maps TsmapError and usage errors to one line and exit code 2."""
+    """Console entry point: one line per error, never a traceback unless --debug.
+
+    Bad input (TsmapError) and usage errors exit with 2. An internal error (a bug) exits
+    with 1: during a run, the run is saved as partial and its folder holds crash.log; any
+    other internal error's traceback goes to a crash log in the temporary folder.
+    """
     from tsmap.core import TsmapError
 
+    _state["debug"] = False
     try:
         # Without standalone mode click returns an Exit's code instead of raising it.
         result = app(args=argv, standalone_mode=False)
@@ -232,7 +238,34 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         typer.echo("tsmap: interrupted", err=True)
         return 130
+    except Exception as exc:
+        if _state["debug"]:
+            raise
+        return _internal_error(exc)
     return result if isinstance(result, int) else 0
+
+
+def _internal_error(exc: Exception) -> int:
+    """One line for a bug: what failed and where its traceback was written; exit code 1."""
+    from .runfolder import RunFailed
+
+    if isinstance(exc, RunFailed):
+        typer.echo(f"tsmap: {exc}", err=True)
+        return exc.exit_code
+    import tempfile
+    import traceback
+
+    what = f"{type(exc).__name__}: {exc}".splitlines()[0] if str(exc) else type(exc).__name__
+    try:
+        with tempfile.NamedTemporaryFile("w", prefix="tsmap-crash-", suffix=".log",
+                                         delete=False) as fh:
+            fh.write(f"command: {' '.join(sys.argv)}\n\n")
+            fh.write("".join(traceback.format_exception(exc)))
+        where = f"traceback in {fh.name}"
+    except OSError:
+        where = "rerun with --debug for the traceback"
+    typer.echo(f"tsmap: internal error ({what}); {where}", err=True)
+    return 1
 
 
 if __name__ == "__main__":

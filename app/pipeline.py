@@ -29,7 +29,16 @@ from tsmap.core.geometry import invert, path_length, relative_pose, rotation_ang
 
 from .config import AppConfig, from_dict, load_yaml
 from .io import write_json, write_png, write_text
-from .runfolder import RunManifest, is_run_dir, now_iso, prepare_run_dir, update_latest_link
+from .runfolder import (
+    CRASH_LOG,
+    RESUME_STATE,
+    RunFailed,
+    RunManifest,
+    is_run_dir,
+    now_iso,
+    prepare_run_dir,
+    update_latest_link,
+)
 
 log = logging.getLogger("tsmap.app")
 
@@ -480,17 +489,112 @@ def resume_run(run_dir: Path, viewer: str | None = None,
     run = MappingRun(cfg, run_dir, manifest, console)
     done = run.restore()
     manifest.status = "running"
-    manifest.note = f"resumed at planned frame {done}"
-    console.print(f"resuming {run_dir} after {done} of {len(manifest.frames_planned)} frames")
-    if done > 0 and run.records:
-        # Warm the pose source and the network on the last saved frame, then map its output
-        # onto the saved pose so the trajectory continues seamlessly.
+    exact = _restore_resume_state(run, done)
+    how = ("the pose source's saved state restored" if exact else
+           "the pose source re-started on the last saved frame")
+    manifest.note = f"resumed at planned frame {done} ({how})"
+    console.print(f"resuming {run_dir} after {done} of {len(manifest.frames_planned)} frames "
+                  f"({how})")
+    stateful_depth = hasattr(run.estimator, "reanchor")
+    if done > 0 and run.records and (not exact or stateful_depth):
+        # Warm the network (and a pose source without saved state) on the last saved frame;
+        # a re-started source's output is mapped onto the saved pose so the trajectory
+        # continues seamlessly. A restored source returns its saved pose for that frame.
         last = run.records[-1]
         warm = run.step(manifest.frames_planned[done - 1], fuse_allowed=False)
-        if warm is not None:
+        if warm is not None and not exact:
             run.world_from_source = last.world_from_cam @ invert(warm.world_from_cam)
-        run.prev_world_from_cam = last.world_from_cam
+        if not exact:
+            run.prev_world_from_cam = last.world_from_cam
     return _loop(run, start_at=done)
+
+
+# ------------------------------------------------------------------ resume state, crash log
+# The loop state a resume needs beyond the saved files: the pose source's own state (when it
+# can give one as arrays: StereoVO.snapshot) and the exact poses the next frame builds on.
+# Taken after every completed frame (cheap: a few hundred kB of copies), written with every
+# checkpoint and when a run stops early, so a crash mid-frame saves the state of the frame
+# before it, the one the saved poses end with.
+
+
+def _remember_resume_state(run: MappingRun) -> None:
+    arrays = {
+        "frames_done": np.array(len(run.records) + len(run.manifest.skipped)),
+        "world_from_source": run.world_from_source.copy(),
+        "prev_world_from_cam": (np.zeros((0, 4)) if run.prev_world_from_cam is None
+                                else run.prev_world_from_cam.copy()),
+        "fusion_keyframe": (np.zeros((0, 4)) if run.keyframes.last is None
+                            else np.array(run.keyframes.last, dtype=np.float64)),
+    }
+    snapshot = getattr(run.pose, "snapshot", None)
+    if callable(snapshot):
+        arrays.update({f"pose.{k}": v for k, v in snapshot().items()})
+    run.resume_arrays = arrays
+
+
+def _write_resume_state(run: MappingRun, complete: bool) -> None:
+    path = run.run_dir / RESUME_STATE
+    arrays = getattr(run, "resume_arrays", None)
+    if complete or arrays is None:
+        path.unlink(missing_ok=True)  # a complete run resumes nothing
+        return
+    from .io import write_bytes
+
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    write_bytes(path, buf.getvalue())
+
+
+def _restore_resume_state(run: MappingRun, done: int) -> bool:
+    """Restore the saved loop and pose-source state; False when there is none to restore
+    (a source without snapshots, a run saved before the file existed, or a mismatch)."""
+    path = run.run_dir / RESUME_STATE
+    restore = getattr(run.pose, "restore", None)
+    if done == 0 or not path.is_file() or not callable(restore):
+        return False
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+    except (OSError, ValueError) as exc:
+        log.warning("%s unreadable (%s); the pose source re-starts instead", path, exc)
+        return False
+    pose_arrays = {k[len("pose."):]: v for k, v in arrays.items() if k.startswith("pose.")}
+    if int(arrays.get("frames_done", -1)) != done or not pose_arrays:
+        return False
+    restore(pose_arrays)
+    run.world_from_source = np.array(arrays["world_from_source"])
+    prev = arrays["prev_world_from_cam"]
+    run.prev_world_from_cam = prev.copy() if prev.size else None
+    kf = arrays["fusion_keyframe"]
+    run.keyframes.last = kf.copy() if kf.size else None
+    return True
+
+
+def _write_crash_log(run: MappingRun, error: BaseException, position: int | None,
+                     also: BaseException | None) -> Path | None:
+    """The traceback (and what the run was doing) in <run>/crash.log; None if unwritable."""
+    import platform
+    import sys
+    import traceback
+
+    from tsmap import __version__
+
+    lines = [f"tsmap {__version__} internal error, {now_iso()}",
+             f"command: {' '.join(sys.argv)}",
+             f"python {platform.python_version()} on {platform.platform()}",
+             f"run folder: {run.run_dir}",
+             f"frame (sequence position): {position if position is not None else 'none'}",
+             f"frames saved: {run.manifest.frames_done} of {len(run.manifest.frames_planned)}",
+             "", *traceback.format_exception(error)]
+    if also is not None and also is not error:
+        lines += ["", "saving the partial run failed as well:",
+                  *traceback.format_exception(also)]
+    path = run.run_dir / CRASH_LOG
+    try:
+        write_text(path, "\n".join(line.rstrip("\n") for line in lines) + "\n")
+    except (TsmapError, OSError):
+        return None
+    return path
 
 
 def _loop(run: MappingRun, start_at: int) -> RunSummary:
@@ -515,6 +619,7 @@ def _loop(run: MappingRun, start_at: int) -> RunSummary:
                TextColumn("{task.fields[fps]:.2f} fr/s"), TimeElapsedColumn(),
                TextColumn("eta"), TimeRemainingColumn())
     t_start = time.perf_counter()
+    position: int | None = None
     try:
         with _Interrupt() as interrupt, Progress(*columns, console=console,
                                                  transient=False) as bar:
@@ -524,7 +629,8 @@ def _loop(run: MappingRun, start_at: int) -> RunSummary:
                 if interrupt.hit:
                     status = "interrupted"
                     break
-                rec = run.step(planned[k])
+                position = planned[k]
+                rec = run.step(position)
                 if rec is not None:
                     run.records.append(rec)
                 n_new += 1
@@ -537,40 +643,55 @@ def _loop(run: MappingRun, start_at: int) -> RunSummary:
                     extra = (time.perf_counter() - a) * 1e3
                     rec.timings_ms["viewer"] += extra
                     rec.timings_ms["total"] += extra
+                _remember_resume_state(run)
+                position = None  # the frame is complete: a later failure is not its own
                 if cfg.pipeline.checkpoint_every and (k + 1) % cfg.pipeline.checkpoint_every == 0:
                     run.save_progress(final=False)
+                    _write_resume_state(run, complete=False)
                 bar.update(task, advance=1, fps=n_new / (time.perf_counter() - t_start))
             if interrupt.hit and status != "interrupted":
                 status = "interrupted"
     except KeyboardInterrupt:
         status = "interrupted"
-    except TsmapError:
-        status = "failed"
-        raise
-    except Exception as exc:  # a crash mid-run still saves what was computed
+    except Exception as exc:  # a crash (or a user error) mid-run still saves what was computed
         status = "failed"
         error = exc
+    manifest.status = "complete" if status == "complete" else "partial"
+    manifest.finished = now_iso()
+    files: list[str] = []
+    save_error: BaseException | None = None
+    try:
+        files = run.save_progress(final=True)
+        _write_resume_state(run, complete=status == "complete")
+    except Exception as exc:
+        save_error = exc
     finally:
-        manifest.status = "complete" if status == "complete" else "partial"
-        manifest.finished = now_iso()
-        try:
-            files = run.save_progress(final=True)
-        finally:
-            if run.viewer is not None:
+        if run.viewer is not None:
+            try:
                 run.viewer.close()
-        if (run.run_dir / "recording.rrd").is_file():
-            files.append("recording.rrd")
-        if cfg.pipeline.save_disparity:
-            files.append("disparity/")
-        metrics = {}
-        if status == "complete":
-            metrics = _final_eval(run, console)
-        manifest.save(run.run_dir)
+            except Exception as exc:
+                save_error = save_error or exc
+    if (run.run_dir / "recording.rrd").is_file():
+        files.append("recording.rrd")
+    if cfg.pipeline.save_disparity:
+        files.append("disparity/")
+    metrics = {}
+    if status == "complete" and save_error is None:
+        metrics = _final_eval(run, console)
+    manifest.save(run.run_dir)
+    if isinstance(error, TsmapError):
+        raise error  # bad input met mid-run: one line and exit 2; the partial run is saved
+    if error is None and save_error is not None:
+        if isinstance(save_error, TsmapError):
+            raise save_error
+        error, save_error = save_error, None
+    if error is not None:
+        crash_log = _write_crash_log(run, error, position, save_error)
+        raise RunFailed(run.run_dir, position, manifest.frames_done, crash_log,
+                        error) from error
     summary = RunSummary(run_dir=run.run_dir, status=status, frames=len(run.records),
                          files=files, metrics=metrics)
     _print_summary(run, summary, time.perf_counter() - t_start, console)
-    if error is not None:
-        raise error
     return summary
 
 

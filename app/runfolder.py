@@ -19,9 +19,12 @@ from tsmap.core import OutputError
 from .io import write_json
 
 MANIFEST = "run.json"
+CRASH_LOG = "crash.log"
+RESUME_STATE = "resume_state.npz"
 RUN_FILES = (
     "config.yaml", "poses_kitti.txt", "poses_tum.txt", "cloud.ply", "mesh.ply", "tsdf.npz",
-    "timings.csv", "metrics.json", "recording.rrd", "frames.csv", "report.md",
+    "timings.csv", "metrics.json", "recording.rrd", "frames.csv", "report.md", CRASH_LOG,
+    RESUME_STATE,
 )
 
 
@@ -60,6 +63,31 @@ class RunManifest:
             return cls(**data)
         except (json.JSONDecodeError, TypeError) as exc:
             raise OutputError(f"{path}: unreadable run manifest ({exc})") from None
+
+
+class RunFailed(Exception):
+    """A run stopped by an internal error (a bug, not bad input): what was computed is saved
+    as a partial run, the traceback is in ``crash_log``, and ``--resume`` continues it.
+
+    ``str()`` is the one line the CLI prints; the original exception is ``__cause__``.
+    """
+
+    exit_code = 1
+
+    def __init__(self, run_dir: Path, position: int | None, frames_saved: int,
+                 crash_log: Path | None, cause: BaseException):
+        self.run_dir = Path(run_dir)
+        self.position = position
+        self.frames_saved = frames_saved
+        self.crash_log = crash_log
+        where = "" if position is None else f" at frame {position}"
+        what = f"{type(cause).__name__}: {cause}".splitlines()[0] if str(cause) else (
+            type(cause).__name__)
+        log = f"traceback in {crash_log}" if crash_log is not None else (
+            "the traceback could not be written (rerun with --debug to see it)")
+        super().__init__(
+            f"internal error{where} ({what}); {frames_saved} frames saved, run marked partial "
+            f"in {self.run_dir}; {log}; continue with: tsmap run --resume {self.run_dir}")
 
 
 def is_run_dir(path: Path) -> bool:
