@@ -152,6 +152,13 @@ def _demo_synthetic() -> SyntheticConfig:
     return SyntheticConfig(scene="street", frames=40, seed=0)
 
 
+def _run_tsdf() -> TsdfConfig:
+    # Runs roll by default (radius derived from the calibration): the grid stays the size of
+    # the neighbourhood and the rolled-out surface streams into the run folder, so a drive of
+    # any length maps in bounded memory and the exported map still holds the whole route.
+    return TsdfConfig(rolling_radius_m=0.0)
+
+
 @dataclass
 class SourceConfig:
     """Where the frames come from."""
@@ -239,7 +246,7 @@ class AppConfig:
     source: SourceConfig = field(default_factory=SourceConfig)
     depth: DepthConfig = field(default_factory=DepthConfig)
     pose: PoseStageConfig = field(default_factory=PoseStageConfig)
-    tsdf: TsdfConfig = field(default_factory=TsdfConfig)
+    tsdf: TsdfConfig = field(default_factory=_run_tsdf)
     viewer: ViewerConfig = field(default_factory=ViewerConfig)
     pipeline: PipelineConfig = field(default_factory=PipelineConfig)
 

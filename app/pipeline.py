@@ -157,7 +157,7 @@ class MappingRun:
     """One run: the rooms, the records so far, and the files in its folder."""
 
     def __init__(self, cfg: AppConfig, run_dir: Path, manifest: RunManifest, console):
-        from tsmap.fusion.tsdf import TsdfMap
+        from tsmap.fusion.tsdf import PARTS_DIRNAME, TsdfMap
         from tsmap.pose.base import PoseConfig, make_pose_source
 
         from .estimators import make_estimator, resolve_method
@@ -178,7 +178,8 @@ class MappingRun:
         tsdf_cfg = cfg.tsdf
         if cfg.pipeline.device != "auto" and hasattr(tsdf_cfg, "device"):
             tsdf_cfg = dataclasses.replace(tsdf_cfg, device=cfg.pipeline.device)
-        self.tsdf = TsdfMap(tsdf_cfg)
+        # Rolling mode streams the rolled-out surface into the run folder (bounded memory).
+        self.tsdf = TsdfMap(tsdf_cfg, parts_dir=run_dir / PARTS_DIRNAME)
         self.gt_poses = self.sequence.gt_poses()
         self.viewer = None
         self.records: list[FrameRecord] = []
@@ -349,29 +350,24 @@ class MappingRun:
                     if r.disparity_metrics])
 
     def _export_map(self) -> list[str]:
-        from tsmap.fusion.export import write_ply
-
-        written = []
-        cloud = self.tsdf.extract_point_cloud()
-        write_ply(self.run_dir / "cloud.ply", cloud)
-        written.append("cloud.ply")
-        mesh = self.tsdf.extract_mesh()
-        write_ply(self.run_dir / "mesh.ply", mesh)
-        written.append("mesh.ply")
-        self.map_sizes = {"cloud_points": int(len(cloud.points)),
-                          "mesh_vertices": int(len(mesh.vertices)),
-                          "mesh_triangles": int(len(mesh.triangles))}
-        if self.viewer is not None:
+        # Streamed from the rolled-out parts and the grid: the whole route, in bounded memory.
+        n_points = self.tsdf.write_point_cloud(self.run_dir / "cloud.ply")
+        n_vertices, n_triangles = self.tsdf.write_mesh(self.run_dir / "mesh.ply")
+        self.map_sizes = {"cloud_points": int(n_points), "mesh_vertices": int(n_vertices),
+                          "mesh_triangles": int(n_triangles)}
+        if self.viewer is not None and self.cfg.viewer.kind != "none":
+            cloud = self.tsdf.extract_point_cloud()
             self.viewer.log_map(cloud.points, cloud.colors, self.records[-1].index
                                 if self.records else 0)
+            mesh = self.tsdf.extract_mesh()
             self.viewer.log_mesh(mesh.vertices, mesh.triangles, mesh.colors,
                                  getattr(mesh, "normals", None))
-        return written
+        return ["cloud.ply", "mesh.ply"]
 
     # -------------------------------------------------------------------- resume
     def restore(self) -> int:
         """Load a partial run's records and TSDF; returns how many planned frames are done."""
-        from tsmap.fusion.tsdf import TsdfMap
+        from tsmap.fusion.tsdf import PARTS_DIRNAME, TsdfMap
         from tsmap.pose.trajectory import read_kitti
 
         d = self.run_dir
@@ -399,7 +395,7 @@ class MappingRun:
                 pose_valid=bool(int(row["pose_valid"])), fused=bool(int(row["fused"])),
                 timings_ms={s: float(t.get(s, 0.0)) for s in (*STAGES, "total")},
                 disparity_metrics=metrics.get(idx), rss_mib=float(row.get("rss_mib") or 0)))
-        self.tsdf = TsdfMap.load(d / "tsdf.npz")
+        self.tsdf = TsdfMap.load(d / "tsdf.npz", parts_dir=d / PARTS_DIRNAME)
         return done
 
 
@@ -676,9 +672,17 @@ def _loop(run: MappingRun, start_at: int) -> RunSummary:
     if cfg.pipeline.save_disparity:
         files.append("disparity/")
     metrics = {}
+    eval_error: BaseException | None = None
     if status == "complete" and save_error is None:
-        metrics = _final_eval(run, console)
+        try:
+            metrics = _final_eval(run, console)
+        except Exception as exc:  # a bug in the metrics: the complete map stays complete
+            eval_error = exc
     manifest.save(run.run_dir)
+    if eval_error is not None:
+        crash_log = _write_crash_log(run, eval_error, None, None)
+        raise RunFailed(run.run_dir, None, manifest.frames_done, crash_log, eval_error,
+                        evaluating=True) from eval_error
     if isinstance(error, TsmapError):
         raise error  # bad input met mid-run: one line and exit 2; the partial run is saved
     if error is None and save_error is not None:

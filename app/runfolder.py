@@ -75,16 +75,23 @@ class RunFailed(Exception):
     exit_code = 1
 
     def __init__(self, run_dir: Path, position: int | None, frames_saved: int,
-                 crash_log: Path | None, cause: BaseException):
+                 crash_log: Path | None, cause: BaseException, evaluating: bool = False):
         self.run_dir = Path(run_dir)
         self.position = position
         self.frames_saved = frames_saved
         self.crash_log = crash_log
-        where = "" if position is None else f" at frame {position}"
+        self.evaluating = evaluating
         what = f"{type(cause).__name__}: {cause}".splitlines()[0] if str(cause) else (
             type(cause).__name__)
         log = f"traceback in {crash_log}" if crash_log is not None else (
             "the traceback could not be written (rerun with --debug to see it)")
+        if evaluating:
+            # The map is complete and saved; only the metrics after it failed.
+            super().__init__(
+                f"internal error in the evaluation ({what}); the run is complete in "
+                f"{self.run_dir}; {log}; retry with: tsmap eval {self.run_dir}")
+            return
+        where = "" if position is None else f" at frame {position}"
         super().__init__(
             f"internal error{where} ({what}); {frames_saved} frames saved, run marked partial "
             f"in {self.run_dir}; {log}; continue with: tsmap run --resume {self.run_dir}")

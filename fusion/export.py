@@ -14,7 +14,7 @@ from tsmap.core import OutputError, TsmapError
 
 from .tsdf import Mesh, PointCloud, _atomic_write_bytes, _to_uint8
 
-__all__ = ["read_ply", "write_pcd", "write_ply"]
+__all__ = ["read_ply", "write_npz", "write_pcd", "write_ply", "write_ply_stream"]
 
 
 def _check_vertices(points, colors, normals, what: str):
@@ -78,6 +78,68 @@ def write_ply(path, geometry: PointCloud | Mesh) -> Path:
             fh.write(faces.tobytes())
 
     _atomic_write_bytes(path, write)
+    return path
+
+
+def write_ply_stream(path, n_vertices: int, vertices, normals: bool, n_faces: int | None = None,
+                     faces=None) -> Path:
+    """Write a PLY whose vertices (and triangles) arrive in chunks, never all in memory.
+
+    ``vertices()`` yields (points, colours, normals-or-None) chunks, ``faces()`` triangle
+    index chunks (global vertex numbers); both are called once and must yield exactly
+    ``n_vertices`` / ``n_faces`` rows. With ``normals`` every chunk must carry them. The same
+    file layout as write_ply.
+    """
+    path = Path(path)
+    names = ["x", "y", "z"] + (["nx", "ny", "nz"] if normals else []) + ["red", "green", "blue"]
+    lines = ["ply", "format binary_little_endian 1.0", "comment written by tsmap",
+             f"element vertex {int(n_vertices)}"]
+    lines += [f"property float {n}" for n in names[:-3]]
+    lines += [f"property uchar {n}" for n in names[-3:]]
+    if faces is not None:
+        lines += [f"element face {int(n_faces)}", "property list uchar int vertex_indices"]
+    lines.append("end_header")
+    head = ("\n".join(lines) + "\n").encode("ascii")
+
+    def write(fh) -> None:
+        fh.write(head)
+        written = 0
+        for P, C, N in vertices():
+            if not len(P):
+                continue
+            P, C, N = _check_vertices(P, C, N if normals else None, str(path))
+            if normals and N is None:
+                raise OutputError(f"{path}: a vertex chunk without normals")
+            rec, _ = _vertex_record(P, C, N)
+            fh.write(rec.tobytes())
+            written += len(P)
+        if written != n_vertices:
+            raise OutputError(f"{path}: {written} vertices written, {n_vertices} announced")
+        if faces is None:
+            return
+        written = 0
+        for F in faces():
+            F = np.asarray(F).reshape(-1, 3)
+            if not len(F):
+                continue
+            if F.min() < 0 or F.max() >= n_vertices:
+                raise OutputError(f"{path}: triangle indices outside [0, {n_vertices})")
+            rec = np.empty(len(F), dtype=[("n", "u1"), ("idx", "<i4", (3,))])
+            rec["n"] = 3
+            rec["idx"] = F
+            fh.write(rec.tobytes())
+            written += len(F)
+        if written != n_faces:
+            raise OutputError(f"{path}: {written} triangles written, {n_faces} announced")
+
+    _atomic_write_bytes(path, write)
+    return path
+
+
+def write_npz(path, arrays: dict[str, np.ndarray]) -> Path:
+    """Write arrays as an uncompressed .npz, atomically."""
+    path = Path(path)
+    _atomic_write_bytes(path, lambda fh: np.savez(fh, **arrays))
     return path
 
 

@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import io
 import json
+import math
+import os
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
@@ -23,7 +25,12 @@ from tsmap.core.io import atomic_write
 
 _WEIGHTINGS = ("uniform", "stereo")
 _DEVICES = ("auto", "cpu", "cuda")
-_FORMAT_VERSION = 1
+_FORMAT_VERSION = 2
+# Rolled-out surface gathers in memory up to this many bytes before it is written as one
+# part file (a few dozen frames of a street drive; fewer, larger files).
+_PART_BYTES = 16 << 20
+PARTS_DIRNAME = "map_parts"
+"""The folder next to tsdf.npz that a streaming map writes its rolled-out surface to."""
 
 
 @dataclass
@@ -66,9 +73,14 @@ class TsdfConfig:
     with sigma_z under stereo_full_weight_sigma_voxels counts 1): surfaces seen only from far
     away, where stereo depth is poor, stay out of the cloud/mesh until seen often enough."""
     rolling_radius_m: float | None = None
-    """Rolling mode: after each frame, blocks farther than this from the camera are extracted
-    into the kept cloud/mesh and dropped from the grid, so the grid's memory stays bounded.
-    Should exceed depth_max so blocks still in view are not dropped."""
+    """Rolling mode: after each frame, blocks farther than this (m) from the camera are
+    extracted into the kept cloud/mesh and dropped from the grid, so the grid's memory stays
+    bounded however long the drive. 0: derived from the first frame's calibration as the
+    farthest a fused voxel can lie (depth_max along the image corner's ray, plus the
+    truncation band and half a block), so nothing in view is ever dropped. None: off (the
+    whole map stays in the grid). A fixed radius below that reach drops blocks still in view
+    and splits their surface. A place revisited after it rolled out is fused anew, not into
+    the old surface."""
 
     def validate(self) -> None:
         """Raise ConfigError naming the first invalid field."""
@@ -99,8 +111,9 @@ class TsdfConfig:
             raise bad("min_weight", "zero or positive")
         if not self.stereo_min_weight >= 0:
             raise bad("stereo_min_weight", "zero or positive")
-        if self.rolling_radius_m is not None and not self.rolling_radius_m > 0:
-            raise bad("rolling_radius_m", "a positive number of metres or None")
+        if self.rolling_radius_m is not None and not self.rolling_radius_m >= 0:
+            raise bad("rolling_radius_m", "a positive number of metres, 0 (derived from the "
+                      "calibration) or None (off)")
 
 
 @dataclass
@@ -207,7 +220,10 @@ def _atomic_write_bytes(path: Path, write) -> None:
 class TsdfMap:
     """A truncated signed distance map fused from depth images and camera poses."""
 
-    def __init__(self, config: TsdfConfig | None = None):
+    def __init__(self, config: TsdfConfig | None = None, parts_dir: Path | None = None):
+        """``parts_dir``: in rolling mode, stream the rolled-out surface to part files there
+        (created on first use) instead of keeping it in memory; export then reads it back
+        piece by piece, so memory stays bounded for a drive of any length."""
         self.config = config if config is not None else TsdfConfig()
         self.config.validate()
         self._device = _resolve_device(self.config.device)
@@ -216,9 +232,11 @@ class TsdfMap:
         self._tensor_update = False
         self._vbg = self._new_grid(self.config.initial_block_count)
         self._num_integrated = 0
-        # Rolling mode: surface pieces of the blocks dropped so far.
-        self._kept_points: list[PointCloud] = []
-        self._kept_meshes: list[Mesh] = []
+        # Rolling mode: the surface of the blocks dropped so far, and the seam vertices it
+        # shares with blocks still in the grid (see _write_out).
+        self._surface = _Surface(None if parts_dir is None else Path(parts_dir))
+        self._seam = _Seam()
+        self._radius: float | None = None
 
     # ---------------------------------------------------------------- properties
 
@@ -239,16 +257,22 @@ class TsdfMap:
 
     @property
     def memory_bytes(self) -> int:
-        """Bytes held: the grid's value buffers at their current capacity plus kept pieces."""
+        """Bytes held: the grid's value buffers at their current capacity, the rolled-out
+        surface still in memory and the seam table (not the part files on disk)."""
         r3 = self.config.block_resolution ** 3
         channels = sum(3 if a == "color" else 1 for a in self._attrs)
         grid = int(self._vbg.hashmap().capacity()) * (r3 * channels * 4 + 3 * 4)
-        kept = sum(p.points.nbytes + p.colors.nbytes + (p.normals.nbytes if p.normals is not None
-                                                          else 0) for p in self._kept_points)
-        kept += sum(m.vertices.nbytes + m.triangles.nbytes + m.colors.nbytes
-                    + (m.normals.nbytes if m.normals is not None else 0)
-                    for m in self._kept_meshes)
-        return grid + kept
+        return grid + self._surface.memory_bytes + self._seam.memory_bytes
+
+    @property
+    def rolling_radius_m(self) -> float | None:
+        """The rolling radius in use (None: off, or derived and no frame integrated yet)."""
+        return self._radius
+
+    @property
+    def parts_dir(self) -> Path | None:
+        """Where the rolled-out surface streams to (None: kept in memory)."""
+        return self._surface.folder
 
     # ---------------------------------------------------------------- grid plumbing
 
@@ -335,7 +359,7 @@ class TsdfMap:
         dimg = o3d.t.geometry.Image(o3c.Tensor(depth, device=self._device))
         self._num_integrated += 1
         if not ok.any():
-            self._roll(T)
+            self._roll(T, calib)
             return
         blocks = self._vbg.compute_unique_block_coordinates(
             dimg, K, E, 1.0, float(cfg.depth_max), float(cfg.trunc_voxels))
@@ -358,7 +382,7 @@ class TsdfMap:
                                 float(cfg.trunc_voxels))
         else:
             self._integrate_weighted(blocks, depth, color, calib, cam_from_world, weight)
-        self._roll(T)
+        self._roll(T, calib)
 
     def _threshold(self) -> float:
         cfg = self.config
@@ -474,8 +498,27 @@ class TsdfMap:
 
     # ---------------------------------------------------------------- rolling mode
 
-    def _roll(self, world_from_cam: np.ndarray) -> None:
-        radius = self.config.rolling_radius_m
+    def _resolve_radius(self, calib: StereoCalib) -> float | None:
+        cfg = self.config
+        if cfg.rolling_radius_m is None:
+            return None
+        if cfg.rolling_radius_m > 0:
+            return float(cfg.rolling_radius_m)
+        # The farthest voxel a frame can update: depth_max along the ray through the outer
+        # edge of the image corner farthest from the principal point, plus the truncation
+        # band; a block's centre lies within half its diagonal of each of its voxels (one
+        # voxel more for rounding).
+        du = (max(calib.cx, calib.width - 1 - calib.cx) + 0.5) / calib.fx
+        dv = (max(calib.cy, calib.height - 1 - calib.cy) + 0.5) / calib.fy
+        reach = cfg.depth_max * math.sqrt(1.0 + du * du + dv * dv)
+        block = cfg.block_resolution * cfg.voxel_size
+        return (reach + cfg.trunc_voxels * cfg.voxel_size + 0.5 * math.sqrt(3.0) * block
+                + cfg.voxel_size)
+
+    def _roll(self, world_from_cam: np.ndarray, calib: StereoCalib) -> None:
+        if self._radius is None:
+            self._radius = self._resolve_radius(calib)
+        radius = self._radius
         if radius is None or self.num_blocks == 0:
             return
         keys, buf = self._keys_np()
@@ -493,6 +536,12 @@ class TsdfMap:
         neighbours, so cubes and edges straddling into a neighbour are complete; an element
         is kept when one of its voxels lies in a dropped block. Elements whose voxels are
         all in remaining blocks come out later, so nothing is lost or repeated.
+
+        Mesh vertices get global numbers as they are kept: a vertex on an edge with a voxel
+        still in the grid is remembered in the seam table, and a later piece that produces
+        the same vertex (same edge, same voxel values) uses its number, which welds the
+        seam without ever holding the whole mesh. Seam entries are retired once both voxels
+        of their edge have left the grid.
         """
         o3c = self._o3c
         r = self.config.block_resolution
@@ -515,26 +564,22 @@ class TsdfMap:
             _set_blocks(scratch, name, sbuf_np, self._values_np(name, buf[sel]))
 
         def in_drop(vox: np.ndarray) -> np.ndarray:
-            b = np.floor_divide(vox, r)
-            pk = _pack(b)
+            pk = _pack(np.floor_divide(vox, r))
             pos = np.clip(np.searchsorted(drop_set, pk), 0, drop_set.size - 1)
             return drop_set[pos] == pk
 
         vs = self.config.voxel_size
         thr = self._threshold()
         cloud = self._cloud_from(scratch.extract_point_cloud(thr))
+        kept_cloud = _empty_cloud()
         if len(cloud):
-            q = cloud.points.astype(np.float64) / vs
-            rq = np.rint(q)
-            on_grid = np.abs(q - rq) < 1e-3
-            lo = np.where(on_grid, rq, np.floor(q)).astype(np.int64)
-            hi = np.where(on_grid, rq, np.floor(q) + 1).astype(np.int64)
+            lo, hi = _edge_voxels(cloud.points, vs)
             keep = in_drop(lo) | in_drop(hi)
             if keep.any():
-                self._kept_points.append(PointCloud(
-                    cloud.points[keep], cloud.colors[keep],
-                    None if cloud.normals is None else cloud.normals[keep]))
+                kept_cloud = PointCloud(cloud.points[keep], cloud.colors[keep],
+                                        None if cloud.normals is None else cloud.normals[keep])
         mesh = self._mesh_from(scratch.extract_triangle_mesh(thr))
+        kept_mesh = _empty_mesh()
         if mesh.num_triangles:
             cen = mesh.vertices[mesh.triangles].astype(np.float64).mean(axis=1) / vs
             v0 = np.floor(cen).astype(np.int64)
@@ -543,17 +588,23 @@ class TsdfMap:
                               -1).reshape(-1, 3):
                 keep |= in_drop(v0 + c)
             if keep.any():
-                tris = mesh.triangles[keep]
-                used, inv = np.unique(tris.reshape(-1), return_inverse=True)
-                self._kept_meshes.append(Mesh(
-                    mesh.vertices[used], inv.reshape(-1, 3).astype(np.int32),
-                    mesh.colors[used], None if mesh.normals is None else mesh.normals[used]))
+                used, inv = np.unique(mesh.triangles[keep].reshape(-1), return_inverse=True)
+                verts = mesh.vertices[used]
+                ids, new = self._seam.weld(verts, self._surface.n_vertices)
+                lo, hi = _edge_voxels(verts, vs)
+                seam = new & ~(in_drop(lo) & in_drop(hi))
+                self._seam.add(verts[seam], ids[seam], _pack(np.floor_divide(lo[seam], r)),
+                               _pack(np.floor_divide(hi[seam], r)))
+                kept_mesh = Mesh(verts[new], ids[inv.reshape(-1, 3)], mesh.colors[used][new],
+                                 None if mesh.normals is None else mesh.normals[used][new])
+        self._surface.add(kept_cloud, kept_mesh)
         # Zero the freed buffers: the hash map hands them out again without clearing them.
         dbuf = buf[drop]
         for name in self._attrs:
             _set_blocks(self._vbg, name, dbuf, 0.0)
         self._vbg.hashmap().erase(o3c.Tensor(np.ascontiguousarray(drop_keys),
                                              device=self._device))
+        self._seam.retire(np.sort(packed[~drop]))
 
     # ---------------------------------------------------------------- extraction
 
@@ -561,8 +612,7 @@ class TsdfMap:
     def _cloud_from(pcd) -> PointCloud:
         pt = pcd.point
         if "positions" not in pt or pt["positions"].shape[0] == 0:
-            return PointCloud(np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint8),
-                              np.zeros((0, 3), np.float32))
+            return _empty_cloud()
         pts = pt["positions"].cpu().numpy().astype(np.float32)
         cols = _to_uint8(pt["colors"].cpu().numpy()) if "colors" in pt else np.zeros(
             (len(pts), 3), np.uint8)
@@ -573,8 +623,7 @@ class TsdfMap:
     def _mesh_from(tm) -> Mesh:
         vx = tm.vertex
         if "positions" not in vx or vx["positions"].shape[0] == 0:
-            return Mesh(np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int32),
-                        np.zeros((0, 3), np.uint8), np.zeros((0, 3), np.float32))
+            return _empty_mesh()
         verts = vx["positions"].cpu().numpy().astype(np.float32)
         tris = tm.triangle["indices"].cpu().numpy().astype(np.int32)
         cols = _to_uint8(vx["colors"].cpu().numpy()) if "colors" in vx else np.zeros(
@@ -582,83 +631,121 @@ class TsdfMap:
         nrm = vx["normals"].cpu().numpy().astype(np.float32) if "normals" in vx else None
         return Mesh(verts, tris, cols, nrm)
 
+    def _live_cloud(self) -> PointCloud:
+        if not self.num_blocks:
+            return _empty_cloud()
+        return self._cloud_from(self._vbg.extract_point_cloud(self._threshold()))
+
+    def _live_mesh(self) -> Mesh:
+        """The grid's mesh, its vertices numbered after the rolled-out ones (seams welded)."""
+        if not self.num_blocks:
+            return _empty_mesh()
+        mesh = self._mesh_from(self._vbg.extract_triangle_mesh(self._threshold()))
+        if not mesh.num_triangles:
+            return _empty_mesh()
+        ids, new = self._seam.weld(mesh.vertices, self._surface.n_vertices)
+        return Mesh(mesh.vertices[new], ids[mesh.triangles], mesh.colors[new],
+                    None if mesh.normals is None else mesh.normals[new])
+
     def extract_point_cloud(self) -> PointCloud:
         """Surface points (zero crossings) of every voxel with weight >= min_weight, including
-        the parts already rolled out of the grid."""
-        parts = list(self._kept_points)
-        if self.num_blocks:
-            parts.append(self._cloud_from(
-                self._vbg.extract_point_cloud(self._threshold())))
-        parts = [p for p in parts if len(p)]
-        if not parts:
-            return PointCloud(np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint8),
-                              np.zeros((0, 3), np.float32))
-        normals = (np.concatenate([p.normals for p in parts])
-                   if all(p.normals is not None for p in parts) else None)
-        return PointCloud(np.concatenate([p.points for p in parts]),
-                          np.concatenate([p.colors for p in parts]), normals)
+        the parts already rolled out of the grid (read back from disk when streamed)."""
+        return _concat_clouds([*self._surface.clouds(), self._live_cloud()])
 
     def extract_mesh(self) -> Mesh:
         """Marching-cubes mesh of the map (rolled-out parts included, welded at the seams)."""
-        parts = list(self._kept_meshes)
-        if self.num_blocks:
-            parts.append(self._mesh_from(
-                self._vbg.extract_triangle_mesh(self._threshold())))
-        parts = [m for m in parts if m.num_triangles]
-        if not parts:
-            return Mesh(np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int32),
-                        np.zeros((0, 3), np.uint8), np.zeros((0, 3), np.float32))
-        if len(parts) == 1:
-            return parts[0]
-        offsets = np.cumsum([0] + [m.num_vertices for m in parts[:-1]])
-        verts = np.concatenate([m.vertices for m in parts])
-        tris = np.concatenate([m.triangles + o for m, o in zip(parts, offsets, strict=True)])
-        cols = np.concatenate([m.colors for m in parts])
-        normals = (np.concatenate([m.normals for m in parts])
-                   if all(m.normals is not None for m in parts) else None)
-        # The pieces share the vertices on their seams (same edge, same voxel values): weld.
-        _, first, inv = np.unique(verts, axis=0, return_index=True, return_inverse=True)
-        inv = inv.reshape(-1)
-        return Mesh(verts[first], inv[tris].astype(np.int32), cols[first],
-                    None if normals is None else normals[first])
+        pieces = [*self._surface.meshes(), self._live_mesh()]
+        pieces = [m for m in pieces if m.num_vertices or m.num_triangles]
+        if not pieces:
+            return _empty_mesh()
+        if len(pieces) == 1:
+            return Mesh(pieces[0].vertices, pieces[0].triangles.astype(np.int32),
+                        pieces[0].colors, pieces[0].normals)
+        normals = (np.concatenate([m.normals for m in pieces])
+                   if all(m.normals is not None for m in pieces) else None)
+        # Triangles already hold global vertex numbers: the pieces' vertices in order.
+        return Mesh(np.concatenate([m.vertices for m in pieces]),
+                    np.concatenate([m.triangles for m in pieces]).astype(np.int32),
+                    np.concatenate([m.colors for m in pieces]), normals)
+
+    def write_point_cloud(self, path) -> int:
+        """Write the whole cloud as PLY, streaming rolled-out parts one at a time (bounded
+        memory for any drive length); returns the number of points."""
+        from .export import write_ply_stream
+
+        live = self._live_cloud()
+        normals = self._surface.point_normals and (not len(live) or live.normals is not None)
+        n = self._surface.n_points + len(live)
+
+        def vertices():
+            for c in self._surface.clouds():
+                yield c.points, c.colors, c.normals
+            if len(live):
+                yield live.points, live.colors, live.normals
+
+        write_ply_stream(path, n, vertices, normals=normals)
+        return n
+
+    def write_mesh(self, path) -> tuple[int, int]:
+        """Write the whole mesh as PLY, streaming rolled-out parts one at a time; returns
+        (vertices, triangles)."""
+        from .export import write_ply_stream
+
+        live = self._live_mesh()
+        normals = self._surface.vertex_normals and (not live.num_vertices
+                                                    or live.normals is not None)
+        nv = self._surface.n_vertices + live.num_vertices
+        nt = self._surface.n_triangles + live.num_triangles
+
+        def vertices():
+            for m in self._surface.meshes():
+                yield m.vertices, m.colors, m.normals
+            yield live.vertices, live.colors, live.normals
+
+        def faces():
+            for m in self._surface.meshes(vertices=False):
+                yield m.triangles
+            yield live.triangles
+
+        write_ply_stream(path, nv, vertices, normals=normals, n_faces=nt, faces=faces)
+        return nv, nt
 
     # ---------------------------------------------------------------- persistence
 
     def save(self, path) -> None:
-        """Write the map (config, blocks, attributes, rolled-out pieces) to an .npz, atomically."""
+        """Write the map (config, blocks, attributes, rolled-out surface) to an .npz,
+        atomically. A streaming map first writes its pending surface as a part file; the
+        .npz records how many parts belong to this state."""
+        path = Path(path)
+        self._surface.flush()
         keys, buf = self._keys_np()
         arrays: dict[str, np.ndarray] = {
             "format_version": np.array(_FORMAT_VERSION),
             "config_json": np.array(json.dumps(asdict(self.config))),
             "num_integrated": np.array(self._num_integrated, dtype=np.int64),
             "block_coords": keys,
+            "rolling_radius": np.array(np.nan if self._radius is None else self._radius),
         }
         for name in self._attrs:
             arrays[f"attr_{name}"] = self._values_np(name, buf)
-        if self._kept_points:
-            kp = [p for p in self._kept_points]
-            arrays["kept_points"] = np.concatenate([p.points for p in kp])
-            arrays["kept_point_colors"] = np.concatenate([p.colors for p in kp])
-            arrays["kept_point_normals"] = np.concatenate([
-                p.normals if p.normals is not None else np.zeros_like(p.points) for p in kp])
-        if self._kept_meshes:
-            km = [m for m in self._kept_meshes]
-            offsets = np.cumsum([0] + [m.num_vertices for m in km[:-1]])
-            arrays["kept_vertices"] = np.concatenate([m.vertices for m in km])
-            arrays["kept_triangles"] = np.concatenate(
-                [m.triangles + o for m, o in zip(km, offsets, strict=True)]).astype(np.int32)
-            arrays["kept_vertex_colors"] = np.concatenate([m.colors for m in km])
-            arrays["kept_vertex_normals"] = np.concatenate([
-                m.normals if m.normals is not None else np.zeros_like(m.vertices) for m in km])
+        arrays.update(self._seam.arrays())
+        folder = self._surface.folder
+        if folder is not None:
+            arrays["surface_dir"] = np.array(os.path.relpath(folder, path.parent))
+        arrays.update(self._surface.arrays())
 
         def write(fh: io.BufferedWriter) -> None:
             np.savez(fh, **arrays)
 
-        _atomic_write_bytes(Path(path), write)
+        _atomic_write_bytes(path, write)
 
     @classmethod
-    def load(cls, path, device: str | None = None) -> TsdfMap:
-        """Read a map written by save(); ``device`` overrides the stored config's device."""
+    def load(cls, path, device: str | None = None, parts_dir: Path | None = None) -> TsdfMap:
+        """Read a map written by save(); ``device`` overrides the stored config's device.
+
+        A streaming map keeps streaming to its stored part folder (relative to ``path``);
+        ``parts_dir`` makes a map saved without one stream from now on.
+        """
         path = Path(path)
         if not path.is_file():
             raise TsmapError(f"{path}: no such TSDF file (expected a tsdf.npz written by tsmap)")
@@ -670,6 +757,10 @@ class TsdfMap:
         if "config_json" not in data or "block_coords" not in data:
             raise TsmapError(f"{path}: missing config_json/block_coords; expected a tsdf.npz "
                              "written by tsmap")
+        version = int(data.get("format_version", 1))
+        if version > _FORMAT_VERSION:
+            raise TsmapError(f"{path}: TSDF format {version} is newer than this tsmap reads "
+                             f"({_FORMAT_VERSION})")
         stored = json.loads(str(data["config_json"]))
         known = {f.name for f in fields(TsdfConfig)}
         config = TsdfConfig(**{k: v for k, v in stored.items() if k in known})
@@ -678,7 +769,9 @@ class TsdfMap:
         keys = np.ascontiguousarray(data["block_coords"], dtype=np.int32).reshape(-1, 3)
         config_for_grid = TsdfConfig(**asdict(config))
         config_for_grid.initial_block_count = max(config.initial_block_count, len(keys))
-        tsdf = cls(config_for_grid)
+        folder = (path.parent / str(data["surface_dir"]) if "surface_dir" in data
+                  else parts_dir)
+        tsdf = cls(config_for_grid, parts_dir=folder)
         tsdf.config = config
         missing = [a for a in tsdf._attrs if f"attr_{a}" not in data]
         if missing:
@@ -694,13 +787,264 @@ class TsdfMap:
             for name in tsdf._attrs:
                 _set_blocks(tsdf._vbg, name, bi, data[f"attr_{name}"])
         tsdf._num_integrated = int(data.get("num_integrated", 0))
-        if "kept_points" in data:
-            tsdf._kept_points = [PointCloud(data["kept_points"].astype(np.float32),
-                                            data["kept_point_colors"].astype(np.uint8),
-                                            data["kept_point_normals"].astype(np.float32))]
-        if "kept_vertices" in data:
-            tsdf._kept_meshes = [Mesh(data["kept_vertices"].astype(np.float32),
-                                      data["kept_triangles"].astype(np.int32),
-                                      data["kept_vertex_colors"].astype(np.uint8),
-                                      data["kept_vertex_normals"].astype(np.float32))]
+        radius = float(data.get("rolling_radius", np.nan))
+        tsdf._radius = None if not math.isfinite(radius) else radius
+        if version >= 2:
+            tsdf._surface.load_arrays(data)
+            tsdf._seam.load_arrays(data)
+        else:
+            tsdf._surface.load_version1(data)
         return tsdf
+
+
+# ------------------------------------------------------------------ rolled-out surface
+
+
+def _empty_cloud() -> PointCloud:
+    return PointCloud(np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint8),
+                      np.zeros((0, 3), np.float32))
+
+
+def _empty_mesh() -> Mesh:
+    return Mesh(np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int64),
+                np.zeros((0, 3), np.uint8), np.zeros((0, 3), np.float32))
+
+
+def _concat_clouds(parts: list[PointCloud]) -> PointCloud:
+    parts = [p for p in parts if len(p)]
+    if not parts:
+        return _empty_cloud()
+    normals = (np.concatenate([p.normals for p in parts])
+               if all(p.normals is not None for p in parts) else None)
+    return PointCloud(np.concatenate([p.points for p in parts]),
+                      np.concatenate([p.colors for p in parts]), normals)
+
+
+def _edge_voxels(points: np.ndarray, voxel_size: float) -> tuple[np.ndarray, np.ndarray]:
+    """The two voxels of the grid edge each surface point lies on (equal on a grid point)."""
+    q = points.astype(np.float64) / voxel_size
+    rq = np.rint(q)
+    on_grid = np.abs(q - rq) < 1e-3
+    lo = np.where(on_grid, rq, np.floor(q)).astype(np.int64)
+    hi = np.where(on_grid, rq, np.floor(q) + 1).astype(np.int64)
+    return lo, hi
+
+
+def _in_sorted(values: np.ndarray, sorted_set: np.ndarray) -> np.ndarray:
+    if sorted_set.size == 0:
+        return np.zeros(len(values), bool)
+    pos = np.clip(np.searchsorted(sorted_set, values), 0, sorted_set.size - 1)
+    return sorted_set[pos] == values
+
+
+class _Seam:
+    """Rolled-out mesh vertices on edges with a voxel still in the grid, by exact position."""
+
+    def __init__(self) -> None:
+        self.xyz = np.zeros((0, 3), np.float32)
+        self.ids = np.zeros(0, np.int64)
+        self.blocks = np.zeros((0, 2), np.int64)
+        """Packed keys of the blocks of each edge's two voxels."""
+
+    @property
+    def memory_bytes(self) -> int:
+        return self.xyz.nbytes + self.ids.nbytes + self.blocks.nbytes
+
+    def weld(self, verts: np.ndarray, next_id: int) -> tuple[np.ndarray, np.ndarray]:
+        """(global number of each vertex, mask of the new ones): a vertex at a seam entry's
+        exact position takes its number, the others are numbered from ``next_id`` on."""
+        v = np.ascontiguousarray(verts, dtype=np.float32)
+        n, k = len(v), len(self.ids)
+        ids = np.empty(n, np.int64)
+        new = np.ones(n, bool)
+        if k and n:
+            # Exact float bits as one 12-byte key; seam entries first, so a group whose first
+            # member has an index below k contains a seam vertex.
+            both = np.concatenate([self.xyz, v]).view(np.dtype((np.void, 12))).ravel()
+            _, first, inv = np.unique(both, return_index=True, return_inverse=True)
+            grp = inv.reshape(-1)[k:]
+            hit = first[grp] < k
+            ids[hit] = self.ids[first[grp[hit]]]
+            new = ~hit
+        ids[new] = next_id + np.arange(int(new.sum()), dtype=np.int64)
+        return ids, new
+
+    def add(self, xyz: np.ndarray, ids: np.ndarray, block_a: np.ndarray,
+            block_b: np.ndarray) -> None:
+        if len(ids):
+            self.xyz = np.concatenate([self.xyz, np.asarray(xyz, np.float32)])
+            self.ids = np.concatenate([self.ids, ids])
+            self.blocks = np.concatenate([self.blocks, np.stack([block_a, block_b], 1)])
+
+    def retire(self, live_sorted: np.ndarray) -> None:
+        """Forget the entries no later piece can meet: both edge voxels have left the grid."""
+        if not len(self.ids):
+            return
+        keep = (_in_sorted(self.blocks[:, 0], live_sorted)
+                | _in_sorted(self.blocks[:, 1], live_sorted))
+        self.xyz, self.ids, self.blocks = self.xyz[keep], self.ids[keep], self.blocks[keep]
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        return {"seam_xyz": self.xyz, "seam_ids": self.ids, "seam_blocks": self.blocks}
+
+    def load_arrays(self, data: dict) -> None:
+        if "seam_ids" in data:
+            self.xyz = data["seam_xyz"].astype(np.float32).reshape(-1, 3)
+            self.ids = data["seam_ids"].astype(np.int64)
+            self.blocks = data["seam_blocks"].astype(np.int64).reshape(-1, 2)
+
+
+class _Surface:
+    """The surface rolled out of the grid, in drop order: cloud pieces, and mesh pieces whose
+    vertices are the next global vertex numbers and whose triangles hold global numbers.
+
+    Kept in memory, or, with a ``folder``, written there as part files of ~_PART_BYTES each
+    (``part_NNNNNN.npz``), so only the current part is in memory.
+    """
+
+    def __init__(self, folder: Path | None):
+        self.folder = folder
+        self.parts = 0
+        """Part files that belong to the map (later-numbered files are stale leftovers)."""
+        self.n_points = 0
+        self.n_vertices = 0
+        self.n_triangles = 0
+        self.point_normals = True
+        self.vertex_normals = True
+        self._clouds: list[PointCloud] = []
+        self._meshes: list[Mesh] = []
+        self._bytes = 0
+        self._cleaned = False
+
+    @property
+    def memory_bytes(self) -> int:
+        return self._bytes
+
+    def _part(self, i: int) -> Path:
+        return self.folder / f"part_{i:06d}.npz"
+
+    def add(self, cloud: PointCloud, mesh: Mesh) -> None:
+        if len(cloud):
+            self._clouds.append(cloud)
+            self.n_points += len(cloud)
+            self.point_normals &= cloud.normals is not None
+            self._bytes += cloud.points.nbytes * 2 + cloud.colors.nbytes
+        if mesh.num_vertices or mesh.num_triangles:
+            self._meshes.append(mesh)
+            self.n_vertices += mesh.num_vertices
+            self.n_triangles += mesh.num_triangles
+            self.vertex_normals &= mesh.normals is not None
+            self._bytes += (mesh.vertices.nbytes * 2 + mesh.colors.nbytes
+                            + mesh.triangles.nbytes)
+        if self.folder is not None and self._bytes >= _PART_BYTES:
+            self.flush()
+
+    def _pending_arrays(self) -> dict[str, np.ndarray]:
+        out: dict[str, np.ndarray] = {}
+        if self._clouds:
+            c = _concat_clouds(self._clouds)
+            out.update(kept_points=c.points, kept_point_colors=c.colors)
+            if c.normals is not None:
+                out["kept_point_normals"] = c.normals
+        if self._meshes:
+            m = self._meshes
+            out.update(kept_vertices=np.concatenate([x.vertices for x in m]),
+                       kept_vertex_colors=np.concatenate([x.colors for x in m]),
+                       kept_triangles=np.concatenate([x.triangles for x in m]).astype(np.int64))
+            if all(x.normals is not None for x in m):
+                out["kept_vertex_normals"] = np.concatenate([x.normals for x in m])
+        return out
+
+    def flush(self) -> None:
+        """Write the pending pieces as the next part file (streaming maps only)."""
+        if self.folder is None or not (self._clouds or self._meshes):
+            return
+        from .export import write_npz
+
+        self.folder.mkdir(parents=True, exist_ok=True)
+        if not self._cleaned:
+            # Parts numbered from here on belong to an older state of this folder (a run
+            # overwritten, or the part of a crash after the last save): never mix them in.
+            for f in self.folder.glob("part_*.npz"):
+                stem = f.stem[len("part_"):]
+                if stem.isdigit() and int(stem) >= self.parts:
+                    f.unlink()
+            self._cleaned = True
+        write_npz(self._part(self.parts), self._pending_arrays())
+        self.parts += 1
+        self._clouds, self._meshes, self._bytes = [], [], 0
+
+    def _load_part(self, i: int, names: tuple[str, ...]) -> dict[str, np.ndarray]:
+        path = self._part(i)
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                return {k: z[k] for k in names if k in z.files}
+        except (OSError, ValueError) as err:
+            raise TsmapError(f"{path}: part {i} of the rolled-out map is missing or "
+                             f"unreadable ({err}); the map's tsdf.npz expects "
+                             f"{self.parts} parts") from err
+
+    def clouds(self):
+        """Cloud pieces in order, one part file in memory at a time."""
+        names = ("kept_points", "kept_point_colors", "kept_point_normals")
+        for i in range(self.parts):
+            a = self._load_part(i, names)
+            if "kept_points" in a:
+                yield PointCloud(a["kept_points"], a["kept_point_colors"],
+                                 a.get("kept_point_normals"))
+        yield from self._clouds
+
+    def meshes(self, vertices: bool = True):
+        """Mesh pieces in order (``vertices=False``: triangles only, for a faces pass)."""
+        names = (("kept_vertices", "kept_vertex_colors", "kept_vertex_normals")
+                 if vertices else ()) + ("kept_triangles",)
+        for i in range(self.parts):
+            a = self._load_part(i, names)
+            if not a:
+                continue
+            v = a.get("kept_vertices", np.zeros((0, 3), np.float32))
+            yield Mesh(v, a.get("kept_triangles", np.zeros((0, 3), np.int64)),
+                       a.get("kept_vertex_colors", np.zeros((len(v), 3), np.uint8)),
+                       a.get("kept_vertex_normals"))
+        yield from self._meshes
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        out = {"surface_counts": np.array([self.parts, self.n_points, self.n_vertices,
+                                           self.n_triangles], np.int64),
+               "surface_normals": np.array([self.point_normals, self.vertex_normals])}
+        out.update(self._pending_arrays())
+        return out
+
+    def load_arrays(self, data: dict) -> None:
+        if "surface_counts" in data:
+            self.parts, self.n_points, self.n_vertices, self.n_triangles = (
+                int(v) for v in data["surface_counts"])
+            self.point_normals, self.vertex_normals = (bool(v) for v in data["surface_normals"])
+        if self.parts and self.folder is None:
+            raise TsmapError(f"map with {self.parts} rolled-out parts but no part folder")
+        if "kept_points" in data:
+            self._clouds = [PointCloud(data["kept_points"].astype(np.float32),
+                                       data["kept_point_colors"].astype(np.uint8),
+                                       data.get("kept_point_normals"))]
+        if "kept_vertices" in data:
+            self._meshes = [Mesh(data["kept_vertices"].astype(np.float32),
+                                 data["kept_triangles"].astype(np.int64),
+                                 data["kept_vertex_colors"].astype(np.uint8),
+                                 data.get("kept_vertex_normals"))]
+        self._bytes = sum(c.points.nbytes * 2 + c.colors.nbytes for c in self._clouds) + sum(
+            m.vertices.nbytes * 2 + m.colors.nbytes + m.triangles.nbytes for m in self._meshes)
+
+    def load_version1(self, data: dict) -> None:
+        """Format 1 kept its pieces unwelded (welded at extraction): weld them once here."""
+        if "kept_points" in data:
+            c = PointCloud(data["kept_points"].astype(np.float32),
+                           data["kept_point_colors"].astype(np.uint8),
+                           data["kept_point_normals"].astype(np.float32))
+            self.add(c, _empty_mesh())
+        if "kept_vertices" in data:
+            verts = data["kept_vertices"].astype(np.float32)
+            _, first, inv = np.unique(verts, axis=0, return_index=True, return_inverse=True)
+            tris = inv.reshape(-1)[data["kept_triangles"].astype(np.int64)]
+            self.add(_empty_cloud(), Mesh(verts[first], tris,
+                                          data["kept_vertex_colors"][first].astype(np.uint8),
+                                          data["kept_vertex_normals"][first].astype(np.float32)))

@@ -127,3 +127,23 @@ def test_internal_error_outside_a_run_is_one_line(capsys, monkeypatch):
     log = Path(line.rsplit("traceback in ", 1)[1])
     assert "ZeroDivisionError" in log.read_text()
     log.unlink()
+
+
+def test_internal_error_in_the_final_evaluation_keeps_the_run_complete(tmp_path, monkeypatch,
+                                                                       capsys):
+    import tsmap.app.evaluate as evaluate
+
+    def broken(*args, **kwargs):
+        raise KeyError("injected")
+
+    monkeypatch.setattr(evaluate, "evaluate_run", broken)
+    out = tmp_path / "run"
+    code = main([*_run_args(tmp_path, out), "--frames", "3"])
+    _, err = capsys.readouterr()
+    assert code == 1 and "Traceback" not in err
+    (line,) = _error_lines(err)
+    assert "internal error in the evaluation (KeyError: 'injected')" in line
+    assert f"the run is complete in {out}" in line and f"tsmap eval {out}" in line
+    assert json.loads((out / "run.json").read_text())["status"] == "complete"
+    assert "KeyError" in (out / "crash.log").read_text()
+    assert (out / "mesh.ply").is_file() and not (out / "resume_state.npz").exists()

@@ -1,0 +1,138 @@
+"""Rolling TSDF with the rolled-out surface streamed to part files: bounded memory, and the
+exported map is the map a TSDF that never dropped a block would give (corridor world)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from fusion_testlib import checker_color, corridor_world
+from tsmap.core.geometry import make_pose
+from tsmap.fusion import TsdfConfig, TsdfMap
+from tsmap.fusion import tsdf as tsdf_module
+from tsmap.fusion.export import read_ply
+
+CFG = dict(voxel_size=0.2, depth_max=8.0, initial_block_count=64)
+POSES = [make_pose(None, [0.0, 0.0, 1.0 * i]) for i in range(60)]
+
+
+def _canonical(mesh) -> np.ndarray:
+    """Triangles as sorted rows of their vertex coordinates (rotation of each triangle
+    normalised): equal for equal meshes whatever the vertex numbering."""
+    tv = mesh.vertices[mesh.triangles].reshape(-1, 3, 3).astype(np.float64)
+    keyed = tv[:, :, 0] * 1e6 + tv[:, :, 1] * 1e3 + tv[:, :, 2]
+    first = keyed.argmin(axis=1)
+    roll = (np.arange(3)[None, :] + first[:, None]) % 3
+    rows = np.take_along_axis(tv, roll[:, :, None], axis=1).reshape(-1, 9)
+    return rows[np.lexsort(rows.T[::-1])]
+
+
+def _points(cloud) -> np.ndarray:
+    return np.unique(np.round(cloud.points.astype(np.float64), 5), axis=0)
+
+
+def _fuse(tsdf: TsdfMap, calib, poses, world, peak: list | None = None) -> TsdfMap:
+    for T in poses:
+        d = world.depth(calib, T)
+        tsdf.integrate(d, checker_color(d), calib, T)
+        if peak is not None:
+            peak.append((tsdf.num_blocks, tsdf._surface.memory_bytes))
+    return tsdf
+
+
+@pytest.fixture(scope="module")
+def full_map(small_calib_module):
+    return _fuse(TsdfMap(TsdfConfig(**CFG)), small_calib_module, POSES, corridor_world())
+
+
+@pytest.fixture(scope="module")
+def small_calib_module():
+    from tsmap.core import StereoCalib
+
+    return StereoCalib(fx=180.0, fy=180.0, cx=79.5, cy=47.5, baseline_m=0.54, width=160,
+                       height=96)
+
+
+def test_derived_radius_is_the_farthest_fused_voxel(small_calib_module):
+    c = small_calib_module
+    tsdf = TsdfMap(TsdfConfig(rolling_radius_m=0.0, **CFG))
+    world = corridor_world()
+    _fuse(tsdf, c, POSES[:1], world)
+    corner = math.hypot(80.0 / 180.0, 48.0 / 180.0)  # outer edge of the corner pixel
+    expected = 8.0 * math.sqrt(1 + corner ** 2) + 6 * 0.2 + 0.5 * math.sqrt(3) * 1.6 + 0.2
+    assert tsdf.rolling_radius_m == pytest.approx(expected)
+
+
+def test_streamed_map_equals_the_full_map_in_bounded_memory(tmp_path, monkeypatch,
+                                                           small_calib_module, full_map):
+    monkeypatch.setattr(tsdf_module, "_PART_BYTES", 64 << 10)
+    peak: list = []
+    parts = tmp_path / "map_parts"
+    rolled = _fuse(TsdfMap(TsdfConfig(rolling_radius_m=0.0, **CFG), parts_dir=parts),
+                   small_calib_module, POSES, corridor_world(), peak)
+    blocks = np.array([p[0] for p in peak])
+    # The grid holds only the blocks within the radius: flat once the drive is under way.
+    assert blocks[-20:].max() < 0.5 * full_map.num_blocks
+    assert blocks[-20:].max() <= blocks[20:40].max() * 1.05
+    # The rolled-out surface went to disk, several parts; memory holds at most one part.
+    assert rolled._surface.parts >= 3
+    assert len(list(parts.glob("part_*.npz"))) == rolled._surface.parts
+    assert max(p[1] for p in peak) < 2 * (64 << 10)
+    # Nothing lost, nothing doubled, seams welded: the full map, triangle for triangle.
+    c_full, c_roll = full_map.extract_point_cloud(), rolled.extract_point_cloud()
+    assert len(c_roll) == len(c_full)
+    np.testing.assert_array_equal(_points(c_roll), _points(c_full))
+    m_full, m_roll = full_map.extract_mesh(), rolled.extract_mesh()
+    assert m_roll.num_vertices == m_full.num_vertices
+    assert m_roll.num_triangles == m_full.num_triangles
+    np.testing.assert_allclose(_canonical(m_roll), _canonical(m_full), atol=1e-5)
+    # The streaming export writes the same map.
+    assert rolled.write_point_cloud(tmp_path / "cloud.ply") == len(c_full)
+    assert rolled.write_mesh(tmp_path / "mesh.ply") == (m_full.num_vertices,
+                                                         m_full.num_triangles)
+    c_file, m_file = read_ply(tmp_path / "cloud.ply"), read_ply(tmp_path / "mesh.ply")
+    np.testing.assert_array_equal(_points(c_file), _points(c_full))
+    np.testing.assert_allclose(_canonical(m_file), _canonical(m_full), atol=1e-5)
+
+
+def test_a_radius_inside_the_view_splits_the_map(small_calib_module, full_map):
+    """The check above can fail: a radius below the reach drops blocks still being fused."""
+    rolled = _fuse(TsdfMap(TsdfConfig(rolling_radius_m=6.0, **CFG)), small_calib_module,
+                   POSES, corridor_world())
+    assert len(rolled.extract_point_cloud()) != len(full_map.extract_point_cloud())
+
+
+def test_streamed_map_resumes_from_its_checkpoint(tmp_path, monkeypatch, small_calib_module,
+                                                  full_map):
+    """A crash after a checkpoint leaves parts the checkpoint does not know: the map loaded
+    from the checkpoint ignores and replaces them, and ends as the uninterrupted map."""
+    monkeypatch.setattr(tsdf_module, "_PART_BYTES", 64 << 10)
+    world, c = corridor_world(), small_calib_module
+    run = tmp_path / "run"
+    first = _fuse(TsdfMap(TsdfConfig(rolling_radius_m=0.0, **CFG), parts_dir=run / "map_parts"),
+                  c, POSES[:30], world)
+    first.save(run / "tsdf.npz")
+    saved_parts = first._surface.parts
+    _fuse(first, c, POSES[30:50], world)  # the frames the crash loses
+    assert first._surface.parts > saved_parts
+    resumed = _fuse(TsdfMap.load(run / "tsdf.npz"), c, POSES[30:], world)
+    assert resumed.parts_dir == run / "map_parts"
+    assert resumed.rolling_radius_m == pytest.approx(first.rolling_radius_m)
+    np.testing.assert_array_equal(_points(resumed.extract_point_cloud()),
+                                  _points(full_map.extract_point_cloud()))
+    m = resumed.extract_mesh()
+    assert m.num_vertices == full_map.extract_mesh().num_vertices
+    np.testing.assert_allclose(_canonical(m), _canonical(full_map.extract_mesh()), atol=1e-5)
+    assert len(list((run / "map_parts").glob("part_*.npz"))) == resumed._surface.parts
+
+
+def test_in_memory_rolling_map_survives_save_and_load(tmp_path, small_calib_module, full_map):
+    rolled = _fuse(TsdfMap(TsdfConfig(rolling_radius_m=0.0, **CFG)), small_calib_module,
+                   POSES, corridor_world())
+    assert rolled.parts_dir is None and rolled._surface.n_points > 0
+    rolled.save(tmp_path / "tsdf.npz")
+    again = TsdfMap.load(tmp_path / "tsdf.npz")
+    np.testing.assert_array_equal(_points(again.extract_point_cloud()),
+                                  _points(full_map.extract_point_cloud()))
+    assert again.extract_mesh().num_vertices == full_map.extract_mesh().num_vertices
