@@ -405,6 +405,29 @@ def _rss_mib() -> float:
     return psutil.Process().memory_info().rss / 2**20
 
 
+def _heap_trimmer():
+    """A call that hands the heap's free pages back to the OS (glibc malloc_trim), or None.
+
+    glibc raises its mmap threshold to the size of each large block freed; later blocks that
+    size (images, depth, scratch grids, checkpoint copies) then come from the heap, whose
+    freed pages stay resident. A long run's resident memory saw-toothed by ~50 MiB that way
+    (435-502 MiB after frame 100 of a 1,000-frame 188x620 drive). Trimming after every frame
+    keeps it at the memory in use; its cost is recorded in each frame's ``write`` time.
+    """
+    import ctypes
+    import sys
+
+    if not sys.platform.startswith("linux"):
+        return None
+    try:
+        trim = ctypes.CDLL(None).malloc_trim
+    except (OSError, AttributeError):  # not glibc (musl has no malloc_trim)
+        return None
+    trim.argtypes = [ctypes.c_size_t]
+    trim.restype = ctypes.c_int
+    return lambda: trim(0)
+
+
 def _fmt(v) -> str:
     return "" if v is None else f"{float(v):.4f}"
 
@@ -616,6 +639,7 @@ def _loop(run: MappingRun, start_at: int) -> RunSummary:
                TextColumn("eta"), TimeRemainingColumn())
     t_start = time.perf_counter()
     position: int | None = None
+    trim = _heap_trimmer()
     try:
         with _Interrupt() as interrupt, Progress(*columns, console=console,
                                                  transient=False) as bar:
@@ -640,6 +664,13 @@ def _loop(run: MappingRun, start_at: int) -> RunSummary:
                     rec.timings_ms["viewer"] += extra
                     rec.timings_ms["total"] += extra
                 _remember_resume_state(run)
+                if trim is not None and rec is not None:
+                    a = time.perf_counter()
+                    trim()
+                    extra = (time.perf_counter() - a) * 1e3
+                    rec.timings_ms["write"] += extra
+                    rec.timings_ms["total"] += extra
+                    rec.rss_mib = _rss_mib()  # after the trim: the memory in use
                 position = None  # the frame is complete: a later failure is not its own
                 if cfg.pipeline.checkpoint_every and (k + 1) % cfg.pipeline.checkpoint_every == 0:
                     run.save_progress(final=False)

@@ -139,10 +139,9 @@ def _summary(out: Path, drive: Path, cfg: dict, gt: np.ndarray) -> dict | None:
     err = np.linalg.norm(est[:, :3, 3] - gt[pos, :3, 3], axis=1)
     path = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(gt[pos, :3, 3], axis=0),
                                                            axis=1))])
-    metrics = {}
-    if (run_dir / "metrics.json").is_file():
-        metrics = json.loads((run_dir / "metrics.json").read_text())
-    traj = metrics.get("trajectory") or {}
+    from tsmap.pose.metrics import trajectory_metrics
+
+    tm = trajectory_metrics(est, gt[pos])
     parts = run_dir / "map_parts"
     disk = sum(f.stat().st_size for f in parts.glob("*.npz")) if parts.is_dir() else 0
 
@@ -155,8 +154,8 @@ def _summary(out: Path, drive: Path, cfg: dict, gt: np.ndarray) -> dict | None:
         "planned": cfg["frames"], "path_m": float(path[-1]),
         "fps_median": 1000.0 / float(np.median(total)),
         "fps_mean": len(total) / (float(total.sum()) / 1000.0),
-        "drift_pct": traj.get("endpoint_drift_pct", 100.0 * err[-1] / max(path[-1], 1e-9)),
-        "ate_m": traj.get("ate_rmse_m", float("nan")),
+        "drift_pct": float(tm["drift"]["percent"]),
+        "ate_m": float(tm["ate"]["rmse"] if isinstance(tm["ate"], dict) else tm["ate"]),
         "end_error_m": float(err[-1]),
         "rss_100": at(100), "rss_500": at(500), "rss_last": float(rss[-1]),
         "growth_after_100_pct": 100.0 * (float(after.max()) / at(100) - 1.0),
