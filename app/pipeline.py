@@ -29,16 +29,7 @@ from tsmap.core.geometry import invert, path_length, relative_pose, rotation_ang
 
 from .config import AppConfig, from_dict, load_yaml
 from .io import write_json, write_png, write_text
-from .runfolder import (
-    CRASH_LOG,
-    RESUME_STATE,
-    RunFailed,
-    RunManifest,
-    is_run_dir,
-    now_iso,
-    prepare_run_dir,
-    update_latest_link,
-)
+from .runfolder import RunManifest, is_run_dir, now_iso, prepare_run_dir, update_latest_link
 
 log = logging.getLogger("tsmap.app")
 
@@ -552,6 +543,8 @@ def _remember_resume_state(run: MappingRun) -> None:
 
 
 def _write_resume_state(run: MappingRun, complete: bool) -> None:
+    from .runfolder import RESUME_STATE
+
     path = run.run_dir / RESUME_STATE
     arrays = getattr(run, "resume_arrays", None)
     if complete or arrays is None:
@@ -567,6 +560,8 @@ def _write_resume_state(run: MappingRun, complete: bool) -> None:
 def _restore_resume_state(run: MappingRun, done: int) -> bool:
     """Restore the saved loop and pose-source state; False when there is none to restore
     (a source without snapshots, a run saved before the file existed, or a mismatch)."""
+    from .runfolder import RESUME_STATE
+
     path = run.run_dir / RESUME_STATE
     restore = getattr(run.pose, "restore", None)
     if done == 0 or not path.is_file() or not callable(restore):
@@ -598,6 +593,8 @@ def _write_crash_log(run: MappingRun, error: BaseException, position: int | None
 
     from tsmap import __version__
 
+    from .runfolder import CRASH_LOG
+
     lines = [f"tsmap {__version__} internal error, {now_iso()}",
              f"command: {' '.join(sys.argv)}",
              f"python {platform.python_version()} on {platform.platform()}",
@@ -625,6 +622,8 @@ def _loop(run: MappingRun, start_at: int) -> RunSummary:
         TimeElapsedColumn,
         TimeRemainingColumn,
     )
+
+    from .runfolder import RunFailed
 
     cfg, console, manifest = run.cfg, run.console, run.manifest
     planned = manifest.frames_planned
