@@ -657,7 +657,8 @@ def _loop(run: MappingRun, start_at: int) -> RunSummary:
                 if every and rec is not None and len(run.records) % every == 0:
                     # The live map is part of the viewer's cost of this frame.
                     a = time.perf_counter()
-                    cloud = run.tsdf.extract_point_cloud()
+                    # The thinned route plus the grid: a cost that does not grow with it.
+                    cloud = run.tsdf.extract_preview_cloud()
                     run.viewer.log_map(cloud.points, cloud.colors, rec.index)
                     extra = (time.perf_counter() - a) * 1e3
                     rec.timings_ms["viewer"] += extra

@@ -30,6 +30,9 @@ _FORMAT_VERSION = 2
 # part file (a few dozen frames of a street drive; fewer, larger files).
 _PART_BYTES = 16 << 20
 PARTS_DIRNAME = "map_parts"
+# The thinned copy of the rolled-out cloud kept for live views holds at most this many
+# points (~15 MiB): every 2**k-th point of the route, k growing as the route does.
+_PREVIEW_POINTS = 1_000_000
 """The folder next to tsdf.npz that a streaming map writes its rolled-out surface to."""
 
 
@@ -652,6 +655,13 @@ class TsdfMap:
         the parts already rolled out of the grid (read back from disk when streamed)."""
         return _concat_clouds([*self._surface.clouds(), self._live_cloud()])
 
+    def extract_preview_cloud(self) -> PointCloud:
+        """The grid's cloud plus an evenly thinned copy of the rolled-out one (at most
+        _PREVIEW_POINTS points, held in memory): the whole route for a live view at a cost
+        that does not grow with it. Equal to extract_point_cloud until the route outgrows
+        the preview."""
+        return _concat_clouds([self._surface.preview(), self._live_cloud()])
+
     def extract_mesh(self) -> Mesh:
         """Marching-cubes mesh of the map (rolled-out parts included, welded at the seams)."""
         pieces = [*self._surface.meshes(), self._live_mesh()]
@@ -915,10 +925,37 @@ class _Surface:
         self._meshes: list[Mesh] = []
         self._bytes = 0
         self._cleaned = False
+        # Every _preview_stride-th rolled-out point, counted along the route; None after a
+        # load until first asked for (then rebuilt from the parts once).
+        self._preview: list[PointCloud] | None = []
+        self._preview_stride = 1
+        self._preview_seen = 0
 
     @property
     def memory_bytes(self) -> int:
-        return self._bytes
+        return self._bytes + sum(c.points.nbytes + c.colors.nbytes
+                                 for c in self._preview or [])
+
+    def _extend_preview(self, cloud: PointCloud) -> None:
+        idx = np.arange(self._preview_seen, self._preview_seen + len(cloud))
+        self._preview_seen += len(cloud)
+        keep = idx % self._preview_stride == 0
+        self._preview.append(PointCloud(cloud.points[keep], cloud.colors[keep]))
+        if sum(len(c) for c in self._preview) > _PREVIEW_POINTS:
+            # Double the stride: keep the points whose route count is a multiple of it.
+            stride = self._preview_stride * 2
+            merged = _concat_clouds(self._preview)
+            counts = np.arange(len(merged)) * self._preview_stride  # one per kept count
+            sel = counts % stride == 0
+            self._preview = [PointCloud(merged.points[sel], merged.colors[sel])]
+            self._preview_stride = stride
+
+    def preview(self) -> PointCloud:
+        if self._preview is None:
+            self._preview, self._preview_stride, self._preview_seen = [], 1, 0
+            for c in self.clouds():
+                self._extend_preview(c)
+        return _concat_clouds(self._preview)
 
     def _part(self, i: int) -> Path:
         return self.folder / f"part_{i:06d}.npz"
@@ -926,6 +963,8 @@ class _Surface:
     def add(self, cloud: PointCloud, mesh: Mesh) -> None:
         if len(cloud):
             self._clouds.append(cloud)
+            if self._preview is not None:
+                self._extend_preview(cloud)
             self.n_points += len(cloud)
             self.point_normals &= cloud.normals is not None
             self._bytes += cloud.points.nbytes * 2 + cloud.colors.nbytes
@@ -1016,6 +1055,7 @@ class _Surface:
         return out
 
     def load_arrays(self, data: dict) -> None:
+        self._preview = None  # rebuilt from the parts when first asked for
         if "surface_counts" in data:
             self.parts, self.n_points, self.n_vertices, self.n_triangles = (
                 int(v) for v in data["surface_counts"])

@@ -37,7 +37,7 @@ def _fuse(tsdf: TsdfMap, calib, poses, world, peak: list | None = None) -> TsdfM
         d = world.depth(calib, T)
         tsdf.integrate(d, checker_color(d), calib, T)
         if peak is not None:
-            peak.append((tsdf.num_blocks, tsdf._surface.memory_bytes))
+            peak.append((tsdf.num_blocks, tsdf._surface._bytes))  # pending, not the preview
     return tsdf
 
 
@@ -136,3 +136,26 @@ def test_in_memory_rolling_map_survives_save_and_load(tmp_path, small_calib_modu
     np.testing.assert_array_equal(_points(again.extract_point_cloud()),
                                   _points(full_map.extract_point_cloud()))
     assert again.extract_mesh().num_vertices == full_map.extract_mesh().num_vertices
+
+
+def test_preview_thins_the_whole_route_within_its_budget(tmp_path, monkeypatch,
+                                                         small_calib_module, full_map):
+    monkeypatch.setattr(tsdf_module, "_PART_BYTES", 64 << 10)
+    monkeypatch.setattr(tsdf_module, "_PREVIEW_POINTS", 3000)
+    rolled = _fuse(TsdfMap(TsdfConfig(rolling_radius_m=0.0, **CFG), parts_dir=tmp_path / "p"),
+                   small_calib_module, POSES, corridor_world())
+    full = _points(full_map.extract_point_cloud())
+    live = len(rolled._live_cloud())
+    preview = rolled.extract_preview_cloud()
+    rolled_out = rolled._surface.n_points
+    assert rolled_out > 4 * 3000
+    assert len(preview) - live <= 3000  # the budget holds however long the route
+    assert len(preview) - live > 3000 // 2  # and is used (stride doubles, at most halves it)
+    # Every preview point is a map point, and the thinned part spans the route from its start.
+    pts = _points(preview)
+    assert len(np.setdiff1d(pts.view("f8,f8,f8"), full.view("f8,f8,f8"))) == 0
+    assert preview.points[:, 2].min() < full[:, 2].min() + 1.0
+    # After a load the preview is rebuilt from the parts: the same points.
+    rolled.save(tmp_path / "tsdf.npz")
+    again = TsdfMap.load(tmp_path / "tsdf.npz")
+    np.testing.assert_array_equal(_points(again.extract_preview_cloud()), pts)
