@@ -33,6 +33,11 @@ PARTS_DIRNAME = "map_parts"
 # The thinned copy of the rolled-out cloud kept for live views holds at most this many
 # points (~15 MiB): every 2**k-th point of the route, k growing as the route does.
 _PREVIEW_POINTS = 1_000_000
+# Blocks beyond the rolling radius leave the grid in batches, once they are this fraction of
+# it: extracting one frame's thin slice costs its whole neighbour ring each time (fusion CPU
+# +35 % on the 188x620 street), batches cost about what no rolling costs (measured); the
+# grid holds at most this fraction more.
+_ROLL_BATCH_FRACTION = 0.125
 """The folder next to tsdf.npz that a streaming map writes its rolled-out surface to."""
 
 
@@ -528,7 +533,7 @@ class TsdfMap:
         size = self.config.block_resolution * self.config.voxel_size
         centres = (keys.astype(np.float64) + 0.5) * size
         far = np.linalg.norm(centres - world_from_cam[:3, 3], axis=1) > radius
-        if far.any():
+        if far.any() and far.sum() >= _ROLL_BATCH_FRACTION * len(keys):
             self._write_out(keys, buf, far)
 
     def _write_out(self, keys: np.ndarray, buf: np.ndarray, drop: np.ndarray) -> None:
