@@ -133,6 +133,7 @@ def load_yaml(path: Path) -> dict:
 # Room configs are imported at module level: this module is only imported by commands that
 # run the pipeline, never for --help.
 from tsmap.app.datasets.synthetic import SyntheticConfig  # noqa: E402
+from tsmap.app.lidar import LidarEvalConfig  # noqa: E402
 from tsmap.depth.estimator import EstimatorConfig  # noqa: E402
 from tsmap.depth.sgbm import SgbmConfig  # noqa: E402
 from tsmap.fusion.tsdf import TsdfConfig  # noqa: E402
@@ -233,6 +234,14 @@ class PipelineConfig:
 
 
 @dataclass
+class EvalConfig:
+    """What the evaluation at the end of a run (and ``tsmap eval``) measures."""
+
+    lidar: LidarEvalConfig = field(default_factory=LidarEvalConfig)
+    """The map and trajectory against the source's LiDAR scans, where it has them."""
+
+
+@dataclass
 class AppConfig:
     """Everything a run needs; written resolved to <run>/config.yaml."""
 
@@ -242,6 +251,7 @@ class AppConfig:
     tsdf: TsdfConfig = field(default_factory=TsdfConfig)
     viewer: ViewerConfig = field(default_factory=ViewerConfig)
     pipeline: PipelineConfig = field(default_factory=PipelineConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
 
     def to_yaml(self) -> str:
         import yaml

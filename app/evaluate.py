@@ -22,6 +22,7 @@ from tsmap.core import OutputError, TsmapError
 from tsmap.core.geometry import invert
 
 from .io import atomic_path, write_json, write_text
+from .lidar import has_lidar
 from .runfolder import RunManifest, is_run_dir
 
 
@@ -48,12 +49,12 @@ def _read_frames(run_dir: Path) -> list[dict]:
 
 def _open_run_source(run_dir: Path, data_roots):
     from .config import AppConfig, from_dict, load_yaml
-    from .pipeline import _open_source
+    from .sources import open_source
 
     cfg = from_dict(AppConfig, load_yaml(run_dir / "config.yaml"))
     if data_roots:
         cfg.source.data_roots = [str(p) for p in data_roots] + cfg.source.data_roots
-    return cfg, _open_source(cfg)
+    return cfg, open_source(cfg)
 
 
 def _scene_of(sequence):
@@ -128,11 +129,18 @@ def evaluate_run(run_dir: Path, sequence=None, data_roots=None, quiet: bool = Fa
         metrics["map"] = _map_metrics(run_dir, sequence, scene, positions, mesh_path,
                                       manifest.frames_planned[0], cfg)
 
+    cfg = _run_config(run_dir, cfg)
+    lidar_plots: list[str] = []
+    cloud_path = run_dir / "cloud.ply"
+    if cfg.eval.lidar.enabled and has_lidar(sequence) and cloud_path.is_file():
+        lidar_plots = _lidar_metrics(run_dir, sequence, positions, est, gt, cfg, metrics)
+
     metrics = _clean(metrics)
     write_json(run_dir / "metrics.json", metrics)
     plots = _plots(run_dir, est, gt, positions)
     if mesh_path.is_file():
         plots += _mesh_views(mesh_path, run_dir)
+    plots += lidar_plots
     report = _report(metrics, plots)
     write_text(run_dir / "report.md", report)
     if as_dict:
@@ -176,7 +184,7 @@ def _map_metrics(run_dir, sequence, scene, positions, mesh_path, first_position,
         vertices = vertices @ T[:3, :3].T + T[:3, 3]
     voxel = _voxel_size(run_dir, cfg)
     max_depth = _max_depth(run_dir, cfg)
-    samples = sequence.visible_surface_samples(frames=positions, stride=4, max_depth=max_depth)
+    samples = _visible_surface_samples(sequence, positions, stride=4, max_depth=max_depth)
     if not len(vertices):
         return {"accuracy_mean_m": None, "completeness": 0.0, "vertices": 0,
                 "voxel_size_m": voxel}
@@ -184,6 +192,56 @@ def _map_metrics(run_dir, sequence, scene, positions, mesh_path, first_position,
                        mesh_triangles=np.asarray(mesh.triangles))
     out["voxel_size_m"] = voxel
     return out
+
+
+def _visible_surface_samples(sequence, positions, stride: int, max_depth: float) -> np.ndarray:
+    """Points on the static surfaces the left camera saw, in the sequence's world.
+
+    The in-memory synthetic world renders them exactly; a synthetic drive read from disk gives
+    them from its dense ground-truth disparity (``gt/disparity``, dynamic pixels left out) and
+    ground-truth poses, which is the same up to the PNGs' 1/256 px quantisation.
+    """
+    from tsmap.core.geometry import backproject, disparity_to_depth, transform_points
+
+    own = getattr(sequence, "visible_surface_samples", None)
+    if callable(own):
+        return own(frames=positions, stride=stride, max_depth=max_depth)
+    poses = sequence.gt_poses()
+    if poses is None:
+        raise OutputError("map accuracy needs ground-truth poses to place the visible surface")
+    out = []
+    for p in positions:
+        frame = sequence[p]
+        if frame.gt_disparity is None:
+            continue
+        c = frame.calib
+        depth = disparity_to_depth(frame.gt_disparity, c.fx, c.baseline_m)
+        static = None if frame.gt_dynamic is None else ~frame.gt_dynamic
+        pts, _ = backproject(depth, c.K, valid=static, max_depth=max_depth, stride=stride)
+        out.append(transform_points(poses[p], pts))
+    return np.concatenate(out) if out else np.zeros((0, 3))
+
+
+def _lidar_metrics(run_dir: Path, sequence, positions, est, gt, cfg, metrics: dict
+                   ) -> list[str]:
+    """``map_lidar`` and ``trajectory_lidar`` into ``metrics``; returns the pictures written."""
+    from tsmap.fusion.export import read_ply
+
+    from .lidar import build_lidar_reference, score_map, trajectory_against_lidar
+
+    lcfg = cfg.eval.lidar
+    reference = build_lidar_reference(sequence, positions, est, lcfg)
+    if reference is None:
+        return []
+    cloud = read_ply(run_dir / "cloud.ply")
+    score = score_map(np.asarray(cloud.points), reference, sequence.calib, lcfg)
+    metrics["map_lidar"] = score.metrics
+    traj = trajectory_against_lidar(reference, positions, est, gt)
+    if traj is not None:
+        metrics["trajectory_lidar"] = traj
+    from .lidar_plots import lidar_pictures
+
+    return lidar_pictures(run_dir, score, reference, lcfg)
 
 
 def _run_config(run_dir: Path, cfg):

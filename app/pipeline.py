@@ -30,6 +30,7 @@ from tsmap.core.geometry import invert, path_length, relative_pose, rotation_ang
 from .config import AppConfig, from_dict, load_yaml
 from .io import write_json, write_png, write_text
 from .runfolder import RunManifest, is_run_dir, now_iso, prepare_run_dir, update_latest_link
+from .sources import open_source
 
 log = logging.getLogger("tsmap.app")
 
@@ -68,18 +69,6 @@ class RunSummary:
 
 
 # ------------------------------------------------------------------------------ helpers
-
-
-def _open_source(cfg: AppConfig):
-    from .datasets.detect import open_sequence
-
-    options = {}
-    if cfg.source.path == "synthetic":
-        options["config"] = cfg.source.synthetic
-    else:
-        options["camera"] = cfg.source.camera
-    roots = [Path(p) for p in cfg.source.data_roots]
-    return open_sequence(cfg.source.path, data_roots=roots, **options)
 
 
 def _make_viewer(cfg: AppConfig, run_dir: Path, calib, console):
@@ -157,7 +146,7 @@ class MappingRun:
         self.run_dir = run_dir
         self.manifest = manifest
         self.console = console
-        self.sequence = _open_source(cfg)
+        self.sequence = open_source(cfg)
         self.depth_method = resolve_method(cfg.depth.method, cfg.depth.weights)
         pose_cfg = PoseConfig(vo=cfg.pose.vo, kiss=cfg.pose.kiss, combined=cfg.pose.combined)
         self.pose = make_pose_source(cfg.pose.source, sequence=self.sequence, config=pose_cfg)

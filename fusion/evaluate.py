@@ -16,7 +16,8 @@ from collections.abc import Callable
 
 import numpy as np
 
-__all__ = ["cloud_to_reference", "map_accuracy", "nearest_distance"]
+__all__ = ["cloud_to_reference", "compare_to_reference", "lidar_region", "map_accuracy",
+           "nearest_distance", "voxel_mean"]
 
 
 def _stats(d: np.ndarray, prefix: str) -> dict:
@@ -116,4 +117,131 @@ def cloud_to_reference(points: np.ndarray, reference_points: np.ndarray,
                      if precision + recall > 0 else 0.0)
     out["chamfer_m"] = (float(0.5 * (fin_pr.mean() + fin_rp.mean()))
                         if fin_pr.size and fin_rp.size else None)
+    return out
+
+
+# ------------------------------------------------------------------ against a LiDAR reference
+
+
+def lidar_region(points: np.ndarray, world_from_lidar: np.ndarray, world_from_cam: np.ndarray,
+                 K: np.ndarray, width: int, height: int, range_m: tuple[float, float],
+                 elevation_deg: tuple[float, float]) -> np.ndarray:
+    """Which points both a LiDAR scan and a camera image of the same frames could contain.
+
+    A point is in the region when (a) some scan's sensor has it within ``range_m`` and
+    inside its vertical field of view ``elevation_deg`` (sensor frame: x forward, z up), and
+    (b) some frame's left camera (``world_from_cam``, intrinsics ``K``, image
+    ``width`` x ``height``) has it inside its image within ``range_m[1]``. Neither clause
+    knows about occlusion. Returns an N bool mask.
+    """
+    P = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    lidar_ok = np.zeros(len(P), bool)
+    cam_ok = np.zeros(len(P), bool)
+    if len(P) == 0:
+        return lidar_ok
+    lo, hi = float(range_m[0]), float(range_m[1])
+    # Elevation inside [a, b] (both within +-90 deg) <=> tan(a) h <= z <= tan(b) h, h >= 0.
+    tan_lo, tan_hi = np.tan(np.radians(elevation_deg[0])), np.tan(np.radians(elevation_deg[1]))
+    K = np.asarray(K, dtype=np.float64)
+    near = _CellIndex(P, hi / 2.0, reach=2)
+    for W_l, W_c in zip(np.asarray(world_from_lidar), np.asarray(world_from_cam), strict=True):
+        for W, done in ((W_l, lidar_ok), (W_c, cam_ok)):
+            idx = near.around(W[:3, 3])
+            idx = idx[~done[idx]]  # a point already covered needs no second look
+            if idx.size == 0:
+                continue
+            inv = np.linalg.inv(W)
+            q = P[idx] @ inv[:3, :3].T + inv[:3, 3]
+            r2 = np.einsum("ij,ij->i", q, q)
+            if done is cam_ok:
+                z = q[:, 2]
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    u = K[0, 0] * q[:, 0] / z + K[0, 2]
+                    v = K[1, 1] * q[:, 1] / z + K[1, 2]
+                ok = ((r2 <= hi * hi) & (z > 0) & (u >= -0.5) & (u < width - 0.5)
+                      & (v >= -0.5) & (v < height - 0.5))
+            else:
+                h = np.hypot(q[:, 0], q[:, 1])
+                ok = ((r2 >= lo * lo) & (r2 <= hi * hi) & (q[:, 2] >= tan_lo * h)
+                      & (q[:, 2] <= tan_hi * h))
+            done[idx[ok]] = True
+    return lidar_ok & cam_ok
+
+
+class _CellIndex:
+    """Points bucketed in cubes of side ``cell``: the points within ``reach * cell`` of a
+    position are among those of the (2 reach + 1)^3 cubes around it (a superset that the
+    caller filters)."""
+
+    def __init__(self, points: np.ndarray, cell: float, reach: int = 1):
+        self.cell = float(cell)
+        r = np.arange(-reach, reach + 1)
+        self.offsets = np.stack(np.meshgrid(r, r, r, indexing="ij"), -1).reshape(-1, 3)
+        packed = _pack_cells(np.floor(points / self.cell).astype(np.int64))
+        self.order = np.argsort(packed, kind="stable")
+        sorted_keys = packed[self.order]
+        uniq, starts = np.unique(sorted_keys, return_index=True)
+        ends = np.append(starts[1:], len(sorted_keys))
+        self.slices = dict(zip(uniq.tolist(), zip(starts.tolist(), ends.tolist(),
+                                                  strict=True), strict=True))
+
+    def around(self, position: np.ndarray) -> np.ndarray:
+        c = np.floor(np.asarray(position, dtype=np.float64) / self.cell).astype(np.int64)
+        parts = []
+        for key in _pack_cells(c[None] + self.offsets).tolist():
+            span = self.slices.get(key)
+            if span is not None:
+                parts.append(self.order[span[0]:span[1]])
+        return np.concatenate(parts) if parts else np.zeros(0, np.int64)
+
+
+def _pack_cells(keys: np.ndarray) -> np.ndarray:
+    k = np.asarray(keys, dtype=np.int64) + (1 << 20)
+    return (k[:, 0] << 42) | (k[:, 1] << 21) | k[:, 2]
+
+
+def voxel_mean(points: np.ndarray, voxel: float) -> np.ndarray:
+    """The mean of the points in each occupied cube of side ``voxel`` (grid at the origin)."""
+    P = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    if len(P) == 0:
+        return P
+    keys = np.floor(P / float(voxel)).astype(np.int64)
+    if np.abs(keys).max() < (1 << 20):  # one int64 per cube: a 1-D unique, far faster
+        _, inverse, counts = np.unique(_pack_cells(keys), return_inverse=True,
+                                       return_counts=True)
+    else:
+        _, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+    inverse = inverse.reshape(-1)
+    sums = np.zeros((len(counts), 3))
+    np.add.at(sums, inverse, P)
+    return sums / counts[:, None]
+
+
+def compare_to_reference(points: np.ndarray, reference: np.ndarray,
+                         tolerances_m=(0.1, 0.2, 0.5)) -> dict:
+    """Precision, recall and F-score of a map cloud against a reference cloud, per tolerance.
+
+    precision: share of map points within the tolerance of a reference point; recall: share
+    of reference points within it of a map point; F their harmonic mean. ``error`` stats are
+    the map points' distances to the reference (the map's error), ``completeness`` stats the
+    reference points' distances to the map.
+    """
+    P = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    R = np.asarray(reference, dtype=np.float64).reshape(-1, 3)
+    d_pr = nearest_distance(P, R)
+    d_rp = nearest_distance(R, P)
+    out: dict = {"map_points": int(len(P)), "reference_points": int(len(R))}
+    fin = d_pr[np.isfinite(d_pr)]
+    out["error_median_m"] = float(np.median(fin)) if fin.size else None
+    out["error_mean_m"] = float(np.mean(fin)) if fin.size else None
+    out["error_p90_m"] = float(np.percentile(fin, 90)) if fin.size else None
+    fin = d_rp[np.isfinite(d_rp)]
+    out["completeness_median_m"] = float(np.median(fin)) if fin.size else None
+    per = {}
+    for tol in tolerances_m:
+        p = float(np.mean(d_pr <= tol)) if d_pr.size else 0.0
+        r = float(np.mean(d_rp <= tol)) if d_rp.size else 0.0
+        per[f"{float(tol):g}"] = {"tolerance_m": float(tol), "precision": p, "recall": r,
+                                  "fscore": 2 * p * r / (p + r) if p + r > 0 else 0.0}
+    out["at"] = per
     return out

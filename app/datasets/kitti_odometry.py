@@ -11,7 +11,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from tsmap.core import ConfigError, SourceError, StereoFrame
+from tsmap.core import ConfigError, FrameError, SourceError, StereoFrame
+from tsmap.core.geometry import invert
 
 from .base import (
     ImagePairSequence,
@@ -25,7 +26,7 @@ from .base import (
     read_calib_txt,
     read_poses_txt,
 )
-from .kitti_raw import camera_offset, lidar_disparity, read_velodyne_bin
+from .kitti_raw import HDL64_ELEVATION_DEG, camera_offset, lidar_disparity, read_velodyne_bin
 
 # camera choice -> (left folder, right folder, left projection key, right projection key)
 _CAMERAS = {
@@ -152,6 +153,29 @@ class KittiOdometrySequence(ImagePairSequence):
             gt_world_from_cam=None if self._poses is None else self._poses[index].copy(),
             gt_disparity=disp,
         )
+
+    # ------------------------------------------------------------------------- LiDAR
+
+    lidar_elevation_deg = HDL64_ELEVATION_DEG
+
+    def lidar_frames(self) -> list[int]:
+        """Positions of the frames that have a Velodyne scan (empty without one)."""
+        return sorted(self._velo_files)
+
+    @property
+    def cam_from_lidar(self) -> np.ndarray:
+        """Left (reference) camera from Velodyne: the camera offset of P_left after ``Tr``."""
+        if self._cam0_from_velo is None:
+            raise SourceError(f"{self.path}: no Velodyne scans, so no Tr was read")
+        return invert(self.cam0_from_cam) @ self._cam0_from_velo
+
+    def lidar_scan(self, index: int) -> np.ndarray:
+        """The Velodyne scan of frame ``index`` in the sensor frame (N x 4: x, y, z,
+        reflectance). The odometry benchmark's scans are already motion compensated."""
+        f = self._velo_files.get(index)
+        if f is None:
+            raise FrameError(f"{self.path}: frame {index} has no Velodyne scan")
+        return read_velodyne_bin(f)
 
     def info(self) -> SequenceInfo:
         from tsmap.core.geometry import path_length

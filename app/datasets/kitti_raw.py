@@ -38,6 +38,9 @@ DRIVE_NAME = re.compile(r"^(\d{4}_\d{2}_\d{2})_drive_(\d{4})(_sync)?$")
 EARTH_RADIUS_M = 6378137.0
 """Earth radius the KITTI devkit uses for its Mercator projection of OXTS positions."""
 
+HDL64_ELEVATION_DEG = (-24.8, 2.0)
+"""Vertical field of view of KITTI's Velodyne HDL-64E (lowest and highest beam, degrees)."""
+
 # camera choice -> (left folder, right folder, left projection key, right projection key,
 # rectified size key)
 _CAMERAS = {
@@ -64,16 +67,21 @@ class KittiRawConfig:
 # ------------------------------------------------------------------------- shared pieces
 
 
-def parse_kitti_timestamps(path: Path) -> list[tuple[int, float]]:
+def parse_kitti_timestamps(path: Path, allow_missing: bool = False
+                           ) -> list[tuple[int, float] | None]:
     """KITTI ``YYYY-MM-DD HH:MM:SS.fffffffff`` lines as (whole seconds, fraction) pairs.
 
-    Whole seconds and fraction are kept apart so nanosecond digits survive float64.
+    Whole seconds and fraction are kept apart so nanosecond digits survive float64. With
+    ``allow_missing`` a blank line (a dropped Velodyne sweep in real drives) gives None.
     """
-    out: list[tuple[int, float]] = []
+    out: list[tuple[int, float] | None] = []
     lines = Path(path).read_text(errors="replace").splitlines()
-    while lines and not lines[-1].strip():
+    while lines and not lines[-1].strip() and not allow_missing:
         lines.pop()
     for n, line in enumerate(lines, start=1):
+        if allow_missing and not line.strip():
+            out.append(None)
+            continue
         try:
             date, clock = line.split()
             hms, _, frac = clock.partition(".")
@@ -268,7 +276,9 @@ class KittiRawSequence(ImagePairSequence):
             f = self.calib_dir / "calib_imu_to_velo.txt"
             self._imu_from_velo = invert(rt_to_pose(read_calib_txt(f), f))
 
+        self._time_origin: tuple[int, float] | None = None
         self._timestamps = self._read_timestamps(left_name)
+        self._sweeps: dict[int, tuple[float, float]] | None = None
         self._poses: np.ndarray | None = None
         self._poses_loaded = False
         self._oxts_missing = 0
@@ -295,7 +305,8 @@ class KittiRawSequence(ImagePairSequence):
                 f"{ts_file}: lists {len(stamps)} timestamps but image {need:010d} needs line "
                 f"{need + 1}"
             )
-        w0, f0 = stamps[self.frame_numbers[0]]
+        self._time_origin = stamps[self.frame_numbers[0]]
+        w0, f0 = self._time_origin
         return np.array([(stamps[n][0] - w0) + (stamps[n][1] - f0) for n in self.frame_numbers])
 
     # -------------------------------------------------------------------------- protocol
@@ -370,6 +381,50 @@ class KittiRawSequence(ImagePairSequence):
             calib=self.calib, gt_world_from_cam=None if poses is None else poses[index],
             gt_disparity=disp, gt_occlusion=occ, gt_dynamic=dyn,
         )
+
+    # ------------------------------------------------------------------------- LiDAR
+
+    lidar_elevation_deg = HDL64_ELEVATION_DEG
+
+    def lidar_frames(self) -> list[int]:
+        """Positions of the frames that have a Velodyne scan (empty without one)."""
+        return sorted(self._velo_files) if self._rect_from_velo is not None else []
+
+    @property
+    def cam_from_lidar(self) -> np.ndarray:
+        """Left (reference) camera from Velodyne: rectified camera offset of P_left applied
+        after R_rect_00 @ cam0_from_velo."""
+        if self._rect_from_velo is None:
+            raise SourceError(f"{self.path}: no Velodyne calibration was read (no scans)")
+        return invert(self.rectcam0_from_cam) @ self._rect_from_velo
+
+    def lidar_scan(self, index: int) -> np.ndarray:
+        """The Velodyne scan of frame ``index`` in the sensor frame (N x 4: x, y, z,
+        reflectance; x forward, y left, z up), as recorded (not motion compensated)."""
+        f = self._velo_files.get(index)
+        if f is None:
+            raise FrameError(f"{self.path}: frame {index} has no Velodyne scan")
+        return read_velodyne_bin(f)
+
+    def lidar_sweep(self, index: int) -> tuple[float, float] | None:
+        """(start, end) time of frame ``index``'s Velodyne sweep, in the clock of
+        :meth:`timestamps`, from ``velodyne_points/timestamps_start.txt`` and
+        ``timestamps_end.txt``; None when those files (or the images' own) are absent."""
+        if self._sweeps is None:
+            self._sweeps = {}
+            vdir = self.path / "velodyne_points"
+            fs, fe = vdir / "timestamps_start.txt", vdir / "timestamps_end.txt"
+            if self._time_origin is not None and fs.is_file() and fe.is_file():
+                start = parse_kitti_timestamps(fs, allow_missing=True)
+                end = parse_kitti_timestamps(fe, allow_missing=True)
+                w0, f0 = self._time_origin
+                for i in self._velo_files:
+                    n = self.frame_numbers[i]
+                    a = start[n] if n < len(start) else None
+                    b = end[n] if n < len(end) else None
+                    if a is not None and b is not None:
+                        self._sweeps[i] = ((a[0] - w0) + (a[1] - f0), (b[0] - w0) + (b[1] - f0))
+        return self._sweeps.get(index)
 
     def velodyne_disparity(self, index: int) -> np.ndarray | None:
         """Sparse disparity of frame ``index`` from its Velodyne scan (None without a scan)."""
