@@ -286,7 +286,9 @@ class MapLidarScore:
     map_error_m: np.ndarray
     """N float: each of those points' distance to the region's reference (inf outside)."""
     reference_in_region: np.ndarray
-    """M x 3: the reference points of the region (world)."""
+    """M x 3: the reference points recall counts (world, voxel-averaged)."""
+    reference_all: np.ndarray
+    """K x 3: every scan's returns (world, voxel-averaged), which precision measures to."""
     map_points: np.ndarray
     """N x 3: the map's voxel-averaged points (world)."""
     calib: object
@@ -306,28 +308,38 @@ def score_map(points: np.ndarray, reference: LidarReference, calib,
     cfg = config or LidarEvalConfig()
     cfg.validate()
     P = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-    R = reference.world_points()
     rng = (cfg.range_min_m, cfg.range_max_m)
-
-    def region(X):
-        return lidar_region(X, reference.world_from_lidar, reference.world_from_cam, calib.K,
-                            calib.width, calib.height, rng, reference.elevation_deg)
-
-    # Averaging on voxels first makes the region test cheaper and leaves the scores as they
-    # are (only voxels straddling the region's border can move).
-    Pv, Rv = voxel_mean(P, cfg.voxel_m), voxel_mean(R, cfg.voxel_m)
-    in_map, in_ref = region(Pv), region(Rv)
-    Rr = Rv[in_ref]
-    scores = compare_to_reference(Pv[in_map], Rr, cfg.tolerances_m)
+    K, W, H = calib.K, calib.width, calib.height
+    # The reference: each scan's own returns that its frame's camera has in view. A return
+    # is something the sensor saw from there, and the camera sits beside it, so this keeps
+    # what the camera could see and drops what only the LiDAR's other directions reach.
+    parts = []
+    for W_l, W_c, scan in zip(reference.world_from_lidar, reference.world_from_cam,
+                              reference.scans, strict=True):
+        X = transform_points(W_l, scan)
+        parts.append(X[lidar_region(X, W_l[None], W_c[None], K, W, H, rng,
+                                    reference.elevation_deg)])
+    Rr = voxel_mean(np.concatenate(parts) if parts else np.zeros((0, 3)), cfg.voxel_m)
+    # The map: averaged on voxels first (cheaper; only voxels on the region's border move),
+    # then the points that some frame's camera and scan could both see.
+    Pv = voxel_mean(P, cfg.voxel_m)
+    in_map = lidar_region(Pv, reference.world_from_lidar, reference.world_from_cam, K, W, H,
+                          rng, reference.elevation_deg)
+    # A map point is judged against every return of every scan (the densest sampling of the
+    # surfaces it may lie on), not only the returns its own frames' cameras had in view.
+    Rall = voxel_mean(reference.world_points(), cfg.voxel_m)
+    scores = compare_to_reference(Pv[in_map], Rr, cfg.tolerances_m, precision_reference=Rall)
     err = np.full(len(Pv), np.inf)
-    if in_map.any() and len(Rr):
-        err[in_map] = nearest_distance(Pv[in_map], Rr)
+    if in_map.any() and len(Rall):
+        err[in_map] = nearest_distance(Pv[in_map], Rall)
     scores["region"] = {
         "range_m": [cfg.range_min_m, cfg.range_max_m],
         "elevation_deg": list(reference.elevation_deg),
         "voxel_m": cfg.voxel_m,
-        "definition": "within range_m of a scan's sensor and inside its vertical field of "
-                      "view, and inside the left image of a scan frame within range_m[1]",
+        "definition": "precision: map points that for some scan frame lie within range_m "
+                      "of the sensor, inside its vertical field of view and inside that "
+                      "frame's left image, against every scan's returns; recall: each "
+                      "scan's returns inside its own frame's left image within range_m",
     }
     scores["map_points_total"] = int(len(Pv))
     scores["map_share_in_region"] = float(in_map.mean()) if len(Pv) else 0.0
@@ -337,7 +349,8 @@ def score_map(points: np.ndarray, reference: LidarReference, calib,
                            "icp_fitness_min": (min(reference.icp_fitness)
                                                if reference.icp_fitness else None)}
     return MapLidarScore(metrics=scores, map_in_region=in_map, map_error_m=err,
-                         reference_in_region=Rr, map_points=Pv, calib=calib)
+                         reference_in_region=Rr, reference_all=Rall, map_points=Pv,
+                         calib=calib)
 
 
 def trajectory_against_lidar(reference: LidarReference, positions: list[int],

@@ -48,7 +48,7 @@ def lidar_pictures(run_dir: Path, score, reference, cfg) -> list[str]:
     written: list[str] = []
     vmax = float(max(cfg.tolerances_m))
     mid = float(sorted(cfg.tolerances_m)[len(cfg.tolerances_m) // 2])
-    ref = score.reference_in_region
+    ref = score.reference_all
     m = score.metrics
     at = m["at"].get(f"{mid:g}") or next(iter(m["at"].values()))
     title = (f"map vs LiDAR ({m['reference']['scans']} scans): at {at['tolerance_m']:g} m "
@@ -87,7 +87,7 @@ def lidar_pictures(run_dir: Path, score, reference, cfg) -> list[str]:
         return X if len(X) <= _MAX_SCATTER else X[rng.choice(len(X), _MAX_SCATTER, replace=False)]
 
     fig, ax = plt.subplots(figsize=(7, 9))
-    R = thin(ref)
+    R = thin(score.reference_in_region)
     ax.scatter(R[:, 0], R[:, 2], s=0.3, c="black", alpha=0.5, linewidths=0, label="LiDAR")
     Pm = thin(P)
     ax.scatter(Pm[:, 0], Pm[:, 2], s=0.3, c="tab:orange", alpha=0.35, linewidths=0,

@@ -126,46 +126,47 @@ def cloud_to_reference(points: np.ndarray, reference_points: np.ndarray,
 def lidar_region(points: np.ndarray, world_from_lidar: np.ndarray, world_from_cam: np.ndarray,
                  K: np.ndarray, width: int, height: int, range_m: tuple[float, float],
                  elevation_deg: tuple[float, float]) -> np.ndarray:
-    """Which points both a LiDAR scan and a camera image of the same frames could contain.
+    """Which points the LiDAR and the left camera of one and the same frame could both see.
 
-    A point is in the region when (a) some scan's sensor has it within ``range_m`` and
-    inside its vertical field of view ``elevation_deg`` (sensor frame: x forward, z up), and
-    (b) some frame's left camera (``world_from_cam``, intrinsics ``K``, image
-    ``width`` x ``height``) has it inside its image within ``range_m[1]``. Neither clause
-    knows about occlusion. Returns an N bool mask.
+    A point is in the region when for some frame s it lies within ``range_m`` of scan s's
+    sensor (``world_from_lidar[s]``) inside its vertical field of view ``elevation_deg``
+    (sensor frame: x forward, z up), and inside the image of frame s's left camera
+    (``world_from_cam[s]``, intrinsics ``K``, ``width`` x ``height``) within
+    ``range_m[1]``. Sensor and camera of a frame sit a few decimetres apart, so one frame
+    cannot admit what only another frame's camera or scan could see. No occlusion test.
+    Returns an N bool mask.
     """
     P = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-    lidar_ok = np.zeros(len(P), bool)
-    cam_ok = np.zeros(len(P), bool)
+    inside = np.zeros(len(P), bool)
     if len(P) == 0:
-        return lidar_ok
+        return inside
     lo, hi = float(range_m[0]), float(range_m[1])
     # Elevation inside [a, b] (both within +-90 deg) <=> tan(a) h <= z <= tan(b) h, h >= 0.
     tan_lo, tan_hi = np.tan(np.radians(elevation_deg[0])), np.tan(np.radians(elevation_deg[1]))
     K = np.asarray(K, dtype=np.float64)
     near = _CellIndex(P, hi / 2.0, reach=2)
     for W_l, W_c in zip(np.asarray(world_from_lidar), np.asarray(world_from_cam), strict=True):
-        for W, done in ((W_l, lidar_ok), (W_c, cam_ok)):
-            idx = near.around(W[:3, 3])
-            idx = idx[~done[idx]]  # a point already covered needs no second look
-            if idx.size == 0:
-                continue
-            inv = np.linalg.inv(W)
-            q = P[idx] @ inv[:3, :3].T + inv[:3, 3]
-            r2 = np.einsum("ij,ij->i", q, q)
-            if done is cam_ok:
-                z = q[:, 2]
-                with np.errstate(divide="ignore", invalid="ignore"):
-                    u = K[0, 0] * q[:, 0] / z + K[0, 2]
-                    v = K[1, 1] * q[:, 1] / z + K[1, 2]
-                ok = ((r2 <= hi * hi) & (z > 0) & (u >= -0.5) & (u < width - 0.5)
-                      & (v >= -0.5) & (v < height - 0.5))
-            else:
-                h = np.hypot(q[:, 0], q[:, 1])
-                ok = ((r2 >= lo * lo) & (r2 <= hi * hi) & (q[:, 2] >= tan_lo * h)
-                      & (q[:, 2] <= tan_hi * h))
-            done[idx[ok]] = True
-    return lidar_ok & cam_ok
+        idx = near.around(W_c[:3, 3])
+        idx = idx[~inside[idx]]  # a point already admitted needs no second look
+        if idx.size == 0:
+            continue
+        inv = np.linalg.inv(W_c)
+        q = P[idx] @ inv[:3, :3].T + inv[:3, 3]
+        z = q[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u = K[0, 0] * q[:, 0] / z + K[0, 2]
+            v = K[1, 1] * q[:, 1] / z + K[1, 2]
+        ok = ((np.einsum("ij,ij->i", q, q) <= hi * hi) & (z > 0) & (u >= -0.5)
+              & (u < width - 0.5) & (v >= -0.5) & (v < height - 0.5))
+        idx = idx[ok]
+        inv = np.linalg.inv(W_l)
+        q = P[idx] @ inv[:3, :3].T + inv[:3, 3]
+        r2 = np.einsum("ij,ij->i", q, q)
+        h = np.hypot(q[:, 0], q[:, 1])
+        ok = ((r2 >= lo * lo) & (r2 <= hi * hi) & (q[:, 2] >= tan_lo * h)
+              & (q[:, 2] <= tan_hi * h))
+        inside[idx[ok]] = True
+    return inside
 
 
 class _CellIndex:
@@ -218,19 +219,24 @@ def voxel_mean(points: np.ndarray, voxel: float) -> np.ndarray:
 
 
 def compare_to_reference(points: np.ndarray, reference: np.ndarray,
-                         tolerances_m=(0.1, 0.2, 0.5)) -> dict:
+                         tolerances_m=(0.1, 0.2, 0.5),
+                         precision_reference: np.ndarray | None = None) -> dict:
     """Precision, recall and F-score of a map cloud against a reference cloud, per tolerance.
 
-    precision: share of map points within the tolerance of a reference point; recall: share
-    of reference points within it of a map point; F their harmonic mean. ``error`` stats are
-    the map points' distances to the reference (the map's error), ``completeness`` stats the
+    precision: share of map points within the tolerance of a point of
+    ``precision_reference`` (default: ``reference``); recall: share of ``reference`` points
+    within it of a map point; F their harmonic mean. ``error`` stats are the map points'
+    distances to the precision reference (the map's error), ``completeness`` stats the
     reference points' distances to the map.
     """
     P = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     R = np.asarray(reference, dtype=np.float64).reshape(-1, 3)
-    d_pr = nearest_distance(P, R)
+    Rp = R if precision_reference is None else np.asarray(precision_reference,
+                                                          dtype=np.float64).reshape(-1, 3)
+    d_pr = nearest_distance(P, Rp)
     d_rp = nearest_distance(R, P)
-    out: dict = {"map_points": int(len(P)), "reference_points": int(len(R))}
+    out: dict = {"map_points": int(len(P)), "reference_points": int(len(R)),
+                 "precision_reference_points": int(len(Rp))}
     fin = d_pr[np.isfinite(d_pr)]
     out["error_median_m"] = float(np.median(fin)) if fin.size else None
     out["error_mean_m"] = float(np.mean(fin)) if fin.size else None
