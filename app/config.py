@@ -221,6 +221,9 @@ class PipelineConfig:
     """Keyframe fusion: minimum rotation since the last keyframe."""
     fuse_invalid_poses: bool = False
     """Integrate frames whose pose estimate is flagged invalid (they can smear the map)."""
+    fuse_confidence: bool = True
+    """Scale each pixel's TSDF weight by the depth estimator's per-pixel confidence (SGBM's
+    disparity spread, the network's top-2 split) when it gives one."""
     mask_dynamic: bool = True
     """Leave ground-truth dynamic pixels out of the map when the source provides them."""
     save_disparity: bool = False

@@ -223,7 +223,8 @@ class MappingRun:
             depth_m = np.where(depth.valid, depth.depth_m, 0.0).astype(np.float32)
             if cfg.pipeline.mask_dynamic and frame.gt_dynamic is not None:
                 depth_m[frame.gt_dynamic] = 0.0
-            self.tsdf.integrate(depth_m, frame.left, frame.calib, world_from_cam)
+            weight = depth.confidence if cfg.pipeline.fuse_confidence else None
+            self.tsdf.integrate(depth_m, frame.left, frame.calib, world_from_cam, weight=weight)
             fused = True
         timings["fusion"] = (time.perf_counter() - a) * 1e3
 
@@ -329,13 +330,16 @@ class MappingRun:
                     if r.disparity_metrics])
 
     def _export_map(self) -> list[str]:
+        from tsmap.fusion.cleanup import remove_floaters
         from tsmap.fusion.export import write_ply
 
         written = []
         cloud = self.tsdf.extract_point_cloud()
+        mesh = self.tsdf.extract_mesh()
+        mesh, cloud, self.cleanup_stats = remove_floaters(
+            mesh, cloud, self.tsdf.config.min_component_triangles, self.tsdf.config.voxel_size)
         write_ply(self.run_dir / "cloud.ply", cloud)
         written.append("cloud.ply")
-        mesh = self.tsdf.extract_mesh()
         write_ply(self.run_dir / "mesh.ply", mesh)
         written.append("mesh.ply")
         self.map_sizes = {"cloud_points": int(len(cloud.points)),

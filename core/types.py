@@ -91,6 +91,9 @@ class DepthFrame:
     disparity: np.ndarray  # HxW float32, px
     depth_m: np.ndarray  # HxW float32, metres (0 where invalid)
     valid: np.ndarray  # HxW bool
+    confidence: np.ndarray | None = None
+    """HxW float32 in [0, 1]: how far the estimator trusts each valid pixel beyond the
+    geometric depth error (the fusion scales the pixel's weight by it); None = unknown."""
 
 
 @dataclass(frozen=True)

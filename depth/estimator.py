@@ -57,6 +57,9 @@ class EstimatorConfig:
     """Also run the mirrored, swapped pair and invalidate left-right inconsistent pixels."""
     lr_threshold: float = 1.0
     """Left-right check tolerance (frame px)."""
+    confidence_spread_px: float | None = 0.5
+    """Per-pixel confidence from the final top-2 candidates: 1 / (1 + (e / this)^2) with e
+    the expected error of a split answer (frame px); None leaves it unset."""
 
     def __post_init__(self) -> None:
         for name, value, allowed in (("mode", self.mode, _MODES),
@@ -70,6 +73,9 @@ class EstimatorConfig:
                 raise ConfigError(f"estimator network_size={self.network_size}: expected "
                                   "multiples of 32, at least 96 x 96")
             self.network_size = (h, w)
+        if self.confidence_spread_px is not None and not self.confidence_spread_px > 0:
+            raise ConfigError(f"estimator confidence_spread_px={self.confidence_spread_px}: "
+                              "expected a positive number of pixels or null")
 
 
 def _ceil32(v: int) -> int:
@@ -240,11 +246,42 @@ class TemporalStereoEstimator:
             valid &= lr_consistent(disp, lr, cfg.lr_threshold)
         depth = disparity_to_depth(np.where(valid, disp, 0.0), frame.calib.fx,
                                    frame.calib.baseline_m)
-        return DepthFrame(disparity=disp, depth_m=depth, valid=valid)
+        conf = _top2_confidence(out.state, (h, w), w / size[1] if cfg.resize_mode == "resize"
+                                else 1.0, cfg.confidence_spread_px)
+        if conf is not None:
+            conf = np.where(valid, conf, 0.0).astype(np.float32)
+        return DepthFrame(disparity=disp, depth_m=depth, valid=valid, confidence=conf)
 
     def with_config(self, **changes) -> TemporalStereoEstimator:
         """A new estimator sharing this model, with some config fields changed."""
         return TemporalStereoEstimator(replace(self.config, **changes), model=self.model)
+
+
+def _top2_confidence(state, shape: tuple[int, int], scale: float,
+                     spread_px: float | None) -> np.ndarray | None:
+    """Per-pixel confidence from the final stage's two best candidates (HxW, or None).
+
+    The network's disparity is p1 v1 + p2 v2 over its top-2 candidates. Two close
+    candidates make a sharp answer whatever their probabilities; two far apart split the
+    answer between two surfaces, wrong by about 2 p1 p2 |v1 - v2| on average if the
+    probabilities are right. That expected error e (px of the frame) becomes
+    1 / (1 + (e / spread_px)^2), the same scale SGBM's spread confidence uses.
+    """
+    import torch
+    import torch.nn.functional as F
+
+    if spread_px is None or state is None or state.past_candidates is None \
+            or state.past_costs is None:
+        return None
+    v = state.past_candidates[:1].float()  # H/8 px
+    p = torch.softmax(state.past_costs[:1].float(), dim=1)
+    if v.shape[1] < 2:
+        return None
+    gap = (v[:, 0] - v[:, 1]).abs() * (8.0 * scale)
+    err = 2.0 * p[:, 0] * p[:, 1] * gap
+    conf = 1.0 / (1.0 + (err / float(spread_px)) ** 2)
+    conf = F.interpolate(conf[:, None], size=shape, mode="bilinear", align_corners=False)
+    return conf[0, 0].cpu().numpy().astype(np.float32)
 
 
 def lr_consistent(disp_left: np.ndarray, disp_right: np.ndarray, threshold: float) -> np.ndarray:

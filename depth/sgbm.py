@@ -49,6 +49,11 @@ class SgbmConfig:
     downscale: float = 1.0
     """Match on images resized by this factor (<= 1, for speed); disparities are scaled back
     to full resolution (nearest upsampling, values / downscale)."""
+    confidence_spread_px: float | None = 0.5
+    """Per-pixel confidence from the spread of the valid disparities in the pixel's 5 x 5
+    neighbourhood: 1 / (1 + (std / this)^2), so depth edges, mixed pixels and noisy
+    patches weigh less in the fusion (fewer floaters on real KITTI; see README). None
+    leaves the confidence unset (every valid pixel trusted alike)."""
 
     def __post_init__(self) -> None:
         if self.num_disparities <= 0 or self.num_disparities % 16:
@@ -62,6 +67,9 @@ class SgbmConfig:
             raise ConfigError(f"sgbm downscale={self.downscale}: expected 0 < downscale <= 1")
         if self.lr_max_diff < 0:
             raise ConfigError(f"sgbm lr_max_diff={self.lr_max_diff}: expected >= 0")
+        if self.confidence_spread_px is not None and not self.confidence_spread_px > 0:
+            raise ConfigError(f"sgbm confidence_spread_px={self.confidence_spread_px}: "
+                              "expected a positive number of pixels or null")
 
 
 def _grey(rgb: np.ndarray) -> np.ndarray:
@@ -86,6 +94,25 @@ def lr_consistent(disp_left: np.ndarray, disp_right: np.ndarray, max_diff: float
     rows = np.broadcast_to(np.arange(H)[:, None], (H, W))
     dr = disp_right[rows, np.clip(xr, 0, W - 1)]
     return inside & (dr > 0) & (np.abs(disp_left - dr) <= max_diff)
+
+
+def spread_confidence(disparity: np.ndarray, valid: np.ndarray, spread_px: float,
+                      window: int = 5) -> np.ndarray:
+    """1 / (1 + (s / spread_px)^2) with s the standard deviation of the valid disparities in
+    each pixel's ``window`` x ``window`` neighbourhood (0 where invalid; float32)."""
+    import cv2
+
+    v = valid.astype(np.float32)
+    d = np.where(valid, disparity, 0.0).astype(np.float32)
+    k = (window, window)
+    n = cv2.boxFilter(v, -1, k, normalize=False, borderType=cv2.BORDER_CONSTANT)
+    s1 = cv2.boxFilter(d, -1, k, normalize=False, borderType=cv2.BORDER_CONSTANT)
+    s2 = cv2.boxFilter(d * d, -1, k, normalize=False, borderType=cv2.BORDER_CONSTANT)
+    n = np.maximum(n, 1.0)
+    mean = s1 / n
+    var = np.maximum(s2 / n - mean * mean, 0.0)
+    conf = 1.0 / (1.0 + var / np.float32(spread_px * spread_px))
+    return np.where(valid, conf, 0.0).astype(np.float32)
 
 
 class SgbmEstimator:
@@ -168,5 +195,7 @@ class SgbmEstimator:
         disp, valid = self.disparity(frame.left, frame.right)
         depth = disparity_to_depth(disp, frame.calib.fx, frame.calib.baseline_m)
         valid &= depth > 0
+        spread = self.config.confidence_spread_px
+        conf = None if spread is None else spread_confidence(disp, valid, spread)
         return DepthFrame(disparity=disp, depth_m=np.where(valid, depth, 0.0).astype(np.float32),
-                          valid=valid)
+                          valid=valid, confidence=conf)

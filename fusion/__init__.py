@@ -19,6 +19,7 @@ _EXPORTS = {
     "map_accuracy": "evaluate",
     "cloud_to_reference": "evaluate",
     "render_mesh_png": "render",
+    "remove_floaters": "cleanup",
 }
 
 __all__ = sorted(_EXPORTS)

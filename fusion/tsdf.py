@@ -46,10 +46,12 @@ class TsdfConfig:
     """Blocks allocated up front; the hash map grows (doubling) whenever a frame needs more."""
     device: str = "auto"
     """"auto" (CUDA:0 when Open3D sees a CUDA device, else CPU), "cpu" or "cuda"."""
-    weighting: str = "uniform"
-    """"uniform" (every observation weighs 1; Open3D's built-in integrator) or "stereo"
-    (each observation weighs ~1/sigma_z^2 with sigma_z = z^2*sigma_d/(fx*b); the weighted
-    running average and the extraction threshold ``stereo_min_weight`` both use it)."""
+    weighting: str = "stereo"
+    """"stereo" (each observation weighs ~1/sigma_z^2 with sigma_z = z^2*sigma_d/(fx*b), times
+    the depth's per-pixel confidence; the weighted running average and the extraction
+    threshold ``stereo_min_weight`` both use it) or "uniform" (every observation weighs 1;
+    Open3D's built-in integrator). Stereo weighting makes the map on real KITTI right to
+    0.2 m at 82 % of its points instead of 66 % (README, "Map accuracy")."""
     sigma_disparity_px: float = 0.5
     """Disparity noise (px) assumed by the stereo weighting."""
     stereo_full_weight_sigma_voxels: float = 0.5
@@ -61,10 +63,14 @@ class TsdfConfig:
     """Uniform weighting, extraction threshold: a voxel takes part in the cloud/mesh once its
     weight (the number of observations, each scaled by the optional per-pixel weight) reaches
     this. Raise it to drop surfaces seen only once (floaters of noisy depth)."""
-    stereo_min_weight: float = 0.02
+    stereo_min_weight: float = 0.0075
     """Stereo weighting, extraction threshold on the accumulated stereo weight (an observation
     with sigma_z under stereo_full_weight_sigma_voxels counts 1): surfaces seen only from far
-    away, where stereo depth is poor, stay out of the cloud/mesh until seen often enough."""
+    away, where stereo depth is poor, stay out of the cloud/mesh until seen often enough.
+    0.0075 admits one confident look from about 20 m at KITTI's geometry."""
+    min_component_triangles: int = 50
+    """At export, mesh components of fewer triangles than this (and the cloud points on
+    them) are dropped as floaters; 0 keeps everything."""
     rolling_radius_m: float | None = None
     """Rolling mode: after each frame, blocks farther than this from the camera are extracted
     into the kept cloud/mesh and dropped from the grid, so the grid's memory stays bounded.
@@ -99,6 +105,8 @@ class TsdfConfig:
             raise bad("min_weight", "zero or positive")
         if not self.stereo_min_weight >= 0:
             raise bad("stereo_min_weight", "zero or positive")
+        if self.min_component_triangles < 0:
+            raise bad("min_component_triangles", "zero or a positive number of triangles")
         if self.rolling_radius_m is not None and not self.rolling_radius_m > 0:
             raise bad("rolling_radius_m", "a positive number of metres or None")
 
