@@ -405,6 +405,40 @@ def _report(m: dict, plots: list[str]) -> str:
                   f"({_f((mp.get('accuracy_mean_m') or 0) / mp['voxel_size_m'], '.2f')} voxel)",
                   f"- completeness (true surface within 2 voxels of the mesh) "
                   f"{_f(100 * (mp.get('completeness') or 0), '.1f')} %", ""]
+    ml = m.get("map_lidar")
+    if ml:
+        reg = ml.get("region") or {}
+        ref = ml.get("reference") or {}
+        rng = reg.get("range_m") or [None, None]
+        el = reg.get("elevation_deg") or [None, None]
+        lines += ["## Map against the LiDAR", "",
+                  f"{ref.get('scans')} scans ({ref.get('method')}"
+                  f"{', motion compensated' if ref.get('motion_compensated') else ''}); region "
+                  f"{rng[0]:g}-{rng[1]:g} m from a scan's sensor, elevation {el[0]:g} to "
+                  f"{el[1]:g} deg, inside that frame's left image; {reg.get('voxel_m', 0):g} m "
+                  f"voxels; {ml.get('map_points', 0):,} map voxels judged "
+                  f"({100 * (ml.get('map_share_in_region') or 0):.0f} % of the map), "
+                  f"{ml.get('reference_points', 0):,} LiDAR voxels to recall", "",
+                  "| tolerance m | precision % | recall % | F-score % |", "|---|---|---|---|"]
+        for key, at in (ml.get("at") or {}).items():
+            lines.append(f"| {key} | {_f(100 * at['precision'], '.1f')} | "
+                         f"{_f(100 * at['recall'], '.1f')} | {_f(100 * at['fscore'], '.1f')} |")
+        lines += ["", f"map error (distance of a map point to the LiDAR): median "
+                      f"{_f(ml.get('error_median_m'))} m, mean {_f(ml.get('error_mean_m'))} m, "
+                      f"p90 {_f(ml.get('error_p90_m'))} m", ""]
+    tl = m.get("trajectory_lidar")
+    if tl:
+        lines += ["## Trajectory against the LiDAR chain", "",
+                  f"at the {len(tl.get('frames') or [])} scan frames, both anchored at the "
+                  "first one", "", "| trajectory | endpoint drift m | % of path | ATE m |",
+                  "|---|---|---|---|"]
+        for name, label in (("estimated", "this run"), ("ground_truth", "source ground truth")):
+            t = tl.get(name)
+            if t:
+                lines.append(f"| {label} | {_f(t.get('endpoint_drift_m'))} | "
+                             f"{_f(t.get('endpoint_drift_pct'), '.2f')} | "
+                             f"{_f(t.get('ate_rmse_m'))} |")
+        lines.append("")
     if plots:
         lines += ["## Plots", ""] + [f"- {p}" for p in plots] + [""]
     return "\n".join(lines)

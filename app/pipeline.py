@@ -613,6 +613,21 @@ def _print_summary(run: MappingRun, summary: RunSummary, wall_s: float, console)
     if mp:
         t.add_row("map error", f"accuracy {mp.get('accuracy_mean_m', float('nan')):.3f} m, "
                   f"completeness {100 * mp.get('completeness', float('nan')):.1f} %")
+    ml = m.get("map_lidar") or {}
+    at = (ml.get("at") or {}).get("0.2")
+    if at:
+        t.add_row("map vs LiDAR", f"at 0.2 m precision {100 * at['precision']:.1f} %, recall "
+                  f"{100 * at['recall']:.1f} %, F {100 * at['fscore']:.1f} %; median error "
+                  f"{ml.get('error_median_m') or float('nan'):.3f} m "
+                  f"({ml.get('reference', {}).get('scans', 0)} scans)")
+    tl = (m.get("trajectory_lidar") or {})
+    if tl.get("estimated"):
+        gt_txt = ""
+        if tl.get("ground_truth"):
+            gt_txt = (f"; ground truth {tl['ground_truth'].get('endpoint_drift_pct') or 0:.2f} "
+                      "% off it")
+        t.add_row("drift vs LiDAR", f"{tl['estimated'].get('endpoint_drift_pct') or 0:.2f} % "
+                  f"of path against the LiDAR chain{gt_txt}")
     t.add_row("run folder", str(run.run_dir))
     t.add_row("files", ", ".join(summary.files + (["metrics.json", "report.md"]
                                                    if summary.metrics else [])))

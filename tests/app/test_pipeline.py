@@ -77,6 +77,26 @@ def test_synthetic_gt_depth_gt_pose_end_to_end(tmp_path, capsys):
     assert again["map"]["accuracy_mean_m"] == pytest.approx(metrics["map"]["accuracy_mean_m"])
 
 
+def test_synthetic_drive_from_disk_scores_its_map_like_the_world_in_memory(tmp_path):
+    """``tsmap synth`` then ``tsmap run <drive>``: the map is scored from gt/ on disk (this
+    used to end in an AttributeError), as the same world mapped in memory is."""
+    data = tmp_path / "data"
+    assert main(["synth", str(data), "--frames", "8", "--scene", "street", "--size", "128x384",
+                 "--seed", "3"]) == 0
+    drive = data / "2011_01_01" / "2011_01_01_drive_0001_sync"
+    disk, memory = tmp_path / "disk", tmp_path / "memory"
+    assert main(["run", str(drive), "--pose", "gt", "--depth", "gt", "--out", str(disk),
+                 *SMALL]) == 0
+    assert main(["run", "synthetic", "--config", str(synth_config(tmp_path, 8)), "--pose", "gt",
+                 "--depth", "gt", "--out", str(memory), *SMALL]) == 0
+    a = json.loads((disk / "metrics.json").read_text())["map"]
+    b = json.loads((memory / "metrics.json").read_text())["map"]
+    assert a["num_samples"] > 1000
+    # Disk differs from memory only by the 1/256 px quantisation of the disparity PNGs.
+    assert a["completeness"] == pytest.approx(b["completeness"], abs=0.01)
+    assert a["accuracy_mean_m"] == pytest.approx(b["accuracy_mean_m"], abs=0.005)
+
+
 @pytest.mark.parametrize("pose", ["vo", "kiss", "vo+kiss", "identity"])
 def test_synthetic_every_pose_source(tmp_path, pose):
     out = tmp_path / pose.replace("+", "_")
