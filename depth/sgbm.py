@@ -49,6 +49,11 @@ class SgbmConfig:
     downscale: float = 1.0
     """Match on images resized by this factor (<= 1, for speed); disparities are scaled back
     to full resolution (nearest upsampling, values / downscale)."""
+    fill_left_border: bool = True
+    """Also match the left image's first num_disparities columns, which OpenCV leaves empty,
+    over the part of the range the right image holds there. Their confidence falls with
+    the square of that part (x / num_disparities), so the map takes them where nothing
+    better sees the same surface (the first frames' left side)."""
     confidence_spread_px: float | None = 0.5
     """Per-pixel confidence from the spread of the valid disparities in the pixel's 5 x 5
     neighbourhood: 1 / (1 + (std / this)^2), so depth edges, mixed pixels and noisy
@@ -171,8 +176,18 @@ class SgbmEstimator:
         num_disp = max(16, min(num_disp, ((w - 1) // 16) * 16))
         matcher = self._matcher(num_disp)
         min_d = int(round(c.min_disparity * c.downscale))
-        dl = matcher.compute(gl, gr).astype(np.float32) / 16.0
-        valid = np.isfinite(dl) & (dl > min_d)
+        if c.fill_left_border:
+            # OpenCV leaves the first min_d + num_disp columns empty. Padded on the left, they
+            # are matched over the part of the range that lies inside the right image; a
+            # match that lands in the padding (d >= x) is dropped.
+            pad = num_disp + min_d
+            lp = cv2.copyMakeBorder(gl, 0, 0, pad, 0, cv2.BORDER_REPLICATE)
+            rp = cv2.copyMakeBorder(gr, 0, 0, pad, 0, cv2.BORDER_REPLICATE)
+            dl = matcher.compute(lp, rp).astype(np.float32)[:, pad:] / 16.0
+            valid = np.isfinite(dl) & (dl > min_d) & (dl < np.arange(w, dtype=np.float32))
+        else:
+            dl = matcher.compute(gl, gr).astype(np.float32) / 16.0
+            valid = np.isfinite(dl) & (dl > min_d)
         if c.lr_check:
             # Mirroring turns the right view into a left one. Pad its (mirrored) left side so
             # the right image's last columns, which the left view still sees, get disparities.
@@ -195,7 +210,14 @@ class SgbmEstimator:
         disp, valid = self.disparity(frame.left, frame.right)
         depth = disparity_to_depth(disp, frame.calib.fx, frame.calib.baseline_m)
         valid &= depth > 0
-        spread = self.config.confidence_spread_px
-        conf = None if spread is None else spread_confidence(disp, valid, spread)
+        c = self.config
+        conf = None
+        if c.confidence_spread_px is not None:
+            conf = spread_confidence(disp, valid, c.confidence_spread_px)
+            if c.fill_left_border:
+                # Left of x = min + num disparities the search covered only x of them.
+                x = np.arange(disp.shape[1], dtype=np.float32)
+                searched = np.clip(x / np.float32(c.min_disparity + c.num_disparities), 0, 1)
+                conf *= (searched * searched)[None, :]
         return DepthFrame(disparity=disp, depth_m=np.where(valid, depth, 0.0).astype(np.float32),
                           valid=valid, confidence=conf)

@@ -101,8 +101,42 @@ def test_synthetic_planar_pair_accuracy_and_occlusions(pair):
     assert out.valid[occ_box].mean() < 0.6 * no_lr.valid[occ_box].mean()
     m_no = disparity_metrics(no_lr.disparity, gt, pred_valid=no_lr.valid, occlusion=occ)
     assert m["noc"]["density"] > m_no["noc"]["density"] - 1.0
-    # SGBM leaves the first num_disparities columns without values.
-    assert out.valid[:, :60].mean() < 0.05
+    # OpenCV's SGBM leaves the first num_disparities columns without values.
+    plain = SgbmEstimator(SgbmConfig(num_disparities=64, fill_left_border=False))
+    assert plain(_frame(left, right)).valid[:, :60].mean() < 0.05
+
+
+def test_left_border_is_matched_over_the_range_the_right_image_holds(pair):
+    left, right, gt, occ = pair
+    out = SgbmEstimator(SgbmConfig(num_disparities=64))(_frame(left, right))
+    x = np.arange(gt.shape[1])[None, :].repeat(gt.shape[0], 0)
+    border = (x < 64) & ~occ
+    # The background's disparity there is 12..15 px: everything right of it can be matched.
+    assert out.valid[border & (x >= 20)].mean() > 0.85
+    m = disparity_metrics(np.where(border, out.disparity, 0), np.where(border, gt, 0),
+                          pred_valid=out.valid & border)["all"]
+    assert m["epe"] < 1.0, m
+    # No match may land left of the right image's first column.
+    assert (out.disparity[out.valid] < x[out.valid]).all()
+    # The border's confidence carries the share of the range that was searched, squared.
+    inner = out.valid & (x >= 80) & (x < 140)
+    edge = out.valid & (x >= 20) & (x < 32)
+    assert out.confidence[edge].max() <= (32 / 64) ** 2 + 1e-6
+    assert np.median(out.confidence[inner]) > 0.9
+    assert (out.confidence[~out.valid] == 0).all()
+
+
+def test_spread_confidence_drops_at_depth_edges():
+    from tsmap.depth.sgbm import spread_confidence
+
+    d = np.full((20, 40), 20.0, np.float32)
+    d[:, 20:] = 30.0  # a 10 px depth edge at column 20
+    valid = np.ones_like(d, bool)
+    valid[5, 5] = False
+    c = spread_confidence(d, valid, 0.5)
+    assert c[10, 5] == pytest.approx(1.0) and c[10, 35] == pytest.approx(1.0)
+    assert c[10, 19] < 0.05 and c[10, 20] < 0.05  # the 5x5 window straddles the edge
+    assert c[5, 5] == 0.0
 
 
 def test_depth_follows_disparity_and_invalid_is_zero(pair):
