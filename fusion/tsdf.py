@@ -407,44 +407,41 @@ class TsdfMap:
         buf, _ = hm.find(blocks)
         buf = buf.to(o3c.int64).cpu().numpy().reshape(-1)
         keys = blocks.cpu().numpy().astype(np.float64)
-        R = cam_from_world[:3, :3]
-        t = cam_from_world[:3, 3]
-        # Camera coordinates of every voxel as block origin + in-block offset (both small
-        # products), laid out (block, z*r*r + y*r + x) like the attribute buffers.
-        base = (keys * (r * vs)) @ R.T + t
+        # Image-plane coordinates (u z, v z, z) of every voxel as block origin + in-block
+        # offset, each a small product (float32 is exact enough), laid out (block,
+        # z*r*r + y*r + x) like the attribute buffers. The principal point is shifted by
+        # half a pixel so that truncation gives the nearest pixel centre, as in the
+        # built-in path.
+        K = np.array([[calib.fx, 0.0, calib.cx + 0.5], [0.0, calib.fy, calib.cy + 0.5],
+                      [0.0, 0.0, 1.0]])
+        P = K @ cam_from_world[:3, :3]
+        base = ((keys * (r * vs)) @ P.T + K @ cam_from_world[:3, 3]).astype(np.float32)
         zz, yy, xx = np.meshgrid(np.arange(r), np.arange(r), np.arange(r), indexing="ij")
-        local = np.stack([xx.ravel(), yy.ravel(), zz.ravel()], 1) * vs
-        off = local @ R.T
-        X, Y, Z = ((base[:, None, k] + off[None, :, k]).astype(np.float32).ravel()
-                   for k in range(3))
-        with np.errstate(divide="ignore", invalid="ignore"):
-            inv_z = np.float32(1.0) / Z
-        u = X * inv_z
-        u *= np.float32(calib.fx)
-        u += np.float32(calib.cx)
-        v = Y * inv_z
-        v *= np.float32(calib.fy)
-        v += np.float32(calib.cy)
-        # The nearest pixel centre, within the same bounds as the built-in path (which tests
-        # the half-pixel-shifted coordinate against [0, size - 1]).
-        ok = (Z > 1e-6) & (u >= -0.5) & (u <= W - 1.5) & (v >= -0.5) & (v <= H - 1.5)
+        off = ((np.stack([xx.ravel(), yy.ravel(), zz.ravel()], 1) * vs) @ P.T).astype(np.float32)
+        Z = base[:, 2:3] + off[None, :, 2]
+        uz = base[:, 0:1] + off[None, :, 0]
+        vz = base[:, 1:2] + off[None, :, 1]
+        # Inside the image, tested before dividing: 0 <= u <= W - 1 is 0 <= u z <= (W - 1) z.
+        ok = (Z > 1e-6) & (uz >= 0) & (vz >= 0) & (uz <= (W - 1) * Z) & (vz <= (H - 1) * Z)
         sel = np.flatnonzero(ok)
-        pix = np.rint(v[sel]).astype(np.int64) * W + np.rint(u[sel]).astype(np.int64)
-        d = depth.reshape(-1)[pix]
+        z = Z.reshape(-1)[sel]
+        pix = (vz.reshape(-1)[sel] / z).astype(np.int32) * np.int32(W)
+        pix += (uz.reshape(-1)[sel] / z).astype(np.int32)
+        d = np.take(depth.reshape(-1), pix)
         trunc = np.float32(cfg.trunc_voxels * cfg.voxel_size)
-        sdf = d - Z[sel]
-        use = (d > 0) & (sdf >= -trunc)
-        sel, pix, sdf = sel[use], pix[use], sdf[use]
-        if sel.size == 0:
+        sdf = d - z
+        use = np.flatnonzero((d > 0) & (sdf >= -trunc))
+        if use.size == 0:
             return
-        idx = buf[sel // r3] * r3 + sel % r3
-        obs_tsdf = np.minimum(sdf / trunc, np.float32(1.0))
+        sel, pix = sel[use], pix[use]
+        obs_tsdf = np.minimum(sdf[use] * np.float32(1.0 / trunc), np.float32(1.0))
+        idx = np.take(buf, sel // r3) * r3 + sel % r3
         w_px = np.ones(H * W, np.float32) if weight is None else weight.reshape(-1)
         stereo = self._observation_weight(depth, calib)
         if stereo is not None:
             w_px = w_px * stereo.reshape(-1)
-        w_obs = w_px[pix].astype(np.float32)
-        obs_rgb = color.reshape(-1, 3)[pix].astype(np.float32)
+        w_obs = np.take(w_px, pix).astype(np.float32, copy=False)
+        obs_rgb = np.take(color.reshape(-1, 3), pix, axis=0).astype(np.float32)
 
         if self._device.get_type() == o3c.Device.DeviceType.CPU and not self._tensor_update:
             self._update_numpy(idx, obs_tsdf, w_obs, obs_rgb)
@@ -455,14 +452,17 @@ class TsdfMap:
     # the tensor version gathers and scatters through Open3D indexing (any device).
 
     def _update_numpy(self, idx, obs_tsdf, w_obs, obs_rgb) -> None:
+        # take/put: about twice as fast as fancy indexing on these flat buffers.
         ts = self._flat("tsdf").numpy()[:, 0]
         wt = self._flat("weight").numpy()[:, 0]
         cl = self._flat("color").numpy()
-        w_new = wt[idx] + w_obs
+        w_new = np.take(wt, idx) + w_obs
         a = w_obs / w_new
-        ts[idx] += (obs_tsdf - ts[idx]) * a
-        cl[idx] += (obs_rgb - cl[idx]) * a[:, None]
-        wt[idx] = w_new
+        t_old = np.take(ts, idx)
+        np.put(ts, idx, t_old + (obs_tsdf - t_old) * a)
+        c_old = np.take(cl, idx, axis=0)
+        cl[idx] = c_old + (obs_rgb - c_old) * a[:, None]
+        np.put(wt, idx, w_new)
 
     def _update_tensor(self, idx, obs_tsdf, w_obs, obs_rgb) -> None:
         o3c = self._o3c
