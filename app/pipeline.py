@@ -30,6 +30,7 @@ from tsmap.core.geometry import invert, path_length, relative_pose, rotation_ang
 from .config import AppConfig, from_dict, load_yaml
 from .io import write_json, write_png, write_text
 from .runfolder import RunManifest, is_run_dir, now_iso, prepare_run_dir, update_latest_link
+from .sources import open_source
 
 log = logging.getLogger("tsmap.app")
 
@@ -68,18 +69,6 @@ class RunSummary:
 
 
 # ------------------------------------------------------------------------------ helpers
-
-
-def _open_source(cfg: AppConfig):
-    from .datasets.detect import open_sequence
-
-    options = {}
-    if cfg.source.path == "synthetic":
-        options["config"] = cfg.source.synthetic
-    else:
-        options["camera"] = cfg.source.camera
-    roots = [Path(p) for p in cfg.source.data_roots]
-    return open_sequence(cfg.source.path, data_roots=roots, **options)
 
 
 def _make_viewer(cfg: AppConfig, run_dir: Path, calib, console):
@@ -157,7 +146,7 @@ class MappingRun:
         self.run_dir = run_dir
         self.manifest = manifest
         self.console = console
-        self.sequence = _open_source(cfg)
+        self.sequence = open_source(cfg)
         self.depth_method = resolve_method(cfg.depth.method, cfg.depth.weights)
         pose_cfg = PoseConfig(vo=cfg.pose.vo, kiss=cfg.pose.kiss, combined=cfg.pose.combined)
         self.pose = make_pose_source(cfg.pose.source, sequence=self.sequence, config=pose_cfg)
@@ -235,7 +224,8 @@ class MappingRun:
             depth_m = np.where(depth.valid, depth.depth_m, 0.0).astype(np.float32)
             if cfg.pipeline.mask_dynamic and frame.gt_dynamic is not None:
                 depth_m[frame.gt_dynamic] = 0.0
-            self.tsdf.integrate(depth_m, frame.left, frame.calib, world_from_cam)
+            weight = depth.confidence if cfg.pipeline.fuse_confidence else None
+            self.tsdf.integrate(depth_m, frame.left, frame.calib, world_from_cam, weight=weight)
             fused = True
         timings["fusion"] = (time.perf_counter() - a) * 1e3
 
@@ -341,11 +331,13 @@ class MappingRun:
                     if r.disparity_metrics])
 
     def _export_map(self) -> list[str]:
-        # Streamed from the rolled-out parts and the grid: the whole route, in bounded memory.
-        n_points = self.tsdf.write_point_cloud(self.run_dir / "cloud.ply")
-        n_vertices, n_triangles = self.tsdf.write_mesh(self.run_dir / "mesh.ply")
-        self.map_sizes = {"cloud_points": int(n_points), "mesh_vertices": int(n_vertices),
-                          "mesh_triangles": int(n_triangles)}
+        # Streamed from the rolled-out parts and the grid: the whole route, in bounded memory,
+        # without the floating pieces under tsdf.min_component_triangles.
+        stats = self.tsdf.write_map(self.run_dir / "cloud.ply", self.run_dir / "mesh.ply",
+                                    self.tsdf.config.min_component_triangles)
+        self.map_sizes = {k: stats[k] for k in ("cloud_points", "mesh_vertices",
+                                                "mesh_triangles")}
+        self.cleanup_stats = {k: v for k, v in stats.items() if k not in self.map_sizes}
         if self.viewer is not None and self.cfg.viewer.kind != "none":
             cloud = self.tsdf.extract_point_cloud()
             self.viewer.log_map(cloud.points, cloud.colors, self.records[-1].index
@@ -776,6 +768,21 @@ def _print_summary(run: MappingRun, summary: RunSummary, wall_s: float, console)
     if mp:
         t.add_row("map error", f"accuracy {mp.get('accuracy_mean_m', float('nan')):.3f} m, "
                   f"completeness {100 * mp.get('completeness', float('nan')):.1f} %")
+    ml = m.get("map_lidar") or {}
+    at = (ml.get("at") or {}).get("0.2")
+    if at:
+        t.add_row("map vs LiDAR", f"at 0.2 m precision {100 * at['precision']:.1f} %, recall "
+                  f"{100 * at['recall']:.1f} %, F {100 * at['fscore']:.1f} %; median error "
+                  f"{ml.get('error_median_m') or float('nan'):.3f} m "
+                  f"({ml.get('reference', {}).get('scans', 0)} scans)")
+    tl = (m.get("trajectory_lidar") or {})
+    if tl.get("estimated"):
+        gt_txt = ""
+        if tl.get("ground_truth"):
+            gt_txt = (f"; ground truth {tl['ground_truth'].get('endpoint_drift_pct') or 0:.2f} "
+                      "% off it")
+        t.add_row("drift vs LiDAR", f"{tl['estimated'].get('endpoint_drift_pct') or 0:.2f} % "
+                  f"of path against the LiDAR chain{gt_txt}")
     t.add_row("run folder", str(run.run_dir))
     t.add_row("files", ", ".join(summary.files + (["metrics.json", "report.md"]
                                                    if summary.metrics else [])))

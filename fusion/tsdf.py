@@ -61,10 +61,12 @@ class TsdfConfig:
     """Blocks allocated up front; the hash map grows (doubling) whenever a frame needs more."""
     device: str = "auto"
     """"auto" (CUDA:0 when Open3D sees a CUDA device, else CPU), "cpu" or "cuda"."""
-    weighting: str = "uniform"
-    """"uniform" (every observation weighs 1; Open3D's built-in integrator) or "stereo"
-    (each observation weighs ~1/sigma_z^2 with sigma_z = z^2*sigma_d/(fx*b); the weighted
-    running average and the extraction threshold ``stereo_min_weight`` both use it)."""
+    weighting: str = "stereo"
+    """"stereo" (each observation weighs ~1/sigma_z^2 with sigma_z = z^2*sigma_d/(fx*b), times
+    the depth's per-pixel confidence; the weighted running average and the extraction
+    threshold ``stereo_min_weight`` both use it) or "uniform" (every observation weighs 1;
+    Open3D's built-in integrator). Stereo weighting makes the map on real KITTI right to
+    0.2 m at 82 % of its points instead of 66 % (README, "Map accuracy")."""
     sigma_disparity_px: float = 0.5
     """Disparity noise (px) assumed by the stereo weighting."""
     stereo_full_weight_sigma_voxels: float = 0.5
@@ -76,10 +78,14 @@ class TsdfConfig:
     """Uniform weighting, extraction threshold: a voxel takes part in the cloud/mesh once its
     weight (the number of observations, each scaled by the optional per-pixel weight) reaches
     this. Raise it to drop surfaces seen only once (floaters of noisy depth)."""
-    stereo_min_weight: float = 0.02
+    stereo_min_weight: float = 0.0075
     """Stereo weighting, extraction threshold on the accumulated stereo weight (an observation
     with sigma_z under stereo_full_weight_sigma_voxels counts 1): surfaces seen only from far
-    away, where stereo depth is poor, stay out of the cloud/mesh until seen often enough."""
+    away, where stereo depth is poor, stay out of the cloud/mesh until seen often enough.
+    0.0075 admits one confident look from about 20 m at KITTI's geometry."""
+    min_component_triangles: int = 50
+    """At export, mesh components of fewer triangles than this (and the cloud points on
+    them) are dropped as floaters; 0 keeps everything."""
     rolling_radius_m: float | None = None
     """Rolling mode: after each frame, blocks farther than this (m) from the camera are
     extracted into the kept cloud/mesh and dropped from the grid, so the grid's memory stays
@@ -119,6 +125,8 @@ class TsdfConfig:
             raise bad("min_weight", "zero or positive")
         if not self.stereo_min_weight >= 0:
             raise bad("stereo_min_weight", "zero or positive")
+        if self.min_component_triangles < 0:
+            raise bad("min_component_triangles", "zero or a positive number of triangles")
         if self.rolling_radius_m is not None and not self.rolling_radius_m >= 0:
             raise bad("rolling_radius_m", "a positive number of metres, 0 (derived from the "
                       "calibration) or None (off)")
@@ -431,44 +439,41 @@ class TsdfMap:
         buf, _ = hm.find(blocks)
         buf = buf.to(o3c.int64).cpu().numpy().reshape(-1)
         keys = blocks.cpu().numpy().astype(np.float64)
-        R = cam_from_world[:3, :3]
-        t = cam_from_world[:3, 3]
-        # Camera coordinates of every voxel as block origin + in-block offset (both small
-        # products), laid out (block, z*r*r + y*r + x) like the attribute buffers.
-        base = (keys * (r * vs)) @ R.T + t
+        # Image-plane coordinates (u z, v z, z) of every voxel as block origin + in-block
+        # offset, each a small product (float32 is exact enough), laid out (block,
+        # z*r*r + y*r + x) like the attribute buffers. The principal point is shifted by
+        # half a pixel so that truncation gives the nearest pixel centre, as in the
+        # built-in path.
+        K = np.array([[calib.fx, 0.0, calib.cx + 0.5], [0.0, calib.fy, calib.cy + 0.5],
+                      [0.0, 0.0, 1.0]])
+        P = K @ cam_from_world[:3, :3]
+        base = ((keys * (r * vs)) @ P.T + K @ cam_from_world[:3, 3]).astype(np.float32)
         zz, yy, xx = np.meshgrid(np.arange(r), np.arange(r), np.arange(r), indexing="ij")
-        local = np.stack([xx.ravel(), yy.ravel(), zz.ravel()], 1) * vs
-        off = local @ R.T
-        X, Y, Z = ((base[:, None, k] + off[None, :, k]).astype(np.float32).ravel()
-                   for k in range(3))
-        with np.errstate(divide="ignore", invalid="ignore"):
-            inv_z = np.float32(1.0) / Z
-        u = X * inv_z
-        u *= np.float32(calib.fx)
-        u += np.float32(calib.cx)
-        v = Y * inv_z
-        v *= np.float32(calib.fy)
-        v += np.float32(calib.cy)
-        # The nearest pixel centre, within the same bounds as the built-in path (which tests
-        # the half-pixel-shifted coordinate against [0, size - 1]).
-        ok = (Z > 1e-6) & (u >= -0.5) & (u <= W - 1.5) & (v >= -0.5) & (v <= H - 1.5)
+        off = ((np.stack([xx.ravel(), yy.ravel(), zz.ravel()], 1) * vs) @ P.T).astype(np.float32)
+        Z = base[:, 2:3] + off[None, :, 2]
+        uz = base[:, 0:1] + off[None, :, 0]
+        vz = base[:, 1:2] + off[None, :, 1]
+        # Inside the image, tested before dividing: 0 <= u <= W - 1 is 0 <= u z <= (W - 1) z.
+        ok = (Z > 1e-6) & (uz >= 0) & (vz >= 0) & (uz <= (W - 1) * Z) & (vz <= (H - 1) * Z)
         sel = np.flatnonzero(ok)
-        pix = np.rint(v[sel]).astype(np.int64) * W + np.rint(u[sel]).astype(np.int64)
-        d = depth.reshape(-1)[pix]
+        z = Z.reshape(-1)[sel]
+        pix = (vz.reshape(-1)[sel] / z).astype(np.int32) * np.int32(W)
+        pix += (uz.reshape(-1)[sel] / z).astype(np.int32)
+        d = np.take(depth.reshape(-1), pix)
         trunc = np.float32(cfg.trunc_voxels * cfg.voxel_size)
-        sdf = d - Z[sel]
-        use = (d > 0) & (sdf >= -trunc)
-        sel, pix, sdf = sel[use], pix[use], sdf[use]
-        if sel.size == 0:
+        sdf = d - z
+        use = np.flatnonzero((d > 0) & (sdf >= -trunc))
+        if use.size == 0:
             return
-        idx = buf[sel // r3] * r3 + sel % r3
-        obs_tsdf = np.minimum(sdf / trunc, np.float32(1.0))
+        sel, pix = sel[use], pix[use]
+        obs_tsdf = np.minimum(sdf[use] * np.float32(1.0 / trunc), np.float32(1.0))
+        idx = np.take(buf, sel // r3) * r3 + sel % r3
         w_px = np.ones(H * W, np.float32) if weight is None else weight.reshape(-1)
         stereo = self._observation_weight(depth, calib)
         if stereo is not None:
             w_px = w_px * stereo.reshape(-1)
-        w_obs = w_px[pix].astype(np.float32)
-        obs_rgb = color.reshape(-1, 3)[pix].astype(np.float32)
+        w_obs = np.take(w_px, pix).astype(np.float32, copy=False)
+        obs_rgb = np.take(color.reshape(-1, 3), pix, axis=0).astype(np.float32)
 
         if self._device.get_type() == o3c.Device.DeviceType.CPU and not self._tensor_update:
             self._update_numpy(idx, obs_tsdf, w_obs, obs_rgb)
@@ -479,14 +484,17 @@ class TsdfMap:
     # the tensor version gathers and scatters through Open3D indexing (any device).
 
     def _update_numpy(self, idx, obs_tsdf, w_obs, obs_rgb) -> None:
+        # take/put: about twice as fast as fancy indexing on these flat buffers.
         ts = self._flat("tsdf").numpy()[:, 0]
         wt = self._flat("weight").numpy()[:, 0]
         cl = self._flat("color").numpy()
-        w_new = wt[idx] + w_obs
+        w_new = np.take(wt, idx) + w_obs
         a = w_obs / w_new
-        ts[idx] += (obs_tsdf - ts[idx]) * a
-        cl[idx] += (obs_rgb - cl[idx]) * a[:, None]
-        wt[idx] = w_new
+        t_old = np.take(ts, idx)
+        np.put(ts, idx, t_old + (obs_tsdf - t_old) * a)
+        c_old = np.take(cl, idx, axis=0)
+        cl[idx] = c_old + (obs_rgb - c_old) * a[:, None]
+        np.put(wt, idx, w_new)
 
     def _update_tensor(self, idx, obs_tsdf, w_obs, obs_rgb) -> None:
         o3c = self._o3c
@@ -724,6 +732,67 @@ class TsdfMap:
 
         write_ply_stream(path, nv, vertices, normals=normals, n_faces=nt, faces=faces)
         return nv, nt
+
+    def write_map(self, cloud_path, mesh_path, min_component_triangles: int = 0) -> dict:
+        """Write cloud.ply and mesh.ply without the mesh's pieces of fewer than
+        ``min_component_triangles`` triangles (and the cloud points on them), streaming the
+        rolled-out parts: only the triangle indices of the whole map are held at once.
+        Returns the written sizes and what was removed."""
+        from .cleanup import on_kept_voxels, small_components, voxel_keys
+        from .export import write_ply_stream
+
+        live = self._live_mesh()
+        nv = self._surface.n_vertices + live.num_vertices
+        tris = np.concatenate([m.triangles.astype(np.int32 if nv < 2 ** 31 else np.int64)
+                               for m in [*self._surface.meshes(vertices=False), live]])
+        keep_tri, keep_vert, removed = small_components(tris, nv, min_component_triangles)
+        new_id = (np.cumsum(keep_vert) - 1).astype(tris.dtype)
+        del tris
+        vs = float(self.config.voxel_size)
+        kept_keys = []
+
+        def vertices():
+            start = 0
+            for m in [*self._surface.meshes(), live]:
+                sl = slice(start, start + m.num_vertices)
+                start += m.num_vertices
+                k = keep_vert[sl]
+                kept_keys.append(np.unique(voxel_keys(m.vertices[k], vs)))
+                yield (m.vertices[k], m.colors[k], None if m.normals is None else m.normals[k])
+
+        def faces():
+            start = 0
+            for m in [*self._surface.meshes(vertices=False), live]:
+                k = keep_tri[start:start + m.num_triangles]
+                start += m.num_triangles
+                yield new_id[m.triangles[k]]
+
+        normals = self._surface.vertex_normals and (not live.num_vertices
+                                                    or live.normals is not None)
+        n_vert, n_tri = int(keep_vert.sum()), int(keep_tri.sum())
+        write_ply_stream(mesh_path, n_vert, vertices, normals=normals, n_faces=n_tri,
+                         faces=faces)
+        keys = np.unique(np.concatenate(kept_keys)) if kept_keys else np.zeros(0, np.int64)
+        del kept_keys
+        live_cloud = self._live_cloud()
+        # Counting pass first: the PLY header states the number of points.
+        n_points = sum(int(np.count_nonzero(on_kept_voxels(c.points, keys, vs)))
+                       for c in [*self._surface.clouds(), live_cloud])
+
+        def points():
+            for c in [*self._surface.clouds(), live_cloud]:
+                k = on_kept_voxels(c.points, keys, vs)
+                yield c.points[k], c.colors[k], None if c.normals is None else c.normals[k]
+
+        cnormals = self._surface.point_normals and (not len(live_cloud)
+                                                    or live_cloud.normals is not None)
+        write_ply_stream(cloud_path, n_points, points, normals=cnormals)
+        total_points = self._surface.n_points + len(live_cloud)
+        return {"cloud_points": n_points, "mesh_vertices": n_vert, "mesh_triangles": n_tri,
+                "min_component_triangles": int(min_component_triangles),
+                "components_removed": removed,
+                "triangles_removed": int(keep_tri.size - n_tri),
+                "points_removed": int(total_points - n_points)}
 
     # ---------------------------------------------------------------- persistence
 
