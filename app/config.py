@@ -133,6 +133,7 @@ def load_yaml(path: Path) -> dict:
 # Room configs are imported at module level: this module is only imported by commands that
 # run the pipeline, never for --help.
 from tsmap.app.datasets.synthetic import SyntheticConfig  # noqa: E402
+from tsmap.app.lidar import LidarEvalConfig  # noqa: E402
 from tsmap.depth.estimator import EstimatorConfig  # noqa: E402
 from tsmap.depth.sgbm import SgbmConfig  # noqa: E402
 from tsmap.fusion.tsdf import TsdfConfig  # noqa: E402
@@ -150,6 +151,13 @@ DEVICES = ("auto", "cpu", "cuda")
 def _demo_synthetic() -> SyntheticConfig:
     # The embedded demo: a street drive short enough to map in well under 3 minutes here.
     return SyntheticConfig(scene="street", frames=40, seed=0)
+
+
+def _run_tsdf() -> TsdfConfig:
+    # Runs roll by default (radius derived from the calibration): the grid stays the size of
+    # the neighbourhood and the rolled-out surface streams into the run folder, so a drive of
+    # any length maps in bounded memory and the exported map still holds the whole route.
+    return TsdfConfig(rolling_radius_m=0.0)
 
 
 @dataclass
@@ -220,6 +228,9 @@ class PipelineConfig:
     """Keyframe fusion: minimum rotation since the last keyframe."""
     fuse_invalid_poses: bool = False
     """Integrate frames whose pose estimate is flagged invalid (they can smear the map)."""
+    fuse_confidence: bool = True
+    """Scale each pixel's TSDF weight by the depth estimator's per-pixel confidence (SGBM's
+    disparity spread, the network's top-2 split) when it gives one."""
     mask_dynamic: bool = True
     """Leave ground-truth dynamic pixels out of the map when the source provides them."""
     save_disparity: bool = False
@@ -233,15 +244,24 @@ class PipelineConfig:
 
 
 @dataclass
+class EvalConfig:
+    """What the evaluation at the end of a run (and ``tsmap eval``) measures."""
+
+    lidar: LidarEvalConfig = field(default_factory=LidarEvalConfig)
+    """The map and trajectory against the source's LiDAR scans, where it has them."""
+
+
+@dataclass
 class AppConfig:
     """Everything a run needs; written resolved to <run>/config.yaml."""
 
     source: SourceConfig = field(default_factory=SourceConfig)
     depth: DepthConfig = field(default_factory=DepthConfig)
     pose: PoseStageConfig = field(default_factory=PoseStageConfig)
-    tsdf: TsdfConfig = field(default_factory=TsdfConfig)
+    tsdf: TsdfConfig = field(default_factory=_run_tsdf)
     viewer: ViewerConfig = field(default_factory=ViewerConfig)
     pipeline: PipelineConfig = field(default_factory=PipelineConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
 
     def to_yaml(self) -> str:
         import yaml

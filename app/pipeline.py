@@ -30,6 +30,7 @@ from tsmap.core.geometry import invert, path_length, relative_pose, rotation_ang
 from .config import AppConfig, from_dict, load_yaml
 from .io import write_json, write_png, write_text
 from .runfolder import RunManifest, is_run_dir, now_iso, prepare_run_dir, update_latest_link
+from .sources import open_source
 
 log = logging.getLogger("tsmap.app")
 
@@ -71,18 +72,6 @@ class RunSummary:
 
 
 # ------------------------------------------------------------------------------ helpers
-
-
-def _open_source(cfg: AppConfig):
-    from .datasets.detect import open_sequence
-
-    options = {}
-    if cfg.source.path == "synthetic":
-        options["config"] = cfg.source.synthetic
-    else:
-        options["camera"] = cfg.source.camera
-    roots = [Path(p) for p in cfg.source.data_roots]
-    return open_sequence(cfg.source.path, data_roots=roots, **options)
 
 
 def _make_viewer(cfg: AppConfig, run_dir: Path, calib, console):
@@ -151,7 +140,7 @@ class MappingRun:
     """One run: the rooms, the records so far, and the files in its folder."""
 
     def __init__(self, cfg: AppConfig, run_dir: Path, manifest: RunManifest, console):
-        from tsmap.fusion.tsdf import TsdfMap
+        from tsmap.fusion.tsdf import PARTS_DIRNAME, TsdfMap
         from tsmap.pose.base import PoseConfig, make_pose_source
 
         from .estimators import make_estimator, resolve_method
@@ -160,7 +149,7 @@ class MappingRun:
         self.run_dir = run_dir
         self.manifest = manifest
         self.console = console
-        self.sequence = _open_source(cfg)
+        self.sequence = open_source(cfg)
         self.depth_method = resolve_method(cfg.depth.method, cfg.depth.weights)
         pose_cfg = PoseConfig(vo=cfg.pose.vo, kiss=cfg.pose.kiss, combined=cfg.pose.combined)
         self.pose = make_pose_source(cfg.pose.source, sequence=self.sequence, config=pose_cfg)
@@ -172,7 +161,8 @@ class MappingRun:
         tsdf_cfg = cfg.tsdf
         if cfg.pipeline.device != "auto" and hasattr(tsdf_cfg, "device"):
             tsdf_cfg = dataclasses.replace(tsdf_cfg, device=cfg.pipeline.device)
-        self.tsdf = TsdfMap(tsdf_cfg)
+        # Rolling mode streams the rolled-out surface into the run folder (bounded memory).
+        self.tsdf = TsdfMap(tsdf_cfg, parts_dir=run_dir / PARTS_DIRNAME)
         self.gt_poses = self.sequence.gt_poses()
         self.viewer = None
         self.records: list[FrameRecord] = []
@@ -238,7 +228,8 @@ class MappingRun:
             depth_m = np.where(depth.valid, depth.depth_m, 0.0).astype(np.float32)
             if cfg.pipeline.mask_dynamic and frame.gt_dynamic is not None:
                 depth_m[frame.gt_dynamic] = 0.0
-            self.tsdf.integrate(depth_m, frame.left, frame.calib, world_from_cam)
+            weight = depth.confidence if cfg.pipeline.fuse_confidence else None
+            self.tsdf.integrate(depth_m, frame.left, frame.calib, world_from_cam, weight=weight)
             fused = True
         timings["fusion"] = (time.perf_counter() - a) * 1e3
 
@@ -345,29 +336,26 @@ class MappingRun:
                     if r.disparity_metrics])
 
     def _export_map(self) -> list[str]:
-        from tsmap.fusion.export import write_ply
-
-        written = []
-        cloud = self.tsdf.extract_point_cloud()
-        write_ply(self.run_dir / "cloud.ply", cloud)
-        written.append("cloud.ply")
-        mesh = self.tsdf.extract_mesh()
-        write_ply(self.run_dir / "mesh.ply", mesh)
-        written.append("mesh.ply")
-        self.map_sizes = {"cloud_points": int(len(cloud.points)),
-                          "mesh_vertices": int(len(mesh.vertices)),
-                          "mesh_triangles": int(len(mesh.triangles))}
-        if self.viewer is not None:
+        # Streamed from the rolled-out parts and the grid: the whole route, in bounded memory,
+        # without the floating pieces under tsdf.min_component_triangles.
+        stats = self.tsdf.write_map(self.run_dir / "cloud.ply", self.run_dir / "mesh.ply",
+                                    self.tsdf.config.min_component_triangles)
+        self.map_sizes = {k: stats[k] for k in ("cloud_points", "mesh_vertices",
+                                                "mesh_triangles")}
+        self.cleanup_stats = {k: v for k, v in stats.items() if k not in self.map_sizes}
+        if self.viewer is not None and self.cfg.viewer.kind != "none":
+            cloud = self.tsdf.extract_point_cloud()
             self.viewer.log_map(cloud.points, cloud.colors, self.records[-1].index
                                 if self.records else 0)
+            mesh = self.tsdf.extract_mesh()
             self.viewer.log_mesh(mesh.vertices, mesh.triangles, mesh.colors,
                                  getattr(mesh, "normals", None))
-        return written
+        return ["cloud.ply", "mesh.ply"]
 
     # -------------------------------------------------------------------- resume
     def restore(self) -> int:
         """Load a partial run's records and TSDF; returns how many planned frames are done."""
-        from tsmap.fusion.tsdf import TsdfMap
+        from tsmap.fusion.tsdf import PARTS_DIRNAME, TsdfMap
         from tsmap.pose.trajectory import read_kitti
 
         d = self.run_dir
@@ -396,7 +384,7 @@ class MappingRun:
                 timings_ms={s: float(t.get(s, 0.0)) for s in (*STAGES, "total")},
                 disparity_metrics=metrics.get(idx), rss_mib=float(row.get("rss_mib") or 0),
                 pose_source=row.get("pose_source") or ""))
-        self.tsdf = TsdfMap.load(d / "tsdf.npz")
+        self.tsdf = TsdfMap.load(d / "tsdf.npz", parts_dir=d / PARTS_DIRNAME)
         return done
 
 
@@ -404,6 +392,29 @@ def _rss_mib() -> float:
     import psutil
 
     return psutil.Process().memory_info().rss / 2**20
+
+
+def _heap_trimmer():
+    """A call that hands the heap's free pages back to the OS (glibc malloc_trim), or None.
+
+    glibc raises its mmap threshold to the size of each large block freed; later blocks that
+    size (images, depth, scratch grids, checkpoint copies) then come from the heap, whose
+    freed pages stay resident. A long run's resident memory saw-toothed by ~50 MiB that way
+    (435-502 MiB after frame 100 of a 1,000-frame 188x620 drive). Trimming after every frame
+    keeps it at the memory in use; its cost is recorded in each frame's ``write`` time.
+    """
+    import ctypes
+    import sys
+
+    if not sys.platform.startswith("linux"):
+        return None
+    try:
+        trim = ctypes.CDLL(None).malloc_trim
+    except (OSError, AttributeError):  # not glibc (musl has no malloc_trim)
+        return None
+    trim.argtypes = [ctypes.c_size_t]
+    trim.restype = ctypes.c_int
+    return lambda: trim(0)
 
 
 def _fmt(v) -> str:
@@ -486,17 +497,118 @@ def resume_run(run_dir: Path, viewer: str | None = None,
     run = MappingRun(cfg, run_dir, manifest, console)
     done = run.restore()
     manifest.status = "running"
-    manifest.note = f"resumed at planned frame {done}"
-    console.print(f"resuming {run_dir} after {done} of {len(manifest.frames_planned)} frames")
-    if done > 0 and run.records:
-        # Warm the pose source and the network on the last saved frame, then map its output
-        # onto the saved pose so the trajectory continues seamlessly.
+    exact = _restore_resume_state(run, done)
+    how = ("the pose source's saved state restored" if exact else
+           "the pose source re-started on the last saved frame")
+    manifest.note = f"resumed at planned frame {done} ({how})"
+    console.print(f"resuming {run_dir} after {done} of {len(manifest.frames_planned)} frames "
+                  f"({how})")
+    stateful_depth = hasattr(run.estimator, "reanchor")
+    if done > 0 and run.records and (not exact or stateful_depth):
+        # Warm the network (and a pose source without saved state) on the last saved frame;
+        # a re-started source's output is mapped onto the saved pose so the trajectory
+        # continues seamlessly. A restored source returns its saved pose for that frame.
         last = run.records[-1]
         warm = run.step(manifest.frames_planned[done - 1], fuse_allowed=False)
-        if warm is not None:
+        if warm is not None and not exact:
             run.world_from_source = last.world_from_cam @ invert(warm.world_from_cam)
-        run.prev_world_from_cam = last.world_from_cam
+        if not exact:
+            run.prev_world_from_cam = last.world_from_cam
     return _loop(run, start_at=done)
+
+
+# ------------------------------------------------------------------ resume state, crash log
+# The loop state a resume needs beyond the saved files: the pose source's own state (when it
+# can give one as arrays: StereoVO.snapshot) and the exact poses the next frame builds on.
+# Taken after every completed frame (cheap: a few hundred kB of copies), written with every
+# checkpoint and when a run stops early, so a crash mid-frame saves the state of the frame
+# before it, the one the saved poses end with.
+
+
+def _remember_resume_state(run: MappingRun) -> None:
+    arrays = {
+        "frames_done": np.array(len(run.records) + len(run.manifest.skipped)),
+        "world_from_source": run.world_from_source.copy(),
+        "prev_world_from_cam": (np.zeros((0, 4)) if run.prev_world_from_cam is None
+                                else run.prev_world_from_cam.copy()),
+        "fusion_keyframe": (np.zeros((0, 4)) if run.keyframes.last is None
+                            else np.array(run.keyframes.last, dtype=np.float64)),
+    }
+    snapshot = getattr(run.pose, "snapshot", None)
+    if callable(snapshot):
+        arrays.update({f"pose.{k}": v for k, v in snapshot().items()})
+    run.resume_arrays = arrays
+
+
+def _write_resume_state(run: MappingRun, complete: bool) -> None:
+    from .runfolder import RESUME_STATE
+
+    path = run.run_dir / RESUME_STATE
+    arrays = getattr(run, "resume_arrays", None)
+    if complete or arrays is None:
+        path.unlink(missing_ok=True)  # a complete run resumes nothing
+        return
+    from .io import write_bytes
+
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    write_bytes(path, buf.getvalue())
+
+
+def _restore_resume_state(run: MappingRun, done: int) -> bool:
+    """Restore the saved loop and pose-source state; False when there is none to restore
+    (a source without snapshots, a run saved before the file existed, or a mismatch)."""
+    from .runfolder import RESUME_STATE
+
+    path = run.run_dir / RESUME_STATE
+    restore = getattr(run.pose, "restore", None)
+    if done == 0 or not path.is_file() or not callable(restore):
+        return False
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+    except (OSError, ValueError) as exc:
+        log.warning("%s unreadable (%s); the pose source re-starts instead", path, exc)
+        return False
+    pose_arrays = {k[len("pose."):]: v for k, v in arrays.items() if k.startswith("pose.")}
+    if int(arrays.get("frames_done", -1)) != done or not pose_arrays:
+        return False
+    restore(pose_arrays)
+    run.world_from_source = np.array(arrays["world_from_source"])
+    prev = arrays["prev_world_from_cam"]
+    run.prev_world_from_cam = prev.copy() if prev.size else None
+    kf = arrays["fusion_keyframe"]
+    run.keyframes.last = kf.copy() if kf.size else None
+    return True
+
+
+def _write_crash_log(run: MappingRun, error: BaseException, position: int | None,
+                     also: BaseException | None) -> Path | None:
+    """The traceback (and what the run was doing) in <run>/crash.log; None if unwritable."""
+    import platform
+    import sys
+    import traceback
+
+    from tsmap import __version__
+
+    from .runfolder import CRASH_LOG
+
+    lines = [f"tsmap {__version__} internal error, {now_iso()}",
+             f"command: {' '.join(sys.argv)}",
+             f"python {platform.python_version()} on {platform.platform()}",
+             f"run folder: {run.run_dir}",
+             f"frame (sequence position): {position if position is not None else 'none'}",
+             f"frames saved: {run.manifest.frames_done} of {len(run.manifest.frames_planned)}",
+             "", *traceback.format_exception(error)]
+    if also is not None and also is not error:
+        lines += ["", "saving the partial run failed as well:",
+                  *traceback.format_exception(also)]
+    path = run.run_dir / CRASH_LOG
+    try:
+        write_text(path, "\n".join(line.rstrip("\n") for line in lines) + "\n")
+    except (TsmapError, OSError):
+        return None
+    return path
 
 
 def _loop(run: MappingRun, start_at: int) -> RunSummary:
@@ -508,6 +620,8 @@ def _loop(run: MappingRun, start_at: int) -> RunSummary:
         TimeElapsedColumn,
         TimeRemainingColumn,
     )
+
+    from .runfolder import RunFailed
 
     cfg, console, manifest = run.cfg, run.console, run.manifest
     planned = manifest.frames_planned
@@ -521,6 +635,8 @@ def _loop(run: MappingRun, start_at: int) -> RunSummary:
                TextColumn("{task.fields[fps]:.2f} fr/s"), TimeElapsedColumn(),
                TextColumn("eta"), TimeRemainingColumn())
     t_start = time.perf_counter()
+    position: int | None = None
+    trim = _heap_trimmer()
     try:
         with _Interrupt() as interrupt, Progress(*columns, console=console,
                                                  transient=False) as bar:
@@ -530,7 +646,8 @@ def _loop(run: MappingRun, start_at: int) -> RunSummary:
                 if interrupt.hit:
                     status = "interrupted"
                     break
-                rec = run.step(planned[k])
+                position = planned[k]
+                rec = run.step(position)
                 if rec is not None:
                     run.records.append(rec)
                 n_new += 1
@@ -538,45 +655,76 @@ def _loop(run: MappingRun, start_at: int) -> RunSummary:
                 if every and rec is not None and len(run.records) % every == 0:
                     # The live map is part of the viewer's cost of this frame.
                     a = time.perf_counter()
-                    cloud = run.tsdf.extract_point_cloud()
+                    # The thinned route plus the grid: a cost that does not grow with it.
+                    cloud = run.tsdf.extract_preview_cloud()
                     run.viewer.log_map(cloud.points, cloud.colors, rec.index)
                     extra = (time.perf_counter() - a) * 1e3
                     rec.timings_ms["viewer"] += extra
                     rec.timings_ms["total"] += extra
+                _remember_resume_state(run)
+                if trim is not None and rec is not None:
+                    a = time.perf_counter()
+                    trim()
+                    extra = (time.perf_counter() - a) * 1e3
+                    rec.timings_ms["write"] += extra
+                    rec.timings_ms["total"] += extra
+                    rec.rss_mib = _rss_mib()  # after the trim: the memory in use
+                position = None  # the frame is complete: a later failure is not its own
                 if cfg.pipeline.checkpoint_every and (k + 1) % cfg.pipeline.checkpoint_every == 0:
                     run.save_progress(final=False)
+                    _write_resume_state(run, complete=False)
                 bar.update(task, advance=1, fps=n_new / (time.perf_counter() - t_start))
             if interrupt.hit and status != "interrupted":
                 status = "interrupted"
     except KeyboardInterrupt:
         status = "interrupted"
-    except TsmapError:
-        status = "failed"
-        raise
-    except Exception as exc:  # a crash mid-run still saves what was computed
+    except Exception as exc:  # a crash (or a user error) mid-run still saves what was computed
         status = "failed"
         error = exc
+    manifest.status = "complete" if status == "complete" else "partial"
+    manifest.finished = now_iso()
+    files: list[str] = []
+    save_error: BaseException | None = None
+    try:
+        files = run.save_progress(final=True)
+        _write_resume_state(run, complete=status == "complete")
+    except Exception as exc:
+        save_error = exc
     finally:
-        manifest.status = "complete" if status == "complete" else "partial"
-        manifest.finished = now_iso()
-        try:
-            files = run.save_progress(final=True)
-        finally:
-            if run.viewer is not None:
+        if run.viewer is not None:
+            try:
                 run.viewer.close()
-        if (run.run_dir / "recording.rrd").is_file():
-            files.append("recording.rrd")
-        if cfg.pipeline.save_disparity:
-            files.append("disparity/")
-        metrics = {}
-        if status == "complete":
+            except Exception as exc:
+                save_error = save_error or exc
+    if (run.run_dir / "recording.rrd").is_file():
+        files.append("recording.rrd")
+    if cfg.pipeline.save_disparity:
+        files.append("disparity/")
+    metrics = {}
+    eval_error: BaseException | None = None
+    if status == "complete" and save_error is None:
+        try:
             metrics = _final_eval(run, console)
-        manifest.save(run.run_dir)
+        except Exception as exc:  # a bug in the metrics: the complete map stays complete
+            eval_error = exc
+    manifest.save(run.run_dir)
+    if eval_error is not None:
+        crash_log = _write_crash_log(run, eval_error, None, None)
+        raise RunFailed(run.run_dir, None, manifest.frames_done, crash_log, eval_error,
+                        evaluating=True) from eval_error
+    if isinstance(error, TsmapError):
+        raise error  # bad input met mid-run: one line and exit 2; the partial run is saved
+    if error is None and save_error is not None:
+        if isinstance(save_error, TsmapError):
+            raise save_error
+        error, save_error = save_error, None
+    if error is not None:
+        crash_log = _write_crash_log(run, error, position, save_error)
+        raise RunFailed(run.run_dir, position, manifest.frames_done, crash_log,
+                        error) from error
     summary = RunSummary(run_dir=run.run_dir, status=status, frames=len(run.records),
                          files=files, metrics=metrics)
     _print_summary(run, summary, time.perf_counter() - t_start, console)
-    if error is not None:
-        raise error
     return summary
 
 
@@ -626,6 +774,21 @@ def _print_summary(run: MappingRun, summary: RunSummary, wall_s: float, console)
     if mp:
         t.add_row("map error", f"accuracy {mp.get('accuracy_mean_m', float('nan')):.3f} m, "
                   f"completeness {100 * mp.get('completeness', float('nan')):.1f} %")
+    ml = m.get("map_lidar") or {}
+    at = (ml.get("at") or {}).get("0.2")
+    if at:
+        t.add_row("map vs LiDAR", f"at 0.2 m precision {100 * at['precision']:.1f} %, recall "
+                  f"{100 * at['recall']:.1f} %, F {100 * at['fscore']:.1f} %; median error "
+                  f"{ml.get('error_median_m') or float('nan'):.3f} m "
+                  f"({ml.get('reference', {}).get('scans', 0)} scans)")
+    tl = (m.get("trajectory_lidar") or {})
+    if tl.get("estimated"):
+        gt_txt = ""
+        if tl.get("ground_truth"):
+            gt_txt = (f"; ground truth {tl['ground_truth'].get('endpoint_drift_pct') or 0:.2f} "
+                      "% off it")
+        t.add_row("drift vs LiDAR", f"{tl['estimated'].get('endpoint_drift_pct') or 0:.2f} % "
+                  f"of path against the LiDAR chain{gt_txt}")
     t.add_row("run folder", str(run.run_dir))
     t.add_row("files", ", ".join(summary.files + (["metrics.json", "report.md"]
                                                    if summary.metrics else [])))

@@ -91,6 +91,13 @@ class DepthFrame:
     disparity: np.ndarray  # HxW float32, px
     depth_m: np.ndarray  # HxW float32, metres (0 where invalid)
     valid: np.ndarray  # HxW bool
+    confidence: np.ndarray | None = None
+    """HxW float32 in [0, 1]: how far the estimator trusts each valid pixel beyond the
+    geometric depth error (the fusion scales the pixel's weight by it); None = unknown."""
+    partial_search_columns: int = 0
+    """The first this many columns were matched over only part of the disparity range (the
+    rest lies outside the right image): usable for the map at low confidence, skipped by
+    point-cloud registration, where a match cut short biases the pose."""
 
 
 @dataclass(frozen=True)

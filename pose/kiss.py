@@ -423,7 +423,13 @@ class KissIcpOdometry:
             d = np.where(depth.valid, depth.disparity, 0.0).astype(np.float64)
             d = d + self.disparity_offset_px
             z = np.where(depth.valid & (d > 0), fb / np.maximum(d, 1e-6), 0.0)
-        pts, _ = backproject(z, frame.calib.K, valid=depth.valid, max_depth=self.max_depth_m,
+        valid = depth.valid
+        if depth.partial_search_columns:
+            # A match cut short by the image border is biased far; ICP would follow it (6-frame
+            # synthetic street: ATE 0.18 m with those columns, 0.05 m without).
+            valid = valid.copy()
+            valid[:, :depth.partial_search_columns] = False
+        pts, _ = backproject(z, frame.calib.K, valid=valid, max_depth=self.max_depth_m,
                              min_depth=c.min_depth_m, stride=c.stride)
         return np.ascontiguousarray(pts, dtype=np.float64)
 
