@@ -109,6 +109,9 @@ def test_synthetic_planar_pair_accuracy_and_occlusions(pair):
 def test_left_border_is_matched_over_the_range_the_right_image_holds(pair):
     left, right, gt, occ = pair
     out = SgbmEstimator(SgbmConfig(num_disparities=64))(_frame(left, right))
+    assert out.partial_search_columns == 64
+    assert SgbmEstimator(SgbmConfig(num_disparities=64, fill_left_border=False))(
+        _frame(left, right)).partial_search_columns == 0
     x = np.arange(gt.shape[1])[None, :].repeat(gt.shape[0], 0)
     border = (x < 64) & ~occ
     # The background's disparity there is 12..15 px: everything right of it can be matched.

@@ -215,6 +215,20 @@ def test_kiss_range_stride_and_disparity_offset(street_run):
     np.testing.assert_allclose(shifted[:, 2], fb / (fb / plain[:, 2] + 0.5), rtol=1e-5)
 
 
+
+def test_kiss_skips_the_columns_matched_over_part_of_the_range(street_run):
+    import dataclasses
+
+    f, d = street_run.frames[0], street_run.depths[0]
+    cfg = KissIcpConfig(max_depth_m=1e6, min_depth_m=0.01, stride=1)
+    cut = dataclasses.replace(d, partial_search_columns=100)
+    every = KissIcpOdometry(cfg).points(f, d)
+    some = KissIcpOdometry(cfg).points(f, cut)
+    # Exactly the valid pixels of columns >= 100 remain, whichever they are.
+    assert len(some) == int((d.valid & (d.depth_m > 0))[:, 100:].sum()) < len(every)
+    u = f.calib.fx * some[:, 0] / some[:, 2] + f.calib.cx
+    assert u.min() >= 100 - 0.5
+
 def _noisy(run, sigma_px: float, seed: int = 0) -> list[DepthFrame]:
     """Exact disparity plus Gaussian noise, as a stereo matcher's depth would be."""
     rng = np.random.default_rng(seed)
