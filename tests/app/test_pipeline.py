@@ -77,6 +77,26 @@ def test_synthetic_gt_depth_gt_pose_end_to_end(tmp_path, capsys):
     assert again["map"]["accuracy_mean_m"] == pytest.approx(metrics["map"]["accuracy_mean_m"])
 
 
+def test_synthetic_drive_from_disk_scores_its_map_like_the_world_in_memory(tmp_path):
+    """``tsmap synth`` then ``tsmap run <drive>``: the map is scored from gt/ on disk (this
+    used to end in an AttributeError), as the same world mapped in memory is."""
+    data = tmp_path / "data"
+    assert main(["synth", str(data), "--frames", "8", "--scene", "street", "--size", "128x384",
+                 "--seed", "3"]) == 0
+    drive = data / "2011_01_01" / "2011_01_01_drive_0001_sync"
+    disk, memory = tmp_path / "disk", tmp_path / "memory"
+    assert main(["run", str(drive), "--pose", "gt", "--depth", "gt", "--out", str(disk),
+                 *SMALL]) == 0
+    assert main(["run", "synthetic", "--config", str(synth_config(tmp_path, 8)), "--pose", "gt",
+                 "--depth", "gt", "--out", str(memory), *SMALL]) == 0
+    a = json.loads((disk / "metrics.json").read_text())["map"]
+    b = json.loads((memory / "metrics.json").read_text())["map"]
+    assert a["num_samples"] > 1000
+    # Disk differs from memory only by the 1/256 px quantisation of the disparity PNGs.
+    assert a["completeness"] == pytest.approx(b["completeness"], abs=0.01)
+    assert a["accuracy_mean_m"] == pytest.approx(b["accuracy_mean_m"], abs=0.005)
+
+
 @pytest.mark.parametrize("pose", ["vo", "kiss", "vo+kiss", "identity"])
 def test_synthetic_every_pose_source(tmp_path, pose):
     out = tmp_path / pose.replace("+", "_")
@@ -95,9 +115,22 @@ def test_synthetic_every_pose_source(tmp_path, pose):
         gt = make_synthetic(SyntheticConfig(frames=6, height=188, width=621, seed=3)).gt_poses()
         assert traj["endpoint_drift_m"] == pytest.approx(np.linalg.norm(gt[-1][:3, 3]), rel=1e-6)
     else:
-        # ~0.5 m per frame over 5 steps: online odometry must stay within decimetres.
-        assert traj["ate_rmse_m"] < 0.15, traj
-        assert traj["endpoint_drift_pct"] < 5.0, traj
+        # Measured (6 frames, ~5 m, SGBM): vo ATE 0.012 m, drift 0.75 %; kiss 0.053 m, 2.04 %;
+        # vo+kiss 0.012 m, 0.75 % (VO's pose with ICP's gated correction). kiss gave 0.047 m,
+        # 0.95 % before SGBM matched its left border: that moves every disparity a little (the
+        # interior's EPE 0.504 -> 0.490 px) and five ICP steps follow such changes; over 40
+        # frames and on KITTI kiss stayed where it was (README, bench/kiss_kitti.py).
+        ate_max, drift_max = {"vo": (0.03, 1.5), "kiss": (0.1, 3.0), "vo+kiss": (0.03, 1.5)}[pose]
+        assert traj["ate_rmse_m"] < ate_max, traj
+        assert traj["endpoint_drift_pct"] < drift_max, traj
+    # Which source gave each frame's pose: frames.csv and metrics.json agree.
+    column = [r["pose_source"] for r in read_csv(out / "frames.csv")]
+    counts = metrics["pose_sources"]["counts"]
+    assert metrics["pose_sources"]["per_frame"] == column and sum(counts.values()) == 6
+    if pose == "vo+kiss":
+        assert set(counts) <= {"vo", "fused", "kiss", "prior"} and counts.get("fused", 0) >= 3
+    else:
+        assert counts == {pose: 6}
 
 
 def test_file_pose_source_reproduces_the_file(tmp_path):
