@@ -49,6 +49,16 @@ class SgbmConfig:
     downscale: float = 1.0
     """Match on images resized by this factor (<= 1, for speed); disparities are scaled back
     to full resolution (nearest upsampling, values / downscale)."""
+    fill_left_border: bool = True
+    """Also match the left image's first num_disparities columns, which OpenCV leaves empty,
+    over the part of the range the right image holds there. Their confidence falls with
+    the square of that part (x / num_disparities), so the map takes them where nothing
+    better sees the same surface (the first frames' left side)."""
+    confidence_spread_px: float | None = 0.5
+    """Per-pixel confidence from the spread of the valid disparities in the pixel's 5 x 5
+    neighbourhood: 1 / (1 + (std / this)^2), so depth edges, mixed pixels and noisy
+    patches weigh less in the fusion (fewer floaters on real KITTI; see README). None
+    leaves the confidence unset (every valid pixel trusted alike)."""
 
     def __post_init__(self) -> None:
         if self.num_disparities <= 0 or self.num_disparities % 16:
@@ -62,6 +72,9 @@ class SgbmConfig:
             raise ConfigError(f"sgbm downscale={self.downscale}: expected 0 < downscale <= 1")
         if self.lr_max_diff < 0:
             raise ConfigError(f"sgbm lr_max_diff={self.lr_max_diff}: expected >= 0")
+        if self.confidence_spread_px is not None and not self.confidence_spread_px > 0:
+            raise ConfigError(f"sgbm confidence_spread_px={self.confidence_spread_px}: "
+                              "expected a positive number of pixels or null")
 
 
 def _grey(rgb: np.ndarray) -> np.ndarray:
@@ -86,6 +99,25 @@ def lr_consistent(disp_left: np.ndarray, disp_right: np.ndarray, max_diff: float
     rows = np.broadcast_to(np.arange(H)[:, None], (H, W))
     dr = disp_right[rows, np.clip(xr, 0, W - 1)]
     return inside & (dr > 0) & (np.abs(disp_left - dr) <= max_diff)
+
+
+def spread_confidence(disparity: np.ndarray, valid: np.ndarray, spread_px: float,
+                      window: int = 5) -> np.ndarray:
+    """1 / (1 + (s / spread_px)^2) with s the standard deviation of the valid disparities in
+    each pixel's ``window`` x ``window`` neighbourhood (0 where invalid; float32)."""
+    import cv2
+
+    v = valid.astype(np.float32)
+    d = np.where(valid, disparity, 0.0).astype(np.float32)
+    k = (window, window)
+    n = cv2.boxFilter(v, -1, k, normalize=False, borderType=cv2.BORDER_CONSTANT)
+    s1 = cv2.boxFilter(d, -1, k, normalize=False, borderType=cv2.BORDER_CONSTANT)
+    s2 = cv2.boxFilter(d * d, -1, k, normalize=False, borderType=cv2.BORDER_CONSTANT)
+    n = np.maximum(n, 1.0)
+    mean = s1 / n
+    var = np.maximum(s2 / n - mean * mean, 0.0)
+    conf = 1.0 / (1.0 + var / np.float32(spread_px * spread_px))
+    return np.where(valid, conf, 0.0).astype(np.float32)
 
 
 class SgbmEstimator:
@@ -144,8 +176,18 @@ class SgbmEstimator:
         num_disp = max(16, min(num_disp, ((w - 1) // 16) * 16))
         matcher = self._matcher(num_disp)
         min_d = int(round(c.min_disparity * c.downscale))
-        dl = matcher.compute(gl, gr).astype(np.float32) / 16.0
-        valid = np.isfinite(dl) & (dl > min_d)
+        if c.fill_left_border:
+            # OpenCV leaves the first min_d + num_disp columns empty. Padded on the left, they
+            # are matched over the part of the range that lies inside the right image; a
+            # match that lands in the padding (d >= x) is dropped.
+            pad = num_disp + min_d
+            lp = cv2.copyMakeBorder(gl, 0, 0, pad, 0, cv2.BORDER_REPLICATE)
+            rp = cv2.copyMakeBorder(gr, 0, 0, pad, 0, cv2.BORDER_REPLICATE)
+            dl = matcher.compute(lp, rp).astype(np.float32)[:, pad:] / 16.0
+            valid = np.isfinite(dl) & (dl > min_d) & (dl < np.arange(w, dtype=np.float32))
+        else:
+            dl = matcher.compute(gl, gr).astype(np.float32) / 16.0
+            valid = np.isfinite(dl) & (dl > min_d)
         if c.lr_check:
             # Mirroring turns the right view into a left one. Pad its (mirrored) left side so
             # the right image's last columns, which the left view still sees, get disparities.
@@ -168,5 +210,15 @@ class SgbmEstimator:
         disp, valid = self.disparity(frame.left, frame.right)
         depth = disparity_to_depth(disp, frame.calib.fx, frame.calib.baseline_m)
         valid &= depth > 0
+        c = self.config
+        conf = None
+        if c.confidence_spread_px is not None:
+            conf = spread_confidence(disp, valid, c.confidence_spread_px)
+            if c.fill_left_border:
+                # Left of x = min + num disparities the search covered only x of them.
+                x = np.arange(disp.shape[1], dtype=np.float32)
+                searched = np.clip(x / np.float32(c.min_disparity + c.num_disparities), 0, 1)
+                conf *= (searched * searched)[None, :]
+        partial = int(c.min_disparity + c.num_disparities) if c.fill_left_border else 0
         return DepthFrame(disparity=disp, depth_m=np.where(valid, depth, 0.0).astype(np.float32),
-                          valid=valid)
+                          valid=valid, confidence=conf, partial_search_columns=partial)

@@ -1,25 +1,30 @@
 """Temporal bookkeeping of TemporalStereo: moving the carried state into the current view,
 building the next state, and the keyframe rule of the local map.
 
-Semantics implemented (per frame t, given ``cur_from_prev`` = T):
+The released weights learned to read the inputs the released code builds, so this follows its
+``update_map`` operation for operation (bench/official_parity.py reproduces it to the bit on
+the reference states). Per frame t, given ``cur_from_prev`` = T:
 
-* Past costs: the previous frame's precise top-k (candidate + offset) values and raw cost-head
-  scores at H/8 (values in H/8 px) are carried along the flow of the previous final disparity
-  (resized to H/8): each candidate value is itself reprojected (its depth moved by T and
-  re-projected gives the new disparity) and splatted with the previous disparity's softmax
-  metric; scores are splatted along. Holes get candidate 0 and score 0. Stage 2 uses them at
-  H/8, stage 1 resized to H/16 with values halved.
-* Local map (stage 2 only): if the previous frame is a keyframe its disparity (resized to
-  H/8) is pushed to the front of the FIFO (at most ``local_map_size`` entries, oldest dropped);
-  every entry, already in the previous camera, is reprojected into the current camera with
-  its own depth and splatted with its own metric (the public code splats all entries with one
-  flow; per-entry reprojection is the geometrically consistent version).
+* The previous final disparity is resized to H/8 as ``interpolate(d * w8 / W,
+  align_corners=True)``; intrinsics at H/8 are K with rows 0 and 1 divided by 8 (cx / 8).
+* Everything moves along one flow, that of the previous disparity at H/8, and is softmax
+  splatted with its metric (disparity minus its mean over all pixels, clamped to +-50); each
+  disparity-valued map is reprojected on its own depth (depth/warp.py).
+* Past costs: the previous frame's precise top-k (candidate + offset) values at H/8 px and
+  their raw scores; candidates are reprojected (negative ones too), scores carried. Stage 2
+  uses them at H/8, stage 1 resized to H/16 with values halved (:func:`past_at_coarse`).
+* Local map (stage 2 only): if the previous frame is a keyframe, its disparity at H/8 is pushed
+  to the front of the FIFO (at most ``local_map_size`` entries, oldest dropped); every entry
+  is moved into the current camera.
 * Keyframes (paper): frame t is a keyframe when it moved more than ``keyframe_translation_m``
   or rotated more than ``keyframe_rotation_deg`` from the last keyframe (largest motion over the
-  batch); the first frame always is; thresholds 0 and 0 make every frame a keyframe (the public
-  code). Only the local map is gated; past costs and shift caches always come from frame t-1.
-* Resampling between resolutions uses bilinear interpolation with align_corners=False (pixel
-  centres), which is what the intrinsics scaling ``cx' = (cx + 0.5) s - 0.5`` assumes.
+  batch); the first frame always is; thresholds 0 and 0 make every frame a keyframe (the
+  released code). Only the local map is gated; past costs and shift caches always come from
+  frame t-1.
+* Resizes between stages and frames are bilinear with align_corners=True, as released.
+
+One deliberate difference: the splat metric's mean is taken per image, where the released code
+takes one mean over the batch (the same at batch 1, its inference batch).
 """
 
 from __future__ import annotations
@@ -28,7 +33,7 @@ import torch
 import torch.nn.functional as F
 
 from .types import StereoState
-from .warp import reproject_disparity, scale_intrinsics, softmax_splat, splat_metric
+from .warp import downscale_intrinsics, warp_maps
 
 
 def resize_disparity(disp: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
@@ -39,35 +44,49 @@ def resize_disparity(disp: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
         size[1] / disp.shape[-1])
 
 
-def _warp_one(disp: torch.Tensor, T: torch.Tensor, K: torch.Tensor, baseline: torch.Tensor,
-              extra: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor | None]:
-    flow, new_d = reproject_disparity(disp, T, K, baseline)
-    valid = (disp > 0) & (new_d > 0)
-    metric = splat_metric(disp.to(new_d.dtype), valid)
-    vals = new_d if extra is None else torch.cat([new_d, extra.to(new_d.dtype)], dim=1)
-    out = softmax_splat(vals, flow, metric, valid=valid).to(disp.dtype)
-    return out[:, :1], (None if extra is None else out[:, 1:])
+def _moved(stack: list[torch.Tensor], extra: torch.Tensor | None, T: torch.Tensor,
+           K: torch.Tensor, baseline: torch.Tensor, image_size: tuple[int, int]) -> torch.Tensor:
+    """``stack`` (B x 1 maps at H/8, the first giving the flow) and ``extra`` in the current
+    view, with the released intrinsics at H/8."""
+    h8, w8 = stack[0].shape[-2:]
+    H, W = image_size
+    K8 = downscale_intrinsics(torch.as_tensor(K).float(), W / w8, H / h8)
+    return warp_maps(torch.cat([m.float() for m in stack], dim=1), T, K8, baseline,
+                     None if extra is None else extra.float())
 
 
-def warp_past_costs(prev_disp8: torch.Tensor, cand8: torch.Tensor, score8: torch.Tensor,
-                    T: torch.Tensor, K8: torch.Tensor, baseline: torch.Tensor):
-    """Carry the past top-k candidates (H/8 px) and scores along the previous disparity's
-    flow, each candidate value reprojected on its own depth. Returns (candidates, scores)."""
-    flow, new_d = reproject_disparity(prev_disp8, T, K8, baseline)
-    valid = (prev_disp8 > 0) & (new_d > 0)
-    metric = splat_metric(prev_disp8.to(new_d.dtype), valid)
-    new_c = [reproject_disparity(cand8[:, i:i + 1].clamp_min(0), T, K8, baseline)[1]
-             for i in range(cand8.shape[1])]
-    vals = torch.cat([*new_c, score8.to(new_d.dtype)], dim=1)
-    out = softmax_splat(vals, flow, metric, valid=valid).to(cand8.dtype)
-    k = cand8.shape[1]
-    return out[:, :k], out[:, k:]
+def _entries(t: torch.Tensor) -> list[torch.Tensor]:
+    return [t[:, i:i + 1] for i in range(t.shape[1])]
 
 
-def warp_entries(entries: list[torch.Tensor], T: torch.Tensor, K: torch.Tensor,
-                 baseline: torch.Tensor) -> list[torch.Tensor]:
-    """Reproject each B x 1 x h x w disparity of ``entries`` into the current view."""
-    return [_warp_one(e, T, K, baseline)[0] for e in entries]
+def past_at_coarse(cand8: torch.Tensor, score8: torch.Tensor,
+                   size16: tuple[int, int]) -> tuple[torch.Tensor, torch.Tensor]:
+    """The past candidates (H/8 px) and scores resized to the coarse stage (H/16): bilinear,
+    align_corners=True, candidates rescaled first as (c * w16) / w8, as released."""
+    c = F.interpolate(cand8 * size16[1] / cand8.shape[-1], size=size16, mode="bilinear",
+                      align_corners=True)
+    s = F.interpolate(score8, size=size16, mode="bilinear", align_corners=True)
+    return c, s
+
+
+def past_memory(top_vals: torch.Tensor, top_score: torch.Tensor,
+                size8: tuple[int, int]) -> tuple[torch.Tensor, torch.Tensor]:
+    """The next frame's past costs from the precise stage's top-k at H/4: values in H/8 px
+    and their scores, both resized to ``size8`` (bilinear, align_corners=True)."""
+    c = F.interpolate(top_vals / (top_vals.shape[-1] / size8[1]), size=size8, mode="bilinear",
+                      align_corners=True)
+    s = F.interpolate(top_score, size=size8, mode="bilinear", align_corners=True)
+    return c, s
+
+
+def reanchor_local_map(state: StereoState, T: torch.Tensor) -> list[torch.Tensor]:
+    """The local map moved by ``T`` (B x 4 x 4), the way a frame moves it: every entry on its
+    own depth along the newest entry's flow."""
+    if not state.local_map:
+        return []
+    with torch.autocast(device_type=state.local_map[0].device.type, enabled=False):
+        return _entries(_moved(state.local_map, None, T, state.K, state.baseline,
+                               state.image_size))
 
 
 def motion_exceeds(T: torch.Tensor, translation_m: float, rotation_deg: float) -> bool:
@@ -85,26 +104,33 @@ def motion_exceeds(T: torch.Tensor, translation_m: float, rotation_deg: float) -
 def temporal_inputs(state: StereoState, T: torch.Tensor, K: torch.Tensor,
                     baseline: torch.Tensor, size8: tuple[int, int], *, use_local_map: bool,
                     local_map_size: int, use_past_costs: bool):
-    """What stages 1-2 get from the past at frame t.
+    """What stages 1-2 get from the past at frame t (the released ``update_map``).
 
     Returns (local_map list of B x 1 x H/8 x W/8 in the current view, past candidates
     B x k x H/8 x W/8 or None, past scores or None).
     """
-    h8, w8 = size8
     H, W = state.image_size
-    K8 = scale_intrinsics(K, w8 / W, h8 / H)
-    prev8 = resize_disparity(state.prev_disparity, size8)
-    local: list[torch.Tensor] = []
-    if use_local_map and local_map_size > 0:
-        entries = list(state.local_map)
-        if state.prev_is_keyframe:
-            entries = [prev8, *entries]
-        local = warp_entries(entries[:local_map_size], T, K8, baseline)
-    past_c = past_s = None
-    if use_past_costs and state.past_candidates is not None:
-        past_c, past_s = warp_past_costs(prev8, state.past_candidates, state.past_costs, T, K8,
-                                         baseline)
-    return local, past_c, past_s
+    with torch.autocast(device_type=state.prev_disparity.device.type, enabled=False):
+        prev = state.prev_disparity.float()
+        # (d * w8) / W, the released order of operations, then the resize.
+        prev8 = F.interpolate(prev * size8[1] / W, size=size8, mode="bilinear",
+                              align_corners=True)
+        push = use_local_map and local_map_size > 0 and state.prev_is_keyframe
+        older: list[torch.Tensor] = []
+        if use_local_map and local_map_size > 0:
+            older = list(state.local_map)[:local_map_size - int(push)]
+        past = use_past_costs and state.past_candidates is not None
+        if not (push or older or past):
+            return [], None, None
+        # prev8 first: its flow moves everything. It is the newest local-map entry when pushed.
+        stack = [prev8, *older, *(_entries(state.past_candidates) if past else [])]
+        out = _moved(stack, state.past_costs if past else None, T, K, baseline, (H, W))
+        n = 1 + len(older)
+        local = _entries(out[:, (0 if push else 1):n])
+        if not past:
+            return local, None, None
+        k = state.past_candidates.shape[1]
+        return local, out[:, n:n + k], out[:, n + k:]
 
 
 def next_keyframe(state: StereoState | None, T: torch.Tensor | None, translation_m: float,
