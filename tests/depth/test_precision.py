@@ -114,7 +114,10 @@ def test_folding_keeps_the_fp32_answer(name, make_pair):
         assert fold_batchnorm(model) == 0
         assert n_bn > 50
         out = model(left, right)
-        out2 = model(left, right, out.state, T, K, 0.5).disparity
+        # The same state in: the state is a top-k choice of candidates, and one near-tie
+        # picked the other way (random weights have many) would change the next frame's
+        # inputs, not say anything about the folding.
+        out2 = model(left, right, ref.state, T, K, 0.5).disparity
     assert float((out.disparity - ref.disparity).abs().max()) <= 1e-3
     assert float((out2 - ref2).abs().max()) <= 1e-3
 
@@ -148,6 +151,12 @@ def test_bf16_close_to_fp32_and_keeps_float32_where_it_matters(make_pair):
     assert any(m.weight.dtype == torch.bfloat16 for m in convs)
     heads = bf.aggregation.precise.pred_heads.cost_head[1]
     assert heads.weight.dtype == torch.float32  # a Float32 layer keeps its weights
+    # The coarse and fine stages run in fp32 at inference (depth/model.py FLOAT32_IN_EVAL),
+    # the precise stage and the trunk in bf16.
+    assert bf.aggregation.coarse.init3d[0].conv[0].weight.dtype == torch.float32
+    assert bf.aggregation.fine.init3d[0].conv[0].weight.dtype == torch.float32
+    assert bf.aggregation.precise.init3d[0].conv[0].weight.dtype == torch.bfloat16
+    assert bf.backbone.conv_stem.weight.dtype == torch.bfloat16
     left, right, gt = make_pair(96, 160)
     with torch.inference_mode():
         ref = ref_model(left, right).disparity
