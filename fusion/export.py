@@ -179,6 +179,20 @@ def write_pcd(path, cloud: PointCloud) -> Path:
     return path
 
 
+def _ply_has_faces(path: Path) -> bool:
+    """Whether a PLY header declares a non-empty face element (True when unsure)."""
+    with open(path, "rb") as fh:
+        head = fh.read(65536)
+    end = head.find(b"end_header")
+    if not head.startswith(b"ply") or end < 0:
+        return True  # let Open3D decide and report
+    for line in head[:end].decode("ascii", "replace").splitlines():
+        parts = line.split()
+        if len(parts) == 3 and parts[:2] == ["element", "face"]:
+            return parts[2] != "0"
+    return False
+
+
 def read_ply(path) -> PointCloud | Mesh:
     """Read a PLY (any flavour Open3D reads): a Mesh when it has faces, else a PointCloud."""
     import open3d as o3d  # heavy: only readers need it
@@ -186,8 +200,9 @@ def read_ply(path) -> PointCloud | Mesh:
     path = Path(path)
     if not path.is_file():
         raise TsmapError(f"{path}: no such PLY file")
-    mesh = o3d.io.read_triangle_mesh(str(path))
-    if len(mesh.triangles):
+    # Open3D's mesh reader warns on a file without faces: the header says which reader fits.
+    mesh = o3d.io.read_triangle_mesh(str(path)) if _ply_has_faces(path) else None
+    if mesh is not None and len(mesh.triangles):
         V = np.asarray(mesh.vertices, dtype=np.float32)
         C = (_to_uint8(np.asarray(mesh.vertex_colors)) if mesh.has_vertex_colors()
              else np.zeros_like(V, dtype=np.uint8))
