@@ -99,6 +99,107 @@ def run(
         raise typer.Exit(code=130 if summary.status == "interrupted" else 1)
 
 
+_BATCH_NOT_RUN_OPTIONS = ("source", "out", "resume", "debug")
+"""Parameters of ``run`` that ``batch`` does not take over (it has its own --out; SOURCES
+replace SOURCE; resuming is automatic)."""
+_RESUME_OPTIONS = ("viewer", "viewer_url")
+"""The ``run`` options a resumed drive still takes (the rest come from its config.yaml)."""
+
+
+def _shared_run_parameters() -> list:
+    import inspect
+
+    params = inspect.signature(run, eval_str=True).parameters.values()
+    return [p for p in params if p.name not in _BATCH_NOT_RUN_OPTIONS]
+
+
+def _as_run_argv(name: str, value, info) -> list[str] | None:
+    """``tsmap run`` arguments of one option value; None where it is the default."""
+    if value is None or value == info.default or (isinstance(value, list) and not value):
+        return None
+    flag = info.param_decls[0]
+    if isinstance(value, bool):
+        return [flag] if value else None
+    if name in ("weights", "config"):
+        return [flag, str(Path(value).expanduser().resolve())]
+    if name == "data_root":
+        return [item for p in value for item in (flag, str(Path(p).expanduser().resolve()))]
+    if name == "pose" and str(value).startswith("file:"):
+        return [flag, "file:" + str(Path(str(value)[5:]).expanduser().resolve())]
+    return [flag, str(value)]
+
+
+def batch(sources, out, workers, cpus_per_run, gpus_per_run, address, merge_recordings,
+          debug, **run_options) -> None:
+    """Map many drives at once on Ray, each one `tsmap run` into OUT/<drive name>/."""
+    _state["debug"] = debug
+    from .batch import collect_drives, run_batch
+    from .config import build_run_config
+
+    drives = collect_drives(list(sources or []))
+    # The run options are checked once here, so a bad flag is one line, not a failed batch.
+    check = {k: v for k, v in run_options.items() if k != "overwrite"}
+    build_run_config(source="synthetic", viewer_url=check.pop("viewer_url"),
+                     config_file=check.pop("config"), data_roots=check.pop("data_root"),
+                     **check)
+    infos = {p.name: p.default for p in _shared_run_parameters()}
+    argv = {name: _as_run_argv(name, value, infos[name]) for name, value in run_options.items()
+            if name != "overwrite"}
+    code = run_batch(
+        drives, out,
+        run_options=[a for a in argv.values() if a is not None],
+        resume_options=[x for n in _RESUME_OPTIONS if argv.get(n) for x in argv[n]],
+        overwrite=bool(run_options.get("overwrite")), workers=workers,
+        cpus_per_run=cpus_per_run, gpus_per_run=gpus_per_run, address=address,
+        merge_recordings=merge_recordings, command=" ".join(["tsmap", *sys.argv[1:]]))
+    if code:
+        raise typer.Exit(code=code)
+
+
+def _register_batch() -> None:
+    """``batch`` takes its own options plus every option of ``run`` (the same definitions:
+    flags, defaults and help are never written twice)."""
+    import inspect
+
+    own = [
+        inspect.Parameter("sources", inspect.Parameter.POSITIONAL_OR_KEYWORD,
+                          annotation=list[str] | None, default=typer.Argument(
+                              None, help="Dataset folders, KITTI raw drive names, or text "
+                              "files listing them (one a line).", show_default=False)),
+        inspect.Parameter("out", inspect.Parameter.KEYWORD_ONLY, annotation=Path,
+                          default=typer.Option(..., "--out", help="Batch folder: one run "
+                                               "folder per drive, batch.csv, batch.md.")),
+        inspect.Parameter("workers", inspect.Parameter.KEYWORD_ONLY, annotation=int | None,
+                          default=typer.Option(None, "--workers", help="Concurrent drives "
+                                               "(default: what fits the cores, or the "
+                                               "cluster's CPUs, at --cpus-per-run each).")),
+        inspect.Parameter("cpus_per_run", inspect.Parameter.KEYWORD_ONLY, annotation=float,
+                          default=typer.Option(1.0, "--cpus-per-run", help="Ray CPUs per "
+                                               "drive (also its thread count).")),
+        inspect.Parameter("gpus_per_run", inspect.Parameter.KEYWORD_ONLY, annotation=float,
+                          default=typer.Option(0.0, "--gpus-per-run", help="Ray GPUs per "
+                                               "drive (1: one drive per GPU).")),
+        inspect.Parameter("address", inspect.Parameter.KEYWORD_ONLY, annotation=str | None,
+                          default=typer.Option(None, "--address", help="Join this running "
+                                               "Ray cluster (also RAY_ADDRESS); default: a "
+                                               "local one for the batch.")),
+        inspect.Parameter("merge_recordings", inspect.Parameter.KEYWORD_ONLY, annotation=bool,
+                          default=typer.Option(False, "--merge-recordings", help="With "
+                                               "--viewer save: also OUT/batch.rrd, every "
+                                               "drive's recording (its own recording id).")),
+        inspect.Parameter("debug", inspect.Parameter.KEYWORD_ONLY, annotation=bool,
+                          default=_debug_option()),
+    ]
+    shared = [p.replace(kind=inspect.Parameter.KEYWORD_ONLY) for p in _shared_run_parameters()]
+    params = own + shared
+    batch.__signature__ = inspect.Signature(params)
+    batch.__annotations__ = {p.name: p.annotation for p in params}
+    app.command("batch")(batch)
+
+
+_register_batch()
+
+
 @app.command()
 def info(
     source: str = typer.Argument(..., help="Dataset folder, drive name or 'synthetic'."),
