@@ -450,14 +450,16 @@ class _Progress:
     def __exit__(self, *exc):
         return self.bar.__exit__(*exc)
 
-    def update(self, done: int, running: int, failed: int, pending: int) -> None:
+    def update(self, done: int, running: int, failed: int, partial: int,
+               pending: int) -> None:
         eta = ""
         if self.walls and (running or pending):
             mean = sum(self.walls) / len(self.walls)
             left = math.ceil((running + pending) / max(1, min(self.workers, running + pending)))
             eta = f", eta {left * mean:.0f} s"
-        self.bar.update(self.task, completed=done + failed,
-                        text=f"{done} done, {running} running, {failed} failed, "
+        stopped = f", {partial} partial" if partial else ""
+        self.bar.update(self.task, completed=done + failed + partial,
+                        text=f"{done} done, {running} running, {failed} failed{stopped}, "
                              f"{pending} waiting{eta}")
 
     def print(self, text: str) -> None:
@@ -603,8 +605,9 @@ def _drive_loop(ray, drives, out, run_options, resume_options, overwrite, n, cpu
 
     def counts():
         done = sum(r["status"] == "complete" for r in records.values())
-        failed = sum(r["status"] in ("failed", "partial") for r in records.values())
-        return done, len(running), failed, len(queue)
+        failed = sum(r["status"] == "failed" for r in records.values())
+        partial = sum(r["status"] == "partial" for r in records.values())
+        return done, len(running), failed, partial, len(queue)
 
     def finish(d: Drive, result: dict) -> None:
         rec = records[d.name]
