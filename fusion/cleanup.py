@@ -30,9 +30,6 @@ def small_components(triangles: np.ndarray, n_vertices: int,
     keep_vert = np.zeros(int(n_vertices), bool)
     if len(tris) == 0:
         return np.zeros(0, bool), keep_vert, 0
-    if min_triangles <= 1:
-        keep_vert[tris.reshape(-1)] = True
-        return np.ones(len(tris), bool), keep_vert, 0
     rows = np.concatenate([tris[:, 0], tris[:, 1]])
     cols = np.concatenate([tris[:, 1], tris[:, 2]])
     graph = coo_matrix((np.ones(len(rows), np.int8), (rows, cols)),

@@ -12,6 +12,7 @@ lives at ``attribute[buf, z, y, x]``. Marching cubes builds the cube spanning vo
 from __future__ import annotations
 
 import io
+import itertools
 import json
 import math
 import os
@@ -691,107 +692,86 @@ class TsdfMap:
                     np.concatenate([m.triangles for m in pieces]).astype(np.int32),
                     np.concatenate([m.colors for m in pieces]), normals)
 
-    def write_point_cloud(self, path) -> int:
-        """Write the whole cloud as PLY, streaming rolled-out parts one at a time (bounded
-        memory for any drive length); returns the number of points."""
-        from .export import write_ply_stream
-
-        live = self._live_cloud()
-        normals = self._surface.point_normals and (not len(live) or live.normals is not None)
-        n = self._surface.n_points + len(live)
-
-        def vertices():
-            for c in self._surface.clouds():
-                yield c.points, c.colors, c.normals
-            if len(live):
-                yield live.points, live.colors, live.normals
-
-        write_ply_stream(path, n, vertices, normals=normals)
-        return n
-
-    def write_mesh(self, path) -> tuple[int, int]:
-        """Write the whole mesh as PLY, streaming rolled-out parts one at a time; returns
-        (vertices, triangles)."""
-        from .export import write_ply_stream
-
-        live = self._live_mesh()
-        normals = self._surface.vertex_normals and (not live.num_vertices
-                                                    or live.normals is not None)
-        nv = self._surface.n_vertices + live.num_vertices
-        nt = self._surface.n_triangles + live.num_triangles
-
-        def vertices():
-            for m in self._surface.meshes():
-                yield m.vertices, m.colors, m.normals
-            yield live.vertices, live.colors, live.normals
-
-        def faces():
-            for m in self._surface.meshes(vertices=False):
-                yield m.triangles
-            yield live.triangles
-
-        write_ply_stream(path, nv, vertices, normals=normals, n_faces=nt, faces=faces)
-        return nv, nt
+    def _mesh_pieces(self, live: Mesh, vertices: bool = True):
+        """The rolled-out mesh parts, one in memory at a time, then the grid's."""
+        return itertools.chain(self._surface.meshes(vertices=vertices), (live,))
 
     def write_map(self, cloud_path, mesh_path, min_component_triangles: int = 0) -> dict:
-        """Write cloud.ply and mesh.ply without the mesh's pieces of fewer than
-        ``min_component_triangles`` triangles (and the cloud points on them), streaming the
-        rolled-out parts: only the triangle indices of the whole map are held at once.
+        """Write cloud.ply and mesh.ply, the whole route, streaming the rolled-out parts one
+        at a time. With ``min_component_triangles`` > 1 the mesh's pieces of fewer triangles
+        go, and the cloud points outside the voxels of the kept vertices with them; only the
+        triangle indices of the whole map (and a mask per vertex and point) are held at once.
         Returns the written sizes and what was removed."""
         from .cleanup import on_kept_voxels, small_components, voxel_keys
         from .export import write_ply_stream
 
         live = self._live_mesh()
         nv = self._surface.n_vertices + live.num_vertices
-        tris = np.concatenate([m.triangles.astype(np.int32 if nv < 2 ** 31 else np.int64)
-                               for m in [*self._surface.meshes(vertices=False), live]])
-        keep_tri, keep_vert, removed = small_components(tris, nv, min_component_triangles)
-        new_id = (np.cumsum(keep_vert) - 1).astype(tris.dtype)
-        del tris
+        nt = self._surface.n_triangles + live.num_triangles
+        clean = min_component_triangles > 1
+        if clean:
+            tris = np.concatenate([m.triangles.astype(np.int32 if nv < 2 ** 31 else np.int64)
+                                   for m in self._mesh_pieces(live, vertices=False)])
+            keep_tri, keep_vert, removed = small_components(tris, nv, min_component_triangles)
+            del tris
+            new_id = np.cumsum(keep_vert) - 1
+        else:
+            keep_tri, keep_vert, removed = np.ones(nt, bool), np.ones(nv, bool), 0
         vs = float(self.config.voxel_size)
         kept_keys = []
 
         def vertices():
             start = 0
-            for m in [*self._surface.meshes(), live]:
-                sl = slice(start, start + m.num_vertices)
+            for m in self._mesh_pieces(live):
+                k = keep_vert[start:start + m.num_vertices]
                 start += m.num_vertices
-                k = keep_vert[sl]
-                kept_keys.append(np.unique(voxel_keys(m.vertices[k], vs)))
+                if clean:
+                    kept_keys.append(np.unique(voxel_keys(m.vertices[k], vs)))
                 yield (m.vertices[k], m.colors[k], None if m.normals is None else m.normals[k])
 
         def faces():
             start = 0
-            for m in [*self._surface.meshes(vertices=False), live]:
+            for m in self._mesh_pieces(live, vertices=False):
                 k = keep_tri[start:start + m.num_triangles]
                 start += m.num_triangles
-                yield new_id[m.triangles[k]]
+                yield new_id[m.triangles[k]] if clean else m.triangles
 
         normals = self._surface.vertex_normals and (not live.num_vertices
                                                     or live.normals is not None)
         n_vert, n_tri = int(keep_vert.sum()), int(keep_tri.sum())
         write_ply_stream(mesh_path, n_vert, vertices, normals=normals, n_faces=n_tri,
                          faces=faces)
-        keys = np.unique(np.concatenate(kept_keys)) if kept_keys else np.zeros(0, np.int64)
-        del kept_keys
+
         live_cloud = self._live_cloud()
-        # Counting pass first: the PLY header states the number of points.
-        n_points = sum(int(np.count_nonzero(on_kept_voxels(c.points, keys, vs)))
-                       for c in [*self._surface.clouds(), live_cloud])
+
+        def clouds():
+            return itertools.chain(self._surface.clouds(), (live_cloud,))
+
+        if clean:
+            keys = np.unique(np.concatenate(kept_keys)) if kept_keys else np.zeros(0, np.int64)
+            del kept_keys
+            # The PLY header states the number of points: the masks first, kept for the write.
+            masks = [on_kept_voxels(c.points, keys, vs) for c in clouds()]
+            n_points = int(sum(int(m.sum()) for m in masks))
+        total_points = self._surface.n_points + len(live_cloud)
+        if not clean:
+            n_points = total_points
 
         def points():
-            for c in [*self._surface.clouds(), live_cloud]:
-                k = on_kept_voxels(c.points, keys, vs)
+            for i, c in enumerate(clouds()):
+                if not clean:
+                    yield c.points, c.colors, c.normals
+                    continue
+                k = masks[i]
                 yield c.points[k], c.colors[k], None if c.normals is None else c.normals[k]
 
         cnormals = self._surface.point_normals and (not len(live_cloud)
                                                     or live_cloud.normals is not None)
         write_ply_stream(cloud_path, n_points, points, normals=cnormals)
-        total_points = self._surface.n_points + len(live_cloud)
         return {"cloud_points": n_points, "mesh_vertices": n_vert, "mesh_triangles": n_tri,
                 "min_component_triangles": int(min_component_triangles),
                 "components_removed": removed,
-                "triangles_removed": int(keep_tri.size - n_tri),
+                "triangles_removed": int(nt - n_tri),
                 "points_removed": int(total_points - n_points)}
 
     # ---------------------------------------------------------------- persistence

@@ -11,6 +11,7 @@ from fusion_testlib import checker_color, corridor_world
 from tsmap.core.geometry import make_pose
 from tsmap.fusion import TsdfConfig, TsdfMap
 from tsmap.fusion import tsdf as tsdf_module
+from tsmap.fusion.cleanup import remove_floaters
 from tsmap.fusion.export import read_ply
 
 CFG = dict(voxel_size=0.2, depth_max=8.0, initial_block_count=64)
@@ -88,13 +89,49 @@ def test_streamed_map_equals_the_full_map_in_bounded_memory(tmp_path, monkeypatc
     assert m_roll.num_triangles == m_full.num_triangles
     np.testing.assert_allclose(_canonical(m_roll), _canonical(m_full), atol=1e-5)
     # The streaming export writes the same map.
-    assert rolled.write_point_cloud(tmp_path / "cloud.ply") == len(c_full)
-    assert rolled.write_mesh(tmp_path / "mesh.ply") == (m_full.num_vertices,
-                                                         m_full.num_triangles)
+    sizes = rolled.write_map(tmp_path / "cloud.ply", tmp_path / "mesh.ply")
+    assert (sizes["cloud_points"], sizes["mesh_vertices"], sizes["mesh_triangles"]) == (
+        len(c_full), m_full.num_vertices, m_full.num_triangles)
     c_file, m_file = read_ply(tmp_path / "cloud.ply"), read_ply(tmp_path / "mesh.ply")
     np.testing.assert_array_equal(_points(c_file), _points(c_full))
     np.testing.assert_allclose(_canonical(m_file), _canonical(m_full), atol=1e-5)
 
+
+
+class _SpeckledCorridor:
+    """The corridor with, every 7th frame, a few 3x3 patches at half their true depth: the
+    small floating pieces of surface a stereo mismatch leaves."""
+
+    def __init__(self):
+        self.world = corridor_world()
+        self.calls = 0
+
+    def depth(self, calib, T):
+        d = self.world.depth(calib, T).copy()
+        if self.calls % 7 == 3:
+            for v, u in ((20, 30), (60, 120), (30, 100)):
+                d[v:v + 3, u:u + 3] *= 0.5
+        self.calls += 1
+        return d
+
+
+def test_streamed_clean_up_drops_what_the_map_in_memory_drops(tmp_path, monkeypatch,
+                                                               small_calib_module):
+    monkeypatch.setattr(tsdf_module, "_PART_BYTES", 64 << 10)
+    full = _fuse(TsdfMap(TsdfConfig(**CFG)), small_calib_module, POSES, _SpeckledCorridor())
+    rolled = _fuse(TsdfMap(TsdfConfig(rolling_radius_m=0.0, **CFG),
+                           parts_dir=tmp_path / "map_parts"),
+                   small_calib_module, POSES, _SpeckledCorridor())
+    assert rolled._surface.parts >= 3
+    mesh, cloud, expected = remove_floaters(full.extract_mesh(), full.extract_point_cloud(),
+                                            50, CFG["voxel_size"])
+    stats = rolled.write_map(tmp_path / "cloud.ply", tmp_path / "mesh.ply", 50)
+    assert stats["components_removed"] == expected["components_removed"] > 0
+    assert stats["triangles_removed"] == expected["triangles_removed"] > 0
+    assert stats["points_removed"] == expected["points_removed"] > 0
+    c_file, m_file = read_ply(tmp_path / "cloud.ply"), read_ply(tmp_path / "mesh.ply")
+    np.testing.assert_array_equal(_points(c_file), _points(cloud))
+    np.testing.assert_allclose(_canonical(m_file), _canonical(mesh), atol=1e-5)
 
 def test_a_radius_inside_the_view_splits_the_map(small_calib_module, full_map):
     """The check above can fail: a radius below the reach drops blocks still being fused."""
