@@ -50,6 +50,8 @@ def make_source(spec: str, disparity_offset_px: float = 0.0):
 
 def run_interleaved(specs: list[str], frames, depths, disparity_offset_px: float = 0.0):
     """{spec: (poses N x 4 x 4, valid N, wall ms N, cpu ms N, winners N or None)}."""
+    from tsmap.pose.base import update_with_depth
+
     sources = {s: make_source(s, disparity_offset_px) for s in specs}
     n = len(frames)
     est = {s: [] for s in specs}
@@ -60,10 +62,7 @@ def run_interleaved(specs: list[str], frames, depths, disparity_offset_px: float
     for i, (f, d) in enumerate(zip(frames, depths, strict=True)):
         for s, src in sources.items():
             t0, c0 = time.perf_counter(), time.process_time()
-            if src.before_depth:
-                e = src.update(f, None)
-            if src.needs_depth:
-                e = src.update(f, d)
+            e = update_with_depth(src, f, d)
             wall[s][i] = 1000.0 * (time.perf_counter() - t0)
             cpu[s][i] = 1000.0 * (time.process_time() - c0)
             est[s].append(e.world_from_cam)

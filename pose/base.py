@@ -121,6 +121,18 @@ class ConstantVelocityPrior:
         self._count = int(arrays["count"])
 
 
+def update_with_depth(source: PoseSource, frame, depth):
+    """One frame's pose when its depth is already known: ``update(frame, None)`` if the
+    source answers before depth, then ``update(frame, depth)`` if it needs depth, the calls
+    the pipeline makes around the depth stage (for offline drivers: benchmarks, tests)."""
+    estimate = None
+    if source.before_depth:
+        estimate = source.update(frame, None)
+    if source.needs_depth:
+        estimate = source.update(frame, depth)
+    return estimate
+
+
 def new_stats() -> dict:
     """The counters every pose source keeps (sources may add their own keys)."""
     return {"frames": 0, "invalid": 0, "reinitialisations": 0}

@@ -11,6 +11,7 @@ import pytest
 from tsmap.core.errors import ConfigError
 from tsmap.core.geometry import invert, make_pose, relative_pose
 from tsmap.core.types import DepthFrame, StereoCalib, StereoFrame
+from tsmap.pose.base import update_with_depth
 from tsmap.pose.metrics import trajectory_metrics
 
 pytest.importorskip("kiss_icp")
@@ -334,13 +335,7 @@ def test_kiss_and_vo_kiss_on_kitti_sgbm():
     results = {}
     for name, src in (("kiss", KissIcpOdometry()), ("vo+kiss", VoKissOdometry()),
                       ("vo", StereoVO())):
-        est = []
-        for f, d in zip(frames, depths, strict=True):
-            if src.before_depth:
-                e = src.update(f, None)
-            if src.needs_depth:
-                e = src.update(f, d)
-            est.append(e)
+        est = [update_with_depth(src, f, d) for f, d in zip(frames, depths, strict=True)]
         assert all(e.valid for e in est)
         results[name] = trajectory_metrics(np.array([e.world_from_cam for e in est]), gt)
     assert results["kiss"]["drift"]["percent"] < 5.5

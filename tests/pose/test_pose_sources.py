@@ -55,7 +55,7 @@ def _sequences():
 def measure_drifts() -> dict:
     """{sequence: {source: drift %, "path_m": ...}} with SGBM depth computed once each."""
     from tsmap.depth.sgbm import SgbmEstimator
-    from tsmap.pose.base import make_pose_source
+    from tsmap.pose.base import make_pose_source, update_with_depth
 
     sgbm = SgbmEstimator()
     out = {}
@@ -66,13 +66,8 @@ def measure_drifts() -> dict:
         out[name] = {"path_m": endpoint_drift(gt, gt)["path_length_m"]}
         for spec in SOURCES:
             src = make_pose_source(spec)
-            est = []
-            for f, d in zip(frames, depths, strict=True):
-                if src.before_depth:
-                    e = src.update(f, None)
-                if src.needs_depth:
-                    e = src.update(f, d)
-                est.append(e.world_from_cam)
+            est = [update_with_depth(src, f, d).world_from_cam
+                   for f, d in zip(frames, depths, strict=True)]
             out[name][spec] = endpoint_drift(np.stack(est), gt)["percent"]
     return out
 
