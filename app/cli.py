@@ -161,32 +161,27 @@ def _register_batch() -> None:
     flags, defaults and help are never written twice)."""
     import inspect
 
+    def option(name: str, annotation, default, flag: str, help: str) -> inspect.Parameter:
+        return inspect.Parameter(name, inspect.Parameter.KEYWORD_ONLY, annotation=annotation,
+                                 default=typer.Option(default, flag, help=help))
+
     own = [
         inspect.Parameter("sources", inspect.Parameter.POSITIONAL_OR_KEYWORD,
                           annotation=list[str] | None, default=typer.Argument(
                               None, help="Dataset folders, KITTI raw drive names, or text "
                               "files listing them (one a line).", show_default=False)),
-        inspect.Parameter("out", inspect.Parameter.KEYWORD_ONLY, annotation=Path,
-                          default=typer.Option(..., "--out", help="Batch folder: one run "
-                                               "folder per drive, batch.csv, batch.md.")),
-        inspect.Parameter("workers", inspect.Parameter.KEYWORD_ONLY, annotation=int | None,
-                          default=typer.Option(None, "--workers", help="Concurrent drives "
-                                               "(default: what fits the cores, or the "
-                                               "cluster's CPUs, at --cpus-per-run each).")),
-        inspect.Parameter("cpus_per_run", inspect.Parameter.KEYWORD_ONLY, annotation=float,
-                          default=typer.Option(1.0, "--cpus-per-run", help="Ray CPUs per "
-                                               "drive (also its thread count).")),
-        inspect.Parameter("gpus_per_run", inspect.Parameter.KEYWORD_ONLY, annotation=float,
-                          default=typer.Option(0.0, "--gpus-per-run", help="Ray GPUs per "
-                                               "drive (1: one drive per GPU).")),
-        inspect.Parameter("address", inspect.Parameter.KEYWORD_ONLY, annotation=str | None,
-                          default=typer.Option(None, "--address", help="Join this running "
-                                               "Ray cluster (also RAY_ADDRESS); default: a "
-                                               "local one for the batch.")),
-        inspect.Parameter("merge_recordings", inspect.Parameter.KEYWORD_ONLY, annotation=bool,
-                          default=typer.Option(False, "--merge-recordings", help="With "
-                                               "--viewer save: also OUT/batch.rrd, every "
-                                               "drive's recording (its own recording id).")),
+        option("out", Path, ..., "--out",
+               "Batch folder: one run folder per drive, batch.csv, batch.md."),
+        option("workers", int | None, None, "--workers", "Concurrent drives (default: what "
+               "fits the cores, or the cluster's CPUs, at --cpus-per-run each)."),
+        option("cpus_per_run", float, 1.0, "--cpus-per-run",
+               "Ray CPUs per drive (also its thread count)."),
+        option("gpus_per_run", float, 0.0, "--gpus-per-run",
+               "Ray GPUs per drive (1: one drive per GPU)."),
+        option("address", str | None, None, "--address", "Join this running Ray cluster "
+               "(also RAY_ADDRESS); default: a local one for the batch."),
+        option("merge_recordings", bool, False, "--merge-recordings", "With --viewer save: "
+               "also OUT/batch.rrd, every drive's recording (its own recording id)."),
         inspect.Parameter("debug", inspect.Parameter.KEYWORD_ONLY, annotation=bool,
                           default=_debug_option()),
     ]
