@@ -211,14 +211,14 @@ class SgbmEstimator:
         depth = disparity_to_depth(disp, frame.calib.fx, frame.calib.baseline_m)
         valid &= depth > 0
         c = self.config
+        # Left of x = min + num disparities the search covered only x of them.
+        partial = int(c.min_disparity + c.num_disparities) if c.fill_left_border else 0
         conf = None
         if c.confidence_spread_px is not None:
             conf = spread_confidence(disp, valid, c.confidence_spread_px)
-            if c.fill_left_border:
-                # Left of x = min + num disparities the search covered only x of them.
+            if partial:
                 x = np.arange(disp.shape[1], dtype=np.float32)
-                searched = np.clip(x / np.float32(c.min_disparity + c.num_disparities), 0, 1)
+                searched = np.clip(x / np.float32(partial), 0, 1)
                 conf *= (searched * searched)[None, :]
-        partial = int(c.min_disparity + c.num_disparities) if c.fill_left_border else 0
         return DepthFrame(disparity=disp, depth_m=np.where(valid, depth, 0.0).astype(np.float32),
                           valid=valid, confidence=conf, partial_search_columns=partial)
