@@ -341,9 +341,7 @@ class MappingRun:
         # without the floating pieces under tsdf.min_component_triangles.
         stats = self.tsdf.write_map(self.run_dir / "cloud.ply", self.run_dir / "mesh.ply",
                                     self.tsdf.config.min_component_triangles)
-        self.map_sizes = {k: stats[k] for k in ("cloud_points", "mesh_vertices",
-                                                "mesh_triangles")}
-        self.cleanup_stats = {k: v for k, v in stats.items() if k not in self.map_sizes}
+        self.map_sizes = stats  # sizes written, and what the clean-up removed
         if self.viewer is not None and self.cfg.viewer.kind != "none":
             cloud = self.tsdf.extract_point_cloud()
             self.viewer.log_map(cloud.points, cloud.colors, self.records[-1].index
