@@ -71,6 +71,9 @@ def run(
     precision: str = typer.Option("auto", "--precision", help="Network precision: auto | "
                                   "fp32 | bf16 (auto: bf16 on a CPU with AMX/AVX512-BF16 or a "
                                   "bf16 GPU, else fp32)."),
+    adapt: bool = typer.Option(False, "--adapt", help="Adapt TemporalStereo to the video "
+                               "while mapping (self-supervised; the adapted weights are saved "
+                               "in the run folder as adapted.pt)."),
     config: Path | None = typer.Option(None, "--config", help="YAML config file."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Allow writing into an existing "
                                    "folder."),
@@ -92,7 +95,7 @@ def run(
             source=source, frames=frames, start=start, pose=pose, depth=depth,
             weights=weights, mode=mode, viewer=viewer, viewer_url=viewer_url, voxel=voxel,
             max_depth=max_depth, save_disparity=save_disparity, device=device,
-            config_file=config, data_roots=data_root, precision=precision,
+            config_file=config, data_roots=data_root, precision=precision, adapt=adapt,
         )
         summary = run_mapping(cfg, out=out, overwrite=overwrite)
     if summary.status != "complete":

@@ -134,6 +134,7 @@ def load_yaml(path: Path) -> dict:
 # run the pipeline, never for --help.
 from tsmap.app.datasets.synthetic import SyntheticConfig  # noqa: E402
 from tsmap.app.lidar import LidarEvalConfig  # noqa: E402
+from tsmap.depth.adapt import AdaptConfig  # noqa: E402
 from tsmap.depth.estimator import EstimatorConfig  # noqa: E402
 from tsmap.depth.sgbm import SgbmConfig  # noqa: E402
 from tsmap.fusion.tsdf import TsdfConfig  # noqa: E402
@@ -191,6 +192,8 @@ class DepthConfig:
     """TemporalStereo estimator settings (network size, mode, device, precision)."""
     sgbm: SgbmConfig = field(default_factory=SgbmConfig)
     """OpenCV SGBM settings."""
+    adapt: AdaptConfig = field(default_factory=AdaptConfig)
+    """Online self-supervised adaptation of TemporalStereo while mapping (``--adapt``)."""
 
 
 @dataclass
@@ -284,7 +287,8 @@ def build_run_config(*, source: str, frames: int | None, start: int, pose: str, 
                      weights: Path | None, mode: str, viewer: str, viewer_url: str | None,
                      voxel: float | None, max_depth: float | None, save_disparity: bool,
                      device: str, config_file: Path | None,
-                     data_roots: list[str] | None, precision: str = "auto") -> AppConfig:
+                     data_roots: list[str] | None, precision: str = "auto",
+                     adapt: bool = False) -> AppConfig:
     """AppConfig from defaults, then the YAML file, then the flags (flags win)."""
     cfg = AppConfig.from_yaml_file(config_file) if config_file is not None else AppConfig()
     _choice(depth, DEPTH_METHODS, "--depth")
@@ -321,6 +325,14 @@ def build_run_config(*, source: str, frames: int | None, start: int, pose: str, 
         if cfg.depth.method == "auto":
             cfg.depth.method = "temporalstereo"
     cfg.depth.network = dataclasses.replace(cfg.depth.network, mode=mode)
+    if adapt:
+        cfg.depth.adapt = dataclasses.replace(cfg.depth.adapt, enabled=True)
+    if cfg.depth.adapt.enabled:
+        if cfg.depth.method == "auto":
+            cfg.depth.method = "temporalstereo"  # --adapt adapts the network
+        elif cfg.depth.method != "temporalstereo":
+            raise ConfigError(f"--adapt adapts TemporalStereo; --depth {cfg.depth.method} has "
+                              "no network to adapt (use --depth temporalstereo or auto)")
     if precision != "auto" or config_file is None:
         cfg.depth.network = dataclasses.replace(cfg.depth.network, precision=precision)
     if viewer != "none" or config_file is None:

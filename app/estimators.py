@@ -70,5 +70,34 @@ def make_estimator(depth_cfg, device: str = "auto", sequence=None):
                 f"checkpoint or the authors' .ckpt); the bundled {BUNDLED_WEIGHTS} is missing"
             )
         net_cfg = dataclasses.replace(depth_cfg.network, weights=weights, device=device)
+        if getattr(depth_cfg, "adapt", None) is not None and depth_cfg.adapt.enabled:
+            return _adapting_estimator(net_cfg, depth_cfg)
         return TemporalStereoEstimator(net_cfg)
     raise ConfigError(f"--depth {method!r} is not valid; expected temporalstereo, sgbm, gt or auto")
+
+
+def _adapting_estimator(net_cfg, depth_cfg):
+    """TemporalStereo with an OnlineAdapter: the weights as loaded (fp32 master, BatchNorm
+    kept) are what it trains and saves; the estimator runs their prepared copy."""
+    import torch
+    from tsmap.depth.adapt import OnlineAdapter
+    from tsmap.depth.checkpoint import load_checkpoint
+    from tsmap.depth.estimator import TemporalStereoEstimator
+    from tsmap.depth.precision import resolve_precision
+    from tsmap.depth.sgbm import SgbmEstimator
+    from tsmap.depth.types import TemporalStereoConfig
+
+    cuda = net_cfg.device == "cuda" or (net_cfg.device == "auto" and torch.cuda.is_available())
+    if net_cfg.device == "cuda" and not torch.cuda.is_available():
+        raise ConfigError("estimator device='cuda' but no CUDA device is available")
+    device = torch.device("cuda" if cuda else "cpu")
+    precision = resolve_precision(net_cfg.precision, device)
+    expected = TemporalStereoConfig.named(net_cfg.config) if net_cfg.config else None
+    model = load_checkpoint(net_cfg.weights, expected_config=expected)
+    sgbm = SgbmEstimator(depth_cfg.sgbm) if depth_cfg.adapt.proxy > 0 else None
+    adapter = OnlineAdapter(model, depth_cfg.adapt, device, precision, sgbm=sgbm)
+    est = TemporalStereoEstimator(dataclasses.replace(net_cfg, device=device.type,
+                                                      precision=precision),
+                                  model=adapter.inference_model)
+    est.adapter = adapter
+    return est

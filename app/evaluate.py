@@ -128,6 +128,10 @@ def evaluate_run(run_dir: Path, sequence=None, data_roots=None, quiet: bool = Fa
             metrics["disparity"] = aggregate(parts)
             metrics["disparity"]["frames"] = len(parts)
 
+    adapt_path = run_dir / "adapt.json"
+    if adapt_path.is_file():
+        metrics["adapt"] = _adapt_metrics(run_dir, adapt_path, metrics.get("disparity"))
+
     scene = _scene_of(sequence)
     mesh_path = run_dir / "mesh.ply"
     if scene is not None and mesh_path.is_file():
@@ -143,6 +147,8 @@ def evaluate_run(run_dir: Path, sequence=None, data_roots=None, quiet: bool = Fa
     metrics = _clean(metrics)
     write_json(run_dir / "metrics.json", metrics)
     plots = _plots(run_dir, est, gt, positions)
+    if "adapt" in metrics:
+        plots += _adapt_plot(run_dir, metrics["adapt"])
     if mesh_path.is_file():
         plots += _mesh_views(mesh_path, run_dir)
     plots += lidar_plots
@@ -151,6 +157,76 @@ def evaluate_run(run_dir: Path, sequence=None, data_roots=None, quiet: bool = Fa
     if as_dict:
         return metrics
     return report
+
+
+def _adapt_metrics(run_dir: Path, adapt_path: Path, after: dict | None) -> dict:
+    """``--adapt``: what the adapter did (adapt.json), its cost per frame from timings.csv,
+    and, where the run compared, the disparity error of the initial weights (before) and
+    of the adapting network (after), pooled and frame by frame."""
+    from tsmap.depth.metrics import aggregate
+
+    out = json.loads(adapt_path.read_text())
+    per_step = out.pop("per_frame", [])
+    out["photometric_per_frame"] = [[r["index"], r["photometric"]] for r in per_step]
+    tpath = run_dir / "timings.csv"
+    if tpath.is_file():
+        rows = list(csv.DictReader(tpath.open()))
+        if rows and "adapt" in rows[0]:
+            adapt = np.array([float(r["adapt"]) for r in rows])
+            total = np.array([float(r["total"]) for r in rows])
+            out["adapt_ms_per_frame_mean"] = float(adapt.mean())
+            out["total_ms_per_frame_mean"] = float(total.mean())
+            rest = total - adapt
+            out["extra_time_pct"] = float(100 * adapt.sum() / max(rest.sum(), 1e-9))
+    bpath = run_dir / "disparity_metrics_before.json"
+    dpath = run_dir / "disparity_metrics.json"
+    if bpath.is_file() and dpath.is_file():
+        before = {m.pop("index"): m for m in json.loads(bpath.read_text())}
+        now = {m.pop("index"): m for m in json.loads(dpath.read_text())}
+        common = sorted(set(before) & set(now))
+        if common:
+            out["disparity_before"] = aggregate([before[i] for i in common])
+            out["disparity_after"] = aggregate([now[i] for i in common])
+            out["d1_missing_as_error_per_frame"] = [
+                [i, before[i]["all"]["d1_missing_as_error"], now[i]["all"]["d1_missing_as_error"]]
+                for i in common]
+    return out
+
+
+def _adapt_plot(run_dir: Path, a: dict) -> list[str]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    per = a.get("d1_missing_as_error_per_frame") or []
+    photo = a.get("photometric_per_frame") or []
+    if not per and not photo:
+        return []
+    fig, axes = plt.subplots(2 if per else 1, 1, figsize=(8, 5.5 if per else 3), sharex=True,
+                             squeeze=False)
+    row = 0
+    if per:
+        ax = axes[0, 0]
+        idx = [p[0] for p in per]
+        ax.plot(idx, [p[1] for p in per], "o-", color="tab:grey", label="initial weights")
+        ax.plot(idx, [p[2] for p in per], "o-", color="tab:blue", label="adapting (--adapt)")
+        ax.set_ylabel("D1 %, missing = error")
+        ax.set_title("disparity error per frame with ground truth, before and after adaptation")
+        ax.grid(True, alpha=0.3)
+        ax.legend()
+        row = 1
+    ax = axes[row, 0]
+    ax.plot([p[0] for p in photo], [p[1] for p in photo], ".-", color="tab:orange")
+    for fb in a.get("fallbacks") or []:
+        ax.axvspan(fb["frames"][0], fb["frames"][1], color="tab:red", alpha=0.2)
+    ax.set_ylabel("photometric loss")
+    ax.set_xlabel("frame")
+    ax.grid(True, alpha=0.3)
+    ax.set_title("adaptation loss per step (red: restored after a rise)")
+    _savefig(fig, run_dir / "plot_adapt.png")
+    plt.close(fig)
+    return ["plot_adapt.png"]
 
 
 def _flat_trajectory(tm: dict) -> dict:
@@ -402,6 +478,28 @@ def _report(m: dict, plots: list[str]) -> str:
                              f"{_f(r.get('density'), '.1f')} | "
                              f"{_f(r.get('d1_missing_as_error'), '.2f')} | {r.get('n', 0)} |")
         lines += ["", f"over {d.get('frames', 0)} frames with ground truth", ""]
+    ad = m.get("adapt")
+    if ad:
+        lines += ["## Online adaptation (--adapt)", "",
+                  f"- {ad.get('frames_adapted')} steps (every {ad['config']['every']} frames, "
+                  f"{ad['config']['warmup']} warm-up steps on the first), "
+                  f"{ad.get('parameters_trained', 0):,} parameters trained, lr "
+                  f"{ad['config']['lr']:g}",
+                  f"- cost: {_f(ad.get('adapt_ms_per_frame_mean'), '.0f')} ms a frame on "
+                  f"average, {_f(ad.get('extra_time_pct'), '.0f')} % over the rest of the frame",
+                  f"- photometric loss: first window {_f(ad.get('photometric_first_window'))}, "
+                  f"last window {_f(ad.get('photometric_last_window'))}; "
+                  f"{len(ad.get('fallbacks') or [])} fall-backs to earlier weights"]
+        for fb in ad.get("fallbacks") or []:
+            lines.append(f"  - {fb['message']}")
+        b, after = ad.get("disparity_before"), ad.get("disparity_after")
+        if b and after:
+            ba, aa = b["all"], after["all"]
+            lines.append(f"- against the ground truth: EPE {_f(ba['epe'])} -> {_f(aa['epe'])} "
+                         f"px, D1 (missing = error) {_f(ba['d1_missing_as_error'], '.2f')} -> "
+                         f"{_f(aa['d1_missing_as_error'], '.2f')} % (initial weights -> "
+                         "adapting, same frames)")
+        lines.append("")
     mp = m.get("map")
     if mp:
         lines += ["## Map", "",

@@ -34,7 +34,11 @@ from .sources import open_source
 
 log = logging.getLogger("tsmap.app")
 
-STAGES = ("load", "pose", "depth", "fusion", "viewer", "write")
+ADAPTED_WEIGHTS = "adapted.pt"
+"""``--adapt``: the adapted weights in the run folder (a checkpoint ``--weights`` loads)."""
+ADAPT_STATE = "adapt_state.pt"
+"""``--adapt``: the adapter's optimiser and guard state, for ``--resume``."""
+STAGES = ("load", "pose", "depth", "adapt", "fusion", "viewer", "write")
 
 
 @dataclass
@@ -57,6 +61,11 @@ class FrameRecord:
     pose_source: str = ""
     """What gave the frame's pose (frames.csv, metrics.json): the source's name, or for
     ``vo+kiss`` the frame's winner (``vo``, ``fused``, ``kiss``, ``prior``)."""
+    adapt_loss: float | None = None
+    """``--adapt``: the photometric loss of the frame's adaptation step (None: no step)."""
+    metrics_before: dict | None = None
+    """``--adapt``: the disparity metrics of the initial weights on the frame (where it has
+    ground truth and the run compares)."""
 
 
 @dataclass
@@ -159,6 +168,9 @@ class MappingRun:
         est_cfg = getattr(self.estimator, "config", None)
         manifest.weights = str(getattr(est_cfg, "weights", None) or "")
         manifest.precision = str(getattr(self.estimator, "precision", "") or "")
+        self.adapter = getattr(self.estimator, "adapter", None)
+        self.reference = None
+        self._reference_decided = self.adapter is None or not cfg.depth.adapt.compare
         tsdf_cfg = cfg.tsdf
         if cfg.pipeline.device != "auto" and hasattr(tsdf_cfg, "device"):
             tsdf_cfg = dataclasses.replace(tsdf_cfg, device=cfg.pipeline.device)
@@ -173,6 +185,20 @@ class MappingRun:
         # Maps the pose source's world into the run's world (identity unless resumed).
         self.world_from_source = np.eye(4)
         self.prev_world_from_cam: np.ndarray | None = None
+
+    def _reference_estimator(self, frame):
+        """With --adapt on a source with ground truth (judged on the run's first frame): the
+        initial weights, frozen, run on the same frames (the "before" of the adaptation's
+        frame-by-frame error); else None."""
+        from tsmap.depth.estimator import TemporalStereoEstimator
+
+        from .lidar import has_lidar
+
+        self._reference_decided = True
+        if frame.gt_disparity is None and not has_lidar(self.sequence):
+            return None
+        return TemporalStereoEstimator(self.estimator.config,
+                                       model=self.adapter.initial_inference_model)
 
     # ---------------------------------------------------------------- one frame
     def step(self, position: int, fuse_allowed: bool = True) -> FrameRecord | None:
@@ -205,7 +231,18 @@ class MappingRun:
 
         a = time.perf_counter()
         depth = self.estimator(frame, cur_from_prev)
-        timings["depth"] = (time.perf_counter() - a) * 1e3
+        adapt_ms = float(getattr(self.estimator, "last_adapt_ms", 0.0))
+        timings["depth"] = (time.perf_counter() - a) * 1e3 - adapt_ms
+        timings["adapt"] = adapt_ms
+        reference_ms = 0.0
+        ref_depth = None
+        if not self._reference_decided:
+            self.reference = self._reference_estimator(frame)
+        if self.reference is not None:
+            # Outside the stages (and the total): a measurement, not part of mapping.
+            a = time.perf_counter()
+            ref_depth = self.reference(frame, cur_from_prev)
+            reference_ms = (time.perf_counter() - a) * 1e3
 
         if self.pose.needs_depth:
             a = time.perf_counter()
@@ -213,7 +250,10 @@ class MappingRun:
             pose_ms += (time.perf_counter() - a) * 1e3
             refined = self.world_from_source @ est.world_from_cam
             if hasattr(self.estimator, "reanchor") and self.prev_world_from_cam is not None:
-                self.estimator.reanchor(relative_pose(refined, used_world_from_cam))
+                correction = relative_pose(refined, used_world_from_cam)
+                self.estimator.reanchor(correction)
+                if self.reference is not None:
+                    self.reference.reanchor(correction)
         timings["pose"] = pose_ms
         world_from_cam = self.world_from_source @ est.world_from_cam
         pose_source = str(getattr(self.pose, "frame_info", {}).get("winner", est.source))
@@ -239,6 +279,8 @@ class MappingRun:
             origin = self.gt_poses[self.manifest.frames_planned[0]]
             gt_rel = invert(origin) @ self.gt_poses[position]
         metrics = _disparity_metrics(frame, depth) if fuse_allowed else None
+        before = _disparity_metrics(frame, ref_depth) if fuse_allowed else None
+        last_adapt = getattr(self.estimator, "last_adapt", None)
 
         a = time.perf_counter()
         if self.viewer is not None and fuse_allowed and depth is not None:
@@ -258,7 +300,7 @@ class MappingRun:
         if fuse_allowed and depth is not None and frame.gt_disparity is not None:
             self._keep_sample(frame, depth)
         timings["write"] = (time.perf_counter() - a) * 1e3
-        timings["total"] = (time.perf_counter() - t0) * 1e3
+        timings["total"] = (time.perf_counter() - t0) * 1e3 - reference_ms
 
         self.prev_world_from_cam = world_from_cam
         return FrameRecord(index=int(frame.index), position=int(position),
@@ -266,7 +308,10 @@ class MappingRun:
                            world_from_cam=world_from_cam, pose_valid=bool(est.valid),
                            fused=fused, timings_ms=timings, disparity_metrics=metrics,
                            gt_world_from_cam=gt_rel, rss_mib=_rss_mib(),
-                           pose_source=pose_source)
+                           pose_source=pose_source,
+                           adapt_loss=(None if last_adapt is None
+                                       else float(last_adapt.loss["photometric"])),
+                           metrics_before=before)
 
     def _keep_sample(self, frame, depth) -> None:
         # A few evenly spread frames for the report's disparity/error strip.
@@ -307,11 +352,33 @@ class MappingRun:
             from .io import write_bytes
 
             write_bytes(d / "eval_samples.npz", buf.getvalue())
+        if self.adapter is not None:
+            written += self._save_adaptation()
         if final:
             written += self._export_map()
         self.manifest.frames_done = len(self.records) + len(self.manifest.skipped)
         self.manifest.save(d)
         return written
+
+    def _save_adaptation(self) -> list[str]:
+        """adapted.pt (a checkpoint --weights loads), adapt_state.pt (what --resume needs
+        beyond it: optimiser, guard, records) and adapt.json (what metrics.json reports)."""
+        import torch
+        from tsmap.core.io import atomic_write
+        from tsmap.depth.checkpoint import save_checkpoint
+
+        d = self.run_dir
+        save_checkpoint(self.adapter.model, d / ADAPTED_WEIGHTS)
+        state = self.adapter.state()
+        atomic_write(d / ADAPT_STATE, lambda fh: torch.save(state, fh))
+        summary = self.adapter.summary()
+        summary["per_frame"] = [{"index": r.index, "ms": r.ms, **r.loss}
+                                for r in self.adapter.records]
+        write_json(d / "adapt.json", summary)
+        write_json(d / "disparity_metrics_before.json",
+                   [{"index": r.index, **r.metrics_before} for r in self.records
+                    if r.metrics_before])
+        return [ADAPTED_WEIGHTS, ADAPT_STATE, "adapt.json"]
 
     def _write_tables(self) -> None:
         d = self.run_dir
@@ -325,12 +392,15 @@ class MappingRun:
         out = io.StringIO()
         w = csv.writer(out)
         w.writerow(["frame", "position", "timestamp_s", "pose_valid", "fused", "epe", "d1",
-                    "density", "rss_mib", "pose_source"])
+                    "density", "rss_mib", "pose_source", "adapt_loss", "epe_before",
+                    "d1_before"])
         for r in self.records:
             m = (r.disparity_metrics or {}).get("all", {})
+            b = (r.metrics_before or {}).get("all", {})
             w.writerow([r.index, r.position, f"{r.timestamp_s:.6f}", int(r.pose_valid),
                         int(r.fused), _fmt(m.get("epe")), _fmt(m.get("d1")),
-                        _fmt(m.get("density")), f"{r.rss_mib:.1f}", r.pose_source])
+                        _fmt(m.get("density")), f"{r.rss_mib:.1f}", r.pose_source,
+                        _fmt(r.adapt_loss), _fmt(b.get("epe")), _fmt(b.get("d1"))])
         write_text(d / "frames.csv", out.getvalue())
         write_json(d / "disparity_metrics.json",
                    [{"index": r.index, **r.disparity_metrics} for r in self.records
@@ -370,6 +440,12 @@ class MappingRun:
             import json
 
             metrics = {m.pop("index"): m for m in json.loads(mpath.read_text())}
+        before = {}
+        bpath = d / "disparity_metrics_before.json"
+        if bpath.is_file():
+            import json
+
+            before = {m.pop("index"): m for m in json.loads(bpath.read_text())}
         if len(rows) != len(poses):
             raise OutputError(f"{d}: frames.csv and poses_kitti.txt disagree "
                               f"({len(rows)} vs {len(poses)} frames); cannot resume")
@@ -382,9 +458,27 @@ class MappingRun:
                 pose_valid=bool(int(row["pose_valid"])), fused=bool(int(row["fused"])),
                 timings_ms={s: float(t.get(s, 0.0)) for s in (*STAGES, "total")},
                 disparity_metrics=metrics.get(idx), rss_mib=float(row.get("rss_mib") or 0),
-                pose_source=row.get("pose_source") or ""))
+                pose_source=row.get("pose_source") or "",
+                adapt_loss=float(row["adapt_loss"]) if row.get("adapt_loss") else None,
+                metrics_before=before.get(idx)))
         self.tsdf = TsdfMap.load(d / "tsdf.npz", parts_dir=d / PARTS_DIRNAME)
+        if self.adapter is not None:
+            self._restore_adaptation()
         return done
+
+    def _restore_adaptation(self) -> None:
+        """Continue from the adapted weights and the adapter's state the run saved."""
+        import torch
+        from tsmap.depth.checkpoint import load_checkpoint
+
+        d = self.run_dir
+        if not (d / ADAPTED_WEIGHTS).is_file() or not (d / ADAPT_STATE).is_file():
+            return
+        saved = load_checkpoint(d / ADAPTED_WEIGHTS)
+        self.adapter.model.load_state_dict(saved.state_dict())
+        self.adapter.load_state(torch.load(d / ADAPT_STATE, map_location="cpu",
+                                           weights_only=False))
+        self.estimator.model = self.adapter.inference_model
 
 
 def _rss_mib() -> float:
@@ -508,7 +602,11 @@ def resume_run(run_dir: Path, viewer: str | None = None,
         # a re-started source's output is mapped onto the saved pose so the trajectory
         # continues seamlessly. A restored source returns its saved pose for that frame.
         last = run.records[-1]
+        if run.adapter is not None:
+            run.adapter.paused = True  # that frame was adapted on already
         warm = run.step(manifest.frames_planned[done - 1], fuse_allowed=False)
+        if run.adapter is not None:
+            run.adapter.paused = False
         if warm is not None and not exact:
             run.world_from_source = last.world_from_cam @ invert(warm.world_from_cam)
         if not exact:

@@ -124,6 +124,12 @@ class TemporalStereoEstimator:
         self.model = model.to(self.device).eval()
         self._state = None
         self._size: tuple[int, int] | None = None
+        self.adapter = None
+        """An OnlineAdapter (depth/adapt.py) that learns from the frames, or None."""
+        self.last_adapt = None
+        """The AdaptRecord of the last call when it adapted, else None."""
+        self.last_adapt_ms = 0.0
+        """Milliseconds the last call spent adapting (warm-up, loss, backward, step)."""
 
     # ------------------------------------------------------------------ state control
     @property
@@ -206,13 +212,24 @@ class TemporalStereoEstimator:
                                   align_corners=False) * (w / W)
         return d[0, 0].float().cpu().numpy()
 
-    def _run(self, left, right, state, T, K, b):
+    def _run(self, left, right, state, T, K, b, adapting: bool = False):
         from .precision import autocast
 
+        model = self.adapter.model if adapting else self.model
+        extra = {"intermediate": True} if adapting else {}
         with autocast(self.device, self.precision):
-            out = self.model(left, right, state, T, K, b)
+            out = model(left, right, state, T, K, b, **extra)
         out.disparity = out.disparity.float()
         return out
+
+    def _grad_mode(self, adapting: bool):
+        import torch
+
+        if adapting:
+            return torch.enable_grad()
+        # With an adapter, a frame's state feeds a later forward that keeps gradients:
+        # no inference tensors then.
+        return torch.no_grad() if self.adapter is not None else torch.inference_mode()
 
     def __call__(self, frame: StereoFrame, cur_from_prev: np.ndarray | None = None) -> DepthFrame:
         import torch
@@ -236,15 +253,31 @@ class TemporalStereoEstimator:
             else:
                 T = torch.as_tensor(np.asarray(cur_from_prev, dtype=np.float64),
                                     device=self.device)
-        with torch.inference_mode():
+        adapting = self.adapter is not None and self.adapter.wants(frame.index)
+        self.last_adapt = None
+        self.last_adapt_ms = 0.0
+        with self._grad_mode(adapting):
             left = self._prepare(frame.left, size)
             right = self._prepare(frame.right, size)
-            out = self._run(left, right, state, T, K, b)
-            disp = self._back(out.disparity, (h, w))
-            lr = None
-            if cfg.lr_check:
-                mirrored = self._run(right.flip(-1), left.flip(-1), None, None, None, None)
-                lr = self._back(mirrored.disparity.flip(-1), (h, w))
+            if self.adapter is not None and not self.adapter.warmed_up:
+                self.last_adapt_ms += self.adapter.warm_up(left, right, frame)
+                self.model = self.adapter.inference_model
+            # Adapting: the frame's own forward, with gradients, through the trained weights
+            # (in temporal mode, with the state the frame was given).
+            out = self._run(left, right, state, T, K, b, adapting)
+            with torch.no_grad():
+                disp = self._back(out.disparity.detach(), (h, w))
+                lr = None
+                if cfg.lr_check:
+                    mirrored = self._run(right.flip(-1), left.flip(-1), None, None, None,
+                                         None)
+                    lr = self._back(mirrored.disparity.flip(-1), (h, w))
+            if adapting:
+                # The step comes after the frame's disparity: the map never takes depth from
+                # weights fitted to the same frame.
+                self.last_adapt = self.adapter.step(out, left, right, frame)
+                self.last_adapt_ms += self.last_adapt.ms
+                self.model = self.adapter.inference_model
         self._state = out.state if temporal else None
 
         scale = (w / size[1]) if cfg.resize_mode == "resize" else 1.0

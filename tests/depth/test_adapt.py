@@ -1,0 +1,223 @@
+"""Online adaptation (depth/adapt.py): the self-supervised loss on exact stereo pairs, the
+step order, the collapse guard, saving and continuing."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from tsmap.app.estimators import BUNDLED_WEIGHTS
+from tsmap.core.errors import ConfigError
+from tsmap.core.types import StereoCalib, StereoFrame
+from tsmap.depth.adapt import (
+    AdaptConfig,
+    AdaptRecord,
+    OnlineAdapter,
+    photometric_error,
+    self_supervised_loss,
+    visible_mask,
+    warp_right_to_left,
+)
+from tsmap.depth.checkpoint import load_checkpoint, save_checkpoint
+from tsmap.depth.estimator import EstimatorConfig, TemporalStereoEstimator
+from tsmap.depth.model import TemporalStereo
+from tsmap.depth.types import TemporalStereoConfig
+
+
+def test_warp_with_the_true_disparity_reproduces_the_left_image(make_pair):
+    left, right, gt = make_pair(64, 128)
+    warped = warp_right_to_left(right, gt)
+    visible = visible_mask(gt)
+    assert visible.float().mean() > 0.8
+    err = (warped - left).abs().amax(1, keepdim=True)[visible]
+    assert float(err.max()) < 1e-5
+
+
+def test_visible_mask_marks_out_of_view_and_occluded_pixels():
+    # One row: background at 2 px, a near block (6 px) at x = 10..15. The block lands at
+    # x - 6 = 4..9 in the right image, where the background pixels 6..9 would land: hidden.
+    d = torch.full((1, 1, 1, 24), 2.0)
+    d[..., 10:16] = 6.0
+    m = visible_mask(d)[0, 0, 0].numpy()
+    expected = np.ones(24, bool)
+    expected[:2] = False  # x - d < 0: outside the right image
+    expected[6:10] = False  # hidden behind the block
+    assert (m == expected).all(), m.astype(int)
+    # A slanted surface (0.3 px more disparity per column) hides nothing.
+    slope = 5.0 + 0.3 * torch.arange(24.0).view(1, 1, 1, 24)
+    assert visible_mask(slope)[0, 0, 0, 8:].all()  # x < 8 lands left of the image
+
+
+def test_photometric_error_is_lowest_at_the_true_disparity(make_pair):
+    left, right, gt = make_pair(64, 128)
+    mask = visible_mask(gt).float()
+    errs = {}
+    for shift in (-1.0, 0.0, 1.0, 3.0):
+        e = photometric_error(left, right, gt + shift, 0.85)
+        errs[shift] = float((e * mask).sum() / mask.sum())
+    # At the truth only the SSIM windows across the box's edges are off (L1 alone is 0).
+    assert errs[0.0] < 0.005
+    assert float((photometric_error(left, right, gt, 0.0) * mask).sum()) < 1e-4
+    assert min(errs[-1.0], errs[1.0]) > 20 * errs[0.0]
+    assert errs[3.0] > 2 * errs[1.0]
+
+
+def test_loss_parts_and_gradient(make_pair):
+    left, right, gt = make_pair(64, 128)
+    d = (gt + 0.5).requires_grad_(True)
+    total, parts = self_supervised_loss([d], left, right, AdaptConfig(smoothness=0.1))
+    total.backward()
+    assert set(parts) == {"photometric", "smoothness", "total"}
+    assert parts["total"] == pytest.approx(parts["photometric"] + 0.1 * parts["smoothness"],
+                                           rel=1e-5)
+    assert d.grad is not None and float(d.grad.abs().sum()) > 0
+    # Proxy labels at the true disparity pull towards it.
+    proxy = gt.clone()
+    _, with_proxy = self_supervised_loss([gt + 2.0], left, right, AdaptConfig(proxy=1.0),
+                                         proxy, proxy > 0)
+    assert with_proxy["proxy"] == pytest.approx(1.5, abs=1e-4)  # smooth L1 of 2 px
+
+
+def test_config_checks():
+    for bad in ({"every": 0}, {"lr": 0.0}, {"train": "trunk"}, {"levels": 5},
+                {"warmup": -1}, {"ssim_alpha": 1.5}, {"proxy": -1.0}):
+        with pytest.raises(ConfigError):
+            AdaptConfig(**bad)
+
+
+def _frame(left, right, index=0):
+    h, w = left.shape[-2:]
+    img = lambda t: (t[0].permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)  # noqa: E731
+    calib = StereoCalib(fx=100.0, fy=100.0, cx=(w - 1) / 2, cy=(h - 1) / 2, baseline_m=0.5,
+                        width=w, height=h)
+    return StereoFrame(index=index, timestamp_s=0.1 * index, left=img(left), right=img(right),
+                       calib=calib)
+
+
+def _tiny(seed=0):
+    torch.manual_seed(seed)
+    return TemporalStereo(TemporalStereoConfig.tiny()).eval()
+
+
+def _estimator(model, cfg: AdaptConfig):
+    adapter = OnlineAdapter(model, cfg, "cpu", "fp32")
+    est = TemporalStereoEstimator(EstimatorConfig(network_size=None, precision="fp32",
+                                                  device="cpu"),
+                                  model=adapter.inference_model)
+    est.adapter = adapter
+    return est
+
+
+def test_steps_lower_the_photometric_loss_of_the_pair(make_pair):
+    left, right, _ = make_pair(96, 192, disparities=(4.0, 10.0))
+    # The bundled weights (a random network has no gradient worth following yet).
+    adapter = OnlineAdapter(load_checkpoint(BUNDLED_WEIGHTS), AdaptConfig(warmup=0), "cpu",
+                            "fp32")
+    frame = _frame(left, right)
+    losses = []
+    for _ in range(6):
+        with torch.enable_grad():
+            out = adapter.model(left, right, intermediate=True)
+        losses.append(adapter.step(out, left, right, frame).loss["photometric"])
+    assert losses[-1] < 0.5 * losses[0], losses
+
+
+def test_the_frame_is_answered_before_its_step_and_weights_change_after(make_pair):
+    left, right, _ = make_pair(96, 192, disparities=(4.0, 10.0))
+    frame = _frame(left, right)
+    model = _tiny()
+    plain = TemporalStereoEstimator(EstimatorConfig(network_size=None, precision="fp32",
+                                                    device="cpu", mode="single"),
+                                    model=load_via_file(model))
+    est = _estimator(model, AdaptConfig(every=1, warmup=0, lr=1e-3))
+    est.config.mode = "single"
+    before = plain(frame).disparity
+    first = est(frame)
+    assert est.last_adapt is not None and est.last_adapt.index == 0
+    np.testing.assert_allclose(first.disparity, before, atol=1e-4)
+    second = est(_frame(left, right, index=1))
+    assert np.abs(second.disparity - before).mean() > 1e-3  # the step changed the weights
+    assert est.adapter.steps == 2
+
+
+def load_via_file(model, tmp=None):
+    """An independent copy of ``model`` through a checkpoint round trip."""
+    import io
+
+    buf = io.BytesIO()
+    torch.save(model.state_dict(), buf)
+    buf.seek(0)
+    copy = TemporalStereo(model.cfg).eval()
+    copy.load_state_dict(torch.load(buf))
+    return copy
+
+
+def test_every_and_warmup(make_pair):
+    left, right, _ = make_pair(96, 192, disparities=(4.0, 10.0))
+    est = _estimator(_tiny(), AdaptConfig(every=3, warmup=2))
+    for i in range(7):
+        est(_frame(left, right, index=i))
+    adapted = [r.index for r in est.adapter.records]
+    assert adapted == [0, 3, 6]
+    assert est.adapter.steps == 2 + 3  # warm-up steps are steps, not records
+    # A frame already stepped on (a run resumed after that frame's step) is not again.
+    est(_frame(left, right, index=6))
+    assert [r.index for r in est.adapter.records] == [0, 3, 6]
+
+
+def test_guard_restores_the_last_good_weights_when_the_loss_rises():
+    adapter = OnlineAdapter(_tiny(), AdaptConfig(guard_window=2, guard_rise=0.25, warmup=0),
+                            "cpu", "fp32")
+    p = next(adapter.model.parameters())
+
+    def record(i, loss):
+        rec = AdaptRecord(index=i, loss={"photometric": loss}, ms=0.0)
+        adapter.records.append(rec)
+        adapter._guard(rec)
+
+    record(0, 0.10)
+    record(1, 0.10)  # first window: reference 0.10, weights kept as good
+    good = p.detach().clone()
+    with torch.no_grad():
+        p.add_(1.0)  # what a run of bad steps would do
+    record(2, 0.10)
+    record(3, 0.20)  # window mean 0.15 > 0.10 * 1.25: restore
+    assert torch.equal(p.detach(), good)
+    assert len(adapter.fallbacks) == 1
+    fb = adapter.fallbacks[0]
+    assert fb["frames"] == [2, 3] and fb["restored_frame"] == 1
+    assert "restored the weights after frame 1" in fb["message"]
+    # The new level is the reference: a harder scene is not rejected again and again.
+    with torch.no_grad():
+        p.add_(1.0)
+    record(4, 0.16)
+    record(5, 0.16)
+    assert len(adapter.fallbacks) == 1 and not torch.equal(p.detach(), good)
+
+
+def test_adapted_weights_save_load_and_continue(make_pair, tmp_path):
+    left, right, _ = make_pair(96, 192, disparities=(4.0, 10.0))
+    est = _estimator(_tiny(), AdaptConfig(every=1, warmup=0))
+    for i in range(3):
+        est(_frame(left, right, index=i))
+    path = save_checkpoint(est.adapter.model, tmp_path / "adapted.pt")
+    loaded = load_checkpoint(path)  # strict: the architecture as released
+    for (k, a), b in zip(est.adapter.model.state_dict().items(),
+                         loaded.state_dict().values(), strict=True):
+        assert torch.equal(a, b), k
+    torch.save(est.adapter.state(), tmp_path / "adapt_state.pt")  # as a run saves it
+    state = torch.load(tmp_path / "adapt_state.pt", weights_only=False)
+    again = OnlineAdapter(loaded, AdaptConfig(every=1, warmup=0), "cpu", "fp32")
+    again.load_state(state)
+    assert again.steps == est.adapter.steps and again.frames_seen == 3
+    assert [r.index for r in again.records] == [0, 1, 2]
+    assert again.warmed_up
+    # The same next step from the same weights and optimiser state.
+    f = _frame(left, right, index=3)
+    outs = []
+    for ad in (est.adapter, again):
+        with torch.enable_grad():
+            out = ad.model(left, right, intermediate=True)
+        ad.step(out, left, right, f)
+        outs.append(next(ad.model.parameters()).detach().clone())
+    torch.testing.assert_close(outs[0], outs[1])
