@@ -478,6 +478,8 @@ class MappingRun:
         self.adapter.model.load_state_dict(saved.state_dict())
         self.adapter.load_state(torch.load(d / ADAPT_STATE, map_location="cpu",
                                            weights_only=False))
+        # The cadence continues from the frames saved (a stop mid-frame counted one more).
+        self.adapter.frames_seen = len(self.records)
         self.estimator.model = self.adapter.inference_model
 
 

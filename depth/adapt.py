@@ -285,12 +285,13 @@ class OnlineAdapter:
         ``paused`` (a resumed run re-reading its last saved frame), nor for a frame with
         ``index`` already stepped on (a run that stopped after that frame's step and before
         the frame was saved, then resumed)."""
-        if self.paused or (index is not None and self.records
-                           and any(r.index == index for r in self.records[-2:])):
+        if self.paused:
             return False
-        wanted = self.frames_seen % self.config.every == 0
+        position = self.frames_seen
         self.frames_seen += 1
-        return wanted
+        if index is not None and any(r.index == index for r in self.records[-2:]):
+            return False
+        return position % self.config.every == 0
 
     def _proxy(self, frame, size):
         """SGBM's confident disparities at network resolution (1x1xHxW, 0 = none), or None."""
