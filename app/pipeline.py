@@ -736,7 +736,10 @@ def _loop(run: MappingRun, start_at: int) -> RunSummary:
                TextColumn("eta"), TimeRemainingColumn())
     t_start = time.perf_counter()
     position: int | None = None
-    trim = _heap_trimmer()
+    # An adapting network reaches the same peak (its training graph) at every step; pages
+    # handed back after each frame are faulted in again by the next forward (measured on
+    # KITTI 0009, --adapt every 4th frame: 1023 ms a frame trimmed, 809 ms untrimmed).
+    trim = _heap_trimmer() if run.adapter is None else None
     try:
         with _Interrupt() as interrupt, Progress(*columns, console=console,
                                                  transient=False) as bar:

@@ -48,7 +48,7 @@ class AdaptConfig:
 
     enabled: bool = False
     """Adapt the network online (``tsmap run --adapt``)."""
-    every: int = 2
+    every: int = 6
     """Take a step on every ``every``-th frame (1 = every frame)."""
     lr: float = 1e-3
     """Adam learning rate."""
@@ -65,7 +65,7 @@ class AdaptConfig:
     levels: int = 1
     """How many of the full-resolution disparities [final, precise, fine, coarse] the
     photometric loss supervises."""
-    warmup: int = 20
+    warmup: int = 10
     """Steps taken on the first frame before its disparity is computed (test-time training:
     the run's first frames are then not left to the unadapted weights)."""
     compare: bool = True
