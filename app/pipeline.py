@@ -474,8 +474,7 @@ class MappingRun:
         d = self.run_dir
         if not (d / ADAPTED_WEIGHTS).is_file() or not (d / ADAPT_STATE).is_file():
             return
-        saved = load_checkpoint(d / ADAPTED_WEIGHTS)
-        self.adapter.model.load_state_dict(saved.state_dict())
+        self.adapter.load_weights(load_checkpoint(d / ADAPTED_WEIGHTS))
         self.adapter.load_state(torch.load(d / ADAPT_STATE, map_location="cpu",
                                            weights_only=False))
         # The cadence continues from the frames saved (a stop mid-frame counted one more).
@@ -856,7 +855,8 @@ def _print_summary(run: MappingRun, summary: RunSummary, wall_s: float, console)
               f"{sum(not r.pose_valid for r in recs)} with an invalid pose")
     if recs:
         med = {s: float(np.median([r.timings_ms[s] for r in recs])) for s in (*STAGES, "total")}
-        stage_txt = ", ".join(f"{s} {med[s]:.0f}" for s in STAGES)
+        shown = [s for s in STAGES if s != "adapt" or run.adapter is not None]
+        stage_txt = ", ".join(f"{s} {med[s]:.0f}" for s in shown)
         t.add_row("median ms/frame", f"{stage_txt} | total {med['total']:.0f} "
                   f"({1000.0 / max(med['total'], 1e-6):.2f} fr/s)")
         t.add_row("wall time", f"{wall_s:.1f} s")

@@ -243,9 +243,12 @@ class _Guard:
 class OnlineAdapter:
     """Learns from the pairs a run maps.
 
-    ``model``: the network as loaded (eval mode, BatchNorm not folded): the fp32 master
-    weights the optimiser updates, and what ``save`` writes. ``inference_model``: the
-    prepared (folded, cast) copy the estimator runs, rebuilt after every step.
+    ``model``: the network as loaded (eval mode, BatchNorm kept: its affine parameters keep
+    the convolutions' weights on the scale Adam's steps suit; trained on folded weights the
+    bundled network fell apart within its warm-up): the fp32 master weights the optimiser
+    updates, and what ``save_checkpoint`` writes. ``inference_model``: the prepared copy the
+    estimator runs (BatchNorm folded, convolution weights cast for bf16), refolded in place
+    from the master after every step.
     """
 
     def __init__(self, model, config: AdaptConfig, device, precision: str, sgbm=None):
@@ -271,14 +274,44 @@ class OnlineAdapter:
         self.fallbacks: list[dict] = []
         self.guard = _Guard()
         self._snapshot(None)
-        self.inference_model = self._prepared()
+        self._folded: list = []
+        self.inference_model = self._prepared(self._folded)
         self.initial_inference_model = self._prepared() if cfg.compare else None
         """The initial weights, prepared and never updated (the 'before' of a comparison)."""
 
-    def _prepared(self):
-        from .precision import prepare_for_inference
+    def _prepared(self, folded: list | None = None):
+        """A copy of the master weights prepared for inference; ``folded`` receives what
+        ``fold_batchnorm`` folded (for ``refold``)."""
+        import torch
 
-        return prepare_for_inference(copy.deepcopy(self.model), self.precision)
+        from .precision import PREPARED_ATTR, _cast_conv_weights, fold_batchnorm, to_channels_last
+
+        m = copy.deepcopy(self.model)
+        for p in m.parameters():
+            p.requires_grad_(False)
+        if fold_batchnorm(m, folded):
+            raise ValueError("some BatchNorm layers could not be folded")
+        to_channels_last(m)
+        if self.precision != "fp32":
+            _cast_conv_weights(m, torch.bfloat16 if self.precision == "bf16" else torch.float16)
+        setattr(m, PREPARED_ATTR, self.precision)
+        return m
+
+    def _refresh(self) -> None:
+        """The master's weights into ``inference_model`` (refolded, cast; no rebuild)."""
+        from .precision import refold
+
+        refold(self.inference_model, self.model, self._folded)
+
+    def load_weights(self, model) -> None:
+        """Continue from ``model``'s weights (the same architecture, e.g. the ``adapted.pt``
+        of an earlier part of the run)."""
+        import torch
+
+        with torch.no_grad():
+            for name, t in model.state_dict().items():
+                self.model.state_dict()[name].copy_(t)
+        self._refresh()
 
     def wants(self, index: int | None = None) -> bool:
         """Whether the frame about to be processed is adapted on (counts it). Never while
@@ -328,7 +361,7 @@ class OnlineAdapter:
                 with autocast(self.device, self.precision):
                     out = self.model(left, right, intermediate=True)
                 self._update(out, left, right, frame)
-        self.inference_model = self._prepared()
+        self._refresh()
         self.warmed_up = True
         return (time.perf_counter() - t0) * 1e3
 
@@ -361,7 +394,7 @@ class OnlineAdapter:
         rec = AdaptRecord(index=int(frame.index), loss=parts, ms=0.0)
         self.records.append(rec)
         self._guard(rec)
-        self.inference_model = self._prepared()
+        self._refresh()
         rec.ms = (time.perf_counter() - t0) * 1e3
         return rec
 
@@ -433,4 +466,3 @@ class OnlineAdapter:
         g.losses = list(state["guard_losses"])
         g.reference = state["guard_reference"]
         self._snapshot(state["good_frame"])
-        self.inference_model = self._prepared()

@@ -145,13 +145,15 @@ def _after_fold(bn):
     return parts[0] if len(parts) == 1 else nn.Sequential(*parts)
 
 
-def fold_batchnorm(model) -> int:
+def fold_batchnorm(model, folded: list | None = None) -> int:
     """Fold every eval-mode BatchNorm that follows a convolution into it, in place.
 
     Covers this package's conv layers (a conv owning ``.norm``), nn.Sequential runs of
     conv then BatchNorm, the trunk stem and timm's EfficientNet blocks. Returns how many
     BatchNorm layers are left unfolded (0 for every TemporalStereo config). The model must
     be in eval mode: training uses the batch statistics, which cannot be folded.
+    ``folded``, if given, receives (conv name, BatchNorm name, conv had a bias, BatchNorm
+    eps) per fold, under the names those modules had (what ``unfolded_state_dict`` needs).
     """
     from torch import nn
 
@@ -159,24 +161,72 @@ def fold_batchnorm(model) -> int:
 
     if model.training:
         raise ValueError("fold_batchnorm needs an eval-mode model (model.eval())")
+    names = {id(m): n for n, m in model.named_modules()}
+
+    def fold(conv, bn) -> bool:
+        had_bias = getattr(conv, "bias", None) is not None
+        if not _fold_into(conv, bn):
+            return False
+        if folded is not None:
+            folded.append((names[id(conv)], names[id(bn)], had_bias, float(bn.eps)))
+        return True
+
     for mod in list(model.modules()):
         if isinstance(mod, (_NormAct, ConvTranspose3dNA)) and mod.norm is not None:
-            if _fold_into(mod, mod.norm):
+            if fold(mod, mod.norm):
                 mod.norm = None
         pairs = list(_TIMM_PAIRS.get(type(mod).__name__, ()))
         if hasattr(mod, "conv_stem") and hasattr(mod, "bn1"):
             pairs.append(("conv_stem", "bn1"))
         for conv_name, bn_name in pairs:
             conv, bn = getattr(mod, conv_name, None), getattr(mod, bn_name, None)
-            if conv is not None and bn is not None and _fold_into(conv, bn):
+            if conv is not None and bn is not None and fold(conv, bn):
                 setattr(mod, bn_name, _after_fold(bn))
         if isinstance(mod, nn.Sequential):
-            names = list(mod._modules)
-            for a, b in zip(names, names[1:], strict=False):
+            seq = list(mod._modules)
+            for a, b in zip(seq, seq[1:], strict=False):
                 conv, bn = mod._modules[a], mod._modules[b]
-                if isinstance(bn, (nn.BatchNorm2d, nn.BatchNorm3d)) and _fold_into(conv, bn):
+                if isinstance(bn, (nn.BatchNorm2d, nn.BatchNorm3d)) and fold(conv, bn):
                     mod._modules[b] = nn.Identity()
     return sum(isinstance(m, (nn.BatchNorm2d, nn.BatchNorm3d)) for m in model.modules())
+
+
+def refold(prepared, model, folded: list) -> None:
+    """Write ``model``'s current weights into ``prepared``, a copy of it that was folded
+    (``fold_batchnorm(copy, folded)``) and possibly cast: the folded convolutions get
+    their weight and bias folded again from the model's BatchNorm, every other parameter
+    is copied (cast to the prepared copy's dtype). In place; no module is rebuilt."""
+    import torch
+
+    src = dict(model.named_parameters())
+    bufs = dict(model.named_buffers())
+    dst = dict(prepared.named_parameters())
+    done = set()
+    with torch.no_grad():
+        for conv, bn, had_bias, eps in folded:
+            w = src[f"{conv}.weight"]
+            scale = torch.rsqrt(bufs[f"{bn}.running_var"] + eps)
+            if f"{bn}.weight" in src:
+                scale = scale * src[f"{bn}.weight"]
+            shift = -bufs[f"{bn}.running_mean"] * scale
+            if f"{bn}.bias" in src:
+                shift = shift + src[f"{bn}.bias"]
+            shape = [1] * w.dim()
+            shape[1 if _is_transposed(prepared, conv) else 0] = -1
+            dst[f"{conv}.weight"].copy_(w * scale.view(shape))
+            bias = src[f"{conv}.bias"] * scale + shift if had_bias else shift
+            dst[f"{conv}.bias"].copy_(bias)
+            done.update({f"{conv}.weight", f"{conv}.bias"})
+        for name, p in dst.items():
+            if name not in done:
+                p.copy_(src[name])
+
+
+def _is_transposed(model, name: str) -> bool:
+    from torch import nn
+
+    mod = model.get_submodule(name)
+    return isinstance(mod, (nn.ConvTranspose2d, nn.ConvTranspose3d))
 
 
 def to_channels_last(model):

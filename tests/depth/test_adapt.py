@@ -205,6 +205,12 @@ def test_adapted_weights_save_load_and_continue(make_pair, tmp_path):
     for (k, a), b in zip(est.adapter.model.state_dict().items(),
                          loaded.state_dict().values(), strict=True):
         assert torch.equal(a, b), k
+    # The inference copy, refolded in place after each step, is the master prepared anew.
+    fresh = est.adapter._prepared()
+    with torch.no_grad():
+        a = est.adapter.inference_model(left, right).disparity
+        b = fresh(left, right).disparity
+    assert float((a - b).abs().max()) <= 1e-3
     torch.save(est.adapter.state(), tmp_path / "adapt_state.pt")  # as a run saves it
     state = torch.load(tmp_path / "adapt_state.pt", weights_only=False)
     again = OnlineAdapter(loaded, AdaptConfig(every=1, warmup=0), "cpu", "fp32")

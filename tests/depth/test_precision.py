@@ -122,6 +122,33 @@ def test_folding_keeps_the_fp32_answer(name, make_pair):
     assert float((out2 - ref2).abs().max()) <= 1e-3
 
 
+def test_refold_matches_a_fresh_fold_after_the_weights_move(make_pair):
+    import copy
+
+    from tsmap.depth.precision import refold
+
+    torch.manual_seed(5)
+    model = TemporalStereo(TemporalStereoConfig.tiny()).eval()
+    _randomise_batchnorm(model)
+    prepared = copy.deepcopy(model)
+    folded: list = []
+    assert fold_batchnorm(prepared, folded) == 0
+    assert len(folded) > 50 and all(len(f) == 4 for f in folded)
+    with torch.no_grad():  # as a training step would: every weight, BatchNorm's included
+        for p in model.parameters():
+            p.add_(0.01 * torch.randn_like(p))
+    refold(prepared, model, folded)
+    fresh = copy.deepcopy(model)
+    fold_batchnorm(fresh)
+    left, right, _ = make_pair(96, 160)
+    with torch.no_grad():
+        a = prepared(left, right).disparity
+        b = fresh(left, right).disparity
+        c = model(left, right).disparity
+    assert float((a - b).abs().max()) <= 1e-3
+    assert float((a - c).abs().max()) <= 1e-3
+
+
 def test_fold_refuses_training_mode():
     model = TemporalStereo(TemporalStereoConfig.tiny()).train()
     with pytest.raises(ValueError, match="eval"):
