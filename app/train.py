@@ -117,6 +117,9 @@ class TrainConfig:
     """torch CPU threads (0: torch's default)."""
     save_half: bool = True
     """Store checkpoints in fp16 (half the size)."""
+    camera_augment: bool = False
+    """Also simulate a real camera per eye: colour gains (white balance), vignetting, optical
+    and motion blur, sensor noise (see _camera_effects)."""
 
 
 def build_train_config(*, config_file, network, data, teacher, steps, batch, crop, window,
@@ -433,8 +436,45 @@ def _augment_pair(left: np.ndarray, right: np.ndarray, rng: np.random.Generator)
     return left, right
 
 
+def _camera_effects(left: np.ndarray, right: np.ndarray, rng: np.random.Generator):
+    """What a real stereo rig adds to a rendered pair, drawn per window (W x H x W x 3 uint8).
+
+    The synthetic renderer is sharp, evenly lit and nearly noise-free; KITTI's eyes differ in
+    white balance and vignetting, are slightly soft and carry sensor noise. Optics and
+    exposure parameters hold for a whole window; the noise is drawn per frame.
+    """
+    import cv2
+
+    h, w = left.shape[1:3]
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+    blur = rng.uniform(0.0, 1.0) if rng.random() < 0.6 else 0.0
+    motion = int(rng.integers(3, 8)) if rng.random() < 0.15 else 0
+
+    def eye(imgs):
+        gains = rng.uniform(0.9, 1.1, size=3).astype(np.float32)
+        cx, cy = w / 2 + rng.uniform(-0.2, 0.2) * w, h / 2 + rng.uniform(-0.2, 0.2) * h
+        r2 = ((xx - cx) ** 2 + (yy - cy) ** 2) / (0.25 * (w * w + h * h))
+        shade = (1.0 - rng.uniform(0.0, 0.35) * r2)[..., None] * gains
+        sigma = max(0.0, blur + rng.uniform(-0.15, 0.15)) if blur else 0.0
+        noise = rng.uniform(0.0, 3.5)
+        out = np.empty_like(imgs)
+        for i, img in enumerate(imgs):
+            x = img.astype(np.float32) * shade
+            if sigma > 0.2:
+                x = cv2.GaussianBlur(x, (0, 0), sigma)
+            if motion:
+                x = cv2.blur(x, (motion, 1))
+            if noise > 0:
+                x += rng.normal(0.0, noise, size=x.shape).astype(np.float32)
+            out[i] = np.clip(x + 0.5, 0, 255).astype(np.uint8)
+        return out
+
+    return eye(left), eye(right)
+
+
 def make_sample(frames: list[StereoFrame], gt: np.ndarray, sparse: bool, crop: tuple[int, int],
-                rng: np.random.Generator, augment: bool = True) -> Sample:
+                rng: np.random.Generator, augment: bool = True,
+                camera: bool = False) -> Sample:
     """Crop (shifting the principal point), augment and stack one window."""
     calib: StereoCalib = frames[-1].calib
     H, W = frames[-1].left.shape[:2]
@@ -464,6 +504,8 @@ def make_sample(frames: list[StereoFrame], gt: np.ndarray, sparse: bool, crop: t
     gtd = gtd[y0:y0 + ch, x0:x0 + cw]
     calib = calib.cropped(x0, y0, cw, ch)
     if augment:
+        if camera:
+            left, right = _camera_effects(left, right, rng)
         left, right = _augment_pair(left, right, rng)
     poses = [f.gt_world_from_cam for f in frames]
     if all(p is not None for p in poses):
@@ -624,7 +666,8 @@ class Trainer:
             frames, gt = src.window(w)
             if gt is None or not (np.asarray(gt) > 0).any():
                 continue
-            samples.append(make_sample(frames, gt, src.sparse, self.cfg.crop, self.rng))
+            samples.append(make_sample(frames, gt, src.sparse, self.cfg.crop, self.rng,
+                                       camera=self.cfg.camera_augment))
         return samples
 
     def train_step(self) -> dict:

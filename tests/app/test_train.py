@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import math
 
+import numpy as np
 import pytest
 from tsmap.app.cli import main
 from tsmap.app.train import TrainConfig, train
@@ -176,3 +177,21 @@ def test_training_reuses_cached_frames(tmp_path):
     assert _cache_frames(tmp_path / "cache") == stored  # the same scene: nothing new
     train(dataclasses.replace(cfg, cache_dir="none"), tmp_path / "c")
     assert _cache_frames(tmp_path / "cache") == stored
+
+
+def test_camera_effects_differ_per_eye_and_keep_a_window_consistent():
+    from tsmap.app.train import _camera_effects
+
+    base = np.full((3, 64, 96, 3), 128, np.uint8)
+    base[:, :, 40:56] = 200  # an edge, so blur has something to soften
+    left, right = _camera_effects(base, base.copy(), np.random.default_rng(5))
+    assert left.shape == base.shape and left.dtype == np.uint8
+    # The eyes get their own gains / vignetting, so they no longer match.
+    assert np.abs(left.astype(int) - right.astype(int)).mean() > 0.5
+    # Optics and exposure hold over the window: frames differ only by their noise.
+    frame_diff = np.abs(left[0].astype(int) - left[1].astype(int)).mean()
+    eye_diff = np.abs(left.astype(int) - base.astype(int)).mean()
+    assert frame_diff < eye_diff
+    # Same generator state, same result (training stays reproducible for a seed).
+    again = _camera_effects(base, base.copy(), np.random.default_rng(5))
+    assert np.array_equal(again[0], left) and np.array_equal(again[1], right)
