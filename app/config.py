@@ -8,6 +8,7 @@ A YAML file may set any subset of fields; unknown keys are an error naming the k
 from __future__ import annotations
 
 import dataclasses
+import math
 import types
 import typing
 from dataclasses import dataclass, field
@@ -194,6 +195,11 @@ class DepthConfig:
     """OpenCV SGBM settings."""
     adapt: AdaptConfig = field(default_factory=AdaptConfig)
     """Online self-supervised adaptation of TemporalStereo while mapping (``--adapt``)."""
+    disparity_offset_px: float | None = None
+    """Added to every estimated disparity (SGBM, TemporalStereo; never to ``gt``) before pose,
+    fusion, viewer and files see it. null: the pose source's running estimate of the pair's
+    offset where it makes one (``vo`` and ``vo+kiss``: StereoVO's bundle adjustment; KITTI
+    raw's pairs come out ~0.45 px short), 0 elsewhere; a number: that offset, fixed."""
 
 
 @dataclass
@@ -333,6 +339,11 @@ def build_run_config(*, source: str, frames: int | None, start: int, pose: str, 
         elif cfg.depth.method != "temporalstereo":
             raise ConfigError(f"--adapt adapts TemporalStereo; --depth {cfg.depth.method} has "
                               "no network to adapt (use --depth temporalstereo or auto)")
+    off = cfg.depth.disparity_offset_px
+    if off is not None and not (isinstance(off, int | float) and math.isfinite(off)
+                                and abs(off) <= 16):
+        raise ConfigError(f"depth.disparity_offset_px={off!r}: expected null (the pose "
+                          "source's estimate) or a number of pixels within +-16")
     if precision != "auto" or config_file is None:
         cfg.depth.network = dataclasses.replace(cfg.depth.network, precision=precision)
     if viewer != "none" or config_file is None:

@@ -25,7 +25,13 @@ from pathlib import Path
 
 import numpy as np
 from tsmap.core import FrameError, OutputError, PoseEstimate, TsmapError, ViewerError
-from tsmap.core.geometry import invert, path_length, relative_pose, rotation_angle
+from tsmap.core.geometry import (
+    invert,
+    path_length,
+    relative_pose,
+    rotation_angle,
+    with_disparity_offset,
+)
 
 from .config import AppConfig, from_dict, load_yaml
 from .io import write_json, write_png, write_text
@@ -66,6 +72,8 @@ class FrameRecord:
     metrics_before: dict | None = None
     """``--adapt``: the disparity metrics of the initial weights on the frame (where it has
     ground truth and the run compares)."""
+    disparity_offset_px: float = 0.0
+    """The pair's disparity offset added to the frame's estimated disparities (frames.csv)."""
 
 
 @dataclass
@@ -231,6 +239,8 @@ class MappingRun:
 
         a = time.perf_counter()
         depth = self.estimator(frame, cur_from_prev)
+        offset = self._disparity_offset()
+        depth = with_disparity_offset(depth, offset, frame.calib.fx, frame.calib.baseline_m)
         adapt_ms = float(getattr(self.estimator, "last_adapt_ms", 0.0))
         timings["depth"] = (time.perf_counter() - a) * 1e3 - adapt_ms
         timings["adapt"] = adapt_ms
@@ -241,7 +251,8 @@ class MappingRun:
         if self.reference is not None:
             # Outside the stages (and the total): a measurement, not part of mapping.
             a = time.perf_counter()
-            ref_depth = self.reference(frame, cur_from_prev)
+            ref_depth = with_disparity_offset(self.reference(frame, cur_from_prev), offset,
+                                              frame.calib.fx, frame.calib.baseline_m)
             reference_ms = (time.perf_counter() - a) * 1e3
 
         if self.pose.needs_depth:
@@ -311,7 +322,16 @@ class MappingRun:
                            pose_source=pose_source,
                            adapt_loss=(None if last_adapt is None
                                        else float(last_adapt.loss["photometric"])),
-                           metrics_before=before)
+                           metrics_before=before, disparity_offset_px=offset)
+
+    def _disparity_offset(self) -> float:
+        """What this frame's estimated disparities get added (DepthConfig.disparity_offset_px)."""
+        if getattr(self.estimator, "name", "") == "gt":
+            return 0.0  # ground truth is the geometry itself
+        fixed = self.cfg.depth.disparity_offset_px
+        if fixed is not None:
+            return float(fixed)
+        return float(getattr(self.pose, "disparity_offset_px", 0.0) or 0.0)
 
     def _keep_sample(self, frame, depth) -> None:
         # A few evenly spread frames for the report's disparity/error strip.
@@ -393,14 +413,15 @@ class MappingRun:
         w = csv.writer(out)
         w.writerow(["frame", "position", "timestamp_s", "pose_valid", "fused", "epe", "d1",
                     "density", "rss_mib", "pose_source", "adapt_loss", "epe_before",
-                    "d1_before"])
+                    "d1_before", "disparity_offset_px"])
         for r in self.records:
             m = (r.disparity_metrics or {}).get("all", {})
             b = (r.metrics_before or {}).get("all", {})
             w.writerow([r.index, r.position, f"{r.timestamp_s:.6f}", int(r.pose_valid),
                         int(r.fused), _fmt(m.get("epe")), _fmt(m.get("d1")),
                         _fmt(m.get("density")), f"{r.rss_mib:.1f}", r.pose_source,
-                        _fmt(r.adapt_loss), _fmt(b.get("epe")), _fmt(b.get("d1"))])
+                        _fmt(r.adapt_loss), _fmt(b.get("epe")), _fmt(b.get("d1")),
+                        f"{r.disparity_offset_px:.4f}"])
         write_text(d / "frames.csv", out.getvalue())
         write_json(d / "disparity_metrics.json",
                    [{"index": r.index, **r.disparity_metrics} for r in self.records
@@ -460,7 +481,8 @@ class MappingRun:
                 disparity_metrics=metrics.get(idx), rss_mib=float(row.get("rss_mib") or 0),
                 pose_source=row.get("pose_source") or "",
                 adapt_loss=float(row["adapt_loss"]) if row.get("adapt_loss") else None,
-                metrics_before=before.get(idx)))
+                metrics_before=before.get(idx),
+                disparity_offset_px=float(row.get("disparity_offset_px") or 0.0)))
         self.tsdf = TsdfMap.load(d / "tsdf.npz", parts_dir=d / PARTS_DIRNAME)
         if self.adapter is not None:
             self._restore_adaptation()

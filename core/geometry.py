@@ -151,6 +151,29 @@ def disparity_to_depth(disparity: np.ndarray, fx: float, baseline_m: float,
     return out
 
 
+def with_disparity_offset(depth, offset_px: float, fx: float, baseline_m: float):
+    """The DepthFrame ``depth`` with ``offset_px`` more added to its valid disparities.
+
+    A rectified pair whose disparities all come out short by a constant (KITTI raw: ~0.45
+    px) makes every depth too long, the more so the farther it is. Pixels whose corrected
+    disparity is not positive become invalid. Returns ``depth`` itself when there is nothing
+    to add (or no depth); the result records the total offset in ``disparity_offset_px``.
+    """
+    import dataclasses
+
+    if not offset_px or depth is None:
+        return depth
+    disp = np.asarray(depth.disparity, dtype=np.float32) + np.float32(offset_px)
+    valid = np.asarray(depth.valid) & (disp > 1e-3)
+    disp = np.where(valid, disp, 0.0).astype(np.float32)
+    z = disparity_to_depth(disp, fx, baseline_m)
+    conf = None if depth.confidence is None else np.where(valid, depth.confidence, 0.0)
+    return dataclasses.replace(
+        depth, disparity=disp, depth_m=z, valid=valid,
+        confidence=None if conf is None else conf.astype(np.float32),
+        disparity_offset_px=float(depth.disparity_offset_px) + float(offset_px))
+
+
 def depth_to_disparity(depth_m: np.ndarray, fx: float, baseline_m: float) -> np.ndarray:
     """disparity = fx * baseline / depth; 0 where depth <= 0 (unknown)."""
     z = np.asarray(depth_m, dtype=np.float32)

@@ -98,6 +98,9 @@ class DepthFrame:
     """The first this many columns were matched over only part of the disparity range (the
     rest lies outside the right image): usable for the map at low confidence, skipped by
     point-cloud registration, where a match cut short biases the pose."""
+    disparity_offset_px: float = 0.0
+    """Already added to ``disparity`` (and reflected in ``depth_m``): the rectified pair's
+    disparity offset the run corrected for (core.geometry.with_disparity_offset)."""
 
 
 @dataclass(frozen=True)

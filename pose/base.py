@@ -9,6 +9,10 @@ of the run (so the first frame is identity). The pipeline (app/pipeline.py) call
 3. ``update(frame, depth)`` when ``needs_depth`` (e.g. KISS-ICP registers the back-projected
    depth). A source with both flags (``vo+kiss``) sees both calls for the same frame.
 
+A source that estimates the stereo pair's disparity offset (StereoVO's bundle adjustment,
+and so ``vo+kiss``) exposes ``disparity_offset_px`` (float, its running estimate); the
+pipeline adds it to every estimated disparity when ``depth.disparity_offset_px`` is null.
+
 A source may also keep ``frame_info``, a dict about its last frame; its ``winner`` (for
 ``vo+kiss``: ``vo``, ``fused``, ``kiss`` or ``prior``) is what the pipeline records as the
 frame's ``pose_source`` (frames.csv, metrics.json, the Rerun timeline); without it the

@@ -120,6 +120,11 @@ class VoKissOdometry:
         self.stats.update({f"winner_{w}": 0 for w in WINNERS})
         self.stats.update(vo_invalid=0, icp_refused=0)
 
+    @property
+    def disparity_offset_px(self) -> float:
+        """VO's running estimate of the pair's disparity offset (px)."""
+        return self.vo.disparity_offset_px
+
     def prior(self, index: int) -> np.ndarray:
         return self._prior.predict()
 
@@ -160,8 +165,7 @@ class VoKissOdometry:
             _, guess, vo_est = self._pending
         self._pending = None
         if self.config.use_vo_disparity_offset:
-            self.kiss.disparity_offset_px = float(
-                self.vo.stats.get("disparity_offset_px", self.kiss.disparity_offset_px))
+            self.kiss.disparity_offset_px = self.vo.disparity_offset_px
         pose, valid, info = self._decide(self.kiss.points(frame, depth), guess, vo_est)
         self.stats["frames"] += 1
         self.stats[f"winner_{info['winner']}"] += 1

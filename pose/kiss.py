@@ -418,12 +418,14 @@ class KissIcpOdometry:
             self._setup(frame.calib)
         c = self.config
         z = depth.depth_m
-        if self.disparity_offset_px:
-            fb = frame.calib.fx * frame.calib.baseline_m
-            d = np.where(depth.valid, depth.disparity, 0.0).astype(np.float64)
-            d = d + self.disparity_offset_px
-            z = np.where(depth.valid & (d > 0), fb / np.maximum(d, 1e-6), 0.0)
         valid = depth.valid
+        if self.disparity_offset_px and not depth.disparity_offset_px:
+            # Depth the pipeline corrected already (DepthFrame.disparity_offset_px) is kept.
+            fb = frame.calib.fx * frame.calib.baseline_m
+            d = (np.where(depth.valid, depth.disparity, 0.0).astype(np.float64)
+                 + self.disparity_offset_px)
+            valid = depth.valid & (d > 0)
+            z = np.where(valid, fb / np.maximum(d, 1e-6), 0.0)
         if depth.partial_search_columns:
             # A match cut short by the image border is biased far; ICP would follow it (6-frame
             # synthetic street: ATE 0.18 m with those columns, 0.05 m without).

@@ -299,6 +299,12 @@ class StereoVO:
         self._offset = float(self.config.disparity_offset_px)
         self.stats["disparity_offset_px"] = self._offset
 
+    @property
+    def disparity_offset_px(self) -> float:
+        """The pair's disparity offset (px) as estimated so far (the configured value until the
+        first bundle adjustment that may estimate it)."""
+        return self._offset
+
     def prior(self, index: int) -> np.ndarray:
         """cur_from_prev for frame ``index``: the last estimated motion (identity at start)."""
         if self.state is None:

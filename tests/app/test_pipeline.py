@@ -251,6 +251,47 @@ def test_kitti_first_frames_every_pose_source(tmp_path, pose):
         # ~1 m per frame on this drive; online poses must agree with OXTS to decimetres.
         assert metrics["trajectory"]["ate_rmse_m"] < 0.2, metrics["trajectory"]
     assert ply_vertex_count(out / "mesh.ply") > 10_000
+    # The pair's disparity offset: VO's running estimate corrects the estimated depth once
+    # its first bundle adjustment has run (0.10 px after frame 2 on this drive); the sources
+    # that do not estimate it, and ground truth, leave the depth alone.
+    offsets = [float(r["disparity_offset_px"]) for r in read_csv(out / "frames.csv")]
+    assert offsets[0] == 0.0
+    if pose in ("vo", "vo+kiss"):
+        assert 0.02 < offsets[-1] < 1.0, offsets
+    else:
+        assert offsets == [0.0] * 4
+
+
+def test_fixed_disparity_offset_reaches_depth_files_and_spares_ground_truth(tmp_path):
+    import cv2
+
+    cfg = synth_config(tmp_path, 3, extra="depth:\n  disparity_offset_px: 0.25\n")
+    runs = {}
+    for method in ("sgbm", "gt"):
+        out = tmp_path / method
+        assert main(["run", "synthetic", "--config", str(cfg), "--pose", "gt", "--depth",
+                     method, "--out", str(out), "--save-disparity", *SMALL]) == 0
+        runs[method] = out
+    plain = tmp_path / "plain"
+    assert main(["run", "synthetic", "--config", str(synth_config(tmp_path, 3)), "--pose", "gt",
+                 "--depth", "sgbm", "--out", str(plain), "--save-disparity", *SMALL]) == 0
+
+    def disparity(run):
+        return cv2.imread(str(run / "disparity" / "000002.png"), cv2.IMREAD_UNCHANGED) / 256.0
+
+    assert {r["disparity_offset_px"] for r in read_csv(runs["sgbm"] / "frames.csv")} == {"0.2500"}
+    assert {r["disparity_offset_px"] for r in read_csv(runs["gt"] / "frames.csv")} == {"0.0000"}
+    shifted, unshifted = disparity(runs["sgbm"]), disparity(plain)
+    both = (shifted > 0) & (unshifted > 0)
+    assert both.mean() > 0.5
+    np.testing.assert_allclose(shifted[both] - unshifted[both], 0.25, atol=1 / 256 + 1e-6)
+
+
+def test_disparity_offset_out_of_range_is_a_config_error(tmp_path, capsys):
+    cfg = synth_config(tmp_path, 3, extra="depth:\n  disparity_offset_px: 40\n")
+    assert main(["run", "synthetic", "--config", str(cfg), "--out", str(tmp_path / "x")]) == 2
+    assert "disparity_offset_px" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()
 
 
 @pytest.mark.slow

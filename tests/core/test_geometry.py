@@ -27,6 +27,26 @@ def test_disparity_depth_round_trip_kitti():
     np.testing.assert_allclose(g.depth_to_disparity(z, KITTI.fx, KITTI.baseline_m), d, rtol=1e-5)
 
 
+def test_disparity_offset_shifts_valid_pixels_and_drops_what_turns_non_positive():
+    from tsmap.core.types import DepthFrame
+
+    disp = np.array([[10.0, 0.3, 0.0, 40.0]], np.float32)
+    valid = np.array([[True, True, False, True]])
+    depth = DepthFrame(disparity=disp, depth_m=g.disparity_to_depth(disp, 100.0, 0.5),
+                       valid=valid, confidence=np.full((1, 4), 0.8, np.float32))
+    assert g.with_disparity_offset(depth, 0.0, 100.0, 0.5) is depth
+    out = g.with_disparity_offset(depth, -0.5, 100.0, 0.5)
+    # 10 -> 9.5 px (50 / 9.5 m); 0.3 -> -0.2 px is dropped; the invalid pixel stays invalid.
+    np.testing.assert_array_equal(out.valid, [[True, False, False, True]])
+    np.testing.assert_allclose(out.disparity, [[9.5, 0.0, 0.0, 39.5]])
+    np.testing.assert_allclose(out.depth_m, [[50 / 9.5, 0.0, 0.0, 50 / 39.5]], rtol=1e-6)
+    np.testing.assert_allclose(out.confidence, [[0.8, 0.0, 0.0, 0.8]])
+    assert out.disparity_offset_px == -0.5
+    # Offsets accumulate in the record; the input is left as it was.
+    assert g.with_disparity_offset(out, 0.25, 100.0, 0.5).disparity_offset_px == -0.25
+    assert depth.disparity[0, 0] == 10.0 and depth.disparity_offset_px == 0.0
+
+
 def test_invert_compose_relative():
     rng = np.random.default_rng(1)
     a, b = random_pose(rng), random_pose(rng)

@@ -214,7 +214,13 @@ def test_kiss_range_stride_and_disparity_offset(street_run):
     assert len(shifted) == len(plain)
     fb = f.calib.fx * f.calib.baseline_m
     np.testing.assert_allclose(shifted[:, 2], fb / (fb / plain[:, 2] + 0.5), rtol=1e-5)
+    # Depth the pipeline already corrected is registered as it is, never shifted twice.
+    from tsmap.core.geometry import with_disparity_offset
 
+    corrected = with_disparity_offset(d, 0.5, f.calib.fx, f.calib.baseline_m)
+    again = KissIcpOdometry(KissIcpConfig(max_depth_m=1e6, min_depth_m=0.01, stride=7,
+                                          disparity_offset_px=0.5)).points(f, corrected)
+    np.testing.assert_allclose(again, shifted, rtol=1e-5)
 
 
 def test_kiss_skips_the_columns_matched_over_part_of_the_range(street_run):
