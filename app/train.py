@@ -97,6 +97,12 @@ class TrainConfig:
     lr: float = 1e-3
     decay_at: tuple[float, ...] = (0.7, 0.9)
     """Fractions of ``steps`` where the learning rate is multiplied by 0.1."""
+    warmup_steps: int = 0
+    """Steps over which the learning rate ramps up linearly from lr / warmup_steps. RMSprop
+    starts with an empty square average, so its first steps move every weight by ~10 lr
+    whatever its gradient: from trained weights (``init``) that undoes them (fine-tuning the
+    bundled weights at lr 3e-4 without a ramp: synthetic EPE 5.3 -> 9.2 px after 1500
+    steps)."""
     clip: float = 0.1
     """Gradient-norm clipping."""
     max_disp: float = 192.0
@@ -134,6 +140,8 @@ def build_train_config(*, config_file, network, data, teacher, steps, batch, cro
         raise ConfigError(f"--network {network!r}: expected full, small or tiny")
     if steps <= 0 or batch <= 0 or window <= 0:
         raise ConfigError("--steps, --batch and --window must be positive")
+    if cfg.warmup_steps < 0:
+        raise ConfigError(f"warmup_steps={cfg.warmup_steps}: expected >= 0")
     if not 0.0 <= single_fraction <= 1.0:
         raise ConfigError(f"--single-fraction {single_fraction}: expected 0..1")
     if device not in ("auto", "cpu", "cuda"):
@@ -700,7 +708,13 @@ class Trainer:
                                   sparse=sparse, max_disp=cfg.max_disp)
         loss.backward()
         grad_norm = float(torch.nn.utils.clip_grad_norm_(self.model.parameters(), cfg.clip))
+        ramp = min(1.0, (self.step + 1) / cfg.warmup_steps) if cfg.warmup_steps > 0 else 1.0
+        scheduled = [g["lr"] for g in self.opt.param_groups]
+        for g in self.opt.param_groups:
+            g["lr"] *= ramp
         self.opt.step()
+        for g, lr in zip(self.opt.param_groups, scheduled, strict=True):
+            g["lr"] = lr
         self.sched.step()
         self.step += 1
         with torch.no_grad():
@@ -709,7 +723,7 @@ class Trainer:
             epe = float((d - gt).abs()[mask].mean()) if mask.any() else math.nan
         return {"step": self.step, "phase": "temporal" if temporal else "single",
                 "loss": parts["total"], "huber": parts["huber"], "offset": parts["offset"],
-                "epe": epe, "lr": self.opt.param_groups[0]["lr"], "grad_norm": grad_norm}
+                "epe": epe, "lr": scheduled[0] * ramp, "grad_norm": grad_norm}
 
     # ---------------------------------------------------------------- validation
     def validate(self) -> dict:

@@ -195,3 +195,14 @@ def test_camera_effects_differ_per_eye_and_keep_a_window_consistent():
     # Same generator state, same result (training stays reproducible for a seed).
     again = _camera_effects(base, base.copy(), np.random.default_rng(5))
     assert np.array_equal(again[0], left) and np.array_equal(again[1], right)
+
+
+def test_warmup_ramps_the_learning_rate_then_hands_over_to_the_schedule(tmp_path):
+    import dataclasses
+
+    cfg = dataclasses.replace(tiny_config(4), warmup_steps=3, lr=1e-3, decay_at=(0.75,),
+                              single_fraction=1.0, cache_dir="none")
+    train(cfg, tmp_path / "w")
+    lrs = [float(r["lr"]) for r in csv.DictReader((tmp_path / "w" / "train_log.csv").open())]
+    # Steps 1-3 ramp to the full rate; the decay at 75 % of 4 steps applies from step 4.
+    assert lrs == pytest.approx([1e-3 / 3, 2e-3 / 3, 1e-3, 1e-4])
