@@ -19,7 +19,9 @@ Rows, each adding one step to the one before it up to the default:
   stereo_t0075       the same, threshold 0.0075
   conf               + SGBM's spread confidence
   conf_floaters      + floaters under 50 triangles dropped
-  fill_left          + the left border matched, its confidence times (x / 192)^2: the default
+  fill_left          + the left border matched, its confidence times (x / 192)^2
+  vo_offset          + the pair's disparity offset added to every disparity, StereoVO's running
+                     estimate at each frame (depth.disparity_offset_px null): the default
 and variants of the default:
   default_dmax20/15  depth_max 20 / 15 m (a depth range tied to the disparity's precision)
   mv_agree           pixels kept only where one of the 2 previous frames agrees within 1 px
@@ -124,6 +126,7 @@ ROWS = {
     "conf": dict(tsdf={"min_component_triangles": 0}, conf=True, fill_left=False),
     "conf_floaters": dict(tsdf={}, conf=True, fill_left=False),
     "fill_left": dict(tsdf={}, conf=True, fill_left=True),
+    "vo_offset": dict(tsdf={}, conf=True, fill_left=True, offset=True),
     "default_dmax20": dict(tsdf={"depth_max": 20.0}, conf=True, fill_left=True),
     "default_dmax15": dict(tsdf={"depth_max": 15.0}, conf=True, fill_left=True),
     "mv_agree": dict(tsdf={}, conf=True, fill_left=True, filter="agree"),
@@ -153,8 +156,26 @@ def fuse(depth, frames, poses, calib, row, masks=None):
     return mesh, cloud, ms
 
 
-def depth_for(row, name, frames, poses, calib, cache):
+def vo_offsets(frames) -> tuple[list, list]:
+    """StereoVO's poses and its running disparity-offset estimate after each frame."""
+    from tsmap.pose.stereo_vo import StereoVO
+
+    vo = StereoVO()
+    poses, offsets = [], []
+    for f in frames:
+        poses.append(vo.update(f, None).world_from_cam)
+        offsets.append(vo.disparity_offset_px)
+    return poses, offsets
+
+
+def depth_for(row, name, frames, poses, calib, cache, offsets=None):
     disps, confs = depth_cache(name, frames, cache, row["fill_left"])
+    if row.get("offset"):
+        shifted = [np.where(d > 0, d + np.float32(o), 0.0) for d, o in zip(disps, offsets,
+                                                                           strict=True)]
+        disps = [np.where(d > 1e-3, d, 0.0).astype(np.float32) for d in shifted]
+        confs = [np.where(d > 0, c, 0.0).astype(np.float32) for d, c in zip(disps, confs,
+                                                                          strict=True)]
     if row.get("filter"):
         disps = multiview_filter(disps, poses, calib, row["filter"])
     return disps, confs
@@ -163,17 +184,14 @@ def depth_for(row, name, frames, poses, calib, cache):
 def kitti_rows(drive: Path, names, cache: Path) -> dict:
     from tsmap.app.datasets.kitti_raw import KittiRawSequence
     from tsmap.app.lidar import build_lidar_reference, score_map
-    from tsmap.pose.stereo_vo import StereoVO
-
     seq = KittiRawSequence(drive)
     frames = [seq[i] for i in range(len(seq))]
-    vo = StereoVO()
-    poses = [vo.update(f, None).world_from_cam for f in frames]
+    poses, offsets = vo_offsets(frames)
     ref = build_lidar_reference(seq, list(range(len(seq))), np.stack(poses))
     out = {}
     for name in names:
         row = ROWS[name]
-        d = depth_for(row, "kitti", frames, poses, seq.calib, cache)
+        d = depth_for(row, "kitti", frames, poses, seq.calib, cache, offsets)
         _, cloud, ms = fuse(d, frames, poses, seq.calib, row)
         m = score_map(cloud.points.astype(np.float64), ref, seq.calib).metrics
         at = m["at"]["0.2"]
@@ -193,11 +211,12 @@ def synthetic_rows(seed: int, names, cache: Path, n_frames: int = 40) -> dict:
     frames = [seq[i] for i in range(len(seq))]
     poses = [f.gt_world_from_cam for f in frames]
     masks = [f.gt_dynamic for f in frames]
+    _, offsets = vo_offsets(frames)  # fusion uses the exact poses, the offset is VO's
     out = {}
     samples = {}
     for name in names:
         row = ROWS[name]
-        d = depth_for(row, f"street{seed}", frames, poses, seq.calib, cache)
+        d = depth_for(row, f"street{seed}", frames, poses, seq.calib, cache, offsets)
         mesh, _, ms = fuse(d, frames, poses, seq.calib, row, masks)
         dmax = row["tsdf"].get("depth_max", 30.0)
         if dmax not in samples:
