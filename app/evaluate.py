@@ -128,6 +128,13 @@ def evaluate_run(run_dir: Path, sequence=None, data_roots=None, quiet: bool = Fa
             metrics["disparity"] = aggregate(parts)
             metrics["disparity"]["frames"] = len(parts)
 
+    if rows[0].get("disparity_offset_px") not in (None, ""):
+        offsets = [float(r["disparity_offset_px"]) for r in rows]
+        if any(offsets):
+            metrics["disparity_offset_px"] = {"last": offsets[-1],
+                                              "mean": float(np.mean(offsets)),
+                                              "per_frame": offsets}
+
     adapt_path = run_dir / "adapt.json"
     if adapt_path.is_file():
         metrics["adapt"] = _adapt_metrics(run_dir, adapt_path, metrics.get("disparity"))
@@ -478,6 +485,11 @@ def _report(m: dict, plots: list[str]) -> str:
                              f"{_f(r.get('density'), '.1f')} | "
                              f"{_f(r.get('d1_missing_as_error'), '.2f')} | {r.get('n', 0)} |")
         lines += ["", f"over {d.get('frames', 0)} frames with ground truth", ""]
+    off = m.get("disparity_offset_px")
+    if off:
+        lines += [f"Every estimated disparity had the pair's disparity offset added (README, "
+                  f"*Depth*): {_f(off['last'], '+.3f')} px at the last frame, "
+                  f"{_f(off['mean'], '+.3f')} px on average.", ""]
     ad = m.get("adapt")
     if ad:
         lines += ["## Online adaptation (--adapt)", "",

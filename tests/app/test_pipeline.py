@@ -258,8 +258,10 @@ def test_kitti_first_frames_every_pose_source(tmp_path, pose):
     assert offsets[0] == 0.0
     if pose in ("vo", "vo+kiss"):
         assert 0.02 < offsets[-1] < 1.0, offsets
+        assert metrics["disparity_offset_px"]["per_frame"] == offsets
+        assert "disparity offset added" in (out / "report.md").read_text()
     else:
-        assert offsets == [0.0] * 4
+        assert offsets == [0.0] * 4 and "disparity_offset_px" not in metrics
 
 
 def test_fixed_disparity_offset_reaches_depth_files_and_spares_ground_truth(tmp_path):
