@@ -115,6 +115,11 @@ def _load_strict(model, state: dict[str, Any], path: Path) -> None:
         if tuple(v.shape) != tuple(ref.shape):
             raise WeightsError(f"{path}: tensor {k!r} has shape {tuple(v.shape)}; expected "
                                f"{tuple(ref.shape)}")
+        if v.is_floating_point() and not bool(torch.isfinite(v).all()):
+            # e.g. a BatchNorm variance saved in fp16 past its range: the network would run
+            # and quietly give wrong disparities.
+            raise WeightsError(f"{path}: tensor {k!r} holds non-finite values (inf/nan); "
+                               "expected finite weights (re-save it in float32)")
         fixed[k] = v.to(ref.dtype)
     model.load_state_dict(fixed, strict=True)
 
@@ -193,8 +198,13 @@ def save_checkpoint(model, path: str | os.PathLike, half: bool = False) -> Path:
     sd = {}
     for k, v in model.state_dict().items():
         v = v.detach().cpu().contiguous()  # channels-last training weights: plain files
-        sd[k] = v.half() if (half and v.is_floating_point()) else v.float() \
-            if v.is_floating_point() else v
+        if v.is_floating_point():
+            # BatchNorm statistics, and anything else fp16 cannot hold, stay float32: a running
+            # variance past fp16's 65504 became inf and silently broke the network (KITTI 0009
+            # single-pair D1 24.5 -> 39.7 %).
+            h = v.half() if half and not k.endswith(("running_mean", "running_var")) else None
+            v = h if h is not None and bool(torch.isfinite(h).all()) else v.float()
+        sd[k] = v
     obj = {"format": FORMAT, "version": VERSION, "config": model.cfg.to_dict(),
            "state_dict": sd}
     atomic_write(path, lambda fh: torch.save(obj, fh))

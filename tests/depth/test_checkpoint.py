@@ -147,6 +147,33 @@ def test_our_format_round_trip(tmp_path):
     assert p16.stat().st_size < 0.6 * p32.stat().st_size
 
 
+def test_half_checkpoint_keeps_what_fp16_cannot_hold(tmp_path):
+    # A trained BatchNorm variance can pass fp16's 65504 (the bundled weights had two that
+    # did); stored in fp16 it became inf and the network ran on, quietly wrong.
+    torch.manual_seed(0)
+    model = TemporalStereo(TemporalStereoConfig.tiny())
+    sd = model.state_dict()
+    var_key = next(k for k in sd if k.endswith("running_var"))
+    weight_key = next(k for k in sd if k.endswith(".weight") and sd[k].dim() == 4)
+    with torch.no_grad():
+        sd[var_key].fill_(2.5e5)
+        sd[weight_key].view(-1)[0] = 1e5
+    path = save_checkpoint(model, tmp_path / "w16.pt", half=True)
+    stored = torch.load(path, map_location="cpu", weights_only=False)["state_dict"]
+    assert stored[var_key].dtype == torch.float32  # statistics always
+    assert stored[weight_key].dtype == torch.float32  # out of fp16's range
+    back = load_checkpoint(path).state_dict()
+    assert torch.equal(back[var_key], sd[var_key]) and torch.equal(back[weight_key],
+                                                                    sd[weight_key])
+    # A file that already holds inf is refused with its name and the tensor's.
+    stored[var_key] = torch.full_like(stored[var_key], float("inf"))
+    bad = tmp_path / "broken.pt"
+    torch.save({**torch.load(path, map_location="cpu", weights_only=False),
+                "state_dict": stored}, bad)
+    with pytest.raises(WeightsError, match=f"broken.pt.*{var_key}.*non-finite"):
+        load_checkpoint(bad)
+
+
 def test_config_mismatch_names_fields(tmp_path):
     model = TemporalStereo(TemporalStereoConfig.tiny())
     path = save_checkpoint(model, tmp_path / "tiny.pt")
