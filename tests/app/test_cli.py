@@ -133,7 +133,7 @@ def test_bundled_weights_load_and_auto_stays_sgbm(tmp_path):
 
     assert BUNDLED_WEIGHTS.is_file() and BUNDLED_WEIGHTS.stat().st_size < 60e6
     model = load_checkpoint(BUNDLED_WEIGHTS)
-    assert model.cfg.fpn_channels == (16, 32, 64, 80)  # the tiny config (docs/training.md)
+    assert model.cfg.fpn_channels == (32, 64, 128, 160)  # the small config (docs/training.md)
     # auto ignores the bundled network until it beats SGBM on real data.
     assert resolve_method("auto", None) == "sgbm"
     assert resolve_method("auto", "w.pt") == "temporalstereo"
