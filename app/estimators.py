@@ -79,18 +79,14 @@ def make_estimator(depth_cfg, device: str = "auto", sequence=None):
 def _adapting_estimator(net_cfg, depth_cfg):
     """TemporalStereo with an OnlineAdapter: the weights as loaded (fp32 master, BatchNorm
     kept) are what it trains and saves; the estimator runs their prepared copy."""
-    import torch
     from tsmap.depth.adapt import OnlineAdapter
     from tsmap.depth.checkpoint import load_checkpoint
-    from tsmap.depth.estimator import TemporalStereoEstimator
+    from tsmap.depth.estimator import TemporalStereoEstimator, resolve_device
     from tsmap.depth.precision import resolve_precision
     from tsmap.depth.sgbm import SgbmEstimator
     from tsmap.depth.types import TemporalStereoConfig
 
-    cuda = net_cfg.device == "cuda" or (net_cfg.device == "auto" and torch.cuda.is_available())
-    if net_cfg.device == "cuda" and not torch.cuda.is_available():
-        raise ConfigError("estimator device='cuda' but no CUDA device is available")
-    device = torch.device("cuda" if cuda else "cpu")
+    device = resolve_device(net_cfg.device)
     precision = resolve_precision(net_cfg.precision, device)
     expected = TemporalStereoConfig.named(net_cfg.config) if net_cfg.config else None
     model = load_checkpoint(net_cfg.weights, expected_config=expected)

@@ -166,12 +166,12 @@ def with_disparity_offset(depth, offset_px: float, fx: float, baseline_m: float)
     disp = np.asarray(depth.disparity, dtype=np.float32) + np.float32(offset_px)
     valid = np.asarray(depth.valid) & (disp > 1e-3)
     disp = np.where(valid, disp, 0.0).astype(np.float32)
-    z = disparity_to_depth(disp, fx, baseline_m)
-    conf = None if depth.confidence is None else np.where(valid, depth.confidence, 0.0)
+    conf = depth.confidence
+    if conf is not None:
+        conf = np.where(valid, conf, 0.0).astype(np.float32)
     return dataclasses.replace(
-        depth, disparity=disp, depth_m=z, valid=valid,
-        confidence=None if conf is None else conf.astype(np.float32),
-        disparity_offset_px=float(depth.disparity_offset_px) + float(offset_px))
+        depth, disparity=disp, depth_m=disparity_to_depth(disp, fx, baseline_m), valid=valid,
+        confidence=conf, disparity_offset_px=float(depth.disparity_offset_px) + float(offset_px))
 
 
 def depth_to_disparity(depth_m: np.ndarray, fx: float, baseline_m: float) -> np.ndarray:

@@ -91,6 +91,16 @@ def _ceil32(v: int) -> int:
     return max(96, -(-int(v) // 32) * 32)
 
 
+def resolve_device(name: str):
+    """The torch device an estimator runs on for ``auto`` | ``cpu`` | ``cuda``."""
+    import torch
+
+    if name == "cuda" and not torch.cuda.is_available():
+        raise ConfigError("estimator device='cuda' but no CUDA device is available")
+    cuda = name == "cuda" or (name == "auto" and torch.cuda.is_available())
+    return torch.device("cuda" if cuda else "cpu")
+
+
 class TemporalStereoEstimator:
     """Numpy StereoFrame in, DepthFrame out; keeps the temporal state between calls.
 
@@ -99,18 +109,13 @@ class TemporalStereoEstimator:
     """
 
     def __init__(self, config: EstimatorConfig | None = None, model=None):
-        import torch
 
         from .checkpoint import load_checkpoint
         from .precision import compile_backbone, prepare_for_inference, resolve_precision
         from .types import TemporalStereoConfig
 
         self.config = cfg = config or EstimatorConfig()
-        if cfg.device == "cuda" and not torch.cuda.is_available():
-            raise ConfigError("estimator device='cuda' but no CUDA device is available")
-        dev = "cuda" if (cfg.device == "cuda" or (cfg.device == "auto" and
-                                                  torch.cuda.is_available())) else "cpu"
-        self.device = torch.device(dev)
+        self.device = resolve_device(cfg.device)
         self.precision = resolve_precision(cfg.precision, self.device)
         """The precision the network runs at: 'fp32', 'bf16' or 'fp16' ('auto' resolved)."""
         if model is None:
