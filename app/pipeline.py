@@ -205,7 +205,9 @@ class MappingRun:
         self._reference_decided = True
         if frame.gt_disparity is None and not has_lidar(self.sequence):
             return None
-        return TemporalStereoEstimator(self.estimator.config,
+        # It scores disparity only: no left-right pass.
+        return TemporalStereoEstimator(dataclasses.replace(self.estimator.config,
+                                                           lr_check=False),
                                        model=self.adapter.initial_inference_model)
 
     # ---------------------------------------------------------------- one frame

@@ -734,9 +734,11 @@ class Trainer:
         self.model.eval()
         for mode in ("single", "temporal"):
             # Validation runs at the frames' own size (rounded up to a multiple of 32).
+            # Disparity is scored, not confidence: no left-right pass.
             est = TemporalStereoEstimator(EstimatorConfig(mode=mode, device=self.device.type,
                                                           network_size=None,
-                                                          precision=self.precision),
+                                                          precision=self.precision,
+                                                          lr_check=False),
                                           model=self.model)
             per_set: dict[str, list] = {}
             for name, seq in self.val_sets:  # sequences of one name are pooled

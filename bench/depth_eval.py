@@ -73,7 +73,9 @@ def evaluate(sets: dict, weights: str, modes: tuple[str, ...]) -> dict:
     from tsmap.depth.sgbm import SgbmEstimator
 
     sgbm = SgbmEstimator()
-    nets = {m: TemporalStereoEstimator(EstimatorConfig(weights=weights, mode=m, device="cpu"))
+    # Disparities are scored, not confidences: no left-right pass.
+    nets = {m: TemporalStereoEstimator(EstimatorConfig(weights=weights, mode=m, device="cpu",
+                                                       lr_check=False))
             for m in modes}
     out: dict = {}
     for name, seqs in sets.items():

@@ -228,12 +228,15 @@ def agreement(args, report: dict) -> None:
           f"({unfolded.cfg.trunk_channel_multiplier}x trunk), load average {_load()[0]}")
     for mode in ("single", "temporal"):
         ests = {"fp32 as loaded": TemporalStereoEstimator(
-                    EstimatorConfig(mode=mode, device="cpu", precision="fp32"),
+                    EstimatorConfig(mode=mode, device="cpu", precision="fp32",
+                                    lr_check=False),
                     model=unfolded),
                 "fp32": TemporalStereoEstimator(EstimatorConfig(
-                    weights=str(args.weights), mode=mode, device="cpu", precision="fp32")),
+                    weights=str(args.weights), mode=mode, device="cpu", precision="fp32",
+                    lr_check=False)),
                 "bf16": TemporalStereoEstimator(EstimatorConfig(
-                    weights=str(args.weights), mode=mode, device="cpu", precision="bf16"))}
+                    weights=str(args.weights), mode=mode, device="cpu", precision="bf16",
+                    lr_check=False))}
         diffs = {k: [] for k in ests if k != "fp32 as loaded"}
         maxd = dict.fromkeys(diffs, 0.0)
         per = {k: [] for k in ests}

@@ -7,8 +7,13 @@ size 384 x 1248) or padded (bottom/right, edge values) to a multiple of 32; intr
 the configured precision (depth/precision.py: fp32, or bf16 autocast where the CPU or GPU
 has native bf16; fp16 on CUDA on request); the disparity comes back at the frame's resolution
 with values scaled by the width ratio (resize) or cropped (pad). Valid pixels have
-0 < d < max_disp (scaled to the frame) and, optionally, pass a left-right consistency check
-against a second run on the mirrored, swapped pair.
+0 < d < max_disp (scaled to the frame). The per-pixel confidence multiplies three terms:
+the final stage's top-2 split, the left-right agreement with a second run on the mirrored,
+swapped pair, and the spread of the disparity in the pixel's 5 x 5 neighbourhood. The
+network's output is dense and smooth across object borders, so on real video its errors sit
+where the two views disagree and where it blends a foreground into the background; fusion
+weighs each pixel by this confidence (on KITTI 0009 the map's F-score at 0.2 m goes from
+67.4 % with the top-2 term alone to 77.4 %, README "Map accuracy").
 
 Temporal mode keeps the network's StereoState between calls; ``cur_from_prev=None`` with a
 state (unknown motion) runs that frame as a single pair and restarts the state, as does a
@@ -61,13 +66,22 @@ class EstimatorConfig:
     falls back to eager mode when it cannot compile."""
     max_disp: float = 192.0
     """Disparities at or above this (network px, scaled to the frame) are invalid."""
-    lr_check: bool = False
-    """Also run the mirrored, swapped pair and invalidate left-right inconsistent pixels."""
-    lr_threshold: float = 1.0
-    """Left-right check tolerance (frame px)."""
+    lr_check: bool = True
+    """Also run the mirrored, swapped pair (a second forward, single-pair) and scale the
+    confidence by 1 / (1 + (e / lr_spread_px)^2), e the left-right disagreement (frame px;
+    zero confidence where the pixel lands outside the right image)."""
+    lr_spread_px: float = 0.5
+    """Left-right disagreement (frame px) at which the confidence halves."""
+    lr_threshold: float | None = None
+    """With lr_check, also invalidate pixels whose disagreement exceeds this (frame px);
+    None keeps the disparity dense and lets the confidence carry the check."""
     confidence_spread_px: float | None = 0.5
     """Per-pixel confidence from the final top-2 candidates: 1 / (1 + (e / this)^2) with e
-    the expected error of a split answer (frame px); None leaves it unset."""
+    the expected error of a split answer (frame px); None leaves this term out."""
+    neighbourhood_spread_px: float | None = 0.5
+    """Also scale the confidence by 1 / (1 + (s / this)^2), s the standard deviation of
+    the disparity in the pixel's 5 x 5 neighbourhood (SGBM's spread confidence): high where
+    the network blends two surfaces. None leaves this term out."""
 
     def __post_init__(self) -> None:
         for name, value, allowed in (("mode", self.mode, _MODES),
@@ -82,9 +96,14 @@ class EstimatorConfig:
                 raise ConfigError(f"estimator network_size={self.network_size}: expected "
                                   "multiples of 32, at least 96 x 96")
             self.network_size = (h, w)
-        if self.confidence_spread_px is not None and not self.confidence_spread_px > 0:
-            raise ConfigError(f"estimator confidence_spread_px={self.confidence_spread_px}: "
-                              "expected a positive number of pixels or null")
+        for name in ("confidence_spread_px", "neighbourhood_spread_px", "lr_threshold"):
+            value = getattr(self, name)
+            if value is not None and not value > 0:
+                raise ConfigError(f"estimator {name}={value!r}: expected a positive number "
+                                  "of pixels or null")
+        if not self.lr_spread_px > 0:
+            raise ConfigError(f"estimator lr_spread_px={self.lr_spread_px!r}: expected a "
+                              "positive number of pixels")
 
 
 def _ceil32(v: int) -> int:
@@ -288,14 +307,22 @@ class TemporalStereoEstimator:
         scale = (w / size[1]) if cfg.resize_mode == "resize" else 1.0
         disp = disp.astype(np.float32)
         valid = np.isfinite(disp) & (disp > 0) & (disp < cfg.max_disp * scale)
+        terms = [_top2_confidence(out.state, (h, w), scale, cfg.confidence_spread_px)]
         if lr is not None:
-            valid &= lr_consistent(disp, lr, cfg.lr_threshold)
+            e = lr_disagreement(disp, lr)
+            if cfg.lr_threshold is not None:
+                valid &= e <= cfg.lr_threshold
+            terms.append(1.0 / (1.0 + (e / np.float32(cfg.lr_spread_px)) ** 2))
+        if cfg.neighbourhood_spread_px is not None:
+            from .sgbm import spread_confidence
+
+            terms.append(spread_confidence(disp, valid, cfg.neighbourhood_spread_px))
+        terms = [t for t in terms if t is not None]
+        conf = None
+        if terms:
+            conf = np.where(valid, np.prod(terms, axis=0), 0.0).astype(np.float32)
         depth = disparity_to_depth(np.where(valid, disp, 0.0), frame.calib.fx,
                                    frame.calib.baseline_m)
-        conf = _top2_confidence(out.state, (h, w), w / size[1] if cfg.resize_mode == "resize"
-                                else 1.0, cfg.confidence_spread_px)
-        if conf is not None:
-            conf = np.where(valid, conf, 0.0).astype(np.float32)
         return DepthFrame(disparity=disp, depth_m=depth, valid=valid, confidence=conf)
 
     def with_config(self, **changes) -> TemporalStereoEstimator:
@@ -332,6 +359,12 @@ def _top2_confidence(state, shape: tuple[int, int], scale: float,
 
 def lr_consistent(disp_left: np.ndarray, disp_right: np.ndarray, threshold: float) -> np.ndarray:
     """|d_L(x) - d_R(x - d_L(x))| <= threshold (d_R sampled linearly along the row)."""
+    return lr_disagreement(disp_left, disp_right) <= threshold
+
+
+def lr_disagreement(disp_left: np.ndarray, disp_right: np.ndarray) -> np.ndarray:
+    """|d_L(x) - d_R(x - d_L(x))| per left pixel (d_R sampled linearly along the row; inf
+    where x - d_L(x) falls outside the right image), float32."""
     h, w = disp_left.shape
     xs = np.arange(w, dtype=np.float32)[None, :] - disp_left
     x0 = np.floor(xs).astype(np.int64)
@@ -340,4 +373,6 @@ def lr_consistent(disp_left: np.ndarray, disp_right: np.ndarray, threshold: floa
     x0c = np.clip(x0, 0, w - 2)
     rows = np.arange(h)[:, None]
     dr = (1 - a) * disp_right[rows, x0c] + a * disp_right[rows, x0c + 1]
-    return inside & (np.abs(disp_left - dr) <= threshold)
+    with np.errstate(invalid="ignore"):
+        e = np.abs(disp_left - dr)
+    return np.where(inside & np.isfinite(e), e, np.inf).astype(np.float32)

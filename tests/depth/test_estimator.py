@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
@@ -76,8 +78,9 @@ def test_valid_mask_from_disparity_range():
 
 
 def test_state_kept_in_temporal_mode_only():
-    net = ConstantNet()
-    est = TemporalStereoEstimator(EstimatorConfig(network_size=(96, 192)), model=net)
+    net = ConstantNet()  # no left-right check: every call below is one frame's forward
+    est = TemporalStereoEstimator(EstimatorConfig(network_size=(96, 192), lr_check=False),
+                                  model=net)
     T = np.eye(4)
     est(_frame())
     est(_frame(), T)
@@ -88,11 +91,50 @@ def test_state_kept_in_temporal_mode_only():
     assert net.calls[2]["state"] is None and est.state.frames == 1
     est.reset()
     assert est.state is None
-    single = TemporalStereoEstimator(EstimatorConfig(network_size=(96, 192), mode="single"),
-                                     model=net)
+    single = TemporalStereoEstimator(EstimatorConfig(network_size=(96, 192), mode="single",
+                                                     lr_check=False), model=net)
     single(_frame())
     single(_frame(), T)
     assert net.calls[-1]["state"] is None and single.state is None
+
+
+class TwoViewNet(torch.nn.Module):
+    """Stand-in: the frame's forward answers ``left_px`` (a step to ``step_px`` from column
+    ``step_col`` on), the mirrored pair's forward (every second call) ``right_px``."""
+
+    def __init__(self, left_px, right_px, step_col=None, step_px=None):
+        super().__init__()
+        self.values, self.step_col, self.step_px = (left_px, right_px), step_col, step_px
+        self.n = 0
+
+    def forward(self, left, right, state=None, cur_from_prev=None, K=None, baseline=None):
+        d = torch.full((left.shape[0], 1, *left.shape[-2:]), float(self.values[self.n % 2]))
+        if self.step_col is not None and self.n % 2 == 0:
+            d[..., self.step_col:] = self.step_px
+        self.n += 1
+        return StereoOutput(disparity=d, state=StereoState(prev_disparity=d))
+
+
+def test_left_right_disagreement_scales_the_confidence():
+    cfg = EstimatorConfig(resize_mode="pad", mode="single", neighbourhood_spread_px=None)
+    out = TemporalStereoEstimator(cfg, model=TwoViewNet(10.0, 10.8))(_frame(100, 150))
+    assert out.valid.all()  # dense: the check weighs, it does not cut
+    # e = 0.8 px: 1 / (1 + (0.8 / 0.5)^2); x - 10 outside the right image: nothing.
+    assert np.allclose(out.confidence[:, 11:], 1 / (1 + 1.6 ** 2), atol=1e-5)
+    assert (out.confidence[:, :10] == 0).all()
+    cut = TemporalStereoEstimator(replace(cfg, lr_threshold=0.5), model=TwoViewNet(10.0, 10.8))
+    assert not cut(_frame(100, 150)).valid.any()
+    agree = TemporalStereoEstimator(cfg, model=TwoViewNet(10.0, 10.0))(_frame(100, 150))
+    assert np.allclose(agree.confidence[:, 11:], 1.0)
+
+
+def test_neighbourhood_spread_lowers_the_confidence_at_a_step():
+    cfg = EstimatorConfig(resize_mode="pad", mode="single", lr_check=False)
+    out = TemporalStereoEstimator(cfg, model=TwoViewNet(10.0, 0.0, 75, 20.0))(_frame(100, 150))
+    c = out.confidence
+    assert np.allclose(c[:, 10:70], 1.0) and np.allclose(c[:, 80:], 1.0)
+    # Two columns either side of the step see both surfaces (s = 4-5 px): under 2 %.
+    assert (c[:, 73:77] < 0.02).all()
 
 
 def test_config_errors():
@@ -100,6 +142,10 @@ def test_config_errors():
         EstimatorConfig(mode="video")
     with pytest.raises(ConfigError, match="network_size"):
         EstimatorConfig(network_size=(100, 200))
+    with pytest.raises(ConfigError, match="lr_spread_px"):
+        EstimatorConfig(lr_spread_px=0.0)
+    with pytest.raises(ConfigError, match="neighbourhood_spread_px"):
+        EstimatorConfig(neighbourhood_spread_px=-1.0)
     with pytest.raises(ConfigError, match="weights"):
         TemporalStereoEstimator(EstimatorConfig())
 
