@@ -20,6 +20,8 @@ definitions, README "Map accuracy"):
   default         the same with s = 0.5 px: EstimatorConfig's defaults
   default_nospread  left-right term without the spread term
   default_border  the default x SGBM's left-border factor (x / 192)^2
+  plane_spread    the default with the spread taken about the best local plane (0.2 px)
+  default_t004    the default with the fusion's surface threshold at 0.004 (not 0.0075)
   hybrid          SGBM where it has a value, the network (default confidence) in its holes
 """
 
@@ -44,6 +46,8 @@ ROWS = {
     "default": dict(spread=0.5, lr=("soft", 0.5)),
     "default_nospread": dict(spread=None, lr=("soft", 0.5)),
     "default_border": dict(spread=0.5, lr=("soft", 0.5), border=True),
+    "plane_spread": dict(spread=None, plane=0.2, lr=("soft", 0.5)),
+    "default_t004": dict(spread=0.5, lr=("soft", 0.5), tsdf={"stereo_min_weight": 0.004}),
     "hybrid": dict(spread=0.5, lr=("soft", 0.5), hybrid=True),
 }
 
@@ -78,6 +82,27 @@ def network_depth(frames, poses, weights: str, cache: Path) -> list[tuple]:
     return out
 
 
+def plane_spread_confidence(d: np.ndarray, valid: np.ndarray, s: float,
+                            window: int = 5) -> np.ndarray:
+    """1 / (1 + r / s^2), r the variance of the disparity about its least-squares plane over
+    the window (full windows; the network's output is dense)."""
+    import cv2
+
+    dd = np.where(valid, d, 0.0).astype(np.float32)
+    k, h = (window, window), window // 2
+    o = np.arange(-h, h + 1, dtype=np.float32)
+    kx = np.tile(o, (window, 1))
+    n = np.float32(window * window)
+    border = cv2.BORDER_CONSTANT
+    mean = cv2.boxFilter(dd, -1, k, normalize=False, borderType=border) / n
+    sq = cv2.boxFilter(dd * dd, -1, k, normalize=False, borderType=border) / n
+    sxx = np.float32((o * o).sum() * window)
+    gx = cv2.filter2D(dd, -1, kx, borderType=border) / sxx
+    gy = cv2.filter2D(dd, -1, np.ascontiguousarray(kx.T), borderType=border) / sxx
+    r = np.maximum(sq - mean * mean - (sxx / n) * (gx * gx + gy * gy), 0.0)
+    return np.where(valid, 1.0 / (1.0 + r / np.float32(s * s)), 0.0).astype(np.float32)
+
+
 def row_depth(row: dict, net, sgbm, offsets) -> tuple[list, list]:
     from tsmap.depth.estimator import lr_disagreement
     from tsmap.depth.sgbm import spread_confidence
@@ -88,6 +113,8 @@ def row_depth(row: dict, net, sgbm, offsets) -> tuple[list, list]:
         c = c.copy()
         if row["spread"] is not None:
             c *= spread_confidence(d, valid, row["spread"])
+        if row.get("plane") is not None:
+            c *= plane_spread_confidence(d, valid, row["plane"])
         if row["lr"] is not None:
             kind, s = row["lr"]
             e = lr_disagreement(d, r)
@@ -139,7 +166,8 @@ def main() -> None:
     res = {}
     for name in names:
         depth = row_depth(ROWS[name], net, sgbm, offsets)
-        _, cloud, _ = fa.fuse(depth, frames, poses, seq.calib, dict(tsdf={}, conf=True))
+        _, cloud, _ = fa.fuse(depth, frames, poses, seq.calib,
+                              dict(tsdf=ROWS[name].get("tsdf", {}), conf=True))
         m = score_map(cloud.points.astype(np.float64), ref, seq.calib).metrics
         at = m["at"]["0.2"]
         res[name] = {"precision": at["precision"], "recall": at["recall"],
