@@ -5,7 +5,7 @@ Usage: python bench/network_confidence.py [--drive DRIVE] [--weights W] [--only 
 
 The bundled TemporalStereo runs once over the drive in temporal mode with StereoVO's poses
 (as ``tsmap run --depth temporalstereo`` does), and once more per frame on the mirrored,
-swapped pair (the right view's disparity); both are cached. Each row then fuses the same
+swapped pair (the right view's disparity, at half and at full network size); all are cached. Each row then fuses the same
 disparities, shifted by VO's running estimate of the pair's disparity offset, with the
 default fusion and a different per-pixel confidence, and prints precision / recall /
 F-score at 0.2 m and the median error against the Velodyne (tsmap's map_lidar
@@ -17,7 +17,9 @@ definitions, README "Map accuracy"):
   lr_soft1 / lr_soft03
                   x the spread, x 1 / (1 + (e / s)^2) for e the left-right disagreement,
                   s = 1 / 0.3 px
-  default         the same with s = 0.5 px: EstimatorConfig's defaults
+  default         the same with s = 0.5 px: EstimatorConfig's defaults (the mirrored
+                  pair at half the network size, lr_scale 0.5)
+  default_fullsize  the same with the mirrored pair at the network's full size
   default_nospread  left-right term without the spread term
   default_border  the default x SGBM's left-border factor (x / 192)^2
   plane_spread    the default with the spread taken about the best local plane (0.2 px)
@@ -44,6 +46,7 @@ ROWS = {
     "lr_soft1": dict(spread=0.5, lr=("soft", 1.0)),
     "lr_soft03": dict(spread=0.5, lr=("soft", 0.3)),
     "default": dict(spread=0.5, lr=("soft", 0.5)),
+    "default_fullsize": dict(spread=0.5, lr=("soft", 0.5), full=True),
     "default_nospread": dict(spread=None, lr=("soft", 0.5)),
     "default_border": dict(spread=0.5, lr=("soft", 0.5), border=True),
     "plane_spread": dict(spread=None, plane=0.2, lr=("soft", 0.5)),
@@ -58,14 +61,18 @@ def network_depth(frames, poses, weights: str, cache: Path) -> list[tuple]:
     from tsmap.core.geometry import relative_pose
     from tsmap.depth.estimator import EstimatorConfig, TemporalStereoEstimator
 
-    f = cache / "network_lr.npz"
+    f = cache / "network_lr_v2.npz"
     if f.is_file():
         with np.load(f) as z:
-            return [(z[f"d{i}"], z[f"c{i}"], z[f"r{i}"]) for i in range(len(frames))]
+            return [tuple(z[f"{k}{i}"] for k in "dcrf") for i in range(len(frames))]
     # The terms under study off: the disparity and the top-2 term as the pipeline gets them.
     est = TemporalStereoEstimator(EstimatorConfig(weights=weights, lr_check=False,
                                                   neighbourhood_spread_px=None))
-    mirror = est.with_config(mode="single")
+    h, w = frames[0].shape
+    size = est.network_size(h, w)
+    # The right view's disparity at the estimator's left-right size and at full size.
+    mirrors = (est.with_config(mode="single", network_size=est.lr_network_size(size)),
+               est.with_config(mode="single"))
     out = []
     for i, fr in enumerate(frames):
         rel = None if i == 0 else relative_pose(poses[i], poses[i - 1])
@@ -73,11 +80,12 @@ def network_depth(frames, poses, weights: str, cache: Path) -> list[tuple]:
         swapped = StereoFrame(index=fr.index, timestamp_s=fr.timestamp_s,
                               left=np.ascontiguousarray(fr.right[:, ::-1]),
                               right=np.ascontiguousarray(fr.left[:, ::-1]), calib=fr.calib)
-        r = mirror(swapped).disparity[:, ::-1]
+        rights = [np.ascontiguousarray(m(swapped).disparity[:, ::-1], dtype=np.float32)
+                  for m in mirrors]
         out.append((np.where(d.valid, d.disparity, 0.0).astype(np.float32), d.confidence,
-                    np.ascontiguousarray(r, dtype=np.float32)))
+                    *rights))
     cache.mkdir(parents=True, exist_ok=True)
-    np.savez(f, **{f"{k}{i}": a for i, t in enumerate(out) for k, a in zip("dcr", t,
+    np.savez(f, **{f"{k}{i}": a for i, t in enumerate(out) for k, a in zip("dcrf", t,
                                                                          strict=True)})
     return out
 
@@ -108,7 +116,8 @@ def row_depth(row: dict, net, sgbm, offsets) -> tuple[list, list]:
     from tsmap.depth.sgbm import spread_confidence
 
     disps, confs = [], []
-    for i, (d, c, r) in enumerate(net):
+    for i, (d, c, r_small, r_full) in enumerate(net):
+        r = r_full if row.get("full") else r_small
         valid = d > 0
         c = c.copy()
         if row["spread"] is not None:

@@ -13,7 +13,7 @@ swapped pair, and the spread of the disparity in the pixel's 5 x 5 neighbourhood
 network's output is dense and smooth across object borders, so on real video its errors sit
 where the two views disagree and where it blends a foreground into the background; fusion
 weighs each pixel by this confidence (on KITTI 0009 the map's F-score at 0.2 m goes from
-67.4 % with the top-2 term alone to 77.4 %, README "Map accuracy").
+67.4 % with the top-2 term alone to 77.7 %, README "Map accuracy").
 
 Temporal mode keeps the network's StereoState between calls; ``cur_from_prev=None`` with a
 state (unknown motion) runs that frame as a single pair and restarts the state, as does a
@@ -72,6 +72,10 @@ class EstimatorConfig:
     zero confidence where the pixel lands outside the right image)."""
     lr_spread_px: float = 0.5
     """Left-right disagreement (frame px) at which the confidence halves."""
+    lr_scale: float = 0.5
+    """The mirrored pair runs at this fraction of the network size (rounded up to multiples
+    of 32): at 0.5 it costs a third of a full forward, and on KITTI 0009 the map it gives is
+    as good as the full-size check's (README, "Map accuracy")."""
     lr_threshold: float | None = None
     """With lr_check, also invalidate pixels whose disagreement exceeds this (frame px);
     None keeps the disparity dense and lets the confidence carry the check."""
@@ -101,6 +105,9 @@ class EstimatorConfig:
             if value is not None and not value > 0:
                 raise ConfigError(f"estimator {name}={value!r}: expected a positive number "
                                   "of pixels or null")
+        if not 0 < self.lr_scale <= 1:
+            raise ConfigError(f"estimator lr_scale={self.lr_scale!r}: expected a fraction in "
+                              "(0, 1]")
         if not self.lr_spread_px > 0:
             raise ConfigError(f"estimator lr_spread_px={self.lr_spread_px!r}: expected a "
                               "positive number of pixels")
@@ -246,6 +253,28 @@ class TemporalStereoEstimator:
         out.disparity = out.disparity.float()
         return out
 
+    def lr_network_size(self, size: tuple[int, int]) -> tuple[int, int]:
+        """(H, W) the mirrored pair of the left-right check runs at, for network size
+        ``size``."""
+        s = self.config.lr_scale
+        return _ceil32(round(size[0] * s)), _ceil32(round(size[1] * s))
+
+    def _mirrored(self, left, right, size: tuple[int, int]):
+        """The right view's disparity (1x1xHxW at ``size``) from the mirrored, swapped
+        pair, run single-pair at lr_network_size."""
+        import torch.nn.functional as F
+
+        small = self.lr_network_size(size)
+        a, b = right.flip(-1), left.flip(-1)
+        if small != tuple(size):
+            a = F.interpolate(a, size=small, mode="bilinear", align_corners=False)
+            b = F.interpolate(b, size=small, mode="bilinear", align_corners=False)
+        d = self._run(a, b, None, None, None, None).disparity
+        if small != tuple(size):
+            d = F.interpolate(d, size=tuple(size), mode="bilinear",
+                              align_corners=False) * (size[1] / small[1])
+        return d.flip(-1)
+
     def _grad_mode(self, adapting: bool):
         import torch
 
@@ -293,9 +322,7 @@ class TemporalStereoEstimator:
                 disp = self._back(out.disparity.detach(), (h, w))
                 lr = None
                 if cfg.lr_check:
-                    mirrored = self._run(right.flip(-1), left.flip(-1), None, None, None,
-                                         None)
-                    lr = self._back(mirrored.disparity.flip(-1), (h, w))
+                    lr = self._back(self._mirrored(left, right, size), (h, w))
             if adapting:
                 # The step comes after the frame's disparity: the map never takes depth from
                 # weights fitted to the same frame.

@@ -102,13 +102,19 @@ class TwoViewNet(torch.nn.Module):
     """Stand-in: the frame's forward answers ``left_px`` (a step to ``step_px`` from column
     ``step_col`` on), the mirrored pair's forward (every second call) ``right_px``."""
 
-    def __init__(self, left_px, right_px, step_col=None, step_px=None):
+    def __init__(self, left_px, right_px, step_col=None, step_px=None, width=None):
         super().__init__()
         self.values, self.step_col, self.step_px = (left_px, right_px), step_col, step_px
+        self.width = width  # answers are px at this input width, scaled to the actual one
         self.n = 0
+        self.sizes = []
 
     def forward(self, left, right, state=None, cur_from_prev=None, K=None, baseline=None):
-        d = torch.full((left.shape[0], 1, *left.shape[-2:]), float(self.values[self.n % 2]))
+        self.sizes.append(tuple(left.shape[-2:]))
+        v = float(self.values[self.n % 2])
+        if self.width is not None:
+            v *= left.shape[-1] / self.width
+        d = torch.full((left.shape[0], 1, *left.shape[-2:]), v)
         if self.step_col is not None and self.n % 2 == 0:
             d[..., self.step_col:] = self.step_px
         self.n += 1
@@ -116,7 +122,8 @@ class TwoViewNet(torch.nn.Module):
 
 
 def test_left_right_disagreement_scales_the_confidence():
-    cfg = EstimatorConfig(resize_mode="pad", mode="single", neighbourhood_spread_px=None)
+    cfg = EstimatorConfig(resize_mode="pad", mode="single", neighbourhood_spread_px=None,
+                          lr_scale=1.0)
     out = TemporalStereoEstimator(cfg, model=TwoViewNet(10.0, 10.8))(_frame(100, 150))
     assert out.valid.all()  # dense: the check weighs, it does not cut
     # e = 0.8 px: 1 / (1 + (0.8 / 0.5)^2); x - 10 outside the right image: nothing.
@@ -126,6 +133,15 @@ def test_left_right_disagreement_scales_the_confidence():
     assert not cut(_frame(100, 150)).valid.any()
     agree = TemporalStereoEstimator(cfg, model=TwoViewNet(10.0, 10.0))(_frame(100, 150))
     assert np.allclose(agree.confidence[:, 11:], 1.0)
+
+
+def test_mirrored_pair_at_a_smaller_size_answers_in_frame_pixels():
+    # 200 x 300 padded to 224 x 320; the mirrored pair runs at half that, 128 x 160.
+    cfg = EstimatorConfig(resize_mode="pad", mode="single", neighbourhood_spread_px=None)
+    net = TwoViewNet(10.0, 10.8, width=320)
+    out = TemporalStereoEstimator(cfg, model=net)(_frame(200, 300))
+    assert net.sizes == [(224, 320), (128, 160)]
+    assert np.allclose(out.confidence[5:-5, 15:-5], 1 / (1 + 1.6 ** 2), atol=1e-4)
 
 
 def test_neighbourhood_spread_lowers_the_confidence_at_a_step():
@@ -142,6 +158,8 @@ def test_config_errors():
         EstimatorConfig(mode="video")
     with pytest.raises(ConfigError, match="network_size"):
         EstimatorConfig(network_size=(100, 200))
+    with pytest.raises(ConfigError, match="lr_scale"):
+        EstimatorConfig(lr_scale=1.5)
     with pytest.raises(ConfigError, match="lr_spread_px"):
         EstimatorConfig(lr_spread_px=0.0)
     with pytest.raises(ConfigError, match="neighbourhood_spread_px"):
