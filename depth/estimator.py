@@ -384,11 +384,6 @@ def _top2_confidence(state, shape: tuple[int, int], scale: float,
     return conf[0, 0].cpu().numpy().astype(np.float32)
 
 
-def lr_consistent(disp_left: np.ndarray, disp_right: np.ndarray, threshold: float) -> np.ndarray:
-    """|d_L(x) - d_R(x - d_L(x))| <= threshold (d_R sampled linearly along the row)."""
-    return lr_disagreement(disp_left, disp_right) <= threshold
-
-
 def lr_disagreement(disp_left: np.ndarray, disp_right: np.ndarray) -> np.ndarray:
     """|d_L(x) - d_R(x - d_L(x))| per left pixel (d_R sampled linearly along the row; inf
     where x - d_L(x) falls outside the right image), float32."""

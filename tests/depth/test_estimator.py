@@ -9,7 +9,7 @@ import pytest
 import torch
 from tsmap.core.errors import ConfigError
 from tsmap.core.types import StereoCalib, StereoFrame
-from tsmap.depth.estimator import EstimatorConfig, TemporalStereoEstimator, lr_consistent
+from tsmap.depth.estimator import EstimatorConfig, TemporalStereoEstimator, lr_disagreement
 from tsmap.depth.model import TemporalStereo
 from tsmap.depth.types import StereoOutput, StereoState, TemporalStereoConfig
 
@@ -171,10 +171,10 @@ def test_config_errors():
 def test_lr_consistency():
     dl = np.full((4, 20), 3.0, dtype=np.float32)
     dr = np.full((4, 20), 3.0, dtype=np.float32)
-    ok = lr_consistent(dl, dr, 1.0)
+    ok = lr_disagreement(dl, dr) <= 1.0
     assert ok[:, 4:].all() and not ok[:, :3].any()  # x - 3 falls outside for x < 3
     dr[:, 10] = 9.0
-    ok = lr_consistent(dl, dr, 1.0)
+    ok = lr_disagreement(dl, dr) <= 1.0
     assert not ok[:, 13].any() and ok[:, 15].all()
 
 
