@@ -10,14 +10,15 @@ with gradients, and one optimiser step is taken on a loss that needs no ground t
   not occluded, a pixel being occluded when a pixel to its right with a larger disparity
   lands at or left of its match;
 * edge-aware smoothness of the mean-normalised disparity (gradients damped by the image's);
-* optionally, SGBM's confident disparities (left-right checked, confidence at least
+* SGBM's confident disparities (left-right checked, confidence at least
   ``proxy_confidence``) as sparse proxy labels (smooth L1), as Tonioni et al. (ICCV 2017)
-  use classical stereo.
+  use classical stereo (``proxy``, on by default: without them the photometric optimum
+  pulls trained weights away from what supervised training found).
 
 The frame's disparity is the one computed before the step, so the map is never fed by
-weights that saw the frame's own loss. ``train`` picks what is updated: the whole network,
-or only the cost aggregation (the trunk then needs no backward pass, as MADNet trains one
-module at a time to keep the cost down).
+weights that saw the frame's own loss. ``train`` picks what is updated: only the cost
+aggregation (the default: the trunk then needs no backward pass, as MADNet trains one module
+at a time to keep the cost down), or the whole network.
 
 Guard against collapse: the photometric loss is averaged over windows of ``guard_window``
 adapted frames; the weights at the end of each window that did not rise more than
@@ -50,16 +51,23 @@ class AdaptConfig:
     """Adapt the network online (``tsmap run --adapt``)."""
     every: int = 6
     """Take a step on every ``every``-th frame (1 = every frame)."""
-    lr: float = 1e-3
-    """Adam learning rate."""
-    train: str = "all"
-    """What is updated: 'all' or 'aggregation' (the cost-volume stages; no trunk backward)."""
+    lr: float = 3e-4
+    """Adam learning rate (KITTI 0009, aggregation with proxy labels: 1e-3 gave D1 18.9 %,
+    3e-4 18.2 %)."""
+    train: str = "aggregation"
+    """What is updated: 'all' or 'aggregation' (the cost-volume stages; no trunk backward).
+    On KITTI 0009 with proxy labels, aggregation at 3e-4 reached D1 18.2 % at +60 % time a
+    frame; the whole network at 1e-4 18.3 % at +98 %."""
     ssim_alpha: float = 0.85
     """Weight of the SSIM term against the L1 term of the photometric loss."""
     smoothness: float = 0.05
     """Weight of the edge-aware smoothness of the mean-normalised disparity."""
-    proxy: float = 0.0
-    """Weight of SGBM's confident disparities as proxy labels (0: photometric only)."""
+    proxy: float = 1.0
+    """Weight of SGBM's confident disparities as proxy labels (0: photometric only). With
+    trained weights the photometric loss alone moves them away from what supervised training
+    found (KITTI 0009: D1 20.5 -> 23.6 %); SGBM's confident pixels are sub-pixel precise
+    where the network is not (D1 6.9 against 16 % on SGBM's pixels), and with them as labels
+    adaptation helps (20.5 -> 18.2 %; weight 3 gave the same)."""
     proxy_confidence: float = 0.5
     """SGBM confidence a pixel needs to be a proxy label."""
     levels: int = 1

@@ -111,7 +111,8 @@ def _estimator(model, cfg: AdaptConfig):
 def test_steps_lower_the_photometric_loss_of_the_pair(make_pair):
     left, right, _ = make_pair(96, 192, disparities=(4.0, 10.0))
     # The bundled weights (a random network has no gradient worth following yet).
-    adapter = OnlineAdapter(load_checkpoint(BUNDLED_WEIGHTS), AdaptConfig(warmup=0), "cpu",
+    adapter = OnlineAdapter(load_checkpoint(BUNDLED_WEIGHTS),
+                            AdaptConfig(warmup=0, train="all", lr=1e-3, proxy=0.0), "cpu",
                             "fp32")
     frame = _frame(left, right)
     losses = []
@@ -123,6 +124,44 @@ def test_steps_lower_the_photometric_loss_of_the_pair(make_pair):
     # -> 0.037 after 6 steps; fitting one pair keeps lowering it.
     assert max(losses[-3:]) < 0.7 * losses[0], losses
 
+
+
+def test_proxy_labels_pull_the_aggregation_towards_them_and_leave_the_trunk(make_pair):
+    from tsmap.core.types import DepthFrame
+
+    left, right, gt = make_pair(96, 192, disparities=(4.0, 10.0))
+    frame = _frame(left, right)
+    g = gt[0, 0].numpy()
+    labelled = np.zeros_like(g, dtype=bool)
+    labelled[:, 40:] = True  # labels on part of the image, as SGBM leaves holes
+    calls = []
+
+    def sgbm(f):  # a stand-in for SGBM: the exact disparity where it answers
+        calls.append(f.index)
+        return DepthFrame(disparity=np.where(labelled, g, 0).astype(np.float32),
+                          depth_m=np.zeros_like(g), valid=labelled,
+                          confidence=np.ones_like(g))
+
+    model = load_checkpoint(BUNDLED_WEIGHTS)
+    trunk = {k: v.clone() for k, v in model.backbone.state_dict().items()}
+    adapter = OnlineAdapter(model, AdaptConfig(warmup=0), "cpu", "fp32", sgbm=sgbm)
+    assert adapter.config.train == "aggregation" and adapter.config.proxy > 0
+
+    def epe():
+        with torch.no_grad():
+            d = adapter.model(left, right).disparity[0, 0].numpy()
+        return float(np.abs(d - g)[labelled].mean())
+
+    before, proxies = epe(), []
+    for _ in range(8):
+        with torch.enable_grad():
+            out = adapter.model(left, right, intermediate=True)
+        proxies.append(adapter.step(out, left, right, frame).loss["proxy"])
+    assert len(calls) == 8
+    assert epe() < 0.8 * before, (before, epe())
+    assert proxies[-1] < 0.8 * proxies[0], proxies
+    for k, v in adapter.model.backbone.state_dict().items():
+        assert torch.equal(v, trunk[k]), k  # aggregation only: the trunk is as loaded
 
 def test_the_frame_is_answered_before_its_step_and_weights_change_after(make_pair):
     left, right, _ = make_pair(96, 192, disparities=(4.0, 10.0))
