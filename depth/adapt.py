@@ -364,19 +364,20 @@ class OnlineAdapter:
         from .precision import autocast
 
         t0 = time.perf_counter()
+        proxy = self._proxy(frame, tuple(left.shape[-2:]))  # one pair: SGBM once
         for _ in range(self.config.warmup):
             with torch.enable_grad():
                 with autocast(self.device, self.precision):
                     out = self.model(left, right, intermediate=True)
-                self._update(out, left, right, frame)
+                self._update(out, left, right, proxy)
         self._refresh()
         self.warmed_up = True
         return (time.perf_counter() - t0) * 1e3
 
-    def _update(self, out, left, right, frame) -> dict:
+    def _update(self, out, left, right, proxy) -> dict:
+        """One optimiser step; ``proxy``: the labels of ``_proxy`` (or None)."""
         import torch
 
-        proxy = self._proxy(frame, tuple(left.shape[-2:]))
         disps = [d.float() for d in out.disparities[:self.config.levels]]
         total, parts = self_supervised_loss(disps, left, right, self.config, proxy,
                                             None if proxy is None else proxy > 0)
@@ -398,7 +399,7 @@ class OnlineAdapter:
         through ``model`` with gradients and intermediate outputs (``left``/``right``: the
         network inputs, 1x3xHxW in 0..1). The state in ``out`` is cut from the graph."""
         t0 = time.perf_counter()
-        parts = self._update(out, left, right, frame)
+        parts = self._update(out, left, right, self._proxy(frame, tuple(left.shape[-2:])))
         rec = AdaptRecord(index=int(frame.index), loss=parts, ms=0.0)
         self.records.append(rec)
         self._guard(rec)
