@@ -4,7 +4,8 @@
    that of the network's precision when it is not fp32.
 2. The pipeline's per-stage timings (load, pose, depth, fusion, viewer, write) over a short
    synthetic street run at the requested size, with the viewer in save mode.
-3. TemporalStereo (the chosen config, random weights, in its inference form at
+3. TemporalStereo (the chosen config, random weights with BatchNorm statistics calibrated on
+   the benchmark pair, in its inference form at
    ``--precision``, and fp32 beside a bf16 network): parameters and MACs per part, CPU time
    of single-pair and temporal forwards measured side by side, achieved GFLOP/s against the
    matmul ceiling of the same dtype.
@@ -74,7 +75,7 @@ def _network_report(name: str, size: tuple[int, int], precisions: list[str],
     import torch
     from tsmap.depth.model import TemporalStereo
     from tsmap.depth.precision import autocast, prepare_for_inference
-    from tsmap.depth.profile import count_macs, matmul_gflops
+    from tsmap.depth.profile import calibrate_batchnorm, count_macs, matmul_gflops
     from tsmap.depth.types import TemporalStereoConfig
 
     h = int(np.ceil(size[0] / 32) * 32)
@@ -82,6 +83,7 @@ def _network_report(name: str, size: tuple[int, int], precisions: list[str],
     model = TemporalStereo(TemporalStereoConfig.named(name)).eval()
     left = torch.rand(1, 3, h, w)
     right = torch.rand(1, 3, h, w)
+    calibrate_batchnorm(model, left, right)  # a trained network's activation scale
     K = torch.tensor([[[0.58 * w, 0, w / 2], [0, 0.58 * w, h / 2], [0, 0, 1]]],
                      dtype=torch.float64)
     base = torch.tensor([0.54], dtype=torch.float64)
@@ -154,7 +156,7 @@ def run_bench(size: str = "375x1242", frames: int = 10, depth: str = "sgbm",
     if network != "none":
         precisions = [resolved] + (["fp32"] if resolved != "fp32" else [])
         net = _network_report(network, hw, precisions)
-        lines += ["", f"TemporalStereo '{net['config']}' at {net['input']} (random weights):"]
+        lines += ["", f"TemporalStereo '{net['config']}' at {net['input']} (random weights, BatchNorm calibrated):"]
         p = net["params"]
         lines.append("  parameters: " + ", ".join(f"{k} {v / 1e6:.2f} M" for k, v in p.items()))
         m = net["macs"]

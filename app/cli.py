@@ -322,8 +322,10 @@ def main(argv: list[str] | None = None) -> int:
     other internal error's traceback goes to a crash log in the temporary folder.
     """
     from tsmap.core import TsmapError
+    from tsmap.core.allocator import tune_allocator
 
     _state["debug"] = False
+    tune_allocator()  # before the first large tensor; TSMAP_ALLOCATOR=system opts out
     try:
         # Without standalone mode click returns an Exit's code instead of raising it.
         result = app(args=argv, standalone_mode=False)

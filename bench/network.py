@@ -3,12 +3,13 @@ agreement of bf16 with fp32 on trained weights and real frames.
 
     .venv/bin/python bench/network.py [--config full] [--height 384] [--width 1248]
         [--runs 3] [--threads 2] [--precision fp32,bf16] [--baseline] [--compile]
-        [--json out.json]
+        [--allocator tuned|system|ab] [--json out.json]
     .venv/bin/python bench/network.py --agreement [--weights depth/weights/default.pt]
         [--drive ../shared/data/kitti_raw/2011_09_26/2011_09_26_drive_0009_sync]
         [--frames 51] [--threads 2] [--json out.json]
 
-Timing (random weights, the speed does not depend on them):
+Timing (random weights, BatchNorm statistics calibrated on the benchmark pair so the
+activations have a trained network's scale; ``--raw-init`` keeps them as initialised):
 * Parameters per part, against the reference (25.83 M: trunk 21.66, FPN 3.13, coarse 0.63,
   fine 0.22, precise 0.19 of which the RGB UNet 0.15).
 * MACs from our own counter: forward hooks on Conv2d/Conv3d/ConvTranspose2d/3d/Linear plus a
@@ -24,6 +25,8 @@ Timing (random weights, the speed does not depend on them):
   after the timings, best of both). The load average is printed: the absolute numbers are
   this machine's at that load; the ratios are the robust part. ``--compile`` adds each
   precision with a torch.compile'd backbone (its warm-up, compilation included, is printed).
+  ``--allocator ab`` times every variant under glibc's starting allocator settings and under
+  tsmap's (core/allocator.py), switched before each timed pair of forwards, interleaved.
 
 Agreement (``--agreement``, trained weights, real frames): the drive's frames through
 TemporalStereoEstimator at fp32 as loaded (BatchNorm unfolded), fp32 prepared (folded) and
@@ -47,9 +50,10 @@ from pathlib import Path
 import numpy as np
 import torch
 from torch import nn
+from tsmap.core.allocator import set_allocator, tune_allocator
 from tsmap.depth.model import TemporalStereo
 from tsmap.depth.precision import autocast, compile_backbone, prepare_for_inference
-from tsmap.depth.profile import count_macs, matmul_gflops, synchronize
+from tsmap.depth.profile import calibrate_batchnorm, count_macs, matmul_gflops, synchronize
 from tsmap.depth.types import TemporalStereoConfig
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -86,8 +90,10 @@ def timing(args, report: dict) -> None:
                       [0, 0, 1]], device=dev)
     T = torch.eye(4, device=dev)
     T[2, 3] = -0.8
+    if not args.raw_init:
+        calibrate_batchnorm(model, left, right)
     report.update(config=args.config, size=[H, W], device=str(dev),
-                  threads=torch.get_num_threads())
+                  threads=torch.get_num_threads(), batchnorm_calibrated=not args.raw_init)
 
     counts = model.parameter_counts()
     report["params_M"] = {k: round(v / 1e6, 3) for k, v in counts.items()}
@@ -124,6 +130,11 @@ def timing(args, report: dict) -> None:
             net = prepare_for_inference(copy.deepcopy(model), p)
             compile_backbone(net)
             variants[p + " compiled"] = (net, p)
+    alloc: dict[str, str | None] = {k: None for k in variants}
+    if args.allocator == "ab":  # the same model under both allocator settings
+        variants = {f"{k} {mode} malloc": v for k, v in variants.items()
+                    for mode in ("system", "tuned")}
+        alloc = {k: k.split()[-2] for k in variants}
     dtypes = {p: {"fp32": torch.float32, "bf16": torch.bfloat16,
                   "fp16": torch.float16}[p] for _, p in variants.values()}
     ceiling = {p: [matmul_gflops(dev, dtype=dt)] for p, dt in dtypes.items()}
@@ -153,6 +164,9 @@ def timing(args, report: dict) -> None:
     temporal = {k: [] for k in variants}
     for _ in range(args.runs):  # interleaved, so drift in machine load hits all alike
         for name, (m, prec) in variants.items():
+            if alloc[name]:
+                set_allocator(alloc[name])
+                run(m, prec, None)  # untimed: the heap settles under the new setting
             ts, _ = run(m, prec, None)
             tt, states[name] = run(m, prec, states[name])
             single[name].append(ts)
@@ -176,7 +190,7 @@ def timing(args, report: dict) -> None:
                           achieved_gflops_temporal=round(2 * tmacs["total"] / mt / 1e9, 1),
                           matmul_2048_gflops=round(ceil, 1),
                           pct_of_ceiling=round(100 * g / ceil, 1))
-        print(f"  {name:15s} single {ms * 1e3:7.0f} ms, temporal {mt * 1e3:7.0f} ms "
+        print(f"  {name:28s} single {ms * 1e3:7.0f} ms, temporal {mt * 1e3:7.0f} ms "
               f"({rows[name]['temporal_overhead_pct']:+.1f} %); {g:6.1f} GFLOP/s = "
               f"{rows[name]['pct_of_ceiling']:.0f} % of the {prec} matmul ceiling "
               f"({ceil:.0f} GFLOP/s)")
@@ -302,9 +316,18 @@ def main() -> None:
     ap.add_argument("--weights", type=Path, default=DEFAULT_WEIGHTS)
     ap.add_argument("--drive", type=Path, default=DEFAULT_DRIVE)
     ap.add_argument("--frames", type=int, default=0, help="frames of the drive (0: all)")
+    ap.add_argument("--raw-init", action="store_true",
+                    help="time the random network with its BatchNorm statistics as "
+                         "initialised (default: calibrated on the benchmark pair)")
+    ap.add_argument("--allocator", choices=("tuned", "system", "ab"), default="tuned",
+                    help="tuned: tsmap's allocator settings (core/allocator.py, what tsmap "
+                         "commands use); system: glibc's as they are; ab: every variant "
+                         "timed under both, interleaved")
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
+    if args.allocator == "tuned":
+        tune_allocator()
     report: dict = {}
     if args.agreement:
         agreement(args, report)
