@@ -26,7 +26,8 @@ __all__ = [
     "Conv2dNA", "Conv3dNA", "ConvTranspose2dNA", "ConvTranspose3dNA", "Factorised3d",
     "Float32Conv2d", "Float32Conv3dNA", "Float32ConvTranspose2d", "box_pool3d",
     "FactorisedTranspose3d", "Hourglass3d", "StatisticalFusion", "PredictionHeads",
-    "ConvexUpsample", "difference_cost", "concat_cost", "groupwise_cost", "multi_level_cost",
+    "ConvexUpsample", "difference_cost", "concat_cost", "concat_cost_conv", "groupwise_cost",
+    "multi_level_cost",
     "warp_right", "topk_disparity",
 ]
 
@@ -523,6 +524,50 @@ def concat_cost(left: torch.Tensor, right: torch.Tensor, candidates: torch.Tenso
     lt = left.permute(0, 2, 3, 1).unsqueeze(1)
     terms = _level_terms(lt, rt, (lt - rt).pow(2), levels, group) if levels else []
     return _ncdhw(torch.cat([lt.expand_as(rt), rt, *terms], dim=-1))
+
+
+def concat_cost_conv(conv: Conv3dNA, left: torch.Tensor, right: torch.Tensor,
+                     candidates: torch.Tensor, levels: int = 3,
+                     group: int = 8) -> torch.Tensor:
+    """``conv(concat_cost(left, right, candidates, levels, group))`` without building the
+    concatenated volume, for ``conv`` the (1, k, k) planar Conv3dNA that reads it.
+
+    Over every candidate plane a convolution of the channel concatenation [fL, fR(x - d),
+    terms] is the sum of each part convolved with its slice of the weights, and the fL part
+    is the same on every plane: it is convolved once and broadcast over the candidates.
+    That skips writing and reading the 2C + levels C / group channel volume (at H/4 of the
+    full config 5 x 96 x 312 x 304 values) and 4/5 of the fL convolution. Falls back to the
+    direct form for any other convolution.
+    """
+    c = left.shape[1]
+    planar = (_planar(conv.kernel_size) == "hw" and conv.stride[0] == 1
+              and conv.padding[0] == 0 and conv.groups == 1 and conv.padding_mode == "zeros")
+    if not planar:
+        return conv(concat_cost(left, right, candidates, levels, group))
+    rt = _warp_rows(right, candidates)
+    lt = left.permute(0, 2, 3, 1).unsqueeze(1)
+    parts = [rt, *(_level_terms(lt, rt, (lt - rt).pow(2), levels, group) if levels else [])]
+    b, d, h, w = rt.shape[:4]
+    weight = conv.weight[:, :, 0]
+    args = (conv.stride[1:], conv.padding[1:], conv.dilation[1:])
+    y = None
+    start = c
+    for part in parts:  # B x D x H x W x n rows: (B D) x n x H x W channels-last planes
+        n = part.shape[-1]
+        planes = part.reshape(b * d, h, w, n).permute(0, 3, 1, 2)
+        term = F.conv2d(planes, weight[:, start:start + n], conv.bias if y is None else None,
+                        *args)
+        # The partial sums in float32 (a single convolution accumulates in float32 too).
+        y = at_least_fp32(term).clone() if y is None else y.add_(term)
+        start += n
+    shared = F.conv2d(left, weight[:, :c], None, *args)
+    y = y.unflatten(0, (b, d)).add_(shared.unsqueeze(1)).flatten(0, 1).to(term.dtype)
+    x = _from_hw(y, b)
+    if conv.norm is not None:
+        x = conv.norm(x)
+    if conv.act is not None:
+        x = conv.act(x)
+    return x
 
 
 def topk_disparity(score: torch.Tensor, candidates: torch.Tensor, offset: torch.Tensor,

@@ -18,7 +18,7 @@ from .blocks import (
     Hourglass3d,
     PredictionHeads,
     StatisticalFusion,
-    concat_cost,
+    concat_cost_conv,
     difference_cost,
     topk_disparity,
 )
@@ -160,7 +160,9 @@ class FineStage(_MatchingStage):
             lm = [F.interpolate(m.float() * w / m.shape[-1], size=(h, w), mode="bilinear",
                                 align_corners=True) for m in local_map]
             cand = torch.cat([*lm, cand], dim=1)
-        vol = self.init3d(concat_cost(left, right, cand, self.levels, self.group))
+        first = self.init3d[0].conv
+        vol = first[1](concat_cost_conv(first[0], left, right, cand, self.levels, self.group))
+        vol = self.init3d[1:](vol)
         pv, pc = self._past_volume(past_cand, past_score, cand[:, :1])
         vol, cand = _append_sorted(vol, cand, pv, pc)
         if self.fuse is not None:
@@ -228,7 +230,9 @@ class PreciseStage(nn.Module):
         left = torch.cat([left, spx4l], dim=1)
         right = torch.cat([right, spx4r], dim=1)
         cand = self.candidates(disp_up)
-        vol = self.init3d(concat_cost(left, right, cand, self.levels, self.group))
+        first = self.init3d[0].conv
+        vol = first[1](concat_cost_conv(first[0], left, right, cand, self.levels, self.group))
+        vol = self.init3d[1:](vol)
         score, off = self.pred_heads(vol)
         disp, top_vals, top_score = topk_disparity(score, cand, off, self.topk)
         full = self.refinement.decode(disp, left, spx2l)

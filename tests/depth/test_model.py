@@ -10,6 +10,9 @@ import pytest
 import torch
 import torch.nn.functional as F
 from tsmap.depth.blocks import (
+    Conv3dNA,
+    concat_cost,
+    concat_cost_conv,
     convex_combine,
     difference_cost,
     multi_level_cost,
@@ -148,6 +151,28 @@ def test_warp_right_integer_candidates_equal_shift():
     ref = 0.5 * (right[..., 1:11] + right[..., 0:10])
     assert torch.allclose(w[..., 2:12], ref[..., 0:10], atol=1e-5)
 
+
+
+@pytest.mark.parametrize("levels,bias", [(3, True), (0, False), (2, True)])
+def test_concat_cost_conv_equals_the_conv_of_the_concatenated_volume(levels, bias):
+    torch.manual_seed(5)
+    c, group = 16, 8
+    left, right = torch.randn(2, c, 6, 20), torch.randn(2, c, 6, 20)
+    cand = 3.0 * torch.rand(2, 4, 6, 20) + torch.arange(4.0).view(1, 4, 1, 1)
+    cin = 2 * c + levels * c // group
+    conv = Conv3dNA(cin, 7, (1, 3, 3), 1, (0, 1, 1), bias=bias).eval()
+    with torch.no_grad():
+        conv.norm.running_mean.uniform_(-1, 1)
+        conv.norm.running_var.uniform_(0.5, 2)
+        direct = conv(concat_cost(left, right, cand, levels, group))
+        split = concat_cost_conv(conv, left, right, cand, levels, group)
+    assert split.shape == direct.shape == (2, 7, 4, 6, 20)
+    torch.testing.assert_close(split, direct, atol=1e-5, rtol=1e-5)
+    # The (k, 1, 1) convolution has no planes to split: the direct form.
+    dconv = Conv3dNA(cin, 5, (3, 1, 1), 1, (1, 0, 0)).eval()
+    with torch.no_grad():
+        torch.testing.assert_close(concat_cost_conv(dconv, left, right, cand, levels, group),
+                                   dconv(concat_cost(left, right, cand, levels, group)))
 
 def test_gaussian_candidates():
     offs = truncated_normal_offsets(5, 1.0, 4.0)
