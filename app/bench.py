@@ -156,7 +156,8 @@ def run_bench(size: str = "375x1242", frames: int = 10, depth: str = "sgbm",
     if network != "none":
         precisions = [resolved] + (["fp32"] if resolved != "fp32" else [])
         net = _network_report(network, hw, precisions)
-        lines += ["", f"TemporalStereo '{net['config']}' at {net['input']} (random weights, BatchNorm calibrated):"]
+        lines += ["", f"TemporalStereo '{net['config']}' at {net['input']} "
+                      "(random weights, BatchNorm calibrated):"]
         p = net["params"]
         lines.append("  parameters: " + ", ".join(f"{k} {v / 1e6:.2f} M" for k, v in p.items()))
         m = net["macs"]
