@@ -6,9 +6,9 @@ Usage: python bench/network_confidence.py [--drive DRIVE] [--weights W] [--only 
 The bundled TemporalStereo runs once over the drive in temporal mode with StereoVO's poses
 (as ``tsmap run --depth temporalstereo`` does), and once more per frame on the mirrored,
 swapped pair (the right view's disparity, at half and at full network size); all are
-cached. Each row then fuses the same disparities, shifted by VO's running estimate of the pair's disparity offset, with the
-default fusion and a different per-pixel confidence, and prints precision / recall /
-F-score at 0.2 m and the median error against the Velodyne (tsmap's map_lidar
+cached. Each row then fuses the same disparities, shifted by VO's running estimate of the
+pair's disparity offset, with the default fusion and a different per-pixel confidence, and
+prints precision / recall / F-score at 0.2 m and the median error against the Velodyne (tsmap's map_lidar
 definitions, README "Map accuracy"):
 
   top2            the final stage's top-2 split alone (the previous default)
