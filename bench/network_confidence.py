@@ -8,8 +8,8 @@ The bundled TemporalStereo runs once over the drive in temporal mode with Stereo
 swapped pair (the right view's disparity, at half and at full network size); all are
 cached. Each row then fuses the same disparities, shifted by VO's running estimate of the
 pair's disparity offset, with the default fusion and a different per-pixel confidence, and
-prints precision / recall / F-score at 0.2 m and the median error against the Velodyne (tsmap's map_lidar
-definitions, README "Map accuracy"):
+prints precision / recall / F-score at 0.2 m and the median error against the Velodyne
+(tsmap's map_lidar definitions, README "Map accuracy"):
 
   top2            the final stage's top-2 split alone (the previous default)
   spread          x the 5 x 5 neighbourhood spread term, 0.5 px
