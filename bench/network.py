@@ -3,7 +3,7 @@ agreement of bf16 with fp32 on trained weights and real frames.
 
     .venv/bin/python bench/network.py [--config full] [--height 384] [--width 1248]
         [--runs 3] [--threads 2] [--precision fp32,bf16] [--baseline] [--compile]
-        [--allocator tuned|system|ab] [--json out.json]
+        [--allocator tuned|system] [--json out.json]
     .venv/bin/python bench/network.py --agreement [--weights depth/weights/default.pt]
         [--drive ../shared/data/kitti_raw/2011_09_26/2011_09_26_drive_0009_sync]
         [--frames 51] [--threads 2] [--json out.json]
@@ -25,8 +25,8 @@ activations have a trained network's scale; ``--raw-init`` keeps them as initial
   after the timings, best of both). The load average is printed: the absolute numbers are
   this machine's at that load; the ratios are the robust part. ``--compile`` adds each
   precision with a torch.compile'd backbone (its warm-up, compilation included, is printed).
-  ``--allocator ab`` times every variant under glibc's starting allocator settings and under
-  tsmap's (core/allocator.py), switched before each timed pair of forwards, interleaved.
+  ``--allocator system`` leaves glibc's allocator as it is (tsmap's commands tune it,
+  core/allocator.py); bench/allocator.py compares the two.
 
 Agreement (``--agreement``, trained weights, real frames): the drive's frames through
 TemporalStereoEstimator at fp32 as loaded (BatchNorm unfolded), fp32 prepared (folded) and
@@ -50,7 +50,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from torch import nn
-from tsmap.core.allocator import set_allocator, tune_allocator
+from tsmap.core.allocator import tune_allocator
 from tsmap.depth.model import TemporalStereo
 from tsmap.depth.precision import autocast, compile_backbone, prepare_for_inference
 from tsmap.depth.profile import calibrate_batchnorm, count_macs, matmul_gflops, synchronize
@@ -130,11 +130,6 @@ def timing(args, report: dict) -> None:
             net = prepare_for_inference(copy.deepcopy(model), p)
             compile_backbone(net)
             variants[p + " compiled"] = (net, p)
-    alloc: dict[str, str | None] = {k: None for k in variants}
-    if args.allocator == "ab":  # the same model under both allocator settings
-        variants = {f"{k} {mode} malloc": v for k, v in variants.items()
-                    for mode in ("system", "tuned")}
-        alloc = {k: k.split()[-2] for k in variants}
     dtypes = {p: {"fp32": torch.float32, "bf16": torch.bfloat16,
                   "fp16": torch.float16}[p] for _, p in variants.values()}
     ceiling = {p: [matmul_gflops(dev, dtype=dt)] for p, dt in dtypes.items()}
@@ -164,9 +159,6 @@ def timing(args, report: dict) -> None:
     temporal = {k: [] for k in variants}
     for _ in range(args.runs):  # interleaved, so drift in machine load hits all alike
         for name, (m, prec) in variants.items():
-            if alloc[name]:
-                set_allocator(alloc[name])
-                run(m, prec, None)  # untimed: the heap settles under the new setting
             ts, _ = run(m, prec, None)
             tt, states[name] = run(m, prec, states[name])
             single[name].append(ts)
@@ -190,7 +182,7 @@ def timing(args, report: dict) -> None:
                           achieved_gflops_temporal=round(2 * tmacs["total"] / mt / 1e9, 1),
                           matmul_2048_gflops=round(ceil, 1),
                           pct_of_ceiling=round(100 * g / ceil, 1))
-        print(f"  {name:28s} single {ms * 1e3:7.0f} ms, temporal {mt * 1e3:7.0f} ms "
+        print(f"  {name:15s} single {ms * 1e3:7.0f} ms, temporal {mt * 1e3:7.0f} ms "
               f"({rows[name]['temporal_overhead_pct']:+.1f} %); {g:6.1f} GFLOP/s = "
               f"{rows[name]['pct_of_ceiling']:.0f} % of the {prec} matmul ceiling "
               f"({ceil:.0f} GFLOP/s)")
@@ -319,10 +311,9 @@ def main() -> None:
     ap.add_argument("--raw-init", action="store_true",
                     help="time the random network with its BatchNorm statistics as "
                          "initialised (default: calibrated on the benchmark pair)")
-    ap.add_argument("--allocator", choices=("tuned", "system", "ab"), default="tuned",
+    ap.add_argument("--allocator", choices=("tuned", "system"), default="tuned",
                     help="tuned: tsmap's allocator settings (core/allocator.py, what tsmap "
-                         "commands use); system: glibc's as they are; ab: every variant "
-                         "timed under both, interleaved")
+                         "commands use); system: glibc's as they are")
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)

@@ -4,10 +4,10 @@ A TemporalStereo forward allocates and frees hundreds of tensors of 1-100 MB a f
 serves every request above its mmap threshold (128 KiB at start, raised only when a mapped
 block is freed) with a fresh mapping and returns it to the system when freed, and it trims
 the heap's free top beyond 128 KiB: each frame then touches its whole working set anew, one
-page fault per 4 KiB page. Keeping freed memory for reuse removes those faults. Measured on
-this project's 2-thread CPU machine, the forward at 384x1248, the two settings interleaved
-in one process: full config bf16 0.96 -> 0.79 s, fp32 1.94 -> 1.58 s; small config bf16
-0.41 -> 0.27 s (bench/network.py --allocator ab).
+page fault per 4 KiB page. Keeping freed memory for reuse removes most of those faults.
+Measured on this project's 2-core CPU machine (bench/allocator.py: fresh processes in
+alternation, 4 rounds, single-pair forward at 384x1248, 2 threads): full config bf16
+0.697 -> 0.611 s, fp32 1.279 -> 1.164 s; small config bf16 0.316 -> 0.269 s.
 
 The cost: the process keeps its peak heap instead of handing freed memory back at once.
 ``TSMAP_ALLOCATOR=system`` in the environment leaves glibc's settings alone.
@@ -50,8 +50,9 @@ def _mallopt():
 
 def set_allocator(mode: str) -> bool:
     """``'tuned'``: keep freed memory for reuse (see the module docstring); ``'system'``:
-    glibc's starting values, fixed (its threshold then no longer adapts: for side-by-side
-    measurements). Returns whether the C library took them (False off glibc)."""
+    glibc's starting values, fixed (not glibc's own behaviour, whose threshold adapts: that
+    only a process that never set them has). Returns whether the C library took them
+    (False off glibc)."""
     if mode not in ("tuned", "system"):
         raise ValueError(f"allocator mode {mode!r}: expected 'tuned' or 'system'")
     fn = _mallopt()
