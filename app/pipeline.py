@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 from tsmap.core import FrameError, OutputError, PoseEstimate, TsmapError, ViewerError
+from tsmap.core.allocator import allocator_mode
 from tsmap.core.geometry import (
     invert,
     path_length,
@@ -176,6 +177,7 @@ class MappingRun:
         est_cfg = getattr(self.estimator, "config", None)
         manifest.weights = str(getattr(est_cfg, "weights", None) or "")
         manifest.precision = str(getattr(self.estimator, "precision", "") or "")
+        manifest.allocator = allocator_mode()
         self.adapter = getattr(self.estimator, "adapter", None)
         self.reference = None
         self._reference_decided = self.adapter is None or not cfg.depth.adapt.compare

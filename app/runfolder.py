@@ -52,6 +52,9 @@ class RunManifest:
     precision: str = ""
     """The network's precision (fp32 / bf16, ``--precision auto`` resolved; empty for SGBM
     and ground truth)."""
+    allocator: str = ""
+    """The process's memory allocator settings: 'tuned' (tsmap's, core/allocator.py) or
+    'system' (``TSMAP_ALLOCATOR=system``, or a C library without mallopt)."""
 
     def save(self, run_dir: Path) -> None:
         write_json(Path(run_dir) / MANIFEST, self.__dict__)

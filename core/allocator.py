@@ -31,6 +31,8 @@ TRIM_THRESHOLD_BYTES = 1 << 30
 TOP_PAD_BYTES = 64 << 20
 """Extra heap grown at once when the heap must grow."""
 
+_mode = "system"  # what this process's allocator runs with, as far as tsmap set it
+
 _SYSTEM = {_M_MMAP_THRESHOLD: 128 << 10, _M_TRIM_THRESHOLD: 128 << 10, _M_TOP_PAD: 128 << 10}
 _TUNED = {_M_MMAP_THRESHOLD: MMAP_THRESHOLD_BYTES, _M_TRIM_THRESHOLD: TRIM_THRESHOLD_BYTES,
           _M_TOP_PAD: TOP_PAD_BYTES}
@@ -58,8 +60,18 @@ def set_allocator(mode: str) -> bool:
     fn = _mallopt()
     if fn is None:
         return False
+    global _mode
     values = _TUNED if mode == "tuned" else _SYSTEM
-    return all(fn(param, value) == 1 for param, value in values.items())
+    ok = all(fn(param, value) == 1 for param, value in values.items())
+    if ok:
+        _mode = mode
+    return ok
+
+
+def allocator_mode() -> str:
+    """``'tuned'`` once :func:`set_allocator` set tsmap's settings in this process, else
+    ``'system'`` (recorded in run.json, since the network's time depends on it)."""
+    return _mode
 
 
 def tune_allocator() -> bool:

@@ -146,6 +146,10 @@ def test_bundled_weights_load_and_auto_stays_sgbm(tmp_path):
     from tsmap.depth.precision import resolve_precision
 
     assert manifest["precision"] == resolve_precision("auto", "cpu")  # auto, resolved
+    from tsmap.core.allocator import _mallopt
+
+    # Every command sets tsmap's allocator first (core/allocator.py) where glibc takes it.
+    assert manifest["allocator"] == ("tuned" if _mallopt() is not None else "system")
     code = main(["run", "synthetic", "--depth", "temporalstereo", "--frames", "2",
                  "--precision", "fp32", "--out", str(tmp_path / "o2"), "--viewer", "none"])
     assert code == 0

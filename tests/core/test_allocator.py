@@ -12,7 +12,9 @@ from tsmap.core import allocator
                     reason="mallopt is glibc's")
 def test_glibc_takes_both_settings_and_the_env_opt_out_leaves_them(monkeypatch):
     assert allocator.set_allocator("system") is True
+    assert allocator.allocator_mode() == "system"
     assert allocator.set_allocator("tuned") is True
+    assert allocator.allocator_mode() == "tuned"
     monkeypatch.setenv("TSMAP_ALLOCATOR", "system")
     calls = []
     monkeypatch.setattr(allocator, "set_allocator", lambda mode: calls.append(mode) or True)
