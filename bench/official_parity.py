@@ -10,13 +10,25 @@ previous states (SGBM disparities). Each stage here is fed that stage's referenc
 outputs are compared; chaining stages or frames would compare chaos (one float ulp on the input
 moves the released code's own output by tens of pixels). Rows:
 
-* backbone: sha256 of the FPN outputs and the 27 temporal-shift caches (bit-identical);
+* backbone: sha256 of the FPN outputs and the 27 temporal-shift caches (bit-identical where
+  this CPU's convolution kernels are those of the machine that made the bundle; elsewhere
+  they sum in another order and the features differ in the last bits, so the bundle's own
+  fallback is compared: sum, mean and largest magnitude of each output, and frame 0's stored
+  f16 element by element);
 * coarse / fine / precise: disparities in stage px, candidates, costs relative to their largest
   value, offsets; ``fine disp H/8`` is the top-2 regression of the stage's own cost, offset and
   candidates, i.e. the fine stage's output before its convex upsampling;
 * past -> H/16, next past memory: the resizes between stages and frames;
 * bookkeeping: the local map and past costs handed to frame t, from frame t-1's reference state
-  (``fN state``) and on the realistic states (``realK``);
+  (``fN state``) and on the realistic states (``realK``). The softmax splat is ill-conditioned
+  at a few pixels (the released float32 output is up to 0.14 px from a float64 evaluation
+  there), so these rows also give that error of the reference (``f32 error``, against our
+  own float64 evaluation): a float32 evaluation that sums in another order can differ from
+  the reference by as much at those pixels;
+
+Every stage is fed our backbone's features except the coarse stage of frame 0, which reads
+the bundle's stored f16. Where the backbone is not bit-identical the other stages' inputs are
+not the reference's and their rows compare chaos (``exact_inputs`` False).
 * ``f0 chained``: the single pair end to end (our backbone, coarse, fine, precise in a row).
 
 The test suite (tests/depth/test_official_outputs.py) asserts the tolerances on these rows.
@@ -50,16 +62,26 @@ class Row:
     frac_over: float
     """Fraction of elements above 1e-3 (in the row's unit)."""
     unit: str
+    exact_inputs: bool = True
+    """Whether the stage was fed exactly the reference's inputs."""
+    float32_error: float | None = None
+    """Largest |reference - our float64 evaluation| (row unit): how far the released float32
+    output itself is from exact arithmetic, where a float64 evaluation exists."""
 
 
-def _diff(name: str, got, ref: np.ndarray, relative: bool = False) -> Row:
+def _diff(name: str, got, ref: np.ndarray, relative: bool = False, exact: bool = True,
+          float64=None) -> Row:
     g = got.detach().float().cpu().numpy()
     if g.shape != ref.shape:
         raise ValueError(f"{name}: shape {g.shape}, reference {ref.shape}")
     scale = float(np.abs(ref).max()) if relative else 1.0
-    d = np.abs(g.astype(np.float64) - ref) / (scale or 1.0)
+    scale = scale or 1.0
+    d = np.abs(g.astype(np.float64) - ref) / scale
+    err32 = None
+    if float64 is not None:
+        err32 = float((np.abs(ref - float64.detach().cpu().numpy()) / scale).max())
     return Row(name, float(d.max()), float(d.mean()), float((d > 1e-3).mean()),
-               "rel" if relative else "px")
+               "rel" if relative else "px", exact, err32)
 
 
 def _sha(t) -> str:
@@ -114,9 +136,17 @@ def _split(a: np.ndarray) -> list:
 
 
 def run_backbone(model, bundle: Bundle) -> list[dict]:
-    """Per frame: normalised images, FPN features (f4, f8, f16, left and right batched) and
-    whether features and shift caches equal the released ones bit for bit."""
+    """Per frame: normalised images, FPN features (f4, f8, f16, left and right batched),
+    whether features and shift caches equal the released ones bit for bit, and the largest
+    relative difference of the features' sum, mean and largest magnitude against the
+    manifest's (``features_stats_rel``)."""
     import torch
+
+    def stats_rel(t, ref) -> float:
+        a = t.detach().double().cpu().numpy()
+        return max(abs(float(a.sum()) - ref["sum_f64"]) / abs(ref["sum_f64"]),
+                   abs(float(a.mean()) - ref["mean_f64"]) / abs(ref["mean_f64"]),
+                   abs(float(np.abs(a).max()) - ref["absmax"]) / ref["absmax"])
 
     out, caches = [], None
     with torch.inference_mode():
@@ -131,8 +161,11 @@ def run_backbone(model, bundle: Bundle) -> list[dict]:
             caches_ok = len(caches) == len(dg["shift_caches_out"]) and all(
                 _sha(c) == ref["sha256"] for c, ref in zip(caches, dg["shift_caches_out"],
                                                            strict=True))
+            rel = max(stats_rel(f[s:s + 1], dg[f"features.f{n}_{side}"])
+                      for f, n in zip(feats, (4, 8, 16), strict=True)
+                      for s, side in ((0, "left"), (1, "right")))
             out.append({"x": x, "feats": feats, "caches": caches, "features_identical": feats_ok,
-                        "caches_identical": caches_ok})
+                        "caches_identical": caches_ok, "features_stats_rel": rel})
     return out
 
 
@@ -154,15 +187,20 @@ def bookkeeping_rows(tag: str, state, z: dict, prefix: str, bundle: Bundle) -> l
 
     T = _t(z[prefix + "in.T_past_to_now"]).double()
     with torch.inference_mode():
-        local, cand, score = temporal_inputs(state, T, bundle.K(), bundle.baseline(), SIZE8,
-                                             use_local_map=True, local_map_size=3,
-                                             use_past_costs=True)
+        # (float32, float64) of each: the released precision and the yardstick of its error
+        local, cand, score = zip(*(temporal_inputs(state, T, bundle.K(), bundle.baseline(),
+                                                   SIZE8, use_local_map=True, local_map_size=3,
+                                                   use_past_costs=True, dtype=dtype)
+                                   for dtype in (torch.float32, torch.float64)), strict=True)
     ref = z[prefix + "out.local_map"]
-    rows = [_diff(f"{tag} local map [{i}]", e, ref[:, i:i + 1]) for i, e in enumerate(local)]
-    if len(local) != ref.shape[1]:
-        raise ValueError(f"{tag}: {len(local)} local-map entries, reference {ref.shape[1]}")
-    rows.append(_diff(f"{tag} past candidates", cand, z[prefix + "out.past_candidates"]))
-    rows.append(_diff(f"{tag} past costs", score, z[prefix + "out.past_costs"], relative=True))
+    if len(local[0]) != ref.shape[1]:
+        raise ValueError(f"{tag}: {len(local[0])} local-map entries, reference {ref.shape[1]}")
+    rows = [_diff(f"{tag} local map [{i}]", e, ref[:, i:i + 1], float64=e64)
+            for i, (e, e64) in enumerate(zip(*local, strict=True))]
+    rows.append(_diff(f"{tag} past candidates", cand[0], z[prefix + "out.past_candidates"],
+                      float64=cand[1]))
+    rows.append(_diff(f"{tag} past costs", score[0], z[prefix + "out.past_costs"],
+                      relative=True, float64=score[1]))
     return rows
 
 
@@ -175,11 +213,16 @@ def stage_rows(model, frames: list[dict], bundle: Bundle, chained: bool = True) 
 
     agg = model.aggregation
     rows: list[Row] = []
+    stored = np.load(bundle.path / "features.npz")
     with torch.inference_mode():
         for t, fr in enumerate(frames):
             z, tag = bundle.frames[t], f"f{t}"
             x = fr["x"]
             f4, f8, f16 = fr["feats"]
+            exact = bool(fr["features_identical"])
+            coarse_exact = exact or t == 0
+            if t == 0:  # the coarse stage's exact input, whatever this CPU's convolutions
+                f16 = torch.cat([_t(stored["frame0.f16_left"]), _t(stored["frame0.f16_right"])])
             pc16 = ps16 = pc8 = ps8 = None
             local: list = []
             if t:
@@ -194,21 +237,28 @@ def stage_rows(model, frames: list[dict], bundle: Bundle, chained: bool = True) 
                 pc16 = _t(z["coarse.in.past_candidates_h16"])
                 ps16 = _t(z["coarse.in.past_costs_h16"])
             d8, st = agg.coarse(f16[:1], f16[1:], pc16, ps16)
-            rows += [_diff(f"{tag} coarse disp H/8", d8, z["coarse.disp"]),
-                     _diff(f"{tag} coarse candidates", st.candidates, z["coarse.candidates"]),
-                     _diff(f"{tag} coarse cost", -st.cost, z["coarse.cost"], relative=True),
-                     _diff(f"{tag} coarse offset", st.offset, z["coarse.offset"])]
+            rows += [_diff(f"{tag} coarse disp H/8", d8, z["coarse.disp"], exact=coarse_exact),
+                     _diff(f"{tag} coarse candidates", st.candidates, z["coarse.candidates"],
+                           exact=coarse_exact),
+                     _diff(f"{tag} coarse cost", -st.cost, z["coarse.cost"], relative=True,
+                           exact=coarse_exact),
+                     _diff(f"{tag} coarse offset", st.offset, z["coarse.offset"],
+                           exact=coarse_exact)]
             d4, st = agg.fine(f8[:1], f8[1:], _t(z["coarse.disp"]), local, pc8, ps8)
             dh8, _, _ = topk_disparity(-st.cost, st.candidates, st.offset, 2)
-            rows += [_diff(f"{tag} fine disp H/8", dh8, z["fine.disp_h8"]),
-                     _diff(f"{tag} fine candidates", st.candidates, z["fine.candidates"]),
-                     _diff(f"{tag} fine cost", -st.cost, z["fine.cost"], relative=True),
-                     _diff(f"{tag} fine offset", st.offset, z["fine.offset"])]
+            rows += [_diff(f"{tag} fine disp H/8", dh8, z["fine.disp_h8"], exact=exact),
+                     _diff(f"{tag} fine candidates", st.candidates, z["fine.candidates"],
+                           exact=exact),
+                     _diff(f"{tag} fine cost", -st.cost, z["fine.cost"], relative=True,
+                           exact=exact),
+                     _diff(f"{tag} fine offset", st.offset, z["fine.offset"], exact=exact)]
             full, d4p, st, _, _ = agg.precise(f4[:1], f4[1:], _t(z["fine.disp"]), x[:1], x[1:])
-            rows += [_diff(f"{tag} precise disp H/4", d4p, z["precise.disp"]),
-                     _diff(f"{tag} precise full", full, z["precise.full"]),
-                     _diff(f"{tag} precise cost", -st.cost, z["precise.cost"], relative=True),
-                     _diff(f"{tag} precise offset", st.offset, z["precise.offset"])]
+            rows += [_diff(f"{tag} precise disp H/4", d4p, z["precise.disp"], exact=exact),
+                     _diff(f"{tag} precise full", full, z["precise.full"], exact=exact),
+                     _diff(f"{tag} precise cost", -st.cost, z["precise.cost"], relative=True,
+                           exact=exact),
+                     _diff(f"{tag} precise offset", st.offset, z["precise.offset"],
+                           exact=exact)]
             # The memory handed on, from the reference top-2 (the README's recipe).
             score, idx = torch.topk(_t(z["precise.cost"]), 2, dim=1)
             cand = agg.precise.candidates(_t(z["fine.disp"]))
@@ -225,7 +275,7 @@ def stage_rows(model, frames: list[dict], bundle: Bundle, chained: bool = True) 
                 d8c, _ = agg.coarse(f16[:1], f16[1:], None, None)
                 d4c, _ = agg.fine(f8[:1], f8[1:], d8c, [], None, None)
                 fullc, _, _, _, _ = agg.precise(f4[:1], f4[1:], d4c, x[:1], x[1:])
-                rows.append(_diff("f0 chained final", fullc, z["precise.full"]))
+                rows.append(_diff("f0 chained final", fullc, z["precise.full"], exact=exact))
     return rows
 
 
@@ -253,12 +303,16 @@ def main() -> None:
     model = bundle.model()
     frames = run_backbone(model, bundle)
     for t, fr in enumerate(frames):
-        print(f"frame {t}: FPN outputs identical {fr['features_identical']}, "
+        print(f"frame {t}: FPN outputs identical {fr['features_identical']} (sum, mean, "
+              f"largest magnitude within {fr['features_stats_rel']:.1e} relative), "
               f"27 shift caches identical {fr['caches_identical']}")
     rows = stage_rows(model, frames, bundle) + realistic_rows(bundle)
-    print(f"{'quantity':32s} {'unit':4s} {'max':>10s} {'mean':>10s} {'% > 1e-3':>9s}")
+    print(f"{'quantity':32s} {'unit':4s} {'max':>10s} {'mean':>10s} {'% > 1e-3':>9s} "
+          f"{'f32 error':>10s}  inputs")
     for r in rows:
-        print(f"{r.name:32s} {r.unit:4s} {r.max:10.3g} {r.mean:10.3g} {100 * r.frac_over:9.3f}")
+        err32 = "" if r.float32_error is None else f"{r.float32_error:.3g}"
+        print(f"{r.name:32s} {r.unit:4s} {r.max:10.3g} {r.mean:10.3g} {100 * r.frac_over:9.3f} "
+              f"{err32:>10s}  {'exact' if r.exact_inputs else 'ours (not bit-identical)'}")
     if args.json:
         args.json.write_text(json.dumps([r.__dict__ for r in rows], indent=1))
 

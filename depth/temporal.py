@@ -45,14 +45,15 @@ def resize_disparity(disp: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
 
 
 def _moved(stack: list[torch.Tensor], extra: torch.Tensor | None, T: torch.Tensor,
-           K: torch.Tensor, baseline: torch.Tensor, image_size: tuple[int, int]) -> torch.Tensor:
+           K: torch.Tensor, baseline: torch.Tensor, image_size: tuple[int, int],
+           dtype: torch.dtype = torch.float32) -> torch.Tensor:
     """``stack`` (B x 1 maps at H/8, the first giving the flow) and ``extra`` in the current
     view, with the released intrinsics at H/8."""
     h8, w8 = stack[0].shape[-2:]
     H, W = image_size
-    K8 = downscale_intrinsics(torch.as_tensor(K).float(), W / w8, H / h8)
-    return warp_maps(torch.cat([m.float() for m in stack], dim=1), T, K8, baseline,
-                     None if extra is None else extra.float())
+    K8 = downscale_intrinsics(torch.as_tensor(K).to(dtype), W / w8, H / h8)
+    return warp_maps(torch.cat([m.to(dtype) for m in stack], dim=1), T, K8, baseline,
+                     None if extra is None else extra.to(dtype))
 
 
 def _entries(t: torch.Tensor) -> list[torch.Tensor]:
@@ -103,15 +104,18 @@ def motion_exceeds(T: torch.Tensor, translation_m: float, rotation_deg: float) -
 
 def temporal_inputs(state: StereoState, T: torch.Tensor, K: torch.Tensor,
                     baseline: torch.Tensor, size8: tuple[int, int], *, use_local_map: bool,
-                    local_map_size: int, use_past_costs: bool):
+                    local_map_size: int, use_past_costs: bool,
+                    dtype: torch.dtype = torch.float32):
     """What stages 1-2 get from the past at frame t (the released ``update_map``).
 
+    ``dtype``: float32, as the released code and the network; float64 gives the
+    reference evaluation a float32 one is judged against (tests/depth/test_official_outputs.py).
     Returns (local_map list of B x 1 x H/8 x W/8 in the current view, past candidates
     B x k x H/8 x W/8 or None, past scores or None).
     """
     H, W = state.image_size
     with torch.autocast(device_type=state.prev_disparity.device.type, enabled=False):
-        prev = state.prev_disparity.float()
+        prev = state.prev_disparity.to(dtype)
         # (d * w8) / W, the released order of operations, then the resize.
         prev8 = F.interpolate(prev * size8[1] / W, size=size8, mode="bilinear",
                               align_corners=True)
@@ -124,7 +128,7 @@ def temporal_inputs(state: StereoState, T: torch.Tensor, K: torch.Tensor,
             return [], None, None
         # prev8 first: its flow moves everything. It is the newest local-map entry when pushed.
         stack = [prev8, *older, *(_entries(state.past_candidates) if past else [])]
-        out = _moved(stack, state.past_costs if past else None, T, K, baseline, (H, W))
+        out = _moved(stack, state.past_costs if past else None, T, K, baseline, (H, W), dtype)
         n = 1 + len(older)
         local = _entries(out[:, (0 if push else 1):n])
         if not past:
