@@ -13,7 +13,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .blocks import Conv2dNA
+from .blocks import Conv2dNA, Float32Conv2d
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -57,6 +57,18 @@ def _shifted_inverted_residual(block: nn.Module, x: torch.Tensor, cache: torch.T
     return block.drop_path(y) + x
 
 
+def _float32_stem(conv: nn.Module) -> nn.Module:
+    """The trunk's stem as a Float32Conv2d (same parameters): it reads the image, whose
+    pixels bf16 would round to about a grey level (depth/blocks.py Float32Conv2dNA)."""
+    if type(conv) is not nn.Conv2d:
+        return conv  # a timm layer with its own padding logic stays as it is
+    stem = Float32Conv2d(conv.in_channels, conv.out_channels, conv.kernel_size, conv.stride,
+                         conv.padding, conv.dilation, conv.groups, bias=conv.bias is not None,
+                         padding_mode=conv.padding_mode)
+    stem.load_state_dict(conv.state_dict())
+    return stem
+
+
 class Backbone(nn.Module):
     """Trunk + FPN. Input: normalised left and right images as one batch of 2B.
 
@@ -74,7 +86,7 @@ class Backbone(nn.Module):
         if len(net.blocks) != 6:
             raise ValueError(f"trunk {trunk!r} has {len(net.blocks)} stages; expected 6 "
                              "(an EfficientNetV2 layout)")
-        self.conv_stem = net.conv_stem
+        self.conv_stem = _float32_stem(net.conv_stem)
         self.bn1 = net.bn1  # BatchNormAct2d: BN + SiLU
         b = net.blocks
         self.block0 = nn.Sequential(b[0])

@@ -95,6 +95,14 @@ class Float32ConvTranspose2d(_Float32, nn.ConvTranspose2d):
     """nn.ConvTranspose2d that always runs in float32."""
 
 
+class Float32Conv2dNA(_Float32, Conv2dNA):
+    """Conv2dNA that always runs in float32: the convolutions that read the image. bf16
+    keeps 8 bits of the normalised pixel (about one grey level of 255), and the matching
+    costs downstream resolve less than that: on KITTI 0009 with the bundled weights, the
+    trunk stem and the RGB UNet's first convolution in bf16 account for half the mean
+    bf16-against-fp32 disparity difference, at under 0.5 % of the MACs."""
+
+
 def _planar(kernel: tuple[int, ...]) -> str | None:
     """'hw' for (1, k, k) kernels, 'd' for (k, 1, 1) ones, None otherwise."""
     if kernel[0] == 1:

@@ -14,6 +14,7 @@ from .blocks import (
     ConvexUpsample,
     ConvTranspose2dNA,
     Factorised3d,
+    Float32Conv2dNA,
     Float32ConvTranspose2d,
     Hourglass3d,
     PredictionHeads,
@@ -184,7 +185,7 @@ class RGBUNet(nn.Module):
 
     def __init__(self, c: int = 32, cout: int = 64):
         super().__init__()
-        self.conv2 = nn.Sequential(Conv2dNA(3, c, 3, 2, 1, act="relu"),
+        self.conv2 = nn.Sequential(Float32Conv2dNA(3, c, 3, 2, 1, act="relu"),  # the image
                                    Conv2dNA(c, c, 3, 1, 1, act="relu"))
         self.conv4 = nn.Sequential(Conv2dNA(c, cout, 3, 2, 1, act="relu"),
                                    Conv2dNA(cout, cout, 3, 1, 1, act="relu"))

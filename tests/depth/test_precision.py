@@ -165,9 +165,8 @@ def test_prepared_model_is_refused_by_save(tmp_path):
     assert not (tmp_path / "x.pt").exists()
 
 
-@pytest.mark.skipif(not cpu_bf16_flags(), reason="this CPU has no native bf16 "
-                    "(amx_bf16 / avx512_bf16); emulated bf16 is slow but would still run")
 def test_bf16_close_to_fp32_and_keeps_float32_where_it_matters(make_pair):
+    # Runs on any CPU: without native bf16 the kernels emulate it (slower, same rounding).
     torch.manual_seed(5)
     ref_model = TemporalStereo(TemporalStereoConfig.tiny()).eval()
     _randomise_batchnorm(ref_model)
@@ -183,7 +182,11 @@ def test_bf16_close_to_fp32_and_keeps_float32_where_it_matters(make_pair):
     assert bf.aggregation.coarse.init3d[0].conv[0].weight.dtype == torch.float32
     assert bf.aggregation.fine.init3d[0].conv[0].weight.dtype == torch.float32
     assert bf.aggregation.precise.init3d[0].conv[0].weight.dtype == torch.bfloat16
-    assert bf.backbone.conv_stem.weight.dtype == torch.bfloat16
+    # What reads the image stays float32: bf16 would round each pixel to about a grey level.
+    assert bf.backbone.conv_stem.weight.dtype == torch.float32
+    assert bf.aggregation.precise.refinement.conv2[0].weight.dtype == torch.float32
+    assert bf.aggregation.precise.refinement.conv2[1].weight.dtype == torch.bfloat16
+    assert bf.backbone.block1[0][0].conv_exp.weight.dtype == torch.bfloat16
     left, right, gt = make_pair(96, 160)
     with torch.inference_mode():
         ref = ref_model(left, right).disparity
