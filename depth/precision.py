@@ -7,7 +7,8 @@ emulated in software is slower than fp32.
 
 bf16 runs the network under ``torch.autocast``: convolutions in bf16, everything that
 decides where a pixel lands in float32 (sampling positions, candidate disparities, top-k,
-the softmax regressions, the heads' last convolutions, the temporal reprojection; see
+the softmax regressions, the heads' last convolutions, the temporal reprojection, the
+convolutions that read the image; see
 depth/blocks.py and depth/warp.py), and at inference the coarse and fine stages whole
 (depth/model.py FLOAT32_IN_EVAL): the trunk, the FPN, the precise stage and its RGB UNet,
 over 90 % of the MACs, run in bf16.
