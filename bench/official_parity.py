@@ -138,8 +138,8 @@ def _split(a: np.ndarray) -> list:
 def run_backbone(model, bundle: Bundle) -> list[dict]:
     """Per frame: normalised images, FPN features (f4, f8, f16, left and right batched),
     whether features and shift caches equal the released ones bit for bit, and the largest
-    relative difference of the features' sum, mean and largest magnitude against the
-    manifest's (``features_stats_rel``)."""
+    relative difference of the features' (and the caches') sum, mean and largest magnitude
+    against the manifest's (``features_stats_rel``, ``caches_stats_rel``)."""
     import torch
 
     def stats_rel(t, ref) -> float:
@@ -164,8 +164,11 @@ def run_backbone(model, bundle: Bundle) -> list[dict]:
             rel = max(stats_rel(f[s:s + 1], dg[f"features.f{n}_{side}"])
                       for f, n in zip(feats, (4, 8, 16), strict=True)
                       for s, side in ((0, "left"), (1, "right")))
+            rel_caches = max((stats_rel(c, ref) for c, ref in zip(
+                caches, dg["shift_caches_out"], strict=True)), default=0.0)
             out.append({"x": x, "feats": feats, "caches": caches, "features_identical": feats_ok,
-                        "caches_identical": caches_ok, "features_stats_rel": rel})
+                        "caches_identical": caches_ok, "features_stats_rel": rel,
+                        "caches_stats_rel": rel_caches})
     return out
 
 
@@ -305,7 +308,8 @@ def main() -> None:
     for t, fr in enumerate(frames):
         print(f"frame {t}: FPN outputs identical {fr['features_identical']} (sum, mean, "
               f"largest magnitude within {fr['features_stats_rel']:.1e} relative), "
-              f"27 shift caches identical {fr['caches_identical']}")
+              f"27 shift caches identical {fr['caches_identical']} (within "
+              f"{fr['caches_stats_rel']:.1e})")
     rows = stage_rows(model, frames, bundle) + realistic_rows(bundle)
     print(f"{'quantity':32s} {'unit':4s} {'max':>10s} {'mean':>10s} {'% > 1e-3':>9s} "
           f"{'f32 error':>10s}  inputs")

@@ -85,6 +85,10 @@ def test_backbone_matches_the_reference(run):
     for t, fr in enumerate(frames):
         bound = 1e-3 if t == 0 else 1e-2
         assert fr["features_stats_rel"] <= bound, (t, fr["features_stats_rel"])
+        # The caches are signed trunk activations whose sums partly cancel: relative to
+        # those sums the same last-bit differences weigh more (here 1.5e-3 to 2.9e-3).
+        assert len(fr["caches"]) == 27
+        assert fr["caches_stats_rel"] <= 1e-2, (t, fr["caches_stats_rel"])
 
 
 def _exact_or_skip(rows):
