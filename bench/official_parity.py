@@ -25,11 +25,11 @@ moves the released code's own output by tens of pixels). Rows:
   there), so these rows also give that error of the reference (``f32 error``, against our
   own float64 evaluation): a float32 evaluation that sums in another order can differ from
   the reference by as much at those pixels;
+* ``f0 chained``: the single pair end to end (our backbone, coarse, fine, precise in a row).
 
 Every stage is fed our backbone's features except the coarse stage of frame 0, which reads
 the bundle's stored f16. Where the backbone is not bit-identical the other stages' inputs are
 not the reference's and their rows compare chaos (``exact_inputs`` False).
-* ``f0 chained``: the single pair end to end (our backbone, coarse, fine, precise in a row).
 
 The test suite (tests/depth/test_official_outputs.py) asserts the tolerances on these rows.
 """
@@ -37,6 +37,7 @@ The test suite (tests/depth/test_official_outputs.py) asserts the tolerances on 
 from __future__ import annotations
 
 import argparse
+import functools
 import hashlib
 import json
 from dataclasses import dataclass
@@ -222,10 +223,12 @@ def stage_rows(model, frames: list[dict], bundle: Bundle, chained: bool = True) 
             z, tag = bundle.frames[t], f"f{t}"
             x = fr["x"]
             f4, f8, f16 = fr["feats"]
-            exact = bool(fr["features_identical"])
-            coarse_exact = exact or t == 0
-            if t == 0:  # the coarse stage's exact input, whatever this CPU's convolutions
-                f16 = torch.cat([_t(stored["frame0.f16_left"]), _t(stored["frame0.f16_right"])])
+            # Rows of stages fed our features are the reference's comparison only where the
+            # backbone is bit-identical; frame 0's coarse stage reads the stored f16 instead.
+            row = functools.partial(_diff, exact=bool(fr["features_identical"]))
+            coarse_row = functools.partial(_diff, exact=True) if t == 0 else row
+            f16_in = f16 if t else torch.cat([_t(stored["frame0.f16_left"]),
+                                              _t(stored["frame0.f16_right"])])
             pc16 = ps16 = pc8 = ps8 = None
             local: list = []
             if t:
@@ -239,29 +242,22 @@ def stage_rows(model, frames: list[dict], bundle: Bundle, chained: bool = True) 
                                   relative=True))
                 pc16 = _t(z["coarse.in.past_candidates_h16"])
                 ps16 = _t(z["coarse.in.past_costs_h16"])
-            d8, st = agg.coarse(f16[:1], f16[1:], pc16, ps16)
-            rows += [_diff(f"{tag} coarse disp H/8", d8, z["coarse.disp"], exact=coarse_exact),
-                     _diff(f"{tag} coarse candidates", st.candidates, z["coarse.candidates"],
-                           exact=coarse_exact),
-                     _diff(f"{tag} coarse cost", -st.cost, z["coarse.cost"], relative=True,
-                           exact=coarse_exact),
-                     _diff(f"{tag} coarse offset", st.offset, z["coarse.offset"],
-                           exact=coarse_exact)]
+            d8, st = agg.coarse(f16_in[:1], f16_in[1:], pc16, ps16)
+            rows += [coarse_row(f"{tag} coarse disp H/8", d8, z["coarse.disp"]),
+                     coarse_row(f"{tag} coarse candidates", st.candidates, z["coarse.candidates"]),
+                     coarse_row(f"{tag} coarse cost", -st.cost, z["coarse.cost"], relative=True),
+                     coarse_row(f"{tag} coarse offset", st.offset, z["coarse.offset"])]
             d4, st = agg.fine(f8[:1], f8[1:], _t(z["coarse.disp"]), local, pc8, ps8)
             dh8, _, _ = topk_disparity(-st.cost, st.candidates, st.offset, 2)
-            rows += [_diff(f"{tag} fine disp H/8", dh8, z["fine.disp_h8"], exact=exact),
-                     _diff(f"{tag} fine candidates", st.candidates, z["fine.candidates"],
-                           exact=exact),
-                     _diff(f"{tag} fine cost", -st.cost, z["fine.cost"], relative=True,
-                           exact=exact),
-                     _diff(f"{tag} fine offset", st.offset, z["fine.offset"], exact=exact)]
+            rows += [row(f"{tag} fine disp H/8", dh8, z["fine.disp_h8"]),
+                     row(f"{tag} fine candidates", st.candidates, z["fine.candidates"]),
+                     row(f"{tag} fine cost", -st.cost, z["fine.cost"], relative=True),
+                     row(f"{tag} fine offset", st.offset, z["fine.offset"])]
             full, d4p, st, _, _ = agg.precise(f4[:1], f4[1:], _t(z["fine.disp"]), x[:1], x[1:])
-            rows += [_diff(f"{tag} precise disp H/4", d4p, z["precise.disp"], exact=exact),
-                     _diff(f"{tag} precise full", full, z["precise.full"], exact=exact),
-                     _diff(f"{tag} precise cost", -st.cost, z["precise.cost"], relative=True,
-                           exact=exact),
-                     _diff(f"{tag} precise offset", st.offset, z["precise.offset"],
-                           exact=exact)]
+            rows += [row(f"{tag} precise disp H/4", d4p, z["precise.disp"]),
+                     row(f"{tag} precise full", full, z["precise.full"]),
+                     row(f"{tag} precise cost", -st.cost, z["precise.cost"], relative=True),
+                     row(f"{tag} precise offset", st.offset, z["precise.offset"])]
             # The memory handed on, from the reference top-2 (the README's recipe).
             score, idx = torch.topk(_t(z["precise.cost"]), 2, dim=1)
             cand = agg.precise.candidates(_t(z["fine.disp"]))
@@ -278,7 +274,7 @@ def stage_rows(model, frames: list[dict], bundle: Bundle, chained: bool = True) 
                 d8c, _ = agg.coarse(f16[:1], f16[1:], None, None)
                 d4c, _ = agg.fine(f8[:1], f8[1:], d8c, [], None, None)
                 fullc, _, _, _, _ = agg.precise(f4[:1], f4[1:], d4c, x[:1], x[1:])
-                rows.append(_diff("f0 chained final", fullc, z["precise.full"], exact=exact))
+                rows.append(row("f0 chained final", fullc, z["precise.full"]))
     return rows
 
 
