@@ -70,9 +70,10 @@ class AdaptConfig:
     adaptation helps (20.5 -> 18.2 %; weight 3 gave the same)."""
     proxy_confidence: float = 0.5
     """SGBM confidence a pixel needs to be a proxy label."""
-    levels: int = 1
+    levels: int = 2
     """How many of the full-resolution disparities [final, precise, fine, coarse] the
-    photometric loss supervises."""
+    photometric loss and the proxy labels supervise (KITTI 0009, fp32, every 6th frame, in
+    one process: 1: D1 18.27 %, 2: 18.06 % at +7 % step time, 4: 18.00 % at twice it)."""
     warmup: int = 10
     """Steps taken on the first frame before its disparity is computed (test-time training:
     the run's first frames are then not left to the unadapted weights)."""
@@ -185,7 +186,8 @@ def self_supervised_loss(disparities, left, right, cfg: AdaptConfig, proxy=None,
 
     Each disparity's photometric error is averaged over the pixels the final disparity
     shows visible, with the training loss's weights (2, 1, 0.7, 0.5) normalised to the
-    final one. ``proxy``/``proxy_valid`` (Bx1xHxW) add smooth-L1 proxy labels.
+    final one. ``proxy``/``proxy_valid`` (Bx1xHxW) add smooth-L1 proxy labels on every
+    disparity given, with the same weights.
     """
     import torch
     import torch.nn.functional as F
@@ -208,10 +210,16 @@ def self_supervised_loss(disparities, left, right, cfg: AdaptConfig, proxy=None,
     parts = {"photometric": float(photo_final.detach()), "smoothness": float(smooth.detach())}
     if proxy is not None and cfg.proxy > 0 and proxy_valid is not None:
         m = proxy_valid.float()
-        err = F.smooth_l1_loss(disparities[0].float(), proxy, reduction="none")
-        prox = (err * m).sum() / m.sum().clamp_min(1.0)
+        denom_p = m.sum().clamp_min(1.0)
+        prox = left.new_zeros(())
+        prox_final = None
+        for w, d in zip(weights, disparities, strict=False):
+            err = F.smooth_l1_loss(d.float(), proxy, reduction="none")
+            term = (err * m).sum() / denom_p
+            prox_final = term if prox_final is None else prox_final
+            prox = prox + (w / weights[0]) * term
         total = total + cfg.proxy * prox
-        parts["proxy"] = float(prox.detach())
+        parts["proxy"] = float(prox_final.detach())
     parts["total"] = float(total.detach())
     return total, parts
 
@@ -365,11 +373,25 @@ class OnlineAdapter:
 
         t0 = time.perf_counter()
         proxy = self._proxy(frame, tuple(left.shape[-2:]))  # one pair: SGBM once
-        for _ in range(self.config.warmup):
-            with torch.enable_grad():
-                with autocast(self.device, self.precision):
-                    out = self.model(left, right, intermediate=True)
-                self._update(out, left, right, proxy)
+        trunk = self.model.backbone
+        if not any(p.requires_grad for p in trunk.parameters()):
+            # A frozen trunk sees the same pair at every warm-up step: its features once.
+            memo: list = []
+
+            def features_once(x, caches=None):
+                if not memo:
+                    memo.append(type(trunk).forward(trunk, x, caches))
+                return memo[0]
+
+            trunk.forward = features_once
+        try:
+            for _ in range(self.config.warmup):
+                with torch.enable_grad():
+                    with autocast(self.device, self.precision):
+                        out = self.model(left, right, intermediate=True)
+                    self._update(out, left, right, proxy)
+        finally:
+            trunk.__dict__.pop("forward", None)
         self._refresh()
         self.warmed_up = True
         return (time.perf_counter() - t0) * 1e3

@@ -108,20 +108,23 @@ def _estimator(model, cfg: AdaptConfig):
     return est
 
 
-def test_steps_lower_the_photometric_loss_of_the_pair(make_pair):
+@pytest.mark.parametrize("levels, lr", [(1, 1e-3), (2, 3e-4)])
+def test_steps_lower_the_photometric_loss_of_the_pair(make_pair, levels, lr):
     left, right, _ = make_pair(96, 192, disparities=(4.0, 10.0))
     # The bundled weights (a random network has no gradient worth following yet).
     adapter = OnlineAdapter(load_checkpoint(BUNDLED_WEIGHTS),
-                            AdaptConfig(warmup=0, train="all", lr=1e-3, proxy=0.0), "cpu",
-                            "fp32")
+                            AdaptConfig(warmup=0, train="all", lr=lr, proxy=0.0,
+                                        levels=levels), "cpu", "fp32")
     frame = _frame(left, right)
     losses = []
     for _ in range(10):
         with torch.enable_grad():
             out = adapter.model(left, right, intermediate=True)
         losses.append(adapter.step(out, left, right, frame).loss["photometric"])
-    # Measured with the bundled small weights: 0.062 -> 0.069 (Adam's first step overshoots)
-    # -> 0.037 after 6 steps; fitting one pair keeps lowering it.
+    # Measured with the bundled small weights, the final disparity only at lr 1e-3: 0.062 ->
+    # 0.069 (Adam's first step overshoots) -> 0.037 after 6 steps; the default two levels at
+    # the default lr: 0.062 -> 0.019. Fitting one pair keeps lowering it. (Two levels at
+    # 1e-3 on every weight overshoot again and again: 0.062 -> 0.080 at step 8.)
     assert max(losses[-3:]) < 0.7 * losses[0], losses
 
 
@@ -204,6 +207,38 @@ def test_every_and_warmup(make_pair):
     # A frame already stepped on (a run resumed after that frame's step) is not again.
     est(_frame(left, right, index=6))
     assert [r.index for r in est.adapter.records] == [0, 3, 6]
+
+
+def test_warm_up_computes_a_frozen_trunk_once_and_steps_as_the_plain_loop(make_pair,
+                                                                          monkeypatch):
+    from tsmap.depth.backbone import Backbone
+
+    left, right, _ = make_pair(96, 192, disparities=(4.0, 10.0))
+    cfg = AdaptConfig(warmup=3, lr=1e-3, proxy=0.0)
+    fast = OnlineAdapter(_tiny(), cfg, "cpu", "fp32")
+    plain = OnlineAdapter(_tiny(), cfg, "cpu", "fp32")
+    calls = []
+    trunk_forward = Backbone.forward
+
+    def counted(self, *args, **kwargs):
+        calls.append(1)
+        return trunk_forward(self, *args, **kwargs)
+
+    monkeypatch.setattr(Backbone, "forward", counted)
+    fast.warm_up(left, right, _frame(left, right))
+    assert len(calls) == 1 and "forward" not in vars(fast.model.backbone)
+    for _ in range(3):  # the same steps, the trunk run every time
+        with torch.enable_grad():
+            plain._update(plain.model(left, right, intermediate=True), left, right, None)
+    assert len(calls) == 4
+    for (name, a), b in zip(fast.model.aggregation.state_dict().items(),
+                            plain.model.aggregation.state_dict().values(), strict=True):
+        assert torch.allclose(a, b, atol=1e-6), name
+    # The whole network trained: the trunk is not frozen, so it runs at every step.
+    calls.clear()
+    every = OnlineAdapter(_tiny(), AdaptConfig(warmup=2, train="all", proxy=0.0), "cpu", "fp32")
+    every.warm_up(left, right, _frame(left, right))
+    assert len(calls) == 2
 
 
 def test_guard_restores_the_last_good_weights_when_the_loss_rises():
