@@ -25,6 +25,14 @@ prints precision / recall / F-score at 0.2 m and the median error against the Ve
   plane_spread    the default with the spread taken about the best local plane (0.2 px)
   default_t004    the default with the fusion's surface threshold at 0.004 (not 0.0075)
   hybrid          SGBM where it has a value, the network (default confidence) in its holes
+  hybrid_fill03 / hybrid_fill01
+                  the same with the network's fills at 0.3 / 0.1 of their confidence
+  hybrid_gate01 / hybrid_gate03 / hybrid_gate05
+                  the same with only the fills whose confidence reaches 0.1 / 0.3 / 0.5
+  sgbm_only       SGBM alone through this harness (the baseline of the hybrid rows)
+  default_t002    the default with the fusion's surface threshold at 0.002
+  default_sqrt / default_sqrt_t004
+                  the square root of the default confidence (threshold 0.0075 / 0.004)
 """
 
 from __future__ import annotations
@@ -52,6 +60,16 @@ ROWS = {
     "plane_spread": dict(spread=None, plane=0.2, lr=("soft", 0.5)),
     "default_t004": dict(spread=0.5, lr=("soft", 0.5), tsdf={"stereo_min_weight": 0.004}),
     "hybrid": dict(spread=0.5, lr=("soft", 0.5), hybrid=True),
+    "hybrid_fill03": dict(spread=0.5, lr=("soft", 0.5), hybrid=True, fill_scale=0.3),
+    "hybrid_gate01": dict(spread=0.5, lr=("soft", 0.5), hybrid=True, fill_min=0.1),
+    "hybrid_gate03": dict(spread=0.5, lr=("soft", 0.5), hybrid=True, fill_min=0.3),
+    "hybrid_gate05": dict(spread=0.5, lr=("soft", 0.5), hybrid=True, fill_min=0.5),
+    "hybrid_fill01": dict(spread=0.5, lr=("soft", 0.5), hybrid=True, fill_scale=0.1),
+    "default_t002": dict(spread=0.5, lr=("soft", 0.5), tsdf={"stereo_min_weight": 0.002}),
+    "default_sqrt": dict(spread=0.5, lr=("soft", 0.5), power=0.5),
+    "default_sqrt_t004": dict(spread=0.5, lr=("soft", 0.5), power=0.5,
+                              tsdf={"stereo_min_weight": 0.004}),
+    "sgbm_only": dict(spread=0.5, lr=("soft", 0.5), hybrid=True, fill_min=2.0),
 }
 
 
@@ -134,9 +152,13 @@ def row_depth(row: dict, net, sgbm, offsets) -> tuple[list, list]:
         if row.get("border"):
             x = np.arange(d.shape[1], dtype=np.float32)
             c *= (np.clip(x / 192.0, 0, 1) ** 2)[None, :]
+        if row.get("power") is not None:
+            c = c ** np.float32(row["power"])
         if row.get("hybrid"):
             sd, sc = sgbm[0][i], sgbm[1][i]
             has = sd > 0
+            c = c * np.float32(row.get("fill_scale", 1.0))
+            valid &= has | (c >= row.get("fill_min", 0.0))
             d, c, valid = np.where(has, sd, d), np.where(has, sc, c), valid | has
         shifted = np.where(valid, d + np.float32(offsets[i]), 0.0)
         valid &= shifted > 1e-3
