@@ -5,7 +5,8 @@ Usage: python bench/kiss_kitti.py [DRIVE_DIR] [--frames N] [--sources LIST] [--s
 
 SGBM depth (tsmap.depth.sgbm defaults) is computed once per sequence; then every pose source
 in ``--sources`` (default ``vo,kiss,vo+kiss``; ``kiss-package`` is KISS-ICP's own pipeline,
-``registration=kiss``) runs over the same frames, interleaved: on each frame every source
+``registration=kiss``; ``kiss[FIELD=VALUE;...]`` sets KissIcpConfig fields, so settings
+compare side by side) runs over the same frames, interleaved: on each frame every source
 takes its turn, so the machine's load falls on all of them alike. Printed per source and
 sequence: endpoint drift (% of the path, both trajectories anchored at the first frame, no
 alignment), ATE RMSE after rigid alignment, invalid frames, and the median time per frame of
@@ -36,8 +37,27 @@ DEFAULT_DRIVE = (Path(__file__).resolve().parents[1] / ".." / "shared" / "data" 
 
 
 def make_source(spec: str, disparity_offset_px: float = 0.0):
+    """A pose source by name; ``kiss[FIELD=VALUE,...]`` (or ``vo+kiss[...]``) sets
+    KissIcpConfig fields, so variants run side by side on the same depth."""
+    import dataclasses
+
     from tsmap.pose.base import PoseConfig, make_pose_source
     from tsmap.pose.kiss import KissIcpConfig
+
+    if spec.endswith("]") and "[" in spec:
+        base, body = spec[:-1].split("[", 1)
+        fields = {f.name: f for f in dataclasses.fields(KissIcpConfig)}
+        overrides = {}
+        for item in filter(None, body.split(";")):
+            key, value = item.split("=", 1)
+            if key not in fields:
+                raise SystemExit(f"{spec}: KissIcpConfig has no field {key!r}")
+            overrides[key] = None if value == "none" else type(
+                getattr(KissIcpConfig(), key) if getattr(KissIcpConfig(), key) is not None
+                else 1.0)(value)
+        kiss = KissIcpConfig(disparity_offset_px=disparity_offset_px if base == "kiss" else 0.0,
+                             **overrides)
+        return make_pose_source(base, config=PoseConfig(kiss=kiss))
 
     if spec == "kiss-package":
         return make_pose_source("kiss", config=PoseConfig(kiss=KissIcpConfig(
@@ -164,7 +184,7 @@ def main(argv=None) -> dict:
                     help="disparity offset (px) given to kiss")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
-    specs = [s.strip() for s in args.sources.split(",") if s.strip()]
+    specs = [s.strip() for s in args.sources.split(",") if s.strip()]  # "kiss[a=1;b=2]"
     print(f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores; sources run "
           "interleaved frame by frame")
     results: dict = {"sources": specs}

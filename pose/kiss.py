@@ -112,8 +112,11 @@ class KissIcpConfig:
     """Largest distance (in voxels) from a registration point to its surfel's mean."""
     min_sigma_m: float = 0.02
     """Floor of every residual's sigma (m): the surfaces are not exactly flat."""
-    robust_sigmas: float = 2.5
-    """Scale of the Cauchy kernel on residuals in units of their own sigma."""
+    robust_sigmas: float = 1.5
+    """Scale of the Cauchy kernel on residuals in units of their own sigma. Measured on SGBM
+    depth (bench/kiss_kitti.py): 2.5 -> 1.5 took the held-out streets from 0.62 / 0.81 /
+    1.21 % drift to 0.62 / 0.55 / 0.79 % and KITTI 0009 from 3.7 to 3.2 % (edges and
+    speckles of stereo depth are outliers the wider kernel lets pull)."""
     grids: int = 2
     """Surfel maps on voxel grids shifted by 1/grids of a voxel along every axis; each point
     gets a residual from each. One grid makes the drift depend on where the voxel borders
@@ -142,9 +145,18 @@ class KissIcpConfig:
     """Standard deviation (deg) of the rotation prior around the guess; None: no prior."""
     bootstrap_forward_m: tuple[float, ...] = (0.0, 0.5, 1.0, 1.5, 2.0, 2.5)
     """Camera-forward (z) motions tried as starts of the first registration when no velocity
-    is known and no guess is given; the one with the most residuals inside 2 sigma wins.
-    Empty: start at rest only. Without it the first step on the synthetic street came out
-    0.9 m short and the constant-velocity guess kept the error."""
+    is known and no guess is given; the one with the most residuals inside 2 sigma on
+    surfaces facing the camera wins (then the most inside 2 sigma). Along a street the
+    road and the walls fit every start about equally, and on noisy depth the start at rest
+    often has the most inliers overall: with that rule the noisy street of the tests went
+    77 % off at 0.2 px of noise (now 3 %). Empty: start at rest only. Without any the first
+    step on the synthetic street came out 0.9 m short and the constant-velocity guess kept
+    the error."""
+    bootstrap_iterations: int = 60
+    """Gauss-Newton iterations that continue the winning start (0: none). Along a street
+    the forward motion converges slowly (steps of 1 cm per iteration after 15): the
+    candidates stop wherever the cap leaves them and the first step's error stays in the
+    map."""
     min_points: int = 200
     """Fewer registration points than this: the frame keeps the initial guess, marked invalid."""
     min_inlier_fraction: float = 0.2
@@ -170,6 +182,9 @@ class KissIcpConfig:
                      "min_surfel_frames", "kiss_max_points_per_voxel", "kiss_max_iterations"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"KissIcpConfig.{name}={getattr(self, name)}; expected >= 1")
+        if self.bootstrap_iterations < 0:
+            raise ConfigError(f"KissIcpConfig.bootstrap_iterations={self.bootstrap_iterations}; "
+                              "expected >= 0")
         for name in ("disparity_sigma_px", "lateral_sigma_px", "max_depth_sigma_m",
                      "source_voxel_factor", "max_correspondence_voxels", "robust_sigmas",
                      "min_sigma_m"):
@@ -342,6 +357,9 @@ class Registration:
     """6 x 6 Gauss-Newton information of the map residuals in the final iteration, over the
     left perturbation (translation, rotation) of world_from_cam (excluding any prior)."""
     iterations: int
+    forward_inliers: int = 0
+    """Inliers whose surfel faces along the camera's viewing axis (normal within 60 deg of
+    it): the residuals that observe forward motion, which a street's road and walls do not."""
 
 
 class KissIcpOdometry:
@@ -514,12 +532,19 @@ class KissIcpOdometry:
             return Registration(guess.copy(), 0, int(len(source)), np.zeros((6, 6)), 0)
         if not bootstrap:
             return self._gauss_newton(source, guess, prior_information, data_weight)
-        best = None
+        best, best_key = None, None
         for dz in c.bootstrap_forward_m:
             start = guess @ make_pose(translation=[0.0, 0.0, float(dz)])
             reg = self._gauss_newton(source, start, None, data_weight)
-            if best is None or reg.inliers > best.inliers:
-                best = reg
+            # Along a street every start fits the road and the walls about equally well
+            # (noisy depth: the start at rest often has the most inliers); the surfaces
+            # facing the camera are the ones that tell how far it moved.
+            key = (reg.forward_inliers, reg.inliers)
+            if best_key is None or key > best_key:
+                best, best_key = reg, key
+        if c.bootstrap_iterations:
+            best = self._gauss_newton(source, best.world_from_cam, None, data_weight,
+                                      max_iterations=c.bootstrap_iterations)
         return best
 
     def _residuals(self, surf: Surfels, world: np.ndarray, ray: np.ndarray,
@@ -543,20 +568,22 @@ class KissIcpOdometry:
 
     def _gauss_newton(self, source: np.ndarray, guess: np.ndarray,
                       prior_information: np.ndarray | None,
-                      data_weight: float = 1.0) -> Registration:
+                      data_weight: float = 1.0, max_iterations: int | None = None) -> Registration:
         c = self.config
         along_per_m, lateral = self._noise(source)
         share = data_weight / len(self._surfels)  # every grid gives each point one residual
         T = guess.copy()
         info = np.zeros((6, 6))
-        inliers = 0
+        inliers = forward_inliers = 0
         it = 0
-        for it in range(1, c.max_iterations + 1):  # noqa: B007 - the count is reported
+        for it in range(1, (max_iterations or c.max_iterations) + 1):  # noqa: B007
             R, t = T[:3, :3], T[:3, 3]
             world = source @ R.T + t
             ray = source @ R.T
             H, g = np.zeros((6, 6)), np.zeros(6)
             close = np.zeros(len(source))
+            facing = np.zeros(len(source))
+            forward = R[:, 2]
             for surf in self._surfels:
                 ok, n, r, var = self._residuals(surf, world, ray, along_per_m, lateral)
                 z = r / np.sqrt(var)
@@ -565,9 +592,12 @@ class KissIcpOdometry:
                 Jw = J * w[:, None]
                 H += Jw.T @ J
                 g += Jw.T @ r
-                close[ok] += (np.abs(z) < 2.0) / len(self._surfels)
+                inside = np.abs(z) < 2.0
+                close[ok] += inside / len(self._surfels)
+                facing[ok] += (inside & (np.abs(n @ forward) > 0.5)) / len(self._surfels)
             info = H.copy()
             inliers = int(np.sum(close >= 0.5))
+            forward_inliers = int(np.sum(facing >= 0.5))
             if inliers < 6:
                 break
             if prior_information is not None:
@@ -588,7 +618,7 @@ class KissIcpOdometry:
             if np.linalg.norm(step) < c.convergence:
                 break
         return Registration(world_from_cam=T, inliers=inliers, points=int(len(source)),
-                            information=info, iterations=it)
+                            information=info, iterations=it, forward_inliers=forward_inliers)
 
     def check(self, reg: Registration, guess: np.ndarray) -> bool:
         """Whether a registration is usable; counts the reason when it is not."""

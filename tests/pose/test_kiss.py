@@ -308,7 +308,7 @@ def test_stereo_registration_against_the_package_on_noisy_depth(street_run):
     """0.15 px of Gaussian disparity noise on the exact street (fx b = 150 px m here, so as much
     depth noise as 0.39 px on KITTI): the stereo registration stays on the street while
     kiss_icp's point-to-point registration loses the forward motion. Measured: stereo drift
-    1.0 %, the package's pipeline 9.0 % (0.1 px: 0.86 % and 7.7 %)."""
+    1.0 %, the package's pipeline 9.0 % (0.1 px: 0.21 % and 7.7 %)."""
     depths = _noisy(street_run, 0.15)
     drift = {}
     for reg in ("stereo", "kiss"):
@@ -321,11 +321,28 @@ def test_stereo_registration_against_the_package_on_noisy_depth(street_run):
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_kiss_first_motion_on_very_noisy_depth(street_run, seed):
+    """0.2 px of disparity noise (0.52 px on KITTI): every forward start of the first
+    registration fits the road and the walls about as well as the start at rest, and the
+    rest start had the most inliers overall, so the camera stayed put and the drift was 77 %
+    (seed 0). Judged by the surfaces facing the camera, measured 2.9 / 2.6 / 4.5 %."""
+    depths = _noisy(street_run, 0.2, seed=seed)
+    odo = KissIcpOdometry(KissIcpConfig(disparity_sigma_px=0.2))
+    est = [odo.update(f, d).world_from_cam for f, d in zip(street_run.frames, depths,
+                                                           strict=True)]
+    first = np.linalg.norm(est[1][:3, 3] - est[0][:3, 3])
+    true_first = np.linalg.norm(street_run.poses[1][:3, 3] - street_run.poses[0][:3, 3])
+    assert abs(first - true_first) < 0.3 * true_first
+    assert trajectory_metrics(np.array(est), street_run.poses)["drift"]["percent"] < 8.0
+
+
+@pytest.mark.slow
 def test_kiss_and_vo_kiss_on_kitti_sgbm():
     """The real drive (51 frames, ~55 m, OXTS truth) on SGBM depth; see bench/kiss_kitti.py
     for the comparison against the Velodyne chain. Measured against OXTS (whose first heading
     is ~1 deg off, so VO shows 2.6 % here and 0.14 % against the Velodyne chain): KISS drift
-    4.0 %, ATE 0.57 m (no disparity offset: the depth is too long); VO+KISS and VO 2.64 %."""
+    3.9 % (no disparity offset: the depth is too long); VO+KISS and VO 2.64 %."""
     if not KITTI_DRIVE.is_dir():
         pytest.skip(f"KITTI drive not found at {KITTI_DRIVE}")
     pytest.importorskip("cv2")

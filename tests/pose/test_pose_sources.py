@@ -8,10 +8,10 @@ is held to VO's own drift on the same sequence. Measured (see bench/kiss_kitti.p
 
 | sequence | path | vo | kiss | vo+kiss |
 |---|---|---|---|---|
-| street 90000000 | 40.9 m | 0.14 % | 0.86 % | 0.17 % |
-| street 90000001 | 38.6 m | 0.43 % | 1.68 % | 0.43 % |
-| street 90000002 | 35.2 m | 0.12 % | 0.82 % | 0.15 % |
-| room 90000000 | 1.28 m | 1.17 % | 165 % | 1.18 % |
+| street 90000000 | 40.9 m | 0.14 % | 0.62 % | 0.16 % |
+| street 90000001 | 38.6 m | 0.42 % | 0.55 % | 0.43 % |
+| street 90000002 | 35.2 m | 0.12 % | 0.79 % | 0.14 % |
+| room 90000000 | 1.28 m | 1.17 % | 154 % | 1.17 % |
 
 In the room (fx b = 38 px m, disparities of ~10 px at 4 m) SGBM's 0.3 px of noise is 3 % of
 the depth and ICP on it does not hold a pose; the bound only catches a worse failure.
@@ -32,13 +32,13 @@ SEQUENCES = ("street 90000000", "street 90000001", "street 90000002", "room 9000
 # Largest drift (%) accepted per sequence and source: measured x 1.5 + 0.1 (vo), + 0.5
 # (kiss, whose drift moves by ~0.1 point with the last bits of SGBM's output).
 BOUNDS = {
-    "street 90000000": {"vo": 0.32, "kiss": 1.8},
-    "street 90000001": {"vo": 0.74, "kiss": 3.0},
-    "street 90000002": {"vo": 0.29, "kiss": 1.73},
+    "street 90000000": {"vo": 0.32, "kiss": 1.43},
+    "street 90000001": {"vo": 0.74, "kiss": 1.33},
+    "street 90000002": {"vo": 0.29, "kiss": 1.69},
     "room 90000000": {"vo": 1.86, "kiss": 250.0},
 }
 # vo+kiss against VO on the same sequence: the issue asks for at most +0.05 points; measured
-# +0.027, +0.007, +0.029 on the streets and +0.006 in the room.
+# +0.017, +0.005, +0.019 on the streets and +0.005 in the room.
 VO_KISS_MARGIN = {"street 90000000": 0.08, "street 90000001": 0.08, "street 90000002": 0.08,
                   "room 90000000": 0.1}
 
