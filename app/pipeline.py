@@ -761,10 +761,13 @@ def _loop(run: MappingRun, start_at: int) -> RunSummary:
                TextColumn("eta"), TimeRemainingColumn())
     t_start = time.perf_counter()
     position: int | None = None
-    # An adapting network reaches the same peak (its training graph) at every step; pages
-    # handed back after each frame are faulted in again by the next forward (measured on
-    # KITTI 0009, --adapt every 4th frame: 1023 ms a frame trimmed, 809 ms untrimmed).
-    trim = _heap_trimmer() if run.adapter is None else None
+    # The network reaches the same peak at every frame (and an adapting one its training
+    # graph at every step); pages handed back after each frame are faulted in again by the
+    # next forward (KITTI 0009, fp32, alternated in one process: 1670 / 1622 ms a frame
+    # trimmed, 1261 / 1408 untrimmed, peak RSS 1.6-1.7 -> 2.0-2.1 GiB; --adapt every 4th
+    # frame: 1023 ms trimmed, 809 untrimmed). So
+    # only the classical depth's runs, whose heap saw-tooths, are trimmed.
+    trim = _heap_trimmer() if run.depth_method != "temporalstereo" else None
     try:
         with _Interrupt() as interrupt, Progress(*columns, console=console,
                                                  transient=False) as bar:
