@@ -30,6 +30,7 @@ rejected forever.
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import logging
 import time
@@ -140,31 +141,53 @@ def visible_mask(disp, margin: float = 0.5):
     return (target >= 0) & (right_of >= target + margin)
 
 
-def ssim_distance(a, b):
-    """(1 - SSIM) / 2 per pixel over 3x3 windows (Bx3xHxW in, Bx3xHxW out, 0..1)."""
-    import torch
+def _box_mean(t):
+    """Means over 3x3 windows of ``t`` (BxCxHxW) reflected at the border, as a depthwise
+    convolution: on the CPU avg_pool2d at stride 1 is about 3x slower, forward and backward."""
     import torch.nn.functional as F
 
+    C = t.shape[1]
+    kernel = t.new_full((C, 1, 3, 3), 1.0 / 9.0)
+    return F.conv2d(F.pad(t, (1, 1, 1, 1), mode="reflect"), kernel, groups=C)
+
+
+def image_moments(a):
+    """Local mean and variance of ``a`` over 3x3 windows (what SSIM needs of the left image,
+    the same for every disparity it is compared with)."""
+    import torch
+
+    C = a.shape[1]
+    m = _box_mean(torch.cat([a, a * a], dim=1))
+    mu = m[:, :C]
+    return mu, m[:, C:] - mu * mu
+
+
+def ssim_distance(a, b, a_moments=None):
+    """(1 - SSIM) / 2 per pixel over 3x3 windows (Bx3xHxW in, Bx3xHxW out, 0..1);
+    ``a_moments``: ``image_moments(a)`` if already computed."""
+    import torch
+
     c1, c2 = 0.01 ** 2, 0.03 ** 2
-    pad = lambda t: F.pad(t, (1, 1, 1, 1), mode="reflect")  # noqa: E731
-    a, b = pad(a), pad(b)
-    mu_a, mu_b = F.avg_pool2d(a, 3, 1), F.avg_pool2d(b, 3, 1)
-    var_a = F.avg_pool2d(a * a, 3, 1) - mu_a ** 2
-    var_b = F.avg_pool2d(b * b, 3, 1) - mu_b ** 2
-    cov = F.avg_pool2d(a * b, 3, 1) - mu_a * mu_b
+    C = a.shape[1]
+    mu_a, var_a = a_moments if a_moments is not None else image_moments(a)
+    m = _box_mean(torch.cat([b, b * b, a * b], dim=1))
+    mu_b = m[:, :C]
+    var_b = m[:, C:2 * C] - mu_b * mu_b
+    cov = m[:, 2 * C:] - mu_a * mu_b
     num = (2 * mu_a * mu_b + c1) * (2 * cov + c2)
-    den = (mu_a ** 2 + mu_b ** 2 + c1) * (var_a + var_b + c2)
+    den = (mu_a * mu_a + mu_b * mu_b + c1) * (var_a + var_b + c2)
     return torch.clamp((1 - num / den) / 2, 0, 1)
 
 
-def photometric_error(left, right, disp, alpha: float):
+def photometric_error(left, right, disp, alpha: float, left_moments=None):
     """Per-pixel alpha (1 - SSIM) / 2 + (1 - alpha) |L1| of ``left`` against the warped
-    ``right`` (Bx1xHxW), images in 0..1."""
+    ``right`` (Bx1xHxW), images in 0..1; ``left_moments``: ``image_moments(left)``."""
     warped = warp_right_to_left(right, disp)
     l1 = (left - warped).abs().mean(1, keepdim=True)
     if alpha == 0:
         return l1
-    return alpha * ssim_distance(left, warped).mean(1, keepdim=True) + (1 - alpha) * l1
+    return alpha * ssim_distance(left, warped, left_moments).mean(1, keepdim=True) + \
+        (1 - alpha) * l1
 
 
 def smoothness_loss(disp, image):
@@ -197,11 +220,12 @@ def self_supervised_loss(disparities, left, right, cfg: AdaptConfig, proxy=None,
     weights = LossWeights().disparity
     with torch.no_grad():
         mask = visible_mask(disparities[0].detach().float()).float()
+        moments = image_moments(left) if cfg.ssim_alpha > 0 else None
     denom = mask.sum().clamp_min(1.0)
     photo = left.new_zeros(())
     photo_final = None
     for w, d in zip(weights, disparities, strict=False):
-        err = photometric_error(left, right, d.float(), cfg.ssim_alpha)
+        err = photometric_error(left, right, d.float(), cfg.ssim_alpha, moments)
         term = (err * mask).sum() / denom
         photo_final = term if photo_final is None else photo_final
         photo = photo + (w / weights[0]) * term
@@ -364,6 +388,33 @@ class OnlineAdapter:
             d = F.interpolate(d, size=(H, W), mode="nearest") * (W / w)
         return d
 
+    @contextlib.contextmanager
+    def prepared_trunk(self, once: bool = False):
+        """While only the aggregation is trained, the master runs the prepared trunk
+        (BatchNorm folded, weights cast: the features every other frame gets; the master's
+        own trunk under autocast costs about twice as much and no gradient reaches it).
+        ``once``: its features computed once (the warm-up steps see one pair). A trunk
+        being trained runs as it is."""
+        trunk = self.model.backbone
+        if any(p.requires_grad for p in trunk.parameters()):
+            yield
+            return
+        prepared = self.inference_model.backbone
+        memo: list = []
+
+        def forward(x, caches=None):
+            if not once:
+                return prepared(x, caches)
+            if not memo:
+                memo.append(prepared(x, caches))
+            return memo[0]
+
+        trunk.forward = forward
+        try:
+            yield
+        finally:
+            trunk.__dict__.pop("forward", None)
+
     def warm_up(self, left, right, frame) -> float:
         """``warmup`` steps on the single pair ``left``/``right`` (the run's first frame,
         before its disparity is computed); returns the milliseconds spent."""
@@ -373,25 +424,12 @@ class OnlineAdapter:
 
         t0 = time.perf_counter()
         proxy = self._proxy(frame, tuple(left.shape[-2:]))  # one pair: SGBM once
-        trunk = self.model.backbone
-        if not any(p.requires_grad for p in trunk.parameters()):
-            # A frozen trunk sees the same pair at every warm-up step: its features once.
-            memo: list = []
-
-            def features_once(x, caches=None):
-                if not memo:
-                    memo.append(type(trunk).forward(trunk, x, caches))
-                return memo[0]
-
-            trunk.forward = features_once
-        try:
+        with self.prepared_trunk(once=True):
             for _ in range(self.config.warmup):
                 with torch.enable_grad():
                     with autocast(self.device, self.precision):
                         out = self.model(left, right, intermediate=True)
                     self._update(out, left, right, proxy)
-        finally:
-            trunk.__dict__.pop("forward", None)
         self._refresh()
         self.warmed_up = True
         return (time.perf_counter() - t0) * 1e3

@@ -22,6 +22,7 @@ change of frame size. ``reanchor(correction)`` applies a refined pose to the car
 
 from __future__ import annotations
 
+import contextlib
 import logging
 from dataclasses import dataclass, replace
 
@@ -248,7 +249,8 @@ class TemporalStereoEstimator:
 
         model = self.adapter.model if adapting else self.model
         extra = {"intermediate": True} if adapting else {}
-        with autocast(self.device, self.precision):
+        trunk = self.adapter.prepared_trunk() if adapting else contextlib.nullcontext()
+        with autocast(self.device, self.precision), trunk:
             out = model(left, right, state, T, K, b, **extra)
         out.disparity = out.disparity.float()
         return out

@@ -13,8 +13,10 @@ from tsmap.depth.adapt import (
     AdaptConfig,
     AdaptRecord,
     OnlineAdapter,
+    image_moments,
     photometric_error,
     self_supervised_loss,
+    ssim_distance,
     visible_mask,
     warp_right_to_left,
 )
@@ -46,6 +48,33 @@ def test_visible_mask_marks_out_of_view_and_occluded_pixels():
     # A slanted surface (0.3 px more disparity per column) hides nothing.
     slope = 5.0 + 0.3 * torch.arange(24.0).view(1, 1, 1, 24)
     assert visible_mask(slope)[0, 0, 0, 8:].all()  # x < 8 lands left of the image
+
+
+def test_ssim_distance_matches_the_windowed_definition():
+    # SSIM written out window by window (3x3, the border reflected) in float64 numpy.
+    rng = np.random.default_rng(3)
+    a = rng.random((1, 3, 7, 9))
+    b = np.clip(a + 0.2 * rng.standard_normal(a.shape), 0, 1)
+    pa = np.pad(a, ((0, 0), (0, 0), (1, 1), (1, 1)), mode="reflect")
+    pb = np.pad(b, ((0, 0), (0, 0), (1, 1), (1, 1)), mode="reflect")
+    expected = np.zeros_like(a)
+    c1, c2 = 0.01 ** 2, 0.03 ** 2
+    for c in range(3):
+        for y in range(7):
+            for x in range(9):
+                wa, wb = pa[0, c, y:y + 3, x:x + 3], pb[0, c, y:y + 3, x:x + 3]
+                ma, mb = wa.mean(), wb.mean()
+                va, vb = wa.var(), wb.var()
+                cov = ((wa - ma) * (wb - mb)).mean()
+                ssim = (2 * ma * mb + c1) * (2 * cov + c2) / \
+                    ((ma ** 2 + mb ** 2 + c1) * (va + vb + c2))
+                expected[0, c, y, x] = np.clip((1 - ssim) / 2, 0, 1)
+    ta, tb = torch.from_numpy(a).float(), torch.from_numpy(b).float()
+    got = ssim_distance(ta, tb).numpy()
+    np.testing.assert_allclose(got, expected, atol=2e-5)
+    again = ssim_distance(ta, tb, image_moments(ta)).numpy()  # the left's moments reused
+    np.testing.assert_array_equal(again, got)
+    assert expected.max() > 0.05  # the images differ: the check is not of zeros
 
 
 def test_photometric_error_is_lowest_at_the_true_disparity(make_pair):
@@ -108,12 +137,12 @@ def _estimator(model, cfg: AdaptConfig):
     return est
 
 
-@pytest.mark.parametrize("levels, lr", [(1, 1e-3), (2, 3e-4)])
-def test_steps_lower_the_photometric_loss_of_the_pair(make_pair, levels, lr):
+@pytest.mark.parametrize("levels", [1, 2])
+def test_steps_lower_the_photometric_loss_of_the_pair(make_pair, levels):
     left, right, _ = make_pair(96, 192, disparities=(4.0, 10.0))
     # The bundled weights (a random network has no gradient worth following yet).
     adapter = OnlineAdapter(load_checkpoint(BUNDLED_WEIGHTS),
-                            AdaptConfig(warmup=0, train="all", lr=lr, proxy=0.0,
+                            AdaptConfig(warmup=0, train="all", lr=3e-4, proxy=0.0,
                                         levels=levels), "cpu", "fp32")
     frame = _frame(left, right)
     losses = []
@@ -121,11 +150,12 @@ def test_steps_lower_the_photometric_loss_of_the_pair(make_pair, levels, lr):
         with torch.enable_grad():
             out = adapter.model(left, right, intermediate=True)
         losses.append(adapter.step(out, left, right, frame).loss["photometric"])
-    # Measured with the bundled small weights, the final disparity only at lr 1e-3: 0.062 ->
-    # 0.069 (Adam's first step overshoots) -> 0.037 after 6 steps; the default two levels at
-    # the default lr: 0.062 -> 0.019. Fitting one pair keeps lowering it. (Two levels at
-    # 1e-3 on every weight overshoot again and again: 0.062 -> 0.080 at step 8.)
-    assert max(losses[-3:]) < 0.7 * losses[0], losses
+    # Measured with the bundled small weights at the default lr: 0.062 -> 0.023 after 8 steps
+    # and 0.017 after 12, falling at every step, with one level or two. (At 1e-3 on every
+    # weight Adam overshoots again and again, 0.062 -> 0.097 at step 9, and where the spikes
+    # fall moves with rounding at the 1e-6 level: no test of descent there.)
+    assert all(b < a for a, b in zip(losses, losses[1:], strict=False)), losses
+    assert losses[-1] < 0.5 * losses[0], losses
 
 
 
@@ -209,7 +239,7 @@ def test_every_and_warmup(make_pair):
     assert [r.index for r in est.adapter.records] == [0, 3, 6]
 
 
-def test_warm_up_computes_a_frozen_trunk_once_and_steps_as_the_plain_loop(make_pair,
+def test_a_frozen_trunk_is_the_prepared_one_computed_once_in_the_warm_up(make_pair,
                                                                           monkeypatch):
     from tsmap.depth.backbone import Backbone
 
@@ -227,13 +257,26 @@ def test_warm_up_computes_a_frozen_trunk_once_and_steps_as_the_plain_loop(make_p
     monkeypatch.setattr(Backbone, "forward", counted)
     fast.warm_up(left, right, _frame(left, right))
     assert len(calls) == 1 and "forward" not in vars(fast.model.backbone)
-    for _ in range(3):  # the same steps, the trunk run every time
-        with torch.enable_grad():
+    for _ in range(3):  # the same steps, the prepared trunk run every time
+        with torch.enable_grad(), plain.prepared_trunk():
             plain._update(plain.model(left, right, intermediate=True), left, right, None)
     assert len(calls) == 4
     for (name, a), b in zip(fast.model.aggregation.state_dict().items(),
                             plain.model.aggregation.state_dict().values(), strict=True):
         assert torch.allclose(a, b, atol=1e-6), name
+    # What the prepared trunk stands in for: the master's own features, BatchNorm folded
+    # (float32 rounding only).
+    with torch.no_grad():
+        imgs = fast.model.backbone.normalise(torch.cat([left, right]))
+        own = fast.model.backbone(imgs)
+        with fast.prepared_trunk():
+            prepared = fast.model.backbone(imgs)
+    assert "forward" not in vars(fast.model.backbone)
+    flat = lambda out: [t for t in torch.utils._pytree.tree_leaves(out)  # noqa: E731
+                        if isinstance(t, torch.Tensor)]
+    assert len(flat(own)) == len(flat(prepared)) > 1
+    for a, b in zip(flat(own), flat(prepared), strict=True):
+        assert torch.allclose(a, b, atol=1e-5 * float(a.abs().max())), a.shape
     # The whole network trained: the trunk is not frozen, so it runs at every step.
     calls.clear()
     every = OnlineAdapter(_tiny(), AdaptConfig(warmup=2, train="all", proxy=0.0), "cpu", "fp32")
