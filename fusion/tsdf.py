@@ -308,13 +308,35 @@ class TsdfMap:
         )
 
     def _reserve(self, extra: int) -> None:
-        """Grow the hash map before activating ``extra`` blocks (the CUDA backend cannot
-        rehash in the middle of an insertion; on CPU this also keeps growth to doubling)."""
+        """Grow the hash map before activating ``extra`` blocks, to twice its capacity or
+        more (the CUDA backend cannot rehash in the middle of an insertion).
+
+        On the CPU the blocks move into a new grid instead of Open3D's in-place reserve:
+        its rehash costs ~40 us per block of new capacity plus ~100 us per block held (on
+        KITTI 1.4 s at 16k, holding the GIL), where a new grid costs ~7 us per block and
+        the copy ~15 us per block held (measured 1.9-2.1 s against 0.45-0.58 s for 14k
+        blocks into 32k)."""
         hm = self._vbg.hashmap()
         need = int(hm.size()) + int(extra)
         cap = int(hm.capacity())
-        if need > cap:
-            hm.reserve(max(need, 2 * cap))
+        if need <= cap:
+            return
+        capacity = max(need, 2 * cap)
+        if not _is_cpu(self._vbg.attribute(self._attrs[0])):
+            hm.reserve(capacity)
+            return
+        keys, buf = self._keys_np()
+        grid = self._new_grid(capacity)
+        if len(keys):
+            o3c = self._o3c
+            kt = o3c.Tensor(np.ascontiguousarray(keys), device=self._device)
+            ghm = grid.hashmap()
+            ghm.activate(kt)
+            moved, _ = ghm.find(kt)
+            moved = moved.to(o3c.int64).cpu().numpy()
+            for name in self._attrs:
+                grid.attribute(name).numpy()[moved] = self._vbg.attribute(name).numpy()[buf]
+        self._vbg = grid
 
     def _flat(self, name: str):
         """The attribute as a flat (blocks*r^3, channels) tensor view."""
