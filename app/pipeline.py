@@ -213,7 +213,10 @@ class MappingRun:
                                        model=self.adapter.initial_inference_model)
 
     # ---------------------------------------------------------------- one frame
-    def step(self, position: int, fuse_allowed: bool = True) -> FrameRecord | None:
+    def step(self, position: int, fuse_allowed: bool = True,
+             ahead: int | None = None) -> FrameRecord | None:
+        """Process frame ``position``; ``ahead``: the position to be processed next, whose
+        images are read in the background meanwhile (sources that can)."""
         cfg = self.cfg
         timings = dict.fromkeys(STAGES, 0.0)
         t0 = time.perf_counter()
@@ -225,7 +228,9 @@ class MappingRun:
             self.console.print(f"[yellow]frame {position} skipped: {exc}[/yellow]")
             return None
         t1 = time.perf_counter()
-        timings["load"] = (t1 - t0) * 1e3
+        timings["load"] = (t1 - t0) * 1e3  # with prefetching: the wait for the images
+        if ahead is not None and hasattr(self.sequence, "prefetch"):
+            self.sequence.prefetch(ahead)
 
         pose_ms = 0.0
         est: PoseEstimate | None = None
@@ -778,7 +783,8 @@ def _loop(run: MappingRun, start_at: int) -> RunSummary:
                     status = "interrupted"
                     break
                 position = planned[k]
-                rec = run.step(position)
+                ahead = planned[k + 1] if k + 1 < len(planned) else None
+                rec = run.step(position, ahead=ahead)
                 if rec is not None:
                     run.records.append(rec)
                 n_new += 1

@@ -292,15 +292,36 @@ class ImagePairSequence:
         return (self[i] for i in range(len(self)))
 
     def _read_pair(self, index) -> tuple[int, np.ndarray, np.ndarray]:
-        """(index as int, left RGB, right RGB) after checking the index and the pair."""
+        """(index as int, left RGB, right RGB) after checking the index and the pair; the
+        pair :meth:`prefetch` started, if it is this one."""
         if not isinstance(index, (int, np.integer)) or not 0 <= index < len(self):
             raise IndexError(f"{self.path}: frame {index} out of range 0..{len(self) - 1}")
         index = int(index)
+        ahead = self.__dict__.pop("_ahead", None)
+        if ahead is not None and ahead[0] == index:
+            return index, *ahead[1].result()
+        return index, *self._read_files(index)
+
+    def _read_files(self, index: int) -> tuple[np.ndarray, np.ndarray]:
         lf = self.left_files[index]
         left = read_rgb(lf, "left image")
         right = read_rgb(self.right_files[index], "right image")
         check_pair(left, right, self.calib, f"{self.path.name} frame {index} ({lf.name})")
-        return index, left, right
+        return left, right
+
+    def prefetch(self, index: int) -> None:
+        """Start reading pair ``index`` in a background thread, for the next
+        ``self[index]`` (one pair ahead: a later call replaces it). The image decoders
+        release the GIL, so the reading overlaps whatever the caller does meanwhile; its
+        errors surface when the frame is asked for."""
+        if not 0 <= int(index) < len(self):
+            return
+        pool = self.__dict__.get("_reader")
+        if pool is None:
+            from concurrent.futures import ThreadPoolExecutor
+
+            pool = self._reader = ThreadPoolExecutor(1, thread_name_prefix="tsmap-read")
+        self._ahead = (int(index), pool.submit(self._read_files, int(index)))
 
 
 class NumberedFrameSequence(ImagePairSequence):

@@ -215,3 +215,23 @@ def test_generic_size_and_count_errors(tmp_path, fake):
     (path / "left" / "frame_0002.png").unlink()
     with pytest.raises(CalibrationError, match=r"calib\.yaml: calibration file is missing"):
         GenericSequence(path)
+
+
+def test_prefetched_pairs_are_the_pairs_and_keep_their_errors(tmp_path, fake):
+    path = fake.make_generic(tmp_path, n=4)
+    fake.write_image(path / "right" / "frame_0002.png", 40, 32)  # the wrong size
+    seq, plain = GenericSequence(path), GenericSequence(path)
+    seq.prefetch(1)
+    a, b = seq[1], plain[1]
+    assert np.array_equal(a.left, b.left) and np.array_equal(a.right, b.right)
+    assert "_ahead" not in vars(seq)  # taken: the next read of 1 reads the files again
+    seq.prefetch(3)
+    c = seq[0]  # another frame than the one read ahead: read as without prefetching
+    assert np.array_equal(c.left, plain[0].left) and "_ahead" not in vars(seq)
+    seq.prefetch(2)
+    with pytest.raises(FrameError, match=r"frame 2 \(frame_0002\.png\)"):
+        seq[2]  # the background read's error, raised where the frame is asked for
+    seq.prefetch(99)  # out of range: nothing read ahead, and no error until asked
+    assert "_ahead" not in vars(seq)
+    with pytest.raises(IndexError, match="out of range"):
+        seq[99]
