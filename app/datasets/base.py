@@ -273,6 +273,10 @@ def calib_from_projections(P_left: np.ndarray, P_right: np.ndarray, path: Path,
                        height=int(height))
 
 
+_READER = None
+"""The background image reader of :meth:`ImagePairSequence.prefetch`."""
+
+
 class ImagePairSequence:
     """What every file-backed loader shares: a list of left/right image files (same length,
     matched by name), the sequence protocol's length and iteration, and reading one pair.
@@ -314,14 +318,16 @@ class ImagePairSequence:
         ``self[index]`` (one pair ahead: a later call replaces it). The image decoders
         release the GIL, so the reading overlaps whatever the caller does meanwhile; its
         errors surface when the frame is asked for."""
+        global _READER
         if not 0 <= int(index) < len(self):
             return
-        pool = self.__dict__.get("_reader")
-        if pool is None:
+        if _READER is None:
             from concurrent.futures import ThreadPoolExecutor
 
-            pool = self._reader = ThreadPoolExecutor(1, thread_name_prefix="tsmap-read")
-        self._ahead = (int(index), pool.submit(self._read_files, int(index)))
+            # One reader thread for the process, whatever the number of sequences opened
+            # (`tsmap batch` maps one drive after another).
+            _READER = ThreadPoolExecutor(1, thread_name_prefix="tsmap-read")
+        self._ahead = (int(index), _READER.submit(self._read_files, int(index)))
 
 
 class NumberedFrameSequence(ImagePairSequence):
