@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 import types
 import typing
 from dataclasses import dataclass, field
@@ -26,6 +27,9 @@ def to_dict(obj) -> dict:
     if isinstance(obj, Path):
         return str(obj)
     return obj
+
+
+_EXPONENT = re.compile(r"[-+]?(\d+\.?\d*|\.\d+)[eE][-+]?\d+")
 
 
 def _coerce(value, annotation, where: str):
@@ -65,6 +69,11 @@ def _coerce(value, annotation, where: str):
     if annotation is float:
         if isinstance(value, (int, float)) and not isinstance(value, bool):
             return float(value)
+        # YAML 1.1 (PyYAML) reads an exponent without a decimal point, 6e-4, as a string.
+        if isinstance(value, str) and _EXPONENT.fullmatch(value.strip()):
+            number = float(value)
+            if math.isfinite(number):
+                return number
         raise ConfigError(f"{where}: expected a number, got {value!r}")
     if annotation is str:
         if isinstance(value, str):

@@ -18,6 +18,7 @@ import csv
 import dataclasses
 import io
 import logging
+import math
 import signal
 import time
 from dataclasses import dataclass, field
@@ -875,6 +876,13 @@ def _final_eval(run: MappingRun, console) -> dict:
         return {}
 
 
+def _number(value, spec: str, scale: float = 1.0) -> str:
+    """A metric for the summary, '-' where there is none (e.g. a trajectory of one frame)."""
+    if value is None or not math.isfinite(float(value)):
+        return "-"
+    return format(scale * float(value), spec)
+
+
 def _print_summary(run: MappingRun, summary: RunSummary, wall_s: float, console) -> None:
     from rich.table import Table
 
@@ -907,17 +915,19 @@ def _print_summary(run: MappingRun, summary: RunSummary, wall_s: float, console)
                   f"{run.tsdf.num_blocks:,} voxel blocks")
     m = summary.metrics or {}
     traj = m.get("trajectory") or {}
-    if traj:
-        t.add_row("trajectory error", f"ATE {traj.get('ate_rmse_m', float('nan')):.3f} m, "
-                  f"drift {traj.get('endpoint_drift_pct', float('nan')):.2f} % of path")
+    if traj and traj.get("ate_rmse_m") is None and traj.get("endpoint_drift_pct") is None:
+        t.add_row("trajectory error", "- (a path of one frame)")
+    elif traj:
+        t.add_row("trajectory error", f"ATE {_number(traj.get('ate_rmse_m'), '.3f')} m, "
+                  f"drift {_number(traj.get('endpoint_drift_pct'), '.2f')} % of path")
     disp = (m.get("disparity") or {}).get("all") or {}
     if disp:
-        t.add_row("disparity error", f"EPE {disp.get('epe', float('nan')):.2f} px, "
-                  f"D1 {disp.get('d1', float('nan')):.1f} % ({disp.get('n', 0):,} gt px)")
+        t.add_row("disparity error", f"EPE {_number(disp.get('epe'), '.2f')} px, "
+                  f"D1 {_number(disp.get('d1'), '.1f')} % ({disp.get('n') or 0:,} gt px)")
     mp = m.get("map") or {}
     if mp:
-        t.add_row("map error", f"accuracy {mp.get('accuracy_mean_m', float('nan')):.3f} m, "
-                  f"completeness {100 * mp.get('completeness', float('nan')):.1f} %")
+        t.add_row("map error", f"accuracy {_number(mp.get('accuracy_mean_m'), '.3f')} m, "
+                  f"completeness {_number(mp.get('completeness'), '.1f', 100)} %")
     ml = m.get("map_lidar") or {}
     at = (ml.get("at") or {}).get("0.2")
     if at:

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import pytest
 from tsmap.app.cli import main
+from tsmap.core import ConfigError
 
 
 def run_cli(capsys, *args: str) -> tuple[int, str, str]:
@@ -195,3 +196,23 @@ def test_debug_shows_traceback(tmp_path):
                           str(tmp_path / "nope"), "--debug"], capture_output=True, text=True)
     assert res.returncode != 0 and "Traceback" in res.stderr
     assert Path(__file__).exists()
+
+
+def test_config_numbers_in_exponent_form(capfd, tmp_path):
+    from tsmap.app.config import DepthConfig, from_dict
+
+    # PyYAML hands 6e-4 over as a string (YAML 1.1 wants 6.0e-4); it is a number all the same.
+    cfg = from_dict(DepthConfig, {"adapt": {"lr": "6e-4", "proxy": "+2E0"}}, "depth")
+    assert cfg.adapt.lr == 6e-4 and cfg.adapt.proxy == 2.0
+    for bad in ("6e", "e-4", "1e400", "fast"):
+        with pytest.raises(ConfigError, match=r"depth\.adapt\.lr: expected a number"):
+            from_dict(DepthConfig, {"adapt": {"lr": bad}}, "depth")
+    cfg_file = tmp_path / "c.yaml"
+    cfg_file.write_text("depth:\n  adapt:\n    lr: 6e-4\n")
+    code = main(["run", "synthetic", "--frames", "1", "--config", str(cfg_file), "--out",
+                 str(tmp_path / "o"), "--viewer", "none"])
+    summary = capfd.readouterr().err  # the run summary goes to stderr
+    assert code == 0
+    assert "lr: 0.0006" in (tmp_path / "o" / "config.yaml").read_text()
+    # One frame: no trajectory to score, and the summary says so instead of failing.
+    assert "a path of one frame" in summary
