@@ -75,9 +75,11 @@ class AdaptConfig:
     """How many of the full-resolution disparities [final, precise, fine, coarse] the
     photometric loss and the proxy labels supervise (KITTI 0009, fp32, every 6th frame, in
     one process: 1: D1 18.27 %, 2: 18.06 % at +7 % step time, 4: 18.00 % at twice it)."""
-    warmup: int = 10
+    warmup: int = 5
     """Steps taken on the first frame before its disparity is computed (test-time training:
-    the run's first frames are then not left to the unadapted weights)."""
+    the run's first frames are then not left to the unadapted weights). KITTI 0009, bf16,
+    every 6th frame (D1 / map F): 0 steps 20.2 % / 77.1 %, 3: 18.7 / 79.0, 5: 18.2 / 79.8,
+    10: 18.3 / 80.1, at ~1.1 s a step."""
     compare: bool = True
     """On a source with ground truth (LiDAR, the synthetic world): also run the initial
     weights, frozen, on every frame, for the error before and after adaptation, frame by
