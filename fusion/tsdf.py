@@ -325,18 +325,22 @@ class TsdfMap:
         if not _is_cpu(self._vbg.attribute(self._attrs[0])):
             hm.reserve(capacity)
             return
-        keys, buf = self._keys_np()
+        self._vbg = self._grid_of(*self._keys_np(), capacity)
+
+    def _grid_of(self, keys: np.ndarray, buf: np.ndarray, capacity: int):
+        """A new grid of ``capacity`` blocks holding copies of the blocks ``keys`` (Kx3)
+        found at buffer indices ``buf`` of this one."""
+        o3c = self._o3c
         grid = self._new_grid(capacity)
         if len(keys):
-            o3c = self._o3c
             kt = o3c.Tensor(np.ascontiguousarray(keys), device=self._device)
             ghm = grid.hashmap()
             ghm.activate(kt)
             moved, _ = ghm.find(kt)
             moved = moved.to(o3c.int64).cpu().numpy()
             for name in self._attrs:
-                grid.attribute(name).numpy()[moved] = self._vbg.attribute(name).numpy()[buf]
-        self._vbg = grid
+                _set_blocks(grid, name, moved, self._values_np(name, buf))
+        return grid
 
     def _flat(self, name: str):
         """The attribute as a flat (blocks*r^3, channels) tensor view."""
@@ -592,15 +596,7 @@ class TsdfMap:
         around = _pack((drop_keys[:, None, :] + offs[None]).reshape(-1, 3))
         ring = np.isin(packed, around) & ~drop
         sel = drop | ring
-        scratch_keys = keys[sel]
-        scratch = self._new_grid(int(sel.sum()))
-        shm = scratch.hashmap()
-        kt = o3c.Tensor(np.ascontiguousarray(scratch_keys), device=self._device)
-        shm.activate(kt)
-        sbuf, _ = shm.find(kt)
-        sbuf_np = sbuf.to(o3c.int64).cpu().numpy()
-        for name in self._attrs:
-            _set_blocks(scratch, name, sbuf_np, self._values_np(name, buf[sel]))
+        scratch = self._grid_of(keys[sel], buf[sel], int(sel.sum()))
 
         def in_drop(vox: np.ndarray) -> np.ndarray:
             pk = _pack(np.floor_divide(vox, r))
