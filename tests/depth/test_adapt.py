@@ -272,8 +272,7 @@ def test_a_frozen_trunk_is_the_prepared_one_computed_once_in_the_warm_up(make_pa
         with fast.prepared_trunk():
             prepared = fast.model.backbone(imgs)
     assert "forward" not in vars(fast.model.backbone)
-    flat = lambda out: [t for t in torch.utils._pytree.tree_leaves(out)  # noqa: E731
-                        if isinstance(t, torch.Tensor)]
+    flat = lambda out: [*out[0], *out[1]]  # noqa: E731  (features, shift caches)
     assert len(flat(own)) == len(flat(prepared)) > 1
     for a, b in zip(flat(own), flat(prepared), strict=True):
         assert torch.allclose(a, b, atol=1e-5 * float(a.abs().max())), a.shape
