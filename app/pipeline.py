@@ -893,7 +893,8 @@ def _print_summary(run: MappingRun, summary: RunSummary, wall_s: float, console)
     depth_txt = run.depth_method + (f", {run.manifest.precision}" if run.manifest.precision
                                     else "")
     if recs and any(r.disparity_offset_px for r in recs):
-        how = "fixed" if run.cfg.depth.disparity_offset_px is not None else "VO's estimate"
+        how = ("fixed" if run.cfg.depth.disparity_offset_px is not None
+               else "KISS-ICP's estimate" if run.cfg.pose.source == "kiss" else "VO's estimate")
         depth_txt += f"; disparity offset {recs[-1].disparity_offset_px:+.2f} px ({how})"
     t.add_row("depth", depth_txt)
     t.add_row("frames", f"{len(recs)} mapped, {sum(r.fused for r in recs)} fused, "

@@ -52,9 +52,13 @@ def make_source(spec: str, disparity_offset_px: float = 0.0):
             key, value = item.split("=", 1)
             if key not in fields:
                 raise SystemExit(f"{spec}: KissIcpConfig has no field {key!r}")
-            overrides[key] = None if value == "none" else type(
-                getattr(KissIcpConfig(), key) if getattr(KissIcpConfig(), key) is not None
-                else 1.0)(value)
+            default = getattr(KissIcpConfig(), key)
+            if value == "none":
+                overrides[key] = None
+            elif isinstance(default, bool):
+                overrides[key] = value.lower() in ("1", "true", "yes", "on")
+            else:
+                overrides[key] = type(default if default is not None else 1.0)(value)
         kiss = KissIcpConfig(disparity_offset_px=disparity_offset_px if base == "kiss" else 0.0,
                              **overrides)
         return make_pose_source(base, config=PoseConfig(kiss=kiss))
@@ -69,7 +73,8 @@ def make_source(spec: str, disparity_offset_px: float = 0.0):
 
 
 def run_interleaved(specs: list[str], frames, depths, disparity_offset_px: float = 0.0):
-    """{spec: (poses N x 4 x 4, valid N, wall ms N, cpu ms N, winners N or None)}."""
+    """{spec: (poses N x 4 x 4, valid N, wall ms N, cpu ms N, winners N, offset px N)}: the
+    offset is the disparity offset the source held after each frame (nan: none)."""
     from tsmap.pose.base import update_with_depth
 
     sources = {s: make_source(s, disparity_offset_px) for s in specs}
@@ -79,6 +84,7 @@ def run_interleaved(specs: list[str], frames, depths, disparity_offset_px: float
     wall = {s: np.zeros(n) for s in specs}
     cpu = {s: np.zeros(n) for s in specs}
     winners = {s: [] for s in specs}
+    offsets = {s: np.full(n, np.nan) for s in specs}
     for i, (f, d) in enumerate(zip(frames, depths, strict=True)):
         for s, src in sources.items():
             t0, c0 = time.perf_counter(), time.process_time()
@@ -88,7 +94,8 @@ def run_interleaved(specs: list[str], frames, depths, disparity_offset_px: float
             est[s].append(e.world_from_cam)
             valid[s].append(e.valid)
             winners[s].append(getattr(src, "frame_info", {}).get("winner", e.source))
-    return {s: (np.stack(est[s]), np.array(valid[s]), wall[s], cpu[s], winners[s])
+            offsets[s][i] = float(getattr(src, "disparity_offset_px", np.nan))
+    return {s: (np.stack(est[s]), np.array(valid[s]), wall[s], cpu[s], winners[s], offsets[s])
             for s in specs}
 
 
@@ -103,17 +110,22 @@ def report(title: str, results: dict, scores: dict) -> list[dict]:
     base_ms = float(np.median(base[3][1:])) if base is not None else None
     print(f"\n{title}")
     print(f"{'source':14s} {'drift %':>8s} {'ATE m':>7s} {'inv':>4s} {'wall ms':>8s} "
-          f"{'cpu ms':>7s} {'x vo':>5s}  winners")
-    for s, (_, valid, wall, cpu, winners) in results.items():
+          f"{'cpu ms':>7s} {'x vo':>5s} {'offset':>7s}  winners")
+    for s, (_, valid, wall, cpu, winners, offsets) in results.items():
         drift, ate = scores[s]
         cpu_ms = float(np.median(cpu[1:]))
         counts = {k: winners.count(k) for k in sorted(set(winners))}
         ratio = cpu_ms / base_ms if base_ms else float("nan")
         print(f"{s:14s} {drift:8.3f} {ate:7.3f} {int((~valid).sum()):4d} "
-              f"{float(np.median(wall[1:])):8.1f} {cpu_ms:7.1f} {ratio:5.2f}  {counts}")
+              f"{float(np.median(wall[1:])):8.1f} {cpu_ms:7.1f} {ratio:5.2f} "
+              f"{offsets[-1]:7.3f}  {counts}")
         rows.append({"source": s, "drift_pct": drift, "ate_m": ate,
                      "invalid": int((~valid).sum()), "wall_ms_median": float(np.median(wall[1:])),
-                     "cpu_ms_median": cpu_ms, "cpu_vs_vo": ratio, "winners": counts})
+                     "cpu_ms_median": cpu_ms, "cpu_vs_vo": None if np.isnan(ratio) else ratio,
+                     "winners": counts,
+                     "disparity_offset_px": None if np.isnan(offsets[-1]) else offsets[-1],
+                     "disparity_offset_by_frame": [None if np.isnan(v) else round(float(v), 4)
+                                                   for v in offsets]})
     return rows
 
 

@@ -104,8 +104,10 @@ class VoKissOdometry:
             raise ConfigError("vo+kiss fuses the stereo registration: pose.kiss.registration "
                               f"must be 'stereo', got {kcfg.registration!r}")
         # The ICP guess is VO's pose, so KISS-ICP's divergence test is the VO jump test.
+        # and the disparity offset is VO's (its bundle adjustment measures it from many views).
         kcfg = replace(kcfg, max_deviation_m=self.config.max_deviation_m,
-                       max_deviation_deg=self.config.max_deviation_deg)
+                       max_deviation_deg=self.config.max_deviation_deg,
+                       estimate_disparity_offset=False)
         self.vo = StereoVO(vo_config if vo_config is not None else StereoVOConfig())
         self.kiss = KissIcpOdometry(kcfg)
         self._prior = ConstantVelocityPrior()

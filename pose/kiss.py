@@ -35,6 +35,15 @@ filter for the registration points) and replaces the two parts by hand:
 ``registration="kiss"`` runs the package's own pipeline (``kiss_icp.kiss_icp.KissICP``, its
 defaults except the range window, the voxel size and deskewing), for comparison.
 
+The pair's disparity offset (``estimate_disparity_offset``): disparities short by a constant
+(KITTI raw's, ~0.6-0.8 px) make every depth too long, the more so the farther, and the path
+too long (3.5 % on KITTI 0009). Each frame 6-10 frames after the current first view is
+fitted to that view's own surfels, motion and offset together; the pairs' offsets go into a
+Cauchy mean; once three pairs put it over 0.3 px from the configured value it is applied:
+the map moves with it (each voxel keeps its points' mean derivative by the offset), the
+frames before it are registered again with it, and from then on the offset follows the
+estimate. The pipeline takes it as it takes VO's (``depth.disparity_offset_px`` null).
+
 Shared by both: the range window from the stereo uncertainty (points whose sigma_z exceeds
 ``max_depth_sigma_m`` are dropped: 39 m on KITTI), no motion compensation (deskewing models a
 spinning LiDAR's sweep; a stereo pair exposes both images at once), a constant-velocity guess
@@ -94,12 +103,40 @@ class KissIcpConfig:
     max_depth_cap_m: float = 80.0
     """Upper bound of the derived maximum depth (m), for very wide baselines."""
     disparity_offset_px: float = 0.0
-    """Added to every disparity before back-projection. A rectified pair whose disparities are
-    short by a constant (KITTI raw: ~0.45 px, which StereoVO's bundle adjustment estimates)
-    makes every depth too long, more so far away, and the path too long (measured on KITTI
-    0009 against the Velodyne chain: 3.6 % drift without, 1.5 % with 0.45 px). ICP cannot
-    estimate it (tried: the estimate wandered to 0.35 px on exact depth with 0.3 px of
-    noise); ``vo+kiss`` passes VO's estimate."""
+    """Added to every disparity before back-projection (with ``estimate_disparity_offset``:
+    where the estimate starts). A rectified pair whose disparities are short by a constant
+    (KITTI raw: ~0.45-0.75 px) makes every depth too long, more so far away, and the path too
+    long; ``vo+kiss`` passes VO's estimate."""
+    estimate_disparity_offset: bool = True
+    """Estimate the pair's disparity offset from the depth itself and register, map and
+    report the depth with it (see the module docstring). A wrong offset bends the scene: a
+    surface seen from two places along a street comes out at two depths whose difference
+    grows with its range, which no rigid motion explains. Registering against the map would
+    not see it (the map bends with the same offset), so each frame is fitted to an earlier
+    frame's own points 6-10 frames back with the offset as a seventh unknown
+    (:meth:`KissIcpOdometry.estimate_offset`)."""
+    disparity_offset_pair_sigma_px: float = 0.15
+    """Scale (px) of the Cauchy kernel that combines the views' offsets (each the median of
+    its pairs') into the running estimate: the spread of single pairs' offsets measured on
+    SGBM depth of a synthetic street from the true motion (-0.27..+0.18 px, where their
+    formal sigma is ~0.015 px: stereo errors come in patches). A view far outside it (a
+    degenerate view, a moving object) hardly moves the estimate."""
+    disparity_offset_gap: int = 10
+    """Frames an earlier view serves as the first view of the pairs before the next replaces it."""
+    disparity_offset_min_gap: int = 6
+    """Fewest frames between the two views of a pair."""
+    disparity_offset_min_views: int = 2
+    """First views whose pairs the estimate needs before it can be applied: the pairs of one
+    view share its errors (on a synthetic street three pairs of one view put it at 0.3 px)."""
+    disparity_offset_min_px: float = 0.3
+    """The estimate is applied once it differs from ``disparity_offset_px`` by more than
+    this, and followed from then on: on exactly rectified pairs (the synthetic streets, SGBM
+    depth) it settles at 0.1-0.25 px, and applying that costs 0.3-0.7 points of drift."""
+    disparity_offset_replay_px: float = 0.1
+    """The first frames (four ``disparity_offset_min_gap`` of them) are registered again each
+    time the applied offset has moved by more than this since they last were."""
+    disparity_offset_max_px: float = 3.0
+    """The estimate stays within this many px of ``disparity_offset_px``."""
     voxel_size_m: float | None = None
     """Map voxel size (m); None: 1 % of the maximum depth (KISS-ICP's rule) clamped to
     0.2..0.5 m (0.39 m on KITTI). A surfel needs a voxel wider than the depth noise of the
@@ -179,15 +216,22 @@ class KissIcpConfig:
             raise ConfigError(f"KissIcpConfig.registration={self.registration!r}; expected one of "
                               f"{', '.join(REGISTRATIONS)}")
         for name in ("stride", "max_iterations", "min_points", "min_surfel_points",
+                     "disparity_offset_gap", "disparity_offset_min_gap",
+                     "disparity_offset_min_views",
                      "min_surfel_frames", "kiss_max_points_per_voxel", "kiss_max_iterations"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"KissIcpConfig.{name}={getattr(self, name)}; expected >= 1")
+        if not 0 <= self.disparity_offset_min_px <= self.disparity_offset_max_px:
+            raise ConfigError(f"KissIcpConfig.disparity_offset_min_px="
+                              f"{self.disparity_offset_min_px} and disparity_offset_max_px="
+                              f"{self.disparity_offset_max_px}; expected 0 <= min <= max")
         if self.bootstrap_iterations < 0:
             raise ConfigError(f"KissIcpConfig.bootstrap_iterations={self.bootstrap_iterations}; "
                               "expected >= 0")
         for name in ("disparity_sigma_px", "lateral_sigma_px", "max_depth_sigma_m",
                      "source_voxel_factor", "max_correspondence_voxels", "robust_sigmas",
-                     "min_sigma_m"):
+                     "min_sigma_m", "disparity_offset_pair_sigma_px",
+                     "disparity_offset_replay_px"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"KissIcpConfig.{name}={getattr(self, name)}; expected > 0")
         for name in ("voxel_size_m", "max_depth_m", "motion_prior_m", "motion_prior_deg"):
@@ -204,6 +248,20 @@ def stereo_max_depth(calib: StereoCalib, disparity_sigma_px: float, max_sigma_m:
             "must be > 0"
         )
     return math.sqrt(max_sigma_m * calib.fx * calib.baseline_m / disparity_sigma_px)
+
+
+def robust_mean(values, scale: float, iterations: int = 20) -> float:
+    """The Cauchy M-estimate of a location (iteratively reweighted from the median): values
+    many ``scale`` away from the bulk count little."""
+    v = np.asarray(values, dtype=np.float64)
+    m = float(np.median(v))
+    for _ in range(iterations):
+        w = 1.0 / (1.0 + ((v - m) / scale) ** 2)
+        m_new = float(np.sum(w * v) / np.sum(w))
+        if abs(m_new - m) < 1e-6:
+            return m_new
+        m = m_new
+    return m
 
 
 def _downsample(points: np.ndarray, voxel: float) -> np.ndarray:
@@ -245,6 +303,9 @@ class Surfels:
     """M x 3 unit normals (eigenvector of the smallest covariance eigenvalue)."""
     variance: np.ndarray
     """M variances along the normal (m^2): the surfel's thickness plus its mean's noise."""
+    mean_grad: np.ndarray | None = None
+    """M x 3 derivatives of the means by the disparity offset (m / px), where the map holds
+    them (see :meth:`StereoSurfelMap.add`)."""
     tree: object = field(repr=False, default=None)
     """scipy cKDTree over ``mean``."""
 
@@ -257,7 +318,9 @@ class StereoSurfelMap:
 
     Each voxel accumulates, over every point that fell into it, the weight sum, the weighted
     first and second moments of the positions and the weighted sum of the points' own noise
-    covariances, the point count and the number of frames that reached it.
+    covariances, the point count and the number of frames that reached it; and the weighted
+    sum of each point's derivative by the disparity offset, so that the map can follow a new
+    estimate of it (:meth:`shift`).
     """
 
     def __init__(self, voxel_size_m: float, offset: float = 0.0) -> None:
@@ -272,6 +335,9 @@ class StereoSurfelMap:
         self.noise = np.zeros((0, 6))
         self.count = np.zeros(0)
         self.frames = np.zeros(0)
+        self.mg = np.zeros((0, 3))
+
+    _FIELDS = ("w", "m1", "m2", "noise", "count", "frames", "mg")
 
     def __len__(self) -> int:
         return len(self.keys)
@@ -280,8 +346,10 @@ class StereoSurfelMap:
         c = np.floor((points + self.offset) / self.voxel).astype(np.int64) + (1 << 20)
         return (c[:, 0] << 42) | (c[:, 1] << 21) | c[:, 2]
 
-    def add(self, points: np.ndarray, weights: np.ndarray, noise6: np.ndarray) -> None:
-        """Accumulate world points with their weights and noise covariances (N x 6)."""
+    def add(self, points: np.ndarray, weights: np.ndarray, noise6: np.ndarray,
+            grad: np.ndarray | None = None) -> None:
+        """Accumulate world points with their weights, noise covariances (N x 6) and
+        derivatives by the disparity offset (N x 3, m / px; None: zero)."""
         if len(points) == 0:
             return
         k = self._keys(points)
@@ -297,12 +365,12 @@ class StereoSurfelMap:
         w = weights
         parts = (acc(w), acc(w[:, None] * points), acc(w[:, None] * _outer6(points)),
                  acc(w[:, None] * noise6), np.bincount(inv, minlength=n).astype(np.float64),
-                 np.ones(n))
+                 np.ones(n), np.zeros((n, 3)) if grad is None else acc(w[:, None] * grad))
         pos = np.searchsorted(self.keys, uk)
         hit = np.zeros(n, dtype=bool)
         inside = pos < len(self.keys)
         hit[inside] = self.keys[pos[inside]] == uk[inside]
-        names = ("w", "m1", "m2", "noise", "count", "frames")
+        names = self._FIELDS
         at = pos[hit]
         for name, part in zip(names, parts, strict=True):
             getattr(self, name)[at] += part[hit]
@@ -320,8 +388,19 @@ class StereoSurfelMap:
             return
         mean = self.m1 / self.w[:, None]
         keep = np.linalg.norm(mean - np.asarray(origin)[None, :3], axis=1) <= radius
-        for name in ("keys", "w", "m1", "m2", "noise", "count", "frames"):
+        for name in ("keys", *self._FIELDS):
             setattr(self, name, getattr(self, name)[keep])
+
+    def shift(self, delta_px: float) -> None:
+        """Move every voxel as its points move when the disparity offset grows by
+        ``delta_px``: its mean by its mean derivative times ``delta_px``, its spread kept."""
+        if len(self.keys) == 0 or not delta_px:
+            return
+        mean = self.m1 / self.w[:, None]
+        step = self.mg / self.w[:, None] * delta_px
+        moved = mean + step
+        self.m2 += self.w[:, None] * (_outer6(moved) - _outer6(mean))
+        self.m1 += self.w[:, None] * step
 
     def surfels(self, min_points: int, min_frames: int, max_planarity: float) -> Surfels:
         """The voxels with enough points and frames that are flat enough to have a normal."""
@@ -339,7 +418,8 @@ class StereoSurfelMap:
         mean_var = np.einsum("ni,nij,nj->n", normal, noise, normal) / self.count[use][flat]
         variance = np.maximum(evals[flat, 0], 0.0) + mean_var
         mean = mean[flat]
-        return Surfels(mean=mean, normal=normal, variance=variance,
+        mean_grad = self.mg[use][flat] / w[flat, None]
+        return Surfels(mean=mean, normal=normal, variance=variance, mean_grad=mean_grad,
                        tree=cKDTree(mean) if len(mean) else None)
 
 
@@ -376,6 +456,23 @@ class KissIcpOdometry:
         self.config = config or KissIcpConfig()
         self.config.check()
         self.disparity_offset_px = float(self.config.disparity_offset_px)
+        """The offset this source registers with: the configured one, the one ``vo+kiss``
+        gives, or the running estimate; the pipeline adds it to the depth when
+        ``depth.disparity_offset_px`` is null."""
+        self._points_offset = self.disparity_offset_px  # the offset of the last points()
+        # The first view of the pairs: an earlier frame's points (its camera frame), their
+        # offset, its pose and its frame number.
+        self._previous_view: tuple[np.ndarray, float, np.ndarray, int] | None = None
+        # Per pair: its offset, its information and the frame number of its first view.
+        self.offset_history: list[tuple[float, float, int]] = []
+        # The first frames' points and offsets, and where the first began (None: no longer
+        # held), and the offset they were last registered again with.
+        self._replay_frames: list[tuple[np.ndarray, float]] | None = []
+        self._replay_start = np.eye(4)
+        self._replay_offset: float | None = None
+        self._replaying = False
+        self.offset_estimate: float | None = None  # the running estimate, applied or not
+        self._offset_applied = False
         self._calib: StereoCalib | None = None
         self._kiss = None
         self.maps: list[StereoSurfelMap] = []
@@ -419,7 +516,11 @@ class KissIcpOdometry:
             kcfg.registration.max_num_threads = c.threads
             self._kiss = KissICP(kcfg)
         else:
-            self.maps = [StereoSurfelMap(voxel, voxel * k / c.grids) for k in range(c.grids)]
+            self.maps = self._new_maps()
+
+    def _new_maps(self) -> list[StereoSurfelMap]:
+        voxel, grids = self.voxel_size_m, self.config.grids
+        return [StereoSurfelMap(voxel, voxel * k / grids) for k in range(grids)]
 
     # -- protocol ---------------------------------------------------------------------------
     def prior(self, index: int) -> np.ndarray:
@@ -437,13 +538,19 @@ class KissIcpOdometry:
         c = self.config
         z = depth.depth_m
         valid = depth.valid
-        if self.disparity_offset_px and not depth.disparity_offset_px:
+        applied = float(depth.disparity_offset_px or 0.0)
+        if self._estimating():
+            target = self.disparity_offset_px
+        else:
             # Depth the pipeline corrected already (DepthFrame.disparity_offset_px) is kept.
+            target = applied if applied else self.disparity_offset_px
+        if target != applied:
             fb = frame.calib.fx * frame.calib.baseline_m
             d = (np.where(depth.valid, depth.disparity, 0.0).astype(np.float64)
-                 + self.disparity_offset_px)
+                 + (target - applied))
             valid = depth.valid & (d > 0)
             z = np.where(valid, fb / np.maximum(d, 1e-6), 0.0)
+        self._points_offset = target
         if depth.partial_search_columns:
             # A match cut short by the image border is biased far; ICP would follow it (6-frame
             # synthetic street: ATE 0.18 m with those columns, 0.05 m without).
@@ -480,6 +587,8 @@ class KissIcpOdometry:
                 self.stats["too_few_points"] += 1
                 return self._fail(guess)
             self.commit(pts, guess)
+            self._remember_view(pts)
+            self._keep_for_replay(pts)
             return PoseEstimate(world_from_cam=guess.copy(), valid=True, source=self.name)
         bootstrap = (self._committed == 1 and initial_guess is None
                      and bool(self.config.bootstrap_forward_m))
@@ -487,7 +596,18 @@ class KissIcpOdometry:
         valid = self.check(reg, guess)
         if not valid:
             return self._fail(guess)
+        view = self._previous_view
+        if (self._estimating() and view is not None
+                and self._committed - view[3] >= self.config.disparity_offset_min_gap):
+            pts = self._follow_offset(pts, invert(view[2]) @ reg.world_from_cam)
+            if (self._offset_applied and self._replay_frames
+                    and (self._replay_offset is None or abs(self.disparity_offset_px
+                                                            - self._replay_offset)
+                         > self.config.disparity_offset_replay_px)):
+                return self._replay(pts)
         self.commit(pts, reg.world_from_cam)
+        self._remember_view(pts)
+        self._keep_for_replay(pts)
         return PoseEstimate(world_from_cam=reg.world_from_cam.copy(), valid=True,
                             source=self.name)
 
@@ -495,7 +615,223 @@ class KissIcpOdometry:
         """Drop the map, the motion model and the counters; the next frame is the new origin."""
         self.__init__(self.config)
 
+    # -- the pair's disparity offset ---------------------------------------------------------
+    def _estimating(self) -> bool:
+        return (self.config.estimate_disparity_offset and self.config.registration == "stereo"
+                and not self._replaying)
+
+    def _keep_for_replay(self, pts: np.ndarray) -> None:
+        """Hold the first frames (four pair gaps of them) to register them again when the
+        applied offset changes."""
+        if not self._estimating() or self._replay_frames is None:
+            return
+        if not self._replay_frames:
+            self._replay_start = self.last_pose.copy()
+        if len(self._replay_frames) >= 4 * self.config.disparity_offset_min_gap:
+            self._replay_frames = None  # the first frames stay as they were registered
+            return
+        self._replay_frames.append((pts, self._points_offset))
+
+    def _replay(self, points_cam: np.ndarray) -> PoseEstimate:
+        """Register the held frames and then this one again from where the first began, with
+        the offset now applied: the motion of those frames, measured with depths that were
+        too long or too short, would otherwise stay in every later pose. Poses already given
+        out are not changed; this frame's is the first of the new chain."""
+        frames = self._replay_frames
+        kept = (self.stats, self._previous_view)
+        self.stats = new_stats()
+        self.stats.update(kept[0])
+        self.maps, self._surfels, self._committed = self._new_maps(), [], 0
+        self.last_pose, self.last_delta = self._replay_start.copy(), np.eye(4)
+        self._replaying = True
+        try:
+            for pts, offset in frames:
+                self.register(self._rescaled(pts, self._points_offset - offset))
+            estimate = self.register(points_cam)
+        finally:
+            self._replaying = False
+            self.stats, self._previous_view = kept
+        self._replay_offset = self._points_offset
+        self.stats["replays"] = self.stats.get("replays", 0) + 1
+        self.stats["replayed_frames"] = self.stats.get("replayed_frames", 0) + len(frames)
+        if estimate.valid:
+            self._keep_for_replay(np.ascontiguousarray(points_cam, dtype=np.float64))
+        return estimate
+
+    def _offset_gradient(self, pts: np.ndarray) -> np.ndarray:
+        """d point / d offset for camera-frame points: z = fx b / d moves by -z^2 / (fx b)
+        per px, along the point's ray."""
+        fb = self._calib.fx * self._calib.baseline_m
+        return -pts * (pts[:, 2:3] / fb)
+
+    def _rescaled(self, pts: np.ndarray, delta_px: float) -> np.ndarray:
+        """Camera-frame points as they come out with ``delta_px`` more disparity offset."""
+        if not delta_px:
+            return pts
+        fb = self._calib.fx * self._calib.baseline_m
+        d = fb / np.maximum(pts[:, 2], 1e-9) + delta_px
+        keep = d > 1e-6
+        return pts[keep] * ((fb / d[keep]) / pts[keep, 2])[:, None]
+
+    def _remember_view(self, pts: np.ndarray) -> None:
+        """The frame's own surfels (camera frame), for the next pair's offset."""
+        if not self._estimating():
+            return
+        view = self._previous_view
+        if view is not None and self._committed - 1 - view[3] < self.config.disparity_offset_gap:
+            return
+        c, calib = self.config, self._calib
+        # The range window cuts the noisy far points unevenly: near the cut only those that
+        # noise brought nearer remain, which a larger offset would explain. The view keeps
+        # the surfaces 3 sigma_z inside it (35 m on KITTI).
+        margin = 3.0 * self.max_depth_m ** 2 * c.disparity_sigma_px / (calib.fx * calib.baseline_m)
+        pts = pts[pts[:, 2] <= self.max_depth_m - margin]
+        self._previous_view = (pts, self._points_offset, self.last_pose.copy(),
+                               self._committed - 1)
+
+    def _view_surfels(self, offset: float) -> Surfels:
+        """The held view's own surfels (its camera frame) with its depths at ``offset``."""
+        pts, view_offset = self._previous_view[:2]
+        pts = self._rescaled(pts, offset - view_offset)
+        view = StereoSurfelMap(self.voxel_size_m)
+        view.add(pts, *self._point_statistics(pts, np.eye(3)), self._offset_gradient(pts))
+        c = self.config
+        return view.surfels(c.min_surfel_points, 1, c.max_planarity)
+
+    def estimate_offset(self, points_cam: np.ndarray, prev_from_cur: np.ndarray
+                        ) -> tuple[float, float, np.ndarray] | None:
+        """The disparity offset that best fits this frame's points to the held earlier view.
+
+        Both views' depths are taken with one common offset and fitted together with their
+        relative motion: Gauss-Newton over 7 unknowns from ``prev_from_cur`` (earlier view
+        from this frame), point-to-plane against the earlier view's own surfels, which move
+        with the offset by their points' mean derivative, each residual under the stereo
+        variance and the Cauchy kernel of the registration. The surfels are rebuilt at the
+        new offset and the fit repeated while it moves by more than 0.02 px (their normals
+        and voxels are those of the offset they were built at). Returns (offset px, its
+        information 1/px^2 with the motion marginalised, the refined prev_from_cur), or None
+        when too few points pair up or the fit runs off (beyond ``disparity_offset_max_px``,
+        a px from where a pass began, or moving the pair's motion by over 10 % + 0.1 m).
+        """
+        c = self.config
+        source = _downsample(np.ascontiguousarray(points_cam, dtype=np.float64).reshape(-1, 3),
+                             self.voxel_size_m * c.source_voxel_factor)
+        if len(source) < c.min_points:
+            return None
+        base = self._points_offset
+        offset = base
+        T = np.asarray(prev_from_cur, dtype=np.float64).copy()
+        for _ in range(3):
+            start = offset
+            surf = self._view_surfels(start)
+            if surf.tree is None or len(surf) < c.min_points // 4:
+                return None
+            found = self._fit_pair(source, base, surf, start, T)
+            if found is None:
+                return None
+            offset, H, T = found
+            if abs(offset - start) < 0.02:
+                break
+        c0 = np.asarray(prev_from_cur, dtype=np.float64)[:3, 3]
+        if (abs(offset - c.disparity_offset_px) > c.disparity_offset_max_px
+                or np.linalg.norm(T[:3, 3] - c0) > 0.1 * np.linalg.norm(c0) + 0.1):
+            return None  # a fit that ran off: the view holds too little to fix the offset
+        Hxx, Hxd = H[:6, :6], H[:6, 6]
+        try:
+            information = float(H[6, 6] - Hxd @ np.linalg.solve(Hxx + 1e-9 * np.eye(6), Hxd))
+        except np.linalg.LinAlgError:
+            return None
+        return offset, max(information, 0.0), T
+
+    def _fit_pair(self, source: np.ndarray, base: float, surf: Surfels, surf_offset: float,
+                  T: np.ndarray) -> tuple[float, np.ndarray, np.ndarray] | None:
+        """One Gauss-Newton fit of (prev_from_cur, offset); ``source`` holds this frame's
+        points at offset ``base``, ``surf`` the earlier view's at ``surf_offset``. Returns
+        (offset, the 7 x 7 information, prev_from_cur)."""
+        from scipy.spatial import cKDTree
+
+        c = self.config
+        offset = surf_offset
+        T = T.copy()
+        tree, tree_offset = surf.tree, surf_offset
+        H = np.zeros((7, 7))
+        for _ in range(c.max_iterations):
+            pts = self._rescaled(source, offset - base)
+            grad = self._offset_gradient(pts)
+            along_per_m, lateral = self._noise(pts)
+            R, t = T[:3, :3], T[:3, 3]
+            world = pts @ R.T + t
+            ray = pts @ R.T
+            mean = surf.mean + surf.mean_grad * (offset - surf_offset)
+            if abs(offset - tree_offset) > 0.05:
+                tree, tree_offset = cKDTree(mean), offset
+            moved = Surfels(mean=mean, normal=surf.normal, variance=surf.variance, tree=tree)
+            ok, j, n, r, var = self._residuals(moved, world, ray, along_per_m, lateral)
+            if len(ok) < c.min_points // 4:
+                return None
+            z = r / np.sqrt(var)
+            w = 1.0 / (var * (1.0 + (z / c.robust_sigmas) ** 2))
+            dr = (np.einsum("ni,ni->n", n, grad[ok] @ R.T)
+                  - np.einsum("ni,ni->n", n, surf.mean_grad[j]))
+            J = np.concatenate([n, np.cross(world[ok], n), dr[:, None]], axis=1)
+            Jw = J * w[:, None]
+            H = Jw.T @ J
+            try:
+                step = -np.linalg.solve(H + 1e-9 * np.eye(7), Jw.T @ r)
+            except np.linalg.LinAlgError:
+                return None
+            T = make_pose(rotation_from_axis_angle(step[3:6]), step[:3]) @ T
+            T[:3, :3] = orthonormalize(T[:3, :3])
+            offset += float(step[6])
+            if abs(offset - surf_offset) > 1.0:
+                return None  # a px away from where the view was built: a fit that runs off
+            if np.linalg.norm(step) < c.convergence:
+                break
+        return offset, H, T
+
+    def _follow_offset(self, pts: np.ndarray, prev_from_cur: np.ndarray) -> np.ndarray:
+        """Fold this pair's offset into the running estimate; when the estimate moves, move
+        the map with it and return the frame's points at the new offset."""
+        c = self.config
+        found = self.estimate_offset(pts, prev_from_cur)
+        if found is None:
+            return pts
+        offset, information, _ = found
+        self.offset_history.append((offset, information, self._previous_view[3]))
+        # One value per first view (the median of its pairs): its pairs share its errors.
+        views = sorted({v for _, _, v in self.offset_history})
+        per_view = [float(np.median([o for o, _, v in self.offset_history if v == k]))
+                    for k in views]
+        new = float(np.clip(robust_mean(per_view, c.disparity_offset_pair_sigma_px),
+                            c.disparity_offset_px - c.disparity_offset_max_px,
+                            c.disparity_offset_px + c.disparity_offset_max_px))
+        self.offset_estimate = new
+        self.stats["disparity_offset_estimate_px"] = new
+        if not self._offset_applied:
+            if (len(views) < c.disparity_offset_min_views
+                    or abs(new - c.disparity_offset_px) <= c.disparity_offset_min_px):
+                return pts
+            self._offset_applied = True
+        delta = new - self._points_offset
+        self.disparity_offset_px = new
+        if not delta:
+            return pts
+        for grid in self.maps:
+            grid.shift(delta)
+        self._points_offset = new
+        return self._rescaled(pts, delta)
+
     # -- the stereo registration -------------------------------------------------------------
+    def _point_statistics(self, pts: np.ndarray, R: np.ndarray
+                          ) -> tuple[np.ndarray, np.ndarray]:
+        """Per camera-frame point its map weight (1 / its stereo variance) and its noise
+        covariance (N x 6) in the axes that ``R`` rotates into."""
+        along_per_m, lateral = self._noise(pts)
+        noise6 = _outer6(pts @ R.T) * (along_per_m ** 2)[:, None]
+        noise6[:, :3] += (lateral ** 2)[:, None]
+        weights = 1.0 / ((along_per_m ** 2) * np.sum(pts ** 2, axis=1) + lateral ** 2)
+        return weights, noise6
+
     def _noise(self, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Per point: the along-ray sigma per metre of range, and the lateral sigma (m)."""
         c, calib = self.config, self._calib
@@ -551,7 +887,8 @@ class KissIcpOdometry:
                    along_per_m: np.ndarray, lateral: np.ndarray):
         """Point-to-plane residuals of world points against their nearest surfel.
 
-        Returns (index of the points with a surfel, their normals, residuals, variances).
+        Returns (index of the points with a surfel, the index of that surfel, its normal, the
+        residuals, their variances).
         ``ray`` is each point's viewing ray (|p| long) in world axes.
         """
         c = self.config
@@ -564,7 +901,7 @@ class KissIcpOdometry:
         r = np.einsum("ni,ni->n", n, world[ok] - surf.mean[j])
         var = ((along_per_m[ok] * np.einsum("ni,ni->n", n, ray[ok])) ** 2 + lateral[ok] ** 2
                + surf.variance[j] + c.min_sigma_m ** 2)
-        return ok, n, r, var
+        return ok, j, n, r, var
 
     def _gauss_newton(self, source: np.ndarray, guess: np.ndarray,
                       prior_information: np.ndarray | None,
@@ -585,7 +922,7 @@ class KissIcpOdometry:
             facing = np.zeros(len(source))
             forward = R[:, 2]
             for surf in self._surfels:
-                ok, n, r, var = self._residuals(surf, world, ray, along_per_m, lateral)
+                ok, _, n, r, var = self._residuals(surf, world, ray, along_per_m, lateral)
                 z = r / np.sqrt(var)
                 w = share / (var * (1.0 + (z / c.robust_sigmas) ** 2))
                 J = np.concatenate([n, np.cross(world[ok], n)], axis=1)  # d r / d(t, rotation)
@@ -647,18 +984,18 @@ class KissIcpOdometry:
         world = pts @ R.T + t
         ray = pts @ R.T  # the viewing ray, |p| long, in world axes
         along_per_m, lateral = self._noise(pts)
-        noise6 = _outer6(ray) * (along_per_m ** 2)[:, None]
-        noise6[:, :3] += (lateral ** 2)[:, None]
-        weights = 1.0 / ((along_per_m ** 2) * np.sum(pts ** 2, axis=1) + lateral ** 2)
+        weights, noise6 = self._point_statistics(pts, R)
+        grad = self._offset_gradient(pts) @ R.T if self._estimating() else None
         gate = c.map_gate_sigmas > 0 and len(self._surfels) == len(self.maps)
         for k, grid in enumerate(self.maps):
             keep = np.ones(len(pts), dtype=bool)
             if gate and len(self._surfels[k]):
-                ok, _, r, var = self._residuals(self._surfels[k], world, ray, along_per_m,
-                                                lateral)
+                ok, _, _, r, var = self._residuals(self._surfels[k], world, ray, along_per_m,
+                                                   lateral)
                 keep[ok] = np.abs(r) <= c.map_gate_sigmas * np.sqrt(var)
                 self.stats["map_rejected_points"] += int((~keep).sum())
-            grid.add(world[keep], weights[keep], noise6[keep])
+            grid.add(world[keep], weights[keep], noise6[keep],
+                     None if grad is None else grad[keep])
             grid.remove_far(t, 1.2 * self.max_depth_m)
         self._committed += 1
         self._advance(world_from_cam)

@@ -106,6 +106,92 @@ def test_surfel_map_needs_a_flat_voxel():
     assert len(grid.surfels(min_points=3, min_frames=1, max_planarity=0.3)) == 0
 
 
+def test_surfel_map_follows_the_disparity_offset():
+    rng = np.random.default_rng(2)
+    grid = StereoSurfelMap(0.5)
+    pts = _plane_points(rng, 300, 2.2, 0.01)
+    grad = np.tile([0.0, 0.0, -0.3], (300, 1))  # every point 0.3 m nearer per px of offset
+    grid.add(pts, np.ones(300), _noise6(300, 0.01), grad)
+    before = grid.surfels(min_points=3, min_frames=1, max_planarity=0.3)
+    np.testing.assert_allclose(before.mean_grad, [[0.0, 0.0, -0.3]], atol=1e-12)
+    grid.shift(0.5)
+    after = grid.surfels(min_points=3, min_frames=1, max_planarity=0.3)
+    # The surfel moves by its derivative times the change; its shape stays.
+    np.testing.assert_allclose(after.mean - before.mean, [[0.0, 0.0, -0.15]], atol=1e-9)
+    np.testing.assert_allclose(after.variance, before.variance, rtol=1e-6)
+    np.testing.assert_allclose(np.abs(after.normal), np.abs(before.normal), atol=1e-9)
+
+
+def test_robust_mean_ignores_the_odd_pair():
+    from tsmap.pose.kiss import robust_mean
+
+    assert robust_mean([0.5, 0.52, 0.48, 3.0], 0.15) == pytest.approx(0.5, abs=0.01)
+    assert robust_mean([0.2], 0.15) == 0.2
+
+
+@pytest.fixture(scope="module")
+def kitti_size_street():
+    """18 frames (~19 m) of the static synthetic street at KITTI's size (fx b = 384 px m)."""
+    from tsmap.app.datasets.synthetic import SyntheticConfig, make_synthetic
+
+    seq = make_synthetic(SyntheticConfig(scene="street", frames=18, dynamic=False))
+    return [seq[i] for i in range(len(seq))], np.asarray(seq.gt_poses())
+
+
+def _short(frame, offset_px):
+    """The frame's exact depth from disparities ``offset_px`` short (KITTI raw's fault)."""
+    from tsmap.core.geometry import disparity_to_depth
+
+    d = frame.gt_disparity.astype(np.float64)
+    disp = np.where(d > 0, d - offset_px, 0.0).astype(np.float32)
+    z = disparity_to_depth(disp, frame.calib.fx, frame.calib.baseline_m)
+    return DepthFrame(disp, z, z > 0)
+
+
+@pytest.mark.parametrize("offset", [0.0, 0.4])
+def test_pair_fit_finds_the_offset_wherever_the_estimate_stood(kitti_size_street, offset):
+    """Two exact views 6 frames (6.7 m) apart: the fit of motion and offset together finds
+    the offset the disparities lack, from an estimate of 0 or of 0.8 px (measured: 0.006 /
+    0.016 px for 0, 0.403 / 0.406 px for 0.4)."""
+    frames, poses = kitti_size_street
+    truth = invert(poses[0]) @ poses[6]
+    for start in (0.0, 0.8):
+        odo = KissIcpOdometry(KissIcpConfig(disparity_offset_px=start, **EXACT))
+        odo.update(frames[0], _short(frames[0], offset))
+        pts = odo.points(frames[6], _short(frames[6], offset))
+        found, information, fitted = odo.estimate_offset(pts, truth)
+        assert found == pytest.approx(offset, abs=0.04), start
+        assert information > 1000
+        assert np.linalg.norm(fitted[:3, 3] - truth[:3, 3]) < 0.05
+
+
+def test_kiss_estimates_the_offset_and_registers_again_with_it(kitti_size_street):
+    """Disparities 0.5 px short throughout: the estimate finds it once two first views have
+    pairs (frame 16), the frames before are registered again, and the drift stays near that
+    of exact depth (measured 0.19 %, 0.06 % exact; estimate 0.515 px); without the estimate
+    the path is 3.5 % too long. On exact depth the estimate stays below what is applied."""
+    frames, poses = kitti_size_street
+    runs = {}
+    for offset, estimate in ((0.5, True), (0.5, False), (0.0, True)):
+        odo = KissIcpOdometry(KissIcpConfig(estimate_disparity_offset=estimate, **EXACT))
+        est = [odo.update(f, _short(f, offset)) for f in frames]
+        assert all(e.valid for e in est)
+        drift = trajectory_metrics(np.array([e.world_from_cam for e in est]),
+                                   poses)["drift"]["percent"]
+        runs[offset, estimate] = (odo, drift)
+    odo, drift = runs[0.5, True]
+    assert odo.disparity_offset_px == pytest.approx(0.5, abs=0.05)
+    assert odo.stats["replayed_frames"] >= odo.config.disparity_offset_min_gap
+    assert drift < 0.4 and runs[0.5, False][1] > 2.5
+    exact, drift = runs[0.0, True]
+    assert abs(exact.offset_estimate) < 0.05 and exact.disparity_offset_px == 0.0
+    assert "replayed_frames" not in exact.stats and drift < 0.3
+
+
+def test_vo_kiss_takes_vo_offset_and_estimates_none():
+    assert not VoKissOdometry().kiss.config.estimate_disparity_offset
+
+
 def _run(source, run, guesses=None):
     out = []
     for i, (f, d) in enumerate(zip(run.frames, run.depths, strict=True)):
@@ -342,7 +428,8 @@ def test_kiss_and_vo_kiss_on_kitti_sgbm():
     """The real drive (51 frames, ~55 m, OXTS truth) on SGBM depth; see bench/kiss_kitti.py
     for the comparison against the Velodyne chain. Measured against OXTS (whose first heading
     is ~1 deg off, so VO shows 2.6 % here and 0.14 % against the Velodyne chain): KISS drift
-    3.9 % (no disparity offset: the depth is too long); VO+KISS and VO 2.64 %."""
+    2.0 % with the disparity offset it estimates (0.77 px; 3.9 % without it, the depth too
+    long); VO+KISS and VO 2.64 %."""
     if not KITTI_DRIVE.is_dir():
         pytest.skip(f"KITTI drive not found at {KITTI_DRIVE}")
     pytest.importorskip("cv2")
@@ -361,7 +448,7 @@ def test_kiss_and_vo_kiss_on_kitti_sgbm():
         est = [update_with_depth(src, f, d) for f, d in zip(frames, depths, strict=True)]
         assert all(e.valid for e in est)
         results[name] = trajectory_metrics(np.array([e.world_from_cam for e in est]), gt)
-    assert results["kiss"]["drift"]["percent"] < 5.5
-    assert results["kiss"]["ate"]["rmse"] < 0.8
+    assert results["kiss"]["drift"]["percent"] < 3.0
+    assert results["kiss"]["ate"]["rmse"] < 0.6
     assert (results["vo+kiss"]["drift"]["percent"]
             <= results["vo"]["drift"]["percent"] + 0.1)
