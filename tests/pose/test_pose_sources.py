@@ -9,9 +9,13 @@ is held to VO's own drift on the same sequence. Measured (see bench/kiss_kitti.p
 | sequence | path | vo | kiss | vo+kiss |
 |---|---|---|---|---|
 | street 90000000 | 40.9 m | 0.14 % | 0.62 % | 0.16 % |
-| street 90000001 | 38.6 m | 0.42 % | 0.55 % | 0.43 % |
-| street 90000002 | 35.2 m | 0.12 % | 0.79 % | 0.14 % |
+| street 90000001 | 38.6 m | 0.42 % | 0.49-0.55 % | 0.43 % |
+| street 90000002 | 35.2 m | 0.13 % | 0.43 % (0.80 % unapplied *) | 0.15 % |
 | room 90000000 | 1.28 m | 1.17 % | 154 % | 1.17 % |
+
+(*) kiss's bounds hold either figure: on these exactly rectified streets its estimate of the
+pair's disparity offset (README, KISS-ICP on stereo depth) settles at 0-0.3 px, on the
+threshold of being applied (0.28 px on street 90000002).
 
 In the room (fx b = 38 px m, disparities of ~10 px at 4 m) SGBM's 0.3 px of noise is 3 % of
 the depth and ICP on it does not hold a pose; the bound only catches a worse failure.
