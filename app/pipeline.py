@@ -635,6 +635,10 @@ def resume_run(run_dir: Path, viewer: str | None = None,
         # a re-started source's output is mapped onto the saved pose so the trajectory
         # continues seamlessly. A restored source returns its saved pose for that frame.
         last = run.records[-1]
+        if (not exact and last.disparity_offset_px and cfg.depth.disparity_offset_px is None
+                and hasattr(run.pose, "continue_with_offset")):
+            # A re-started KISS-ICP would map 16 frames without the offset it had estimated.
+            run.pose.continue_with_offset(last.disparity_offset_px)
         if run.adapter is not None:
             run.adapter.paused = True  # that frame was adapted on already
         warm = run.step(manifest.frames_planned[done - 1], fuse_allowed=False)

@@ -472,6 +472,7 @@ class KissIcpOdometry:
         self._replay_offset: float | None = None
         self._replaying = False
         self.offset_estimate: float | None = None  # the running estimate, applied or not
+        self._continued_views: list[float] = []  # see continue_with_offset
         self._offset_applied = False
         self._calib: StereoCalib | None = None
         self._kiss = None
@@ -614,6 +615,18 @@ class KissIcpOdometry:
     def reset(self) -> None:
         """Drop the map, the motion model and the counters; the next frame is the new origin."""
         self.__init__(self.config)
+
+    def continue_with_offset(self, offset_px: float) -> None:
+        """Start from an offset applied before (a resumed run): registered with from the
+        first frame, followed by the estimate from the first pair on."""
+        if not self._estimating():
+            return
+        self.disparity_offset_px = self._points_offset = float(offset_px)
+        self._replay_offset = float(offset_px)
+        self._offset_applied = True
+        # It counts as the two views that had it applied, so that one new pair, which can be
+        # 0.6 px off (seen after a resume on KITTI 0009), does not move it alone.
+        self._continued_views = [float(offset_px)] * self.config.disparity_offset_min_views
 
     # -- the pair's disparity offset ---------------------------------------------------------
     def _estimating(self) -> bool:
@@ -801,7 +814,7 @@ class KissIcpOdometry:
         # One value per first view (the median of its pairs): its pairs share its errors.
         views = sorted({v for _, _, v in self.offset_history})
         per_view = [float(np.median([o for o, _, v in self.offset_history if v == k]))
-                    for k in views]
+                    for k in views] + self._continued_views
         new = float(np.clip(robust_mean(per_view, c.disparity_offset_pair_sigma_px),
                             c.disparity_offset_px - c.disparity_offset_max_px,
                             c.disparity_offset_px + c.disparity_offset_max_px))

@@ -188,6 +188,27 @@ def test_kiss_estimates_the_offset_and_registers_again_with_it(kitti_size_street
     assert "replayed_frames" not in exact.stats and drift < 0.3
 
 
+def test_kiss_continues_with_an_offset_it_had_applied(kitti_size_street):
+    """A resumed run's re-started source registers with the offset the run had reached from
+    its first frame (no 16 frames without it, nothing to register again)."""
+    frames, poses = kitti_size_street
+    odo = KissIcpOdometry(KissIcpConfig(**EXACT))
+    odo.continue_with_offset(0.5)
+    given = KissIcpOdometry(KissIcpConfig(disparity_offset_px=0.5,
+                                          estimate_disparity_offset=False, **EXACT))
+    np.testing.assert_array_equal(odo.points(frames[0], _short(frames[0], 0.5)),
+                                  given.points(frames[0], _short(frames[0], 0.5)))
+    est = [odo.update(f, _short(f, 0.5)) for f in frames]
+    drift = trajectory_metrics(np.array([e.world_from_cam for e in est]),
+                               poses)["drift"]["percent"]
+    assert drift < 0.3 and "replayed_frames" not in odo.stats
+    assert odo.disparity_offset_px == pytest.approx(0.5, abs=0.05)
+    # A source told to keep a fixed offset keeps it.
+    fixed = KissIcpOdometry(KissIcpConfig(estimate_disparity_offset=False, **EXACT))
+    fixed.continue_with_offset(0.5)
+    assert fixed.disparity_offset_px == 0.0
+
+
 def test_vo_kiss_takes_vo_offset_and_estimates_none():
     assert not VoKissOdometry().kiss.config.estimate_disparity_offset
 
