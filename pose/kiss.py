@@ -473,6 +473,8 @@ class KissIcpOdometry:
         self._replaying = False
         self.offset_estimate: float | None = None  # the running estimate, applied or not
         self._continued_views: list[float] = []  # see continue_with_offset
+        self._view_pairs: dict[int, list[float]] = {}  # first view's frame -> its pairs' offsets
+        self._view_medians: dict[int, float] = {}
         self._offset_applied = False
         self._calib: StereoCalib | None = None
         self._kiss = None
@@ -810,11 +812,14 @@ class KissIcpOdometry:
         if found is None:
             return pts
         offset, information, _ = found
-        self.offset_history.append((offset, information, self._previous_view[3]))
+        view = self._previous_view[3]
+        self.offset_history.append((offset, information, view))
         # One value per first view (the median of its pairs): its pairs share its errors.
-        views = sorted({v for _, _, v in self.offset_history})
-        per_view = [float(np.median([o for o, _, v in self.offset_history if v == k]))
-                    for k in views] + self._continued_views
+        pairs = self._view_pairs.setdefault(view, [])
+        pairs.append(offset)
+        self._view_medians[view] = float(np.median(pairs))
+        views = self._view_medians
+        per_view = [*views.values(), *self._continued_views]
         new = float(np.clip(robust_mean(per_view, c.disparity_offset_pair_sigma_px),
                             c.disparity_offset_px - c.disparity_offset_max_px,
                             c.disparity_offset_px + c.disparity_offset_max_px))
