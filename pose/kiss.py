@@ -37,9 +37,10 @@ defaults except the range window, the voxel size and deskewing), for comparison.
 
 The pair's disparity offset (``estimate_disparity_offset``): disparities short by a constant
 (KITTI raw's, ~0.6-0.8 px) make every depth too long, the more so the farther, and the path
-too long (3.5 % on KITTI 0009). Each frame 6-10 frames after the current first view is
-fitted to that view's own surfels, motion and offset together; the pairs' offsets go into a
-Cauchy mean; once three pairs put it over 0.3 px from the configured value it is applied:
+too long (3.5 % on KITTI 0009). Each frame 6-9 frames after the current first view is
+fitted to that view's own surfels, motion and offset together; each view's median pair
+offset goes into a Cauchy mean; once two views put it over 0.3 px from the configured value
+it is applied:
 the map moves with it (each voxel keeps its points' mean derivative by the offset), the
 frames before it are registered again with it, and from then on the offset follows the
 estimate. The pipeline takes it as it takes VO's (``depth.disparity_offset_px`` null).
@@ -56,6 +57,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 from tsmap.core.errors import ConfigError
@@ -105,8 +107,8 @@ class KissIcpConfig:
     disparity_offset_px: float = 0.0
     """Added to every disparity before back-projection (with ``estimate_disparity_offset``:
     where the estimate starts). A rectified pair whose disparities are short by a constant
-    (KITTI raw: ~0.45-0.75 px) makes every depth too long, more so far away, and the path too
-    long; ``vo+kiss`` passes VO's estimate."""
+    (KITTI raw 0009: 0.5-0.9 px by VO's and this estimate) makes every depth too long, more
+    so far away, and the path too long; ``vo+kiss`` passes VO's estimate."""
     estimate_disparity_offset: bool = True
     """Estimate the pair's disparity offset from the depth itself and register, map and
     report the depth with it (see the module docstring). A wrong offset bends the scene: a
@@ -293,6 +295,18 @@ def _skew(v: np.ndarray) -> np.ndarray:
     return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
 
 
+class _View(NamedTuple):
+    """The first view of the offset pairs: an earlier frame's own points."""
+
+    points: np.ndarray
+    """Camera-frame points, the range window's far margin cut off."""
+    offset: float
+    """The disparity offset they are at."""
+    world_from_cam: np.ndarray
+    frame: int
+    """Its number among the committed frames."""
+
+
 @dataclass
 class Surfels:
     """The usable surfels of a :class:`StereoSurfelMap`, with a k-d tree of their means."""
@@ -460,11 +474,7 @@ class KissIcpOdometry:
         gives, or the running estimate; the pipeline adds it to the depth when
         ``depth.disparity_offset_px`` is null."""
         self._points_offset = self.disparity_offset_px  # the offset of the last points()
-        # The first view of the pairs: an earlier frame's points (its camera frame), their
-        # offset, its pose and its frame number.
-        self._previous_view: tuple[np.ndarray, float, np.ndarray, int] | None = None
-        # Per pair: its offset, its information and the frame number of its first view.
-        self.offset_history: list[tuple[float, float, int]] = []
+        self._previous_view: _View | None = None
         # The first frames' points and offsets, and where the first began (None: no longer
         # held), and the offset they were last registered again with.
         self._replay_frames: list[tuple[np.ndarray, float]] | None = []
@@ -601,8 +611,8 @@ class KissIcpOdometry:
             return self._fail(guess)
         view = self._previous_view
         if (self._estimating() and view is not None
-                and self._committed - view[3] >= self.config.disparity_offset_min_gap):
-            pts = self._follow_offset(pts, invert(view[2]) @ reg.world_from_cam)
+                and self._committed - view.frame >= self.config.disparity_offset_min_gap):
+            pts = self._follow_offset(pts, invert(view.world_from_cam) @ reg.world_from_cam)
             if (self._offset_applied and self._replay_frames
                     and (self._replay_offset is None or abs(self.disparity_offset_px
                                                             - self._replay_offset)
@@ -689,11 +699,12 @@ class KissIcpOdometry:
         return pts[keep] * ((fb / d[keep]) / pts[keep, 2])[:, None]
 
     def _remember_view(self, pts: np.ndarray) -> None:
-        """The frame's own surfels (camera frame), for the next pair's offset."""
+        """Make the frame just committed the first view of the next pairs, once the current
+        one has served ``disparity_offset_gap`` frames."""
         if not self._estimating():
             return
         view = self._previous_view
-        if view is not None and self._committed - 1 - view[3] < self.config.disparity_offset_gap:
+        if view is not None and self._committed - 1 - view.frame < self.config.disparity_offset_gap:
             return
         c, calib = self.config, self._calib
         # The range window cuts the noisy far points unevenly: near the cut only those that
@@ -701,17 +712,18 @@ class KissIcpOdometry:
         # the surfaces 3 sigma_z inside it (35 m on KITTI).
         margin = 3.0 * self.max_depth_m ** 2 * c.disparity_sigma_px / (calib.fx * calib.baseline_m)
         pts = pts[pts[:, 2] <= self.max_depth_m - margin]
-        self._previous_view = (pts, self._points_offset, self.last_pose.copy(),
-                               self._committed - 1)
+        self._previous_view = _View(pts, self._points_offset, self.last_pose.copy(),
+                                    self._committed - 1)
 
     def _view_surfels(self, offset: float) -> Surfels:
         """The held view's own surfels (its camera frame) with its depths at ``offset``."""
-        pts, view_offset = self._previous_view[:2]
-        pts = self._rescaled(pts, offset - view_offset)
-        view = StereoSurfelMap(self.voxel_size_m)
-        view.add(pts, *self._point_statistics(pts, np.eye(3)), self._offset_gradient(pts))
+        view = self._previous_view
+        pts = self._rescaled(view.points, offset - view.offset)
+        grid = StereoSurfelMap(self.voxel_size_m)
+        weights, noise6, _, _ = self._point_statistics(pts, np.eye(3))
+        grid.add(pts, weights, noise6, self._offset_gradient(pts))
         c = self.config
-        return view.surfels(c.min_surfel_points, 1, c.max_planarity)
+        return grid.surfels(c.min_surfel_points, 1, c.max_planarity)
 
     def estimate_offset(self, points_cam: np.ndarray, prev_from_cur: np.ndarray
                         ) -> tuple[float, float, np.ndarray] | None:
@@ -811,9 +823,8 @@ class KissIcpOdometry:
         found = self.estimate_offset(pts, prev_from_cur)
         if found is None:
             return pts
-        offset, information, _ = found
-        view = self._previous_view[3]
-        self.offset_history.append((offset, information, view))
+        offset = found[0]
+        view = self._previous_view.frame
         # One value per first view (the median of its pairs): its pairs share its errors.
         pairs = self._view_pairs.setdefault(view, [])
         pairs.append(offset)
@@ -840,15 +851,15 @@ class KissIcpOdometry:
         return self._rescaled(pts, delta)
 
     # -- the stereo registration -------------------------------------------------------------
-    def _point_statistics(self, pts: np.ndarray, R: np.ndarray
-                          ) -> tuple[np.ndarray, np.ndarray]:
-        """Per camera-frame point its map weight (1 / its stereo variance) and its noise
-        covariance (N x 6) in the axes that ``R`` rotates into."""
+    def _point_statistics(self, pts: np.ndarray, R: np.ndarray):
+        """Per camera-frame point its map weight (1 / its stereo variance), its noise
+        covariance (N x 6) in the axes that ``R`` rotates into, and :meth:`_noise`'s two
+        sigmas it comes from."""
         along_per_m, lateral = self._noise(pts)
         noise6 = _outer6(pts @ R.T) * (along_per_m ** 2)[:, None]
         noise6[:, :3] += (lateral ** 2)[:, None]
         weights = 1.0 / ((along_per_m ** 2) * np.sum(pts ** 2, axis=1) + lateral ** 2)
-        return weights, noise6
+        return weights, noise6, along_per_m, lateral
 
     def _noise(self, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Per point: the along-ray sigma per metre of range, and the lateral sigma (m)."""
@@ -1001,8 +1012,7 @@ class KissIcpOdometry:
         R, t = world_from_cam[:3, :3], world_from_cam[:3, 3]
         world = pts @ R.T + t
         ray = pts @ R.T  # the viewing ray, |p| long, in world axes
-        along_per_m, lateral = self._noise(pts)
-        weights, noise6 = self._point_statistics(pts, R)
+        weights, noise6, along_per_m, lateral = self._point_statistics(pts, R)
         grad = self._offset_gradient(pts) @ R.T if self._estimating() else None
         gate = c.map_gate_sigmas > 0 and len(self._surfels) == len(self.maps)
         for k, grid in enumerate(self.maps):
