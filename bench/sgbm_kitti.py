@@ -26,19 +26,17 @@ DEFAULT_DRIVE = (Path(__file__).resolve().parents[1] / ".." / "shared" / "data" 
 BIAS_BANDS_M = ((5, 10), (10, 15), (15, 20), (20, 30), (30, 40), (40, 80))
 
 
-def disparity_bias(residuals: list[tuple[np.ndarray, np.ndarray, np.ndarray]], fb: float,
-                   cy: float) -> list[str]:
-    """Rows of the ``--bias`` table from per-frame (LiDAR - SGBM disparity, LiDAR disparity,
-    image row) of the pixels both have."""
-    r, g, v = (np.concatenate(a) for a in zip(*residuals, strict=True))
-    z = fb / g
+def disparity_bias(residuals: list[tuple[np.ndarray, np.ndarray, np.ndarray]]) -> list[str]:
+    """Rows of the ``--bias`` table from per-frame (LiDAR - SGBM disparity, LiDAR depth m,
+    above the principal row) of the pixels both have."""
+    r, z, above = (np.concatenate(a) for a in zip(*residuals, strict=True))
     near = np.abs(r) < 3.0  # a wrong match is not an offset
     lines = [f"{'depth m':>8} {'above cy: n':>12} {'median px':>10} {'below cy: n':>12} "
              f"{'median px':>10}"]
     for lo, hi in BIAS_BANDS_M:
         band = near & (z >= lo) & (z < hi)
         cells = []
-        for part in (band & (v < cy), band & (v >= cy)):
+        for part in (band & above, band & ~above):
             n = int(part.sum())
             cells.append(f"{n:12d} {np.median(r[part]) if n else float('nan'):+10.3f}")
         lines.append(f"{lo:>4}-{hi:<3} " + " ".join(cells))
@@ -64,9 +62,10 @@ def run(drive: Path, frames: list[int], config, residuals: list | None = None
         metrics.append(disparity_metrics(out.disparity, frame.gt_disparity, pred_valid=out.valid))
         if residuals is not None:
             both = (frame.gt_disparity > 0) & out.valid
-            rows = np.nonzero(both)[0]
-            residuals.append((frame.gt_disparity[both] - out.disparity[both],
-                              frame.gt_disparity[both], rows))
+            gt = frame.gt_disparity[both]
+            calib = frame.calib
+            residuals.append((gt - out.disparity[both], calib.fx * calib.baseline_m / gt,
+                              np.nonzero(both)[0] < calib.K[1, 2]))
     return metrics, np.array(times)
 
 
@@ -115,12 +114,8 @@ def main() -> None:
     print(f"time per frame (ms): median {np.median(times):.0f}, mean {times.mean():.0f}, "
           f"max {times.max():.0f}")
     if residuals is not None:
-        from tsmap.app.datasets.kitti_raw import KittiRawSequence
-
-        calib = KittiRawSequence(args.drive)[frames[0]].calib
-        print("\nLiDAR - SGBM disparity (px) by LiDAR depth, above and below the principal row "
-              f"(cy {calib.K[1, 2]:.1f}):")
-        for line in disparity_bias(residuals, calib.fx * calib.baseline_m, calib.K[1, 2]):
+        print("\nLiDAR - SGBM disparity (px) by LiDAR depth, above and below the principal row:")
+        for line in disparity_bias(residuals):
             print(line)
 
 
