@@ -1,7 +1,8 @@
 """Pose sources on SGBM depth: KITTI raw against its Velodyne ICP chain, and held-out streets.
 
 Usage: python bench/kiss_kitti.py [DRIVE_DIR] [--frames N] [--sources LIST] [--synthetic N]
-                                  [--synthetic-frames N] [--disparity-offset PX] [--json PATH]
+                                  [--synthetic-frames N] [--disparity-offset PX]
+                                  [--spread FIELD=V1,V2,...] [--json PATH]
 
 SGBM depth (tsmap.depth.sgbm defaults) is computed once per sequence; then every pose source
 in ``--sources`` (default ``vo,kiss,vo+kiss``; ``kiss-package`` is KISS-ICP's own pipeline,
@@ -16,9 +17,16 @@ the time relative to ``vo``'s.
 KITTI: the reference is the chain of point-to-plane ICP between consecutive Velodyne scans
 (every 5th frame, seeded by OXTS; bench/vo_kitti.py ``lidar_icp_trajectory``): OXTS's first
 heading is ~1 deg off the drive's direction, which alone is ~1.7 % over 55 m. Drift against
-OXTS is printed beside it. ``--synthetic N``: the first N held-out streets of the trainer
+OXTS is printed beside it, and the endpoint error split into the chain's own axes: along its
+start-to-end direction, lateral (level, to the left of it) and up. ``--synthetic N``: the first N held-out streets of the trainer
 (tsmap.app.train.held_out_synthetic, full KITTI size), against their exact poses.
 ``--disparity-offset PX`` gives ``kiss`` a known disparity offset (``vo+kiss`` takes VO's).
+
+``--spread FIELD=V1,V2,...`` (KITTI): every ``kiss`` / ``vo+kiss`` source also runs once per
+value of that KissIcpConfig field, and a table gives its drift at each, their mean, median
+and range, the mean along / lateral error and the offset each run ended with. One drift
+figure on one 55 m drive is one draw: settings a few percent apart (a max depth of 38 or
+40 m instead of 39) move it by more than most changes do, and the spread says how much.
 """
 
 from __future__ import annotations
@@ -103,6 +111,38 @@ def endpoint_pct(est_end: np.ndarray, ref_end: np.ndarray, length_m: float) -> f
     return float(100.0 * np.linalg.norm(est_end[:3, 3] - ref_end[:3, 3]) / length_m)
 
 
+def endpoint_axes(est_end: np.ndarray, ref_start: np.ndarray, ref_end: np.ndarray
+                  ) -> tuple[float, float, float]:
+    """(along, lateral, up) m: the endpoint error in the reference's start-to-end direction,
+    the level direction to its left and camera up (-y of the first camera)."""
+    err = est_end[:3, 3] - ref_end[:3, 3]
+    up = np.array([0.0, -1.0, 0.0])
+    along = ref_end[:3, 3] - ref_start[:3, 3]
+    along = along - (along @ up) * up
+    along /= np.linalg.norm(along)
+    left = np.cross(up, along)
+    return float(err @ along), float(err @ left), float(err @ up)
+
+
+def spread_specs(specs: list[str], spread: str | None) -> dict[str, list[tuple[str, str]]]:
+    """{kiss source: [(value, its spec with FIELD=value)]} for ``--spread FIELD=V1,V2``."""
+    if not spread:
+        return {}
+    if "=" not in spread:
+        raise SystemExit(f"--spread {spread!r}: expected FIELD=V1,V2,...")
+    field, values = spread.split("=", 1)
+    out = {}
+    for s in specs:
+        if not (s.startswith("kiss") or s.startswith("vo+kiss")) or s == "kiss-package":
+            continue
+        variants = []
+        for v in filter(None, (x.strip() for x in values.split(","))):
+            item = f"{field}={v}"
+            variants.append((v, f"{s[:-1]};{item}]" if s.endswith("]") else f"{s}[{item}]"))
+        out[s] = variants
+    return out
+
+
 def report(title: str, results: dict, scores: dict) -> list[dict]:
     """Print one table; returns its rows."""
     rows = []
@@ -147,18 +187,46 @@ def kitti(args, specs) -> dict:
     scans = [i for i in scans if i < n]
     lidar = lidar_icp_trajectory(drive, gt, scans)
     length = endpoint_drift(gt, gt)["path_length_m"]
-    results = run_interleaved(specs, frames, depths, args.disparity_offset)
-    scores, oxts = {}, {}
+    variants = spread_specs(specs, args.spread)
+    extra = [v for vs in variants.values() for _, v in vs if v not in specs]
+    results = run_interleaved(specs + extra, frames, depths, args.disparity_offset)
+    scores, oxts, axes = {}, {}, {}
     for s, (est, *_rest) in results.items():
         scores[s] = (endpoint_pct(est[scans[-1]], lidar[-1], length),
                      ate(est[scans], lidar)["rmse"])
         oxts[s] = endpoint_drift(est, gt)["percent"]
+        axes[s] = endpoint_axes(est[scans[-1]], lidar[0], lidar[-1])
     rows = report(f"KITTI {drive.name}: {n} frames, {length:.1f} m; against the Velodyne ICP "
-                  f"chain (frames {scans[0]}..{scans[-1]}, every 5th)", results, scores)
+                  f"chain (frames {scans[0]}..{scans[-1]}, every 5th)",
+                  {s: results[s] for s in specs}, scores)
     for r in rows:
         r["drift_vs_oxts_pct"] = oxts[r["source"]]
-    print("drift against OXTS: " + ", ".join(f"{s} {v:.2f} %" for s, v in oxts.items()))
-    return {"sequence": drive.name, "frames": n, "path_m": length, "rows": rows}
+        r["along_m"], r["lateral_m"], r["up_m"] = axes[r["source"]]
+    print("drift against OXTS: " + ", ".join(f"{s} {oxts[s]:.2f} %" for s in specs))
+    print("endpoint error in the chain's axes (m), along / lateral / up: " + ", ".join(
+        f"{s} {a:+.3f} / {b:+.3f} / {c:+.3f}" for s, (a, b, c) in
+        ((s, axes[s]) for s in specs)))
+    out = {"sequence": drive.name, "frames": n, "path_m": length, "rows": rows}
+    if variants:
+        field = args.spread.split("=", 1)[0]
+        print(f"\nspread over {field} (drift %, offset px at the end):")
+        out["spread"] = {"field": field, "sources": {}}
+        for s, vs in variants.items():
+            drifts = np.array([scores[v][0] for _, v in vs])
+            along = np.mean([axes[v][0] for _, v in vs])
+            lateral = np.mean([axes[v][1] for _, v in vs])
+            cells = " ".join(f"{val}: {scores[v][0]:.2f} ({results[v][5][-1]:.2f})"
+                             for val, v in vs)
+            print(f"{s:14s} {cells} | mean {drifts.mean():.3f}, median "
+                  f"{np.median(drifts):.3f}, {drifts.min():.2f}-{drifts.max():.2f}; "
+                  f"along {along:+.2f} m, lateral {lateral:+.2f} m")
+            out["spread"]["sources"][s] = {
+                "values": [val for val, _ in vs], "drift_pct": drifts.tolist(),
+                "along_m": [axes[v][0] for _, v in vs],
+                "lateral_m": [axes[v][1] for _, v in vs],
+                "offset_px": [None if np.isnan(results[v][5][-1]) else float(results[v][5][-1])
+                              for _, v in vs]}
+    return out
 
 
 def synthetic(args, specs) -> list[dict]:
@@ -194,6 +262,9 @@ def main(argv=None) -> dict:
     ap.add_argument("--no-kitti", action="store_true")
     ap.add_argument("--disparity-offset", type=float, default=0.0,
                     help="disparity offset (px) given to kiss")
+    ap.add_argument("--spread", default=None, metavar="FIELD=V1,V2,...",
+                    help="KITTI: also run every kiss source once per value of a KissIcpConfig "
+                         "field and report the spread of its drift")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
     specs = [s.strip() for s in args.sources.split(",") if s.strip()]  # "kiss[a=1;b=2]"
