@@ -18,8 +18,9 @@ KITTI: the reference is the chain of point-to-plane ICP between consecutive Velo
 (every 5th frame, seeded by OXTS; bench/vo_kitti.py ``lidar_icp_trajectory``): OXTS's first
 heading is ~1 deg off the drive's direction, which alone is ~1.7 % over 55 m. Drift against
 OXTS is printed beside it, and the endpoint error split into the chain's own axes: along its
-start-to-end direction, lateral (level, to the left of it) and up. ``--synthetic N``: the first N held-out streets of the trainer
-(tsmap.app.train.held_out_synthetic, full KITTI size), against their exact poses.
+start-to-end direction, lateral (level, to the left of it) and up. ``--synthetic N``: the
+first N held-out streets of the trainer (tsmap.app.train.held_out_synthetic, full KITTI
+size), against their exact poses.
 ``--disparity-offset PX`` gives ``kiss`` a known disparity offset (``vo+kiss`` takes VO's).
 
 ``--spread FIELD=V1,V2,...`` (KITTI): every ``kiss`` / ``vo+kiss`` source also runs once per
