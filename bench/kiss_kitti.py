@@ -68,8 +68,9 @@ def make_source(spec: str, disparity_offset_px: float = 0.0):
                 overrides[key] = value.lower() in ("1", "true", "yes", "on")
             else:
                 overrides[key] = type(default if default is not None else 1.0)(value)
-        kiss = KissIcpConfig(disparity_offset_px=disparity_offset_px if base == "kiss" else 0.0,
-                             **overrides)
+        # A field given in the brackets wins over --disparity-offset.
+        kiss = KissIcpConfig(**{"disparity_offset_px": disparity_offset_px if base == "kiss"
+                                else 0.0, **overrides})
         return make_pose_source(base, config=PoseConfig(kiss=kiss))
 
     if spec == "kiss-package":
