@@ -91,7 +91,9 @@ class SyntheticConfig:
     fps: float = 10.0
     """Frame rate (Hz); sets the timestamps and the distance moved between frames."""
     threads: int = 2
-    """Render the two eyes in parallel threads when > 1 (the output does not depend on it)."""
+    """Render the two eyes in parallel threads when > 1. One thread renders the same bytes
+    every time; with two, the right eye has been seen to differ between renders in a few
+    pixels a frame (up to 7 of 466k on a 40-frame street at 1242x375)."""
 
     def validate(self) -> None:
         """Raise ConfigError naming the first invalid value."""
