@@ -126,10 +126,12 @@ def endpoint_axes(est_end: np.ndarray, ref_start: np.ndarray, ref_end: np.ndarra
     return float(err @ along), float(err @ left), float(err @ up)
 
 
-def spread_specs(specs: list[str], spread: str | None) -> dict[str, list[tuple[str, str]]]:
-    """{kiss source: [(value, its spec with FIELD=value)]} for ``--spread FIELD=V1,V2``."""
+def spread_specs(specs: list[str], spread: str | None
+                 ) -> tuple[str, dict[str, list[tuple[str, str]]]]:
+    """(FIELD, {kiss source: [(value, its spec with FIELD=value)]}) for ``--spread
+    FIELD=V1,V2``; ("", {}) without it."""
     if not spread:
-        return {}
+        return "", {}
     if "=" not in spread:
         raise SystemExit(f"--spread {spread!r}: expected FIELD=V1,V2,...")
     field, values = spread.split("=", 1)
@@ -142,7 +144,7 @@ def spread_specs(specs: list[str], spread: str | None) -> dict[str, list[tuple[s
             item = f"{field}={v}"
             variants.append((v, f"{s[:-1]};{item}]" if s.endswith("]") else f"{s}[{item}]"))
         out[s] = variants
-    return out
+    return field, out
 
 
 def report(title: str, results: dict, scores: dict) -> list[dict]:
@@ -189,7 +191,7 @@ def kitti(args, specs) -> dict:
     scans = [i for i in scans if i < n]
     lidar = lidar_icp_trajectory(drive, gt, scans)
     length = endpoint_drift(gt, gt)["path_length_m"]
-    variants = spread_specs(specs, args.spread)
+    field, variants = spread_specs(specs, args.spread)
     extra = [v for vs in variants.values() for _, v in vs if v not in specs]
     results = run_interleaved(specs + extra, frames, depths, args.disparity_offset)
     scores, oxts, axes = {}, {}, {}
@@ -210,7 +212,6 @@ def kitti(args, specs) -> dict:
         ((s, axes[s]) for s in specs)))
     out = {"sequence": drive.name, "frames": n, "path_m": length, "rows": rows}
     if variants:
-        field = args.spread.split("=", 1)[0]
         print(f"\nspread over {field} (drift %, offset px at the end):")
         out["spread"] = {"field": field, "sources": {}}
         for s, vs in variants.items():

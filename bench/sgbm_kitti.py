@@ -63,9 +63,8 @@ def run(drive: Path, frames: list[int], config, residuals: list | None = None
         if residuals is not None:
             both = (frame.gt_disparity > 0) & out.valid
             gt = frame.gt_disparity[both]
-            calib = frame.calib
-            residuals.append((gt - out.disparity[both], calib.fx * calib.baseline_m / gt,
-                              np.nonzero(both)[0] < calib.K[1, 2]))
+            residuals.append((gt - out.disparity[both], frame.calib.fx_baseline / gt,
+                              np.nonzero(both)[0] < frame.calib.cy))
     return metrics, np.array(times)
 
 
