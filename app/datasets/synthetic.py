@@ -91,9 +91,7 @@ class SyntheticConfig:
     fps: float = 10.0
     """Frame rate (Hz); sets the timestamps and the distance moved between frames."""
     threads: int = 2
-    """Render the two eyes in parallel threads when > 1. One thread renders the same bytes
-    every time; with two, the right eye has been seen to differ between renders in a few
-    pixels a frame (up to 7 of 466k on a 40-frame street at 1242x375)."""
+    """Render the two eyes in parallel threads when > 1 (the same bytes as one thread)."""
 
     def validate(self) -> None:
         """Raise ConfigError naming the first invalid value."""
@@ -307,19 +305,27 @@ class Road:
         return (np.asarray(x, np.float64) - self.x(y)) / np.sqrt(1.0 + self.dxdy(y) ** 2)
 
     def lateral_fast(self, x, y):
-        """:meth:`lateral` through a 0.25 m lookup table (float32 in, float32 out)."""
+        """:meth:`lateral` through a 0.25 m lookup table (float32 in, float32 out).
+
+        The nodes sit on the fixed lattice y = k / 4 and the weight between two nodes is taken
+        from y alone (y * 4 and its fractional part are exact in float32), so a point gets the
+        same value whichever range the table was last built for. It had been interpolated from
+        y minus the table's start: the render of a frame then depended on which frames were
+        rendered before it, and with two threads on which eye rebuilt the table first."""
+        g = np.asarray(y, np.float32) * np.float32(4.0)
+        k = np.floor(g)
+        g -= k
+        k0, k1 = int(k.min()), int(k.max())
         tab = getattr(self, "_tab", None)
-        y0, y1 = float(np.min(y)), float(np.max(y))
-        if tab is None or y0 < tab[0] or y1 > tab[0] + 0.25 * (len(tab[1]) - 2):
-            start = math.floor(y0) - 100.0
-            ys = start + 0.25 * np.arange(int((math.ceil(y1) + 100.0 - start) / 0.25) + 2)
+        if tab is None or k0 < tab[0] or k1 + 1 >= tab[0] + len(tab[1]):
+            start = k0 - 400  # 100 m of margin each way: frames move by metres
+            ys = 0.25 * np.arange(start, k1 + 402, dtype=np.float64)
             tab = (start, self.x(ys).astype(np.float32),
                    (1.0 / np.sqrt(1.0 + self.dxdy(ys) ** 2)).astype(np.float32))
             self._tab = tab
         start, xs, inv = tab
-        g = (y - np.float32(start)) * np.float32(4.0)
-        i = g.astype(np.int64)
-        g -= i
+        i = k.astype(np.int64)
+        i -= start
         cx = xs[i]
         cx += g * (xs[i + 1] - cx)
         ci = inv[i]

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from tsmap.app.datasets.base import StereoSequence
-from tsmap.app.datasets.synthetic import SyntheticConfig, make_synthetic
+from tsmap.app.datasets.synthetic import Road, SyntheticConfig, make_synthetic
 from tsmap.core import ConfigError
 from tsmap.core.geometry import backproject, relative_pose, rotation_angle
 
@@ -344,3 +344,31 @@ def test_every_pixel_hits_a_wall_even_for_rays_parallel_to_one():
     with np.errstate(invalid="raise"):
         f = seq[11]
     assert np.isfinite(f.gt_disparity).all() and (f.gt_disparity > 0).all()
+
+
+def test_road_lookup_independent_of_its_range():
+    """The road's lookup table answers a point the same whichever range it was built for:
+    interpolated from y minus the table's start, a frame's render depended on the frames
+    rendered before it (and with two threads on which eye rebuilt the table first)."""
+    def road():
+        return Road(amps=(15.0, 3.0), lengths=(450.0, 120.0), phases=(0.3, 1.1))
+
+    rng = np.random.default_rng(0)
+    y = rng.uniform(0.0, 60.0, 20000).astype(np.float32)
+    x = rng.uniform(-10.0, 10.0, 20000).astype(np.float32)
+    fresh = road().lateral_fast(x, y)
+    wide = road()
+    wide.lateral_fast(x[:10], np.float32([-37.3] * 10))  # a table starting 37 m further back
+    assert wide.lateral_fast(x, y).tobytes() == fresh.tobytes()
+    np.testing.assert_allclose(fresh, road().lateral(x, y), atol=2e-3)
+
+
+def test_render_independent_of_order():
+    """A frame renders to the same bytes whatever was rendered before it, with one thread
+    or two (at this size frames 0 and 1 differed in a pixel after frame 39 had been)."""
+    a = make_synthetic(scene="street", frames=40, height=H, width=W, seed=21, threads=1)
+    b = make_synthetic(scene="street", frames=40, height=H, width=W, seed=21, threads=2)
+    b.render(39)
+    for i in (0, 1):
+        ra, rb = a.render(i), b.render(i)
+        assert ra.left.tobytes() == rb.left.tobytes() and ra.right.tobytes() == rb.right.tobytes()
