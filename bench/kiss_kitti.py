@@ -2,7 +2,8 @@
 
 Usage: python bench/kiss_kitti.py [DRIVE_DIR] [--frames N] [--sources LIST] [--synthetic N]
                                   [--synthetic-frames N] [--disparity-offset PX]
-                                  [--spread FIELD=V1,V2,...] [--json PATH]
+                                  [--spread FIELD=V1,V2,...] [--draws N]
+                                  [--draw-pixels P] [--json PATH]
 
 SGBM depth (tsmap.depth.sgbm defaults) is computed once per sequence; then every pose source
 in ``--sources`` (default ``vo,kiss,vo+kiss``; ``kiss-package`` is KISS-ICP's own pipeline,
@@ -28,6 +29,14 @@ value of that KissIcpConfig field, and a table gives its drift at each, their me
 and range, the mean along / lateral error and the offset each run ended with. One drift
 figure on one 55 m drive is one draw: settings a few percent apart (a max depth of 38 or
 40 m instead of 39) move it by more than most changes do, and the spread says how much.
+
+``--draws N``: every sequence is also run N - 1 more times on copies of its frames in which
+``--draw-pixels`` pixels of each image (8 by default, of ~466k) are one grey level brighter
+or darker (seeded by draw, frame and eye), SGBM recomputed on them. A change that small is
+far below the sensor's own noise, yet it moves VO's drift on a held-out street from 0.14 to
+0.21 %: which corner a bucket keeps, which match RANSAC draws. The table gives each source's
+drift on the frames as they are and its mean, standard deviation, median and range over the
+draws: what one figure can be trusted to.
 """
 
 from __future__ import annotations
@@ -107,6 +116,55 @@ def run_interleaved(specs: list[str], frames, depths, disparity_offset_px: float
             offsets[s][i] = float(getattr(src, "disparity_offset_px", np.nan))
     return {s: (np.stack(est[s]), np.array(valid[s]), wall[s], cpu[s], winners[s], offsets[s])
             for s in specs}
+
+
+def perturbed(frames, draw: int, pixels: int) -> list:
+    """Copies of ``frames`` with ``pixels`` pixels of each image moved by one grey level (all
+    three channels, up or down, clipped), seeded by (draw, frame, eye)."""
+    import dataclasses
+
+    out = []
+    for i, f in enumerate(frames):
+        eyes = []
+        for e, img in enumerate((f.left, f.right)):
+            rng = np.random.default_rng([draw, i, e, 7])
+            flat = img.reshape(-1, img.shape[-1]).astype(np.int16)
+            at = rng.choice(len(flat), pixels, replace=False)
+            flat[at] += rng.choice(np.array([-1, 1], np.int16), pixels)[:, None]
+            eyes.append(np.clip(flat, 0, 255).astype(np.uint8).reshape(img.shape))
+        out.append(dataclasses.replace(f, left=eyes[0], right=eyes[1]))
+    return out
+
+
+def run_draws(args, specs, frames, score) -> dict:
+    """{spec: [score of draw 1, ...]}: ``score(spec, poses)`` of each source on the
+    perturbed copies of ``frames`` (draw 0, the frames as they are, is the caller's)."""
+    from tsmap.depth.sgbm import SgbmEstimator
+
+    sgbm = SgbmEstimator()
+    out: dict = {s: [] for s in specs}
+    for k in range(1, args.draws):
+        pf = perturbed(frames, k, args.draw_pixels)
+        res = run_interleaved(specs, pf, [sgbm(f) for f in pf], args.disparity_offset)
+        for s in specs:
+            out[s].append(score(s, res[s][0]))
+    return out
+
+
+def draw_table(first: dict, draws: dict, pixels: int) -> dict:
+    """Print and return, per source, drift on the frames as they are and over all draws."""
+    n = 1 + len(next(iter(draws.values())))
+    print(f"\ndrift % over {n} draws ({pixels} pixels of each image moved by one grey level "
+          "in every draw after the first):")
+    print(f"{'source':14s} {'as is':>6s} {'mean':>6s} {'sd':>6s} {'median':>6s}  range")
+    out = {}
+    for s, rest in draws.items():
+        d = np.array([first[s], *rest])
+        print(f"{s:14s} {d[0]:6.3f} {d.mean():6.3f} {d.std(ddof=1):6.3f} {np.median(d):6.3f}  "
+              f"{d.min():.3f}-{d.max():.3f}")
+        out[s] = {"drift_pct": d.tolist(), "mean": float(d.mean()), "sd": float(d.std(ddof=1)),
+                  "median": float(np.median(d))}
+    return out
 
 
 def endpoint_pct(est_end: np.ndarray, ref_end: np.ndarray, length_m: float) -> float:
@@ -229,6 +287,10 @@ def kitti(args, specs) -> dict:
                 "lateral_m": [axes[v][1] for _, v in vs],
                 "offset_px": [None if np.isnan(results[v][5][-1]) else float(results[v][5][-1])
                               for _, v in vs]}
+    if args.draws > 1:
+        draws = run_draws(args, specs, frames,
+                          lambda s, est: endpoint_pct(est[scans[-1]], lidar[-1], length))
+        out["draws"] = draw_table({s: scores[s][0] for s in specs}, draws, args.draw_pixels)
     return out
 
 
@@ -251,6 +313,11 @@ def synthetic(args, specs) -> list[dict]:
         rows = report(f"held-out street {k} (seed {90_000_000 + k}): {len(frames)} frames, "
                       f"{length:.1f} m; against the exact poses", results, scores)
         out.append({"sequence": f"street {90_000_000 + k}", "path_m": length, "rows": rows})
+        if args.draws > 1:
+            draws = run_draws(args, specs, frames,
+                              lambda s, est, gt=gt: endpoint_drift(est, gt)["percent"])
+            out[-1]["draws"] = draw_table({s: scores[s][0] for s in specs}, draws,
+                                          args.draw_pixels)
     return out
 
 
@@ -268,8 +335,15 @@ def main(argv=None) -> dict:
     ap.add_argument("--spread", default=None, metavar="FIELD=V1,V2,...",
                     help="KITTI: also run every kiss source once per value of a KissIcpConfig "
                          "field and report the spread of its drift")
+    ap.add_argument("--draws", type=int, default=1,
+                    help="run every sequence N times, all but the first on frames with "
+                         "--draw-pixels pixels an image moved by one grey level")
+    ap.add_argument("--draw-pixels", type=int, default=8)
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
+    if args.draws < 1 or args.draw_pixels < 1:
+        raise SystemExit(f"--draws {args.draws} / --draw-pixels {args.draw_pixels}: expected "
+                         "integers >= 1")
     specs = [s.strip() for s in args.sources.split(",") if s.strip()]  # "kiss[a=1;b=2]"
     print(f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores; sources run "
           "interleaved frame by frame")

@@ -8,10 +8,15 @@ is held to VO's own drift on the same sequence. Measured (see bench/kiss_kitti.p
 
 | sequence | path | vo | kiss | vo+kiss |
 |---|---|---|---|---|
-| street 90000000 | 40.9 m | 0.14 % | 0.62 % | 0.16 % |
-| street 90000001 | 38.6 m | 0.42 % | 0.49-0.55 % | 0.43 % |
-| street 90000002 | 35.2 m | 0.13 % | 0.43 % (0.80 % unapplied *) | 0.15 % |
+| street 90000000 | 40.9 m | 0.21 % (0.13-0.21) | 0.66 % (0.52-0.66) | 0.22 % |
+| street 90000001 | 38.6 m | 0.58 % (0.37-0.65) | 0.75 % (0.59-1.12) | 0.58 % |
+| street 90000002 | 35.2 m | 0.17 % (0.11-0.17) | 0.32 % (0.25-0.65; 0.76 % unapplied *) | 0.19 % |
 | room 90000000 | 1.28 m | 1.17 % | 154 % | 1.17 % |
+
+In brackets the range over 6 draws (bench/kiss_kitti.py --draws: 8 pixels of each image one
+grey level off), so the bounds are not set at one lucky figure. The bounds were set before
+a fix to the renderer changed a few pixels a frame by one grey level (street 90000000's vo
+read 0.14 %, 90000001's 0.42 %); every draw above is inside them.
 
 (*) kiss's bounds hold either figure: on these exactly rectified streets its estimate of the
 pair's disparity offset (README, KISS-ICP on stereo depth) settles at 0-0.3 px, on the
@@ -42,7 +47,8 @@ BOUNDS = {
     "room 90000000": {"vo": 1.86, "kiss": 250.0},
 }
 # vo+kiss against VO on the same sequence: the issue asks for at most +0.05 points; measured
-# +0.017, +0.005, +0.019 on the streets and +0.005 in the room.
+# +0.006, +0.003, +0.014 on the streets (+0.003 to +0.022 in each draw) and +0.005 in the
+# room.
 VO_KISS_MARGIN = {"street 90000000": 0.08, "street 90000001": 0.08, "street 90000002": 0.08,
                   "room 90000000": 0.1}
 
