@@ -254,6 +254,12 @@ class PipelineConfig:
     """Leave ground-truth dynamic pixels out of the map when the source provides them."""
     save_disparity: bool = False
     """Write disparity/NNNNNN.png (uint16, x256)."""
+    fuse_delay_frames: int = 10
+    """While the pair's disparity offset is the pose source's running estimate
+    (``depth.disparity_offset_px`` null), a frame's depth waits this many frames and is fused
+    with the estimate reached by then (each checkpoint fuses what waits). The estimate needs
+    the motion after a frame: on KITTI 0009 it is 0 px at frame 0, 0.35 at 6 and 0.4-0.65
+    from frame 8 on, and the first frames' depth went into the map too far. 0: at once."""
     checkpoint_every: int = 25
     """Save poses, timings and the TSDF every N frames so a crash loses little."""
     eval_samples: int = 3
@@ -353,6 +359,10 @@ def build_run_config(*, source: str, frames: int | None, start: int, pose: str, 
                                 and abs(off) <= 16):
         raise ConfigError(f"depth.disparity_offset_px={off!r}: expected null (the pose "
                           "source's estimate) or a number of pixels within +-16")
+    delay = cfg.pipeline.fuse_delay_frames
+    if not (isinstance(delay, int) and not isinstance(delay, bool) and 0 <= delay <= 1000):
+        raise ConfigError(f"pipeline.fuse_delay_frames={delay!r}: expected an integer number "
+                          "of frames from 0 to 1000")
     if precision != "auto" or config_file is None:
         cfg.depth.network = dataclasses.replace(cfg.depth.network, precision=precision)
     if viewer != "none" or config_file is None:

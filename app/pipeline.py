@@ -6,7 +6,9 @@ Per frame t:
 2. ``depth = estimator(frame, cur_from_prev)`` (TemporalStereo reuses its state).
 3. pose after depth where the source needs it (KISS-ICP): ``est = pose.update(frame, depth)``;
    the network's state is then re-anchored with the refined pose.
-4. TSDF integration (every frame or keyframes), viewer logging, per-stage timings.
+4. TSDF integration (every frame or keyframes), viewer logging, per-stage timings. While the
+   pair's disparity offset is the pose source's running estimate, a frame's depth is fused
+   ``pipeline.fuse_delay_frames`` frames later, with the estimate reached by then.
 
 Files are checkpointed every ``pipeline.checkpoint_every`` frames and on interruption, so a
 Ctrl-C or a crash leaves a valid, resumable run folder (``tsmap run --resume RUN_DIR``).
@@ -14,6 +16,7 @@ Ctrl-C or a crash leaves a valid, resumable run folder (``tsmap run --resume RUN
 
 from __future__ import annotations
 
+import collections
 import csv
 import dataclasses
 import io
@@ -76,6 +79,24 @@ class FrameRecord:
     ground truth and the run compares)."""
     disparity_offset_px: float = 0.0
     """The pair's disparity offset added to the frame's estimated disparities (frames.csv)."""
+    map_offset_px: float | None = None
+    """The offset its depth had when it was fused (frames.csv): the estimate of
+    ``pipeline.fuse_delay_frames`` frames later, or of the last checkpoint before that."""
+
+
+@dataclass
+class _PendingFusion:
+    """A frame's depth waiting to be fused (``PipelineConfig.fuse_delay_frames``)."""
+
+    image: np.ndarray
+    calib: object
+    world_from_cam: np.ndarray
+    depth: object
+    """The DepthFrame with ``offset_px`` applied (arrays copied: estimators may reuse theirs)."""
+    offset_px: float
+    dynamic: np.ndarray | None
+    record: FrameRecord | None = None
+    fused_offset_px: float | None = None
 
 
 @dataclass
@@ -196,6 +217,15 @@ class MappingRun:
         # Maps the pose source's world into the run's world (identity unless resumed).
         self.world_from_source = np.eye(4)
         self.prev_world_from_cam: np.ndarray | None = None
+        self._pending: collections.deque[_PendingFusion] = collections.deque()
+        self.fusion_error: Exception | None = None
+        """An integration of a waiting depth that failed (save_progress drops its frames)."""
+        self.fusion_failed_at: int | None = None
+        """The position of the frame whose depth the map could not take."""
+        # The loop state after each of the last frames: what a resume needs when the frames
+        # still waiting for fusion are dropped.
+        self.resume_history: collections.deque[dict] = collections.deque(
+            maxlen=cfg.pipeline.fuse_delay_frames + 2)
 
     def _reference_estimator(self, frame):
         """With --adapt on a source with ground truth (judged on the run's first frame): the
@@ -286,12 +316,18 @@ class MappingRun:
             want = False
         if want and cfg.pipeline.fuse == "keyframes":
             want = self.keyframes(world_from_cam)
+        pending = None
         if want:
-            depth_m = np.where(depth.valid, depth.depth_m, 0.0).astype(np.float32)
-            if cfg.pipeline.mask_dynamic and frame.gt_dynamic is not None:
-                depth_m[frame.gt_dynamic] = 0.0
-            weight = depth.confidence if cfg.pipeline.fuse_confidence else None
-            self.tsdf.integrate(depth_m, frame.left, frame.calib, world_from_cam, weight=weight)
+            delay = self._fusion_delay()
+            kept = depth if delay == 0 else dataclasses.replace(
+                depth, disparity=depth.disparity.copy(), valid=depth.valid.copy(),
+                depth_m=depth.depth_m.copy(),
+                confidence=None if depth.confidence is None else depth.confidence.copy())
+            dynamic = frame.gt_dynamic if cfg.pipeline.mask_dynamic else None
+            pending = _PendingFusion(frame.left, frame.calib, world_from_cam, kept, offset,
+                                     dynamic)
+            self._pending.append(pending)
+            self.fuse_pending(keep=delay)
             fused = True
         timings["fusion"] = (time.perf_counter() - a) * 1e3
 
@@ -324,7 +360,7 @@ class MappingRun:
         timings["total"] = (time.perf_counter() - t0) * 1e3 - reference_ms
 
         self.prev_world_from_cam = world_from_cam
-        return FrameRecord(index=int(frame.index), position=int(position),
+        rec = FrameRecord(index=int(frame.index), position=int(position),
                            timestamp_s=float(frame.timestamp_s),
                            world_from_cam=world_from_cam, pose_valid=bool(est.valid),
                            fused=fused, timings_ms=timings, disparity_metrics=metrics,
@@ -333,6 +369,58 @@ class MappingRun:
                            adapt_loss=(None if last_adapt is None
                                        else float(last_adapt.loss["photometric"])),
                            metrics_before=before, disparity_offset_px=offset)
+        if pending is not None:
+            rec.map_offset_px = pending.fused_offset_px
+            pending.record = rec
+        return rec
+
+    def _fusion_delay(self) -> int:
+        """Frames a depth waits before it is fused: ``pipeline.fuse_delay_frames`` while the
+        offset is the pose source's running estimate, none when it is fixed or absent."""
+        if (self.cfg.depth.disparity_offset_px is not None
+                or getattr(self.estimator, "name", "") == "gt"
+                or not hasattr(self.pose, "disparity_offset_px")):
+            return 0
+        return int(self.cfg.pipeline.fuse_delay_frames)
+
+    def fuse_pending(self, keep: int = 0) -> None:
+        """Fuse the waiting depths, oldest first, until ``keep`` are left, each moved to the
+        offset of now (a frame's own offset has seen only the motion up to it)."""
+        while len(self._pending) > keep:
+            item = self._pending[0]  # left waiting if the integration fails
+            offset = self._disparity_offset()
+            depth = with_disparity_offset(item.depth, offset - item.offset_px, item.calib.fx,
+                                          item.calib.baseline_m)
+            depth_m = np.where(depth.valid, depth.depth_m, 0.0).astype(np.float32)
+            if item.dynamic is not None:
+                depth_m[item.dynamic] = 0.0
+            weight = depth.confidence if self.cfg.pipeline.fuse_confidence else None
+            self.tsdf.integrate(depth_m, item.image, item.calib, item.world_from_cam,
+                                weight=weight)
+            self._pending.popleft()
+            item.fused_offset_px = offset
+            if item.record is not None:
+                item.record.map_offset_px = offset
+
+    def _forget_unfused(self, error: Exception) -> None:
+        """The map could not take a waiting depth: the frames from that one on leave the run
+        (records, skips, report samples), so what is saved is what the map holds, and a
+        resume processes them again from the loop state saved after the last frame kept."""
+        first = self._pending[0].record
+        self.fusion_error = error
+        self.fusion_failed_at = None if first is None else first.position
+        cut = next((i for i, r in enumerate(self.records) if r is first), len(self.records))
+        if cut < len(self.records):
+            at = self.records[cut].position
+            self.manifest.skipped = [x for x in self.manifest.skipped if x["index"] < at]
+        dropped = {r.index for r in self.records[cut:]}
+        del self.records[cut:]
+        self.samples = [x for x in self.samples if x["index"] not in dropped]
+        self._pending.clear()
+        done = len(self.records) + len(self.manifest.skipped)
+        self.resume_arrays = next((a for a in self.resume_history
+                                   if int(a["frames_done"]) == done), None)
+        self.manifest.status = "partial"
 
     def _disparity_offset(self) -> float:
         """What this frame's estimated disparities get added (DepthConfig.disparity_offset_px)."""
@@ -364,6 +452,12 @@ class MappingRun:
         """Write what was computed so far; every file goes through an atomic rename."""
         from tsmap.pose.trajectory import write_kitti, write_tum
 
+        # The map on disk holds every frame recorded so far (a resume continues from it).
+        try:
+            self.fuse_pending()
+        except Exception as exc:  # the caller raises it once the files are written
+            log.error("fusing the waiting depth failed: %s", exc)
+            self._forget_unfused(exc)
         written = []
         d = self.run_dir
         poses = np.stack([r.world_from_cam for r in self.records]) if self.records else None
@@ -423,7 +517,7 @@ class MappingRun:
         w = csv.writer(out)
         w.writerow(["frame", "position", "timestamp_s", "pose_valid", "fused", "epe", "d1",
                     "density", "rss_mib", "pose_source", "adapt_loss", "epe_before",
-                    "d1_before", "disparity_offset_px"])
+                    "d1_before", "disparity_offset_px", "map_offset_px"])
         for r in self.records:
             m = (r.disparity_metrics or {}).get("all", {})
             b = (r.metrics_before or {}).get("all", {})
@@ -431,7 +525,8 @@ class MappingRun:
                         int(r.fused), _fmt(m.get("epe")), _fmt(m.get("d1")),
                         _fmt(m.get("density")), f"{r.rss_mib:.1f}", r.pose_source,
                         _fmt(r.adapt_loss), _fmt(b.get("epe")), _fmt(b.get("d1")),
-                        f"{r.disparity_offset_px:.4f}"])
+                        f"{r.disparity_offset_px:.4f}",
+                        "" if r.map_offset_px is None else f"{r.map_offset_px:.4f}"])
         write_text(d / "frames.csv", out.getvalue())
         write_json(d / "disparity_metrics.json",
                    [{"index": r.index, **r.disparity_metrics} for r in self.records
@@ -492,7 +587,9 @@ class MappingRun:
                 pose_source=row.get("pose_source") or "",
                 adapt_loss=float(row["adapt_loss"]) if row.get("adapt_loss") else None,
                 metrics_before=before.get(idx),
-                disparity_offset_px=float(row.get("disparity_offset_px") or 0.0)))
+                disparity_offset_px=float(row.get("disparity_offset_px") or 0.0),
+                map_offset_px=(float(row["map_offset_px"]) if row.get("map_offset_px")
+                               else None)))
         self.tsdf = TsdfMap.load(d / "tsdf.npz", parts_dir=d / PARTS_DIRNAME)
         if self.adapter is not None:
             self._restore_adaptation()
@@ -672,6 +769,7 @@ def _remember_resume_state(run: MappingRun) -> None:
     if callable(snapshot):
         arrays.update({f"pose.{k}": v for k, v in snapshot().items()})
     run.resume_arrays = arrays
+    run.resume_history.append(arrays)
 
 
 def _write_resume_state(run: MappingRun, complete: bool) -> None:
@@ -815,6 +913,8 @@ def _loop(run: MappingRun, start_at: int) -> RunSummary:
                 if cfg.pipeline.checkpoint_every and (k + 1) % cfg.pipeline.checkpoint_every == 0:
                     run.save_progress(final=False)
                     _write_resume_state(run, complete=False)
+                    if run.fusion_error is not None:
+                        raise run.fusion_error
                 bar.update(task, advance=1, fps=n_new / (time.perf_counter() - t_start))
             if interrupt.hit and status != "interrupted":
                 status = "interrupted"
@@ -829,6 +929,8 @@ def _loop(run: MappingRun, start_at: int) -> RunSummary:
     save_error: BaseException | None = None
     try:
         files = run.save_progress(final=True)
+        if run.fusion_error is not None and error is None:
+            status, error = "failed", run.fusion_error
         _write_resume_state(run, complete=status == "complete")
     except Exception as exc:
         save_error = exc
@@ -861,6 +963,8 @@ def _loop(run: MappingRun, start_at: int) -> RunSummary:
             raise save_error
         error, save_error = save_error, None
     if error is not None:
+        if error is run.fusion_error:
+            position = run.fusion_failed_at  # the frame whose depth failed, not the one after
         crash_log = _write_crash_log(run, error, position, save_error)
         raise RunFailed(run.run_dir, position, manifest.frames_done, crash_log,
                         error) from error

@@ -264,6 +264,33 @@ def test_kitti_first_frames_every_pose_source(tmp_path, pose):
         assert offsets == [0.0] * 4 and "disparity_offset_px" not in metrics
 
 
+@pytest.mark.skipif(not DRIVE.is_dir(), reason=f"KITTI drive not found at {DRIVE}")
+def test_depth_waits_for_the_offset_estimate_before_fusion(tmp_path):
+    """While VO's disparity-offset estimate is still moving, a frame is fused with the
+    estimate of ``fuse_delay_frames`` frames later (the last ones with the final one); with a
+    fixed offset nothing waits. Every recorded frame ends up in the map either way."""
+    from tsmap.fusion.tsdf import TsdfMap
+
+    def run(name: str, extra: str) -> list[dict]:
+        cfg = tmp_path / f"{name}.yaml"
+        cfg.write_text("pipeline:\n  checkpoint_every: 100\n" + extra)
+        out = tmp_path / name
+        assert main(["run", str(DRIVE), "--frames", "8", "--pose", "vo", "--depth", "sgbm",
+                     "--config", str(cfg), "--out", str(out), *SMALL]) == 0
+        assert TsdfMap.load(out / "tsdf.npz").num_integrated == 8
+        return read_csv(out / "frames.csv")
+
+    rows = run("delayed", "  fuse_delay_frames: 3\n")
+    own = [r["disparity_offset_px"] for r in rows]
+    assert float(own[0]) == 0.0 and float(own[-1]) > 0.02  # the estimate moves
+    assert [r["map_offset_px"] for r in rows] == [own[min(i + 3, 7)] for i in range(8)]
+    rows = run("at_once", "  fuse_delay_frames: 0\n")
+    assert [r["map_offset_px"] for r in rows] == [r["disparity_offset_px"] for r in rows]
+    rows = run("fixed", "  fuse_delay_frames: 3\ndepth:\n  disparity_offset_px: 0.3\n")
+    assert {r["map_offset_px"] for r in rows} == {r["disparity_offset_px"] for r in rows} == {
+        "0.3000"}
+
+
 def test_fixed_disparity_offset_reaches_depth_files_and_spares_ground_truth(tmp_path):
     import cv2
 
@@ -293,6 +320,14 @@ def test_disparity_offset_out_of_range_is_a_config_error(tmp_path, capsys):
     cfg = synth_config(tmp_path, 3, extra="depth:\n  disparity_offset_px: 40\n")
     assert main(["run", "synthetic", "--config", str(cfg), "--out", str(tmp_path / "x")]) == 2
     assert "disparity_offset_px" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()
+
+
+def test_negative_fusion_delay_is_a_config_error(tmp_path, capsys):
+    cfg = tmp_path / "bad.yaml"
+    cfg.write_text("pipeline:\n  fuse_delay_frames: -1\n")
+    assert main(["run", "synthetic", "--config", str(cfg), "--out", str(tmp_path / "x")]) == 2
+    assert "pipeline.fuse_delay_frames=-1" in capsys.readouterr().err
     assert not (tmp_path / "x").exists()
 
 
