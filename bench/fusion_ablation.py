@@ -21,7 +21,10 @@ Rows, each adding one step to the one before it up to the default:
   conf_floaters      + floaters under 50 triangles dropped
   fill_left          + the left border matched, its confidence times (x / 192)^2
   vo_offset          + the pair's disparity offset added to every disparity, StereoVO's running
-                     estimate at each frame (depth.disparity_offset_px null): the default
+                     estimate at each frame (depth.disparity_offset_px null)
+  vo_offset_delay10  + each frame fused with the estimate of 10 frames later (the last ones
+                     with the final one; pipeline.fuse_delay_frames): the default, except
+                     that tsmap run also fuses what waits at each checkpoint
 and variants of the default:
   default_dmax20/15  depth_max 20 / 15 m (a depth range tied to the disparity's precision)
   mv_agree           pixels kept only where one of the 2 previous frames agrees within 1 px
@@ -127,11 +130,16 @@ ROWS = {
     "conf_floaters": dict(tsdf={}, conf=True, fill_left=False),
     "fill_left": dict(tsdf={}, conf=True, fill_left=True),
     "vo_offset": dict(tsdf={}, conf=True, fill_left=True, offset=True),
-    "default_dmax20": dict(tsdf={"depth_max": 20.0}, conf=True, fill_left=True),
-    "default_dmax15": dict(tsdf={"depth_max": 15.0}, conf=True, fill_left=True),
-    "mv_agree": dict(tsdf={}, conf=True, fill_left=True, filter="agree"),
-    "mv_freespace": dict(tsdf={}, conf=True, fill_left=True, filter="freespace"),
+    "vo_offset_delay10": dict(tsdf={}, conf=True, fill_left=True, offset=True, delay=10),
 }
+# Variants of the default (they had left out the offset rows, so they varied fill_left).
+_DEFAULT = ROWS["vo_offset_delay10"]
+ROWS.update({
+    "default_dmax20": {**_DEFAULT, "tsdf": {"depth_max": 20.0}},
+    "default_dmax15": {**_DEFAULT, "tsdf": {"depth_max": 15.0}},
+    "mv_agree": {**_DEFAULT, "filter": "agree"},
+    "mv_freespace": {**_DEFAULT, "filter": "freespace"},
+})
 
 
 def fuse(depth, frames, poses, calib, row, masks=None):
@@ -171,6 +179,9 @@ def vo_offsets(frames) -> tuple[list, list]:
 def depth_for(row, name, frames, poses, calib, cache, offsets=None):
     disps, confs = depth_cache(name, frames, cache, row["fill_left"])
     if row.get("offset"):
+        if row.get("delay"):
+            n = len(offsets)
+            offsets = [offsets[min(i + row["delay"], n - 1)] for i in range(n)]
         shifted = [np.where(d > 0, d + np.float32(o), 0.0) for d, o in zip(disps, offsets,
                                                                            strict=True)]
         disps = [np.where(d > 1e-3, d, 0.0).astype(np.float32) for d in shifted]
