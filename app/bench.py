@@ -47,6 +47,10 @@ def _pipeline_timings(size: tuple[int, int], frames: int, depth: str, pose: str,
     cfg.depth.network = dataclasses.replace(cfg.depth.network, precision=precision)
     cfg.pose.source = pose
     cfg.viewer.kind = "save"
+    # Every frame fused in its own step: with the depth waiting for the offset estimate, a
+    # short bench's first frames would time an empty fusion stage (the cost per frame is
+    # the same one integration).
+    cfg.pipeline.fuse_delay_frames = 0
     with tempfile.TemporaryDirectory(prefix="tsmap-bench-") as tmp:
         console = Console(file=io.StringIO())
         manifest = RunManifest(version="bench", source="synthetic",
