@@ -317,6 +317,7 @@ class MappingRun:
         if want and cfg.pipeline.fuse == "keyframes":
             want = self.keyframes(world_from_cam)
         pending = None
+        earlier_ms = 0.0  # integrating earlier frames' depth: their cost, not this frame's
         if want:
             delay = self._fusion_delay()
             kept = depth if delay == 0 else dataclasses.replace(
@@ -327,9 +328,9 @@ class MappingRun:
             pending = _PendingFusion(frame.left, frame.calib, world_from_cam, kept, offset,
                                      dynamic)
             self._pending.append(pending)
-            self.fuse_pending(keep=delay)
+            earlier_ms = self.fuse_pending(keep=delay)
             fused = True
-        timings["fusion"] = (time.perf_counter() - a) * 1e3
+        timings["fusion"] = (time.perf_counter() - a) * 1e3 - earlier_ms
 
         gt_rel = None
         if self.gt_poses is not None:
@@ -357,7 +358,7 @@ class MappingRun:
         if fuse_allowed and depth is not None and frame.gt_disparity is not None:
             self._keep_sample(frame, depth)
         timings["write"] = (time.perf_counter() - a) * 1e3
-        timings["total"] = (time.perf_counter() - t0) * 1e3 - reference_ms
+        timings["total"] = (time.perf_counter() - t0) * 1e3 - reference_ms - earlier_ms
 
         self.prev_world_from_cam = world_from_cam
         rec = FrameRecord(index=int(frame.index), position=int(position),
@@ -376,17 +377,26 @@ class MappingRun:
 
     def _fusion_delay(self) -> int:
         """Frames a depth waits before it is fused: ``pipeline.fuse_delay_frames`` while the
-        offset is the pose source's running estimate, none when it is fixed or absent."""
-        if (self.cfg.depth.disparity_offset_px is not None
+        offset is the pose source's running estimate, none when it is fixed or absent, and
+        every frame so far while the source says its estimate may still arrive (KISS-ICP
+        applies its own only once it is sure, frame 17 on 0009; checkpoints bound the wait)."""
+        delay = int(self.cfg.pipeline.fuse_delay_frames)
+        if (delay == 0 or self.cfg.depth.disparity_offset_px is not None
                 or getattr(self.estimator, "name", "") == "gt"
                 or not hasattr(self.pose, "disparity_offset_px")):
             return 0
-        return int(self.cfg.pipeline.fuse_delay_frames)
+        if getattr(self.pose, "offset_pending", False):
+            return len(self._pending) + 1  # this frame's depth joins them
+        return delay
 
-    def fuse_pending(self, keep: int = 0) -> None:
+    def fuse_pending(self, keep: int = 0) -> float:
         """Fuse the waiting depths, oldest first, until ``keep`` are left, each moved to the
-        offset of now (a frame's own offset has seen only the motion up to it)."""
+        offset of now (a frame's own offset has seen only the motion up to it). Each
+        integration's time goes to its own frame's fusion stage (and total); returns the ms
+        spent on frames already recorded."""
+        recorded_ms = 0.0
         while len(self._pending) > keep:
+            t0 = time.perf_counter()
             item = self._pending[0]  # left waiting if the integration fails
             offset = self._disparity_offset()
             depth = with_disparity_offset(item.depth, offset - item.offset_px, item.calib.fx,
@@ -401,6 +411,11 @@ class MappingRun:
             item.fused_offset_px = offset
             if item.record is not None:
                 item.record.map_offset_px = offset
+                ms = (time.perf_counter() - t0) * 1e3
+                item.record.timings_ms["fusion"] += ms
+                item.record.timings_ms["total"] += ms
+                recorded_ms += ms
+        return recorded_ms
 
     def _forget_unfused(self, error: Exception) -> None:
         """The map could not take a waiting depth: the frames from that one on leave the run

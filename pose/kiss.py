@@ -641,6 +641,14 @@ class KissIcpOdometry:
         self._continued_views = [float(offset_px)] * self.config.disparity_offset_min_views
 
     # -- the pair's disparity offset ---------------------------------------------------------
+    @property
+    def offset_pending(self) -> bool:
+        """True while the offset estimate may still be applied to the first frames (it is
+        estimated, not applied yet, and those frames are still held for registering again):
+        depth corrected with today's offset would miss it (the pipeline holds it back)."""
+        return (self._estimating() and not self._offset_applied
+                and self._replay_frames is not None)
+
     def _estimating(self) -> bool:
         return (self.config.estimate_disparity_offset and self.config.registration == "stereo"
                 and not self._replaying)

@@ -278,6 +278,9 @@ def test_depth_waits_for_the_offset_estimate_before_fusion(tmp_path):
         assert main(["run", str(DRIVE), "--frames", "8", "--pose", "vo", "--depth", "sgbm",
                      "--config", str(cfg), "--out", str(out), *SMALL]) == 0
         assert TsdfMap.load(out / "tsdf.npz").num_integrated == 8
+        # Each frame's fusion stage is its own integration, whenever it ran (a step that
+        # only queues takes well under a millisecond; an integration here over 3 ms).
+        assert min(float(r["fusion"]) for r in read_csv(out / "timings.csv")) > 3.0
         return read_csv(out / "frames.csv")
 
     rows = run("delayed", "  fuse_delay_frames: 3\n")
@@ -321,6 +324,34 @@ def test_disparity_offset_out_of_range_is_a_config_error(tmp_path, capsys):
     assert main(["run", "synthetic", "--config", str(cfg), "--out", str(tmp_path / "x")]) == 2
     assert "disparity_offset_px" in capsys.readouterr().err
     assert not (tmp_path / "x").exists()
+
+
+@pytest.mark.skipif(not DRIVE.is_dir(), reason=f"KITTI drive not found at {DRIVE}")
+def test_depth_waits_while_the_pose_source_says_its_offset_may_still_arrive(tmp_path,
+                                                                           monkeypatch):
+    """KISS-ICP applies its offset estimate only once it is sure (frame 17 on 0009): until
+    then every frame's depth waits, then the usual delay holds."""
+    from tsmap.app.pipeline import MappingRun
+    from tsmap.fusion.tsdf import TsdfMap
+    from tsmap.pose.kiss import KissIcpOdometry
+
+    monkeypatch.setattr(KissIcpOdometry, "offset_pending",
+                        property(lambda self: self._committed < 4))
+    waiting, real = [], MappingRun.step
+
+    def step(self, *args, **kwargs):
+        rec = real(self, *args, **kwargs)
+        waiting.append(len(self._pending))
+        return rec
+
+    monkeypatch.setattr(MappingRun, "step", step)
+    cfg = tmp_path / "delay.yaml"
+    cfg.write_text("pipeline:\n  checkpoint_every: 100\n  fuse_delay_frames: 2\n")
+    out = tmp_path / "run"
+    assert main(["run", str(DRIVE), "--frames", "8", "--pose", "kiss", "--depth", "sgbm",
+                 "--config", str(cfg), "--out", str(out), *SMALL]) == 0
+    assert waiting == [1, 2, 3, 2, 2, 2, 2, 2]
+    assert TsdfMap.load(out / "tsdf.npz").num_integrated == 8
 
 
 def test_negative_fusion_delay_is_a_config_error(tmp_path, capsys):

@@ -171,10 +171,14 @@ def test_kiss_estimates_the_offset_and_registers_again_with_it(kitti_size_street
     of exact depth (measured 0.19 %, 0.06 % exact; estimate 0.515 px); without the estimate
     the path is 3.5 % too long. On exact depth the estimate stays below what is applied."""
     frames, poses = kitti_size_street
-    runs = {}
+    runs, pending = {}, {}
     for offset, estimate in ((0.5, True), (0.5, False), (0.0, True)):
         odo = KissIcpOdometry(KissIcpConfig(estimate_disparity_offset=estimate, **EXACT))
-        est = [odo.update(f, _short(f, offset)) for f in frames]
+        assert odo.offset_pending == estimate
+        est, pending[offset, estimate] = [], []
+        for f in frames:
+            est.append(odo.update(f, _short(f, offset)))
+            pending[offset, estimate].append(odo.offset_pending)
         assert all(e.valid for e in est)
         drift = trajectory_metrics(np.array([e.world_from_cam for e in est]),
                                    poses)["drift"]["percent"]
@@ -186,6 +190,11 @@ def test_kiss_estimates_the_offset_and_registers_again_with_it(kitti_size_street
     exact, drift = runs[0.0, True]
     assert abs(exact.offset_estimate) < 0.05 and exact.disparity_offset_px == 0.0
     assert "replayed_frames" not in exact.stats and drift < 0.3
+    # The pipeline holds depth back while the estimate may still arrive: until it is applied,
+    # or (never applied) for as long as the first frames are held for registering again.
+    applied = pending[0.5, True].index(False)
+    assert 10 <= applied < len(frames) and not any(pending[0.5, True][applied:])
+    assert not any(pending[0.5, False]) and all(pending[0.0, True])
 
 
 def test_kiss_continues_with_an_offset_it_had_applied(kitti_size_street):
