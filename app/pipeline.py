@@ -223,9 +223,12 @@ class MappingRun:
         self.fusion_failed_at: int | None = None
         """The position of the frame whose depth the map could not take."""
         # The loop state after each of the last frames: what a resume needs when the frames
-        # still waiting for fusion are dropped.
-        self.resume_history: collections.deque[dict] = collections.deque(
-            maxlen=cfg.pipeline.fuse_delay_frames + 2)
+        # still waiting for fusion are dropped. They wait the delay, or up to a checkpoint
+        # while the source's estimate is pending (KISS-ICP, whose state is small).
+        waits = cfg.pipeline.fuse_delay_frames + 2
+        if hasattr(self.pose, "offset_pending"):
+            waits += max(cfg.pipeline.checkpoint_every, 4 * cfg.pose.kiss.disparity_offset_min_gap)
+        self.resume_history: collections.deque[dict] = collections.deque(maxlen=waits)
 
     def _reference_estimator(self, frame):
         """With --adapt on a source with ground truth (judged on the run's first frame): the
@@ -362,14 +365,14 @@ class MappingRun:
 
         self.prev_world_from_cam = world_from_cam
         rec = FrameRecord(index=int(frame.index), position=int(position),
-                           timestamp_s=float(frame.timestamp_s),
-                           world_from_cam=world_from_cam, pose_valid=bool(est.valid),
-                           fused=fused, timings_ms=timings, disparity_metrics=metrics,
-                           gt_world_from_cam=gt_rel, rss_mib=_rss_mib(),
-                           pose_source=pose_source,
-                           adapt_loss=(None if last_adapt is None
-                                       else float(last_adapt.loss["photometric"])),
-                           metrics_before=before, disparity_offset_px=offset)
+                          timestamp_s=float(frame.timestamp_s),
+                          world_from_cam=world_from_cam, pose_valid=bool(est.valid),
+                          fused=fused, timings_ms=timings, disparity_metrics=metrics,
+                          gt_world_from_cam=gt_rel, rss_mib=_rss_mib(),
+                          pose_source=pose_source,
+                          adapt_loss=(None if last_adapt is None
+                                      else float(last_adapt.loss["photometric"])),
+                          metrics_before=before, disparity_offset_px=offset)
         if pending is not None:
             rec.map_offset_px = pending.fused_offset_px
             pending.record = rec
