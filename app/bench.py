@@ -47,9 +47,9 @@ def _pipeline_timings(size: tuple[int, int], frames: int, depth: str, pose: str,
     cfg.depth.network = dataclasses.replace(cfg.depth.network, precision=precision)
     cfg.pose.source = pose
     cfg.viewer.kind = "save"
-    # Every frame fused in its own step: with the depth waiting for the offset estimate, a
-    # short bench's first frames would time an empty fusion stage (the cost per frame is
-    # the same one integration).
+    # Every frame fused in its own step: with the depth waiting for the offset estimate, the
+    # bench's last frames would never be fused (it saves nothing that would fuse them), so
+    # their fusion stage would read empty; the cost per frame is the same one integration.
     cfg.pipeline.fuse_delay_frames = 0
     with tempfile.TemporaryDirectory(prefix="tsmap-bench-") as tmp:
         console = Console(file=io.StringIO())

@@ -95,6 +95,8 @@ class _PendingFusion:
     """The DepthFrame with ``offset_px`` applied (arrays copied: estimators may reuse theirs)."""
     offset_px: float
     dynamic: np.ndarray | None
+    done_before: int
+    """Frames done before this one: where a resume starts if its integration fails."""
     record: FrameRecord | None = None
     fused_offset_px: float | None = None
 
@@ -222,13 +224,9 @@ class MappingRun:
         """An integration of a waiting depth that failed (save_progress drops its frames)."""
         self.fusion_failed_at: int | None = None
         """The position of the frame whose depth the map could not take."""
-        # The loop state after each of the last frames: what a resume needs when the frames
-        # still waiting for fusion are dropped. They wait the delay, or up to a checkpoint
-        # while the source's estimate is pending (KISS-ICP, whose state is small).
-        waits = cfg.pipeline.fuse_delay_frames + 2
-        if hasattr(self.pose, "offset_pending"):
-            waits += max(cfg.pipeline.checkpoint_every, 4 * cfg.pose.kiss.disparity_offset_min_gap)
-        self.resume_history: collections.deque[dict] = collections.deque(maxlen=waits)
+        # The loop state after each frame back to the oldest one still waiting for fusion:
+        # what a resume needs when the waiting frames are dropped.
+        self.resume_history: collections.deque[dict] = collections.deque()
 
     def _reference_estimator(self, frame):
         """With --adapt on a source with ground truth (judged on the run's first frame): the
@@ -329,9 +327,9 @@ class MappingRun:
                 confidence=None if depth.confidence is None else depth.confidence.copy())
             dynamic = frame.gt_dynamic if cfg.pipeline.mask_dynamic else None
             pending = _PendingFusion(frame.left, frame.calib, world_from_cam, kept, offset,
-                                     dynamic)
+                                     dynamic, len(self.records) + len(self.manifest.skipped))
             self._pending.append(pending)
-            earlier_ms = self.fuse_pending(keep=delay)
+            earlier_ms = self._fuse_pending(keep=delay)
             fused = True
         timings["fusion"] = (time.perf_counter() - a) * 1e3 - earlier_ms
 
@@ -392,7 +390,7 @@ class MappingRun:
             return len(self._pending) + 1  # this frame's depth joins them
         return delay
 
-    def fuse_pending(self, keep: int = 0) -> float:
+    def _fuse_pending(self, keep: int = 0) -> float:
         """Fuse the waiting depths, oldest first, until ``keep`` are left, each moved to the
         offset of now (a frame's own offset has seen only the motion up to it). Each
         integration's time goes to its own frame's fusion stage (and total); returns the ms
@@ -472,7 +470,7 @@ class MappingRun:
 
         # The map on disk holds every frame recorded so far (a resume continues from it).
         try:
-            self.fuse_pending()
+            self._fuse_pending()
         except Exception as exc:  # the caller raises it once the files are written
             log.error("fusing the waiting depth failed: %s", exc)
             self._forget_unfused(exc)
@@ -787,7 +785,11 @@ def _remember_resume_state(run: MappingRun) -> None:
     if callable(snapshot):
         arrays.update({f"pose.{k}": v for k, v in snapshot().items()})
     run.resume_arrays = arrays
-    run.resume_history.append(arrays)
+    history = run.resume_history
+    history.append(arrays)
+    oldest = run._pending[0].done_before if run._pending else int(arrays["frames_done"])
+    while int(history[0]["frames_done"]) < oldest:
+        history.popleft()
 
 
 def _write_resume_state(run: MappingRun, complete: bool) -> None:

@@ -136,18 +136,16 @@ def perturbed(frames, draw: int, pixels: int) -> list:
     return out
 
 
-def run_draws(args, specs, frames, score) -> dict:
-    """{spec: [score of draw 1, ...]}: ``score(spec, poses)`` of each source on the
-    perturbed copies of ``frames`` (draw 0, the frames as they are, is the caller's)."""
-    from tsmap.depth.sgbm import SgbmEstimator
-
-    sgbm = SgbmEstimator()
+def run_draws(args, specs, frames, sgbm, score) -> dict:
+    """{spec: [score of draw 1, ...]}: ``score(poses)`` of each source on the perturbed
+    copies of ``frames``, depth from ``sgbm`` (draw 0, the frames as they are, is the
+    caller's)."""
     out: dict = {s: [] for s in specs}
     for k in range(1, args.draws):
         pf = perturbed(frames, k, args.draw_pixels)
         res = run_interleaved(specs, pf, [sgbm(f) for f in pf], args.disparity_offset)
         for s in specs:
-            out[s].append(score(s, res[s][0]))
+            out[s].append(score(res[s][0]))
     return out
 
 
@@ -288,8 +286,8 @@ def kitti(args, specs) -> dict:
                 "offset_px": [None if np.isnan(results[v][5][-1]) else float(results[v][5][-1])
                               for _, v in vs]}
     if args.draws > 1:
-        draws = run_draws(args, specs, frames,
-                          lambda s, est: endpoint_pct(est[scans[-1]], lidar[-1], length))
+        draws = run_draws(args, specs, frames, sgbm,
+                          lambda est: endpoint_pct(est[scans[-1]], lidar[-1], length))
         out["draws"] = draw_table({s: scores[s][0] for s in specs}, draws, args.draw_pixels)
     return out
 
@@ -314,8 +312,8 @@ def synthetic(args, specs) -> list[dict]:
                       f"{length:.1f} m; against the exact poses", results, scores)
         out.append({"sequence": f"street {90_000_000 + k}", "path_m": length, "rows": rows})
         if args.draws > 1:
-            draws = run_draws(args, specs, frames,
-                              lambda s, est, gt=gt: endpoint_drift(est, gt)["percent"])
+            draws = run_draws(args, specs, frames, sgbm,
+                              lambda est, gt=gt: endpoint_drift(est, gt)["percent"])
             out[-1]["draws"] = draw_table({s: scores[s][0] for s in specs}, draws,
                                           args.draw_pixels)
     return out
