@@ -10,6 +10,9 @@ warm-up step each, and the median of ``--runs`` is reported with the ratio fp32 
 one process (this machine's speed drifts; the ratio is the robust part). The bf16 and fp32
 matmul ceilings of the same run are printed beside them: the ratio a step can reach is
 bounded by theirs.
+
+On a CPU without native bf16 (no ``amx_bf16`` or ``avx512_bf16`` flag) torch emulates it, a
+step takes minutes, and only fp32 is measured unless ``--precisions fp32,bf16`` asks for both.
 """
 
 from __future__ import annotations
@@ -71,28 +74,43 @@ def main() -> None:
     ap.add_argument("--batch", type=int, default=2)
     ap.add_argument("--runs", type=int, default=3)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--precisions", default=None,
+                    help="fp32,bf16 (default: bf16 only where the CPU runs it natively)")
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
+    from tsmap.depth.precision import cpu_bf16_flags
+
+    native = cpu_bf16_flags()
+    precisions = (args.precisions.split(",") if args.precisions
+                  else ["fp32", "bf16"] if native else ["fp32"])
+    if set(precisions) - {"fp32", "bf16"}:
+        raise SystemExit(f"--precisions {args.precisions!r}: expected fp32 and/or bf16")
+    if not native:
+        print("this CPU has no native bf16 (no amx_bf16 / avx512_bf16 flag): torch emulates it"
+              + ("" if "bf16" in precisions else "; measuring fp32 only"))
     torch.set_num_threads(args.threads)
     H, W = (int(v) for v in args.size.lower().split("x"))
-    ceil = {"fp32": _matmul_gflops(torch.float32), "bf16": _matmul_gflops(torch.bfloat16)}
-    print(f"matmul 2048^2 on {args.threads} threads: fp32 {ceil['fp32']:.0f} GFLOP/s, "
-          f"bf16 {ceil['bf16']:.0f} GFLOP/s (x{ceil['bf16'] / ceil['fp32']:.2f})")
+    dtypes = {"fp32": torch.float32, "bf16": torch.bfloat16}
+    ceil = {p: _matmul_gflops(dtypes[p]) for p in precisions}
+    print(f"matmul 2048^2 on {args.threads} threads: "
+          + ", ".join(f"{p} {g:.0f} GFLOP/s" for p, g in ceil.items()))
     result = {"matmul_gflops": ceil, "size": [H, W], "batch": args.batch, "configs": {}}
     for config in args.configs.split(","):
         step = _step_fn(config, (H, W), args.batch)
-        times = {"fp32": [], "bf16": []}
+        times = {p: [] for p in precisions}
         for p in times:
             step(p)  # warm-up: first-call allocations and kernel selection
         for _ in range(args.runs):
             for p in times:
                 times[p].append(step(p))
         med = {p: statistics.median(v) for p, v in times.items()}
-        ratio = med["fp32"] / med["bf16"]
-        print(f"{config:6s} {H}x{W} batch {args.batch}: fp32 {med['fp32'] * 1e3:.0f} ms, "
-              f"bf16 {med['bf16'] * 1e3:.0f} ms a step (median of {args.runs}): x{ratio:.2f}")
-        result["configs"][config] = {"fp32_s": med["fp32"], "bf16_s": med["bf16"],
-                                     "ratio": ratio, "runs": times}
+        cells = ", ".join(f"{p} {t * 1e3:.0f} ms" for p, t in med.items())
+        row = {f"{p}_s": t for p, t in med.items()}
+        if len(med) == 2:
+            row["ratio"] = med["fp32"] / med["bf16"]
+            cells += f": x{row['ratio']:.2f}"
+        print(f"{config:6s} {H}x{W} batch {args.batch}: {cells} a step (median of {args.runs})")
+        result["configs"][config] = {**row, "runs": times}
     if args.json:
         with open(args.json, "w") as fh:
             json.dump(result, fh, indent=2)
