@@ -23,7 +23,9 @@ Rows, each adding one step to the one before it up to the default:
   vo_offset          + the pair's disparity offset added to every disparity, StereoVO's running
                      estimate at each frame (depth.disparity_offset_px null)
   vo_offset_delay10  + each frame fused with the estimate of 10 frames later (the last ones
-                     with the final one; pipeline.fuse_delay_frames): the default, except
+                     with the final one; pipeline.fuse_delay_frames)
+  texture            + SGBM's texture term, t / (t + 1) with t the mean squared horizontal
+                     gradient in 7 x 7 (sgbm.confidence_texture_grey 1): the default, except
                      that tsmap run also fuses what waits at each checkpoint
 and variants of the default:
   default_dmax20/15  depth_max 20 / 15 m (a depth range tied to the disparity's precision)
@@ -31,6 +33,9 @@ and variants of the default:
                      (multi-view consistency)
   mv_freespace       pixels dropped where one of the 2 previous frames sees past them by
                      more than 1 px (a free-space violation)
+  default_texture05/2/4  the texture term's scale 0.5 / 2 / 4 grey levels per px
+  default_blank1     no texture term; instead pixels whose horizontal gradient is under 1
+                     grey level per px (rms over 7 x 7) dropped
 """
 
 from __future__ import annotations
@@ -50,7 +55,8 @@ DEFAULT_DRIVE = (Path(__file__).resolve().parents[1] / ".." / "shared" / "data" 
 
 
 def depth_cache(name: str, frames, cache: Path, fill_left: bool):
-    """Per frame (disparity 0 = invalid, confidence) from tsmap's SGBM, computed once."""
+    """Per frame (disparity 0 = invalid, confidence without the texture term, which the rows
+    apply) from tsmap's SGBM, computed once."""
     from tsmap.depth.sgbm import SgbmConfig, SgbmEstimator
 
     f = cache / f"{name}_{'fill' if fill_left else 'plain'}_v2.npz"
@@ -58,7 +64,7 @@ def depth_cache(name: str, frames, cache: Path, fill_left: bool):
         with np.load(f) as z:
             return ([z[f"d{i}"] for i in range(len(frames))],
                     [z[f"c{i}"] for i in range(len(frames))])
-    est = SgbmEstimator(SgbmConfig(fill_left_border=fill_left))
+    est = SgbmEstimator(SgbmConfig(fill_left_border=fill_left, confidence_texture_grey=None))
     disps, confs = [], []
     for fr in frames:
         out = est(fr)
@@ -131,14 +137,18 @@ ROWS = {
     "fill_left": dict(tsdf={}, conf=True, fill_left=True),
     "vo_offset": dict(tsdf={}, conf=True, fill_left=True, offset=True),
     "vo_offset_delay10": dict(tsdf={}, conf=True, fill_left=True, offset=True, delay=10),
+    "texture": dict(tsdf={}, conf=True, fill_left=True, offset=True, delay=10, texture=1.0),
 }
-# Variants of the default (they had left out the offset rows, so they varied fill_left).
-_DEFAULT = ROWS["vo_offset_delay10"]
+_DEFAULT = ROWS["texture"]
 ROWS.update({
     "default_dmax20": {**_DEFAULT, "tsdf": {"depth_max": 20.0}},
     "default_dmax15": {**_DEFAULT, "tsdf": {"depth_max": 15.0}},
     "mv_agree": {**_DEFAULT, "filter": "agree"},
     "mv_freespace": {**_DEFAULT, "filter": "freespace"},
+    "default_texture05": {**_DEFAULT, "texture": 0.5},
+    "default_texture2": {**_DEFAULT, "texture": 2.0},
+    "default_texture4": {**_DEFAULT, "texture": 4.0},
+    "default_blank1": {**_DEFAULT, "texture": None, "blank": 1.0},
 })
 
 
@@ -189,6 +199,18 @@ def depth_for(row, name, frames, poses, calib, cache, offsets=None):
                                                                           strict=True)]
     if row.get("filter"):
         disps = multiview_filter(disps, poses, calib, row["filter"])
+    if row.get("texture"):
+        from tsmap.depth.sgbm import texture_confidence
+
+        confs = [c * texture_confidence(f.left, row["texture"]) for c, f in zip(confs, frames,
+                                                                                 strict=True)]
+    if row.get("blank"):
+        from tsmap.depth.sgbm import texture_confidence
+
+        # texture_confidence(image, 1) = t / (t + 1): below b^2 / (b^2 + 1) where rms < b.
+        b2 = row["blank"] ** 2
+        confs = [np.where(texture_confidence(f.left, 1.0) < b2 / (b2 + 1), 0.0, c)
+                 .astype(np.float32) for c, f in zip(confs, frames, strict=True)]
     return disps, confs
 
 

@@ -33,6 +33,9 @@ prints precision / recall / F-score at 0.2 m and the median error against the Ve
   default_t002    the default with the fusion's surface threshold at 0.002
   default_sqrt / default_sqrt_t004
                   the square root of the default confidence (threshold 0.0075 / 0.004)
+  default_texture1 / default_texture2
+                  the default x SGBM's texture term t / (t + s^2), t the mean squared
+                  horizontal gradient in 7 x 7, s = 1 / 2 grey levels per px
 """
 
 from __future__ import annotations
@@ -70,6 +73,8 @@ ROWS = {
     "default_sqrt_t004": dict(spread=0.5, lr=("soft", 0.5), power=0.5,
                               tsdf={"stereo_min_weight": 0.004}),
     "sgbm_only": dict(spread=0.5, lr=("soft", 0.5), hybrid=True, fill_min=2.0),
+    "default_texture1": dict(spread=0.5, lr=("soft", 0.5), texture=1.0),
+    "default_texture2": dict(spread=0.5, lr=("soft", 0.5), texture=2.0),
 }
 
 
@@ -129,9 +134,9 @@ def plane_spread_confidence(d: np.ndarray, valid: np.ndarray, s: float,
     return np.where(valid, 1.0 / (1.0 + r / np.float32(s * s)), 0.0).astype(np.float32)
 
 
-def row_depth(row: dict, net, sgbm, offsets) -> tuple[list, list]:
+def row_depth(row: dict, net, sgbm, offsets, frames=None) -> tuple[list, list]:
     from tsmap.depth.estimator import lr_disagreement
-    from tsmap.depth.sgbm import spread_confidence
+    from tsmap.depth.sgbm import spread_confidence, texture_confidence
 
     disps, confs = [], []
     for i, (d, c, r_small, r_full) in enumerate(net):
@@ -152,6 +157,8 @@ def row_depth(row: dict, net, sgbm, offsets) -> tuple[list, list]:
         if row.get("border"):
             x = np.arange(d.shape[1], dtype=np.float32)
             c *= (np.clip(x / 192.0, 0, 1) ** 2)[None, :]
+        if row.get("texture") is not None:
+            c *= texture_confidence(frames[i].left, row["texture"])
         if row.get("power") is not None:
             c = c ** np.float32(row["power"])
         if row.get("hybrid"):
@@ -196,7 +203,7 @@ def main() -> None:
     ref = build_lidar_reference(seq, list(range(len(seq))), np.stack(poses))
     res = {}
     for name in names:
-        depth = row_depth(ROWS[name], net, sgbm, offsets)
+        depth = row_depth(ROWS[name], net, sgbm, offsets, frames)
         _, cloud, _ = fa.fuse(depth, frames, poses, seq.calib,
                               dict(tsdf=ROWS[name].get("tsdf", {}), conf=True))
         m = score_map(cloud.points.astype(np.float64), ref, seq.calib).metrics

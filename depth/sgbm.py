@@ -59,6 +59,12 @@ class SgbmConfig:
     neighbourhood: 1 / (1 + (std / this)^2), so depth edges, mixed pixels and noisy
     patches weigh less in the fusion (fewer floaters on real KITTI; see README). None
     leaves the confidence unset (every valid pixel trusted alike)."""
+    confidence_texture_grey: float | None = 1.0
+    """Scale (grey levels per px) of the texture term of the confidence, t / (t + this^2)
+    with t the mean squared horizontal gradient of the left image in the pixel's 7 x 7
+    neighbourhood (:func:`texture_confidence`): where the epipolar line has no texture (a
+    blown-out sky, a blank wall, a horizontal edge) SGBM still propagates a disparity into
+    it, which the fusion then builds into planks. None: no texture term."""
 
     def __post_init__(self) -> None:
         if self.num_disparities <= 0 or self.num_disparities % 16:
@@ -75,6 +81,9 @@ class SgbmConfig:
         if self.confidence_spread_px is not None and not self.confidence_spread_px > 0:
             raise ConfigError(f"sgbm confidence_spread_px={self.confidence_spread_px}: "
                               "expected a positive number of pixels or null")
+        if self.confidence_texture_grey is not None and not self.confidence_texture_grey > 0:
+            raise ConfigError(f"sgbm confidence_texture_grey={self.confidence_texture_grey}: "
+                              "expected a positive number of grey levels or null")
 
 
 def _grey(rgb: np.ndarray) -> np.ndarray:
@@ -118,6 +127,20 @@ def spread_confidence(disparity: np.ndarray, valid: np.ndarray, spread_px: float
     var = np.maximum(s2 / n - mean * mean, 0.0)
     conf = 1.0 / (1.0 + var / np.float32(spread_px * spread_px))
     return np.where(valid, conf, 0.0).astype(np.float32)
+
+
+def texture_confidence(image: np.ndarray, texture_grey: float, window: int = 7) -> np.ndarray:
+    """t / (t + texture_grey^2) per pixel, t the mean squared horizontal intensity gradient
+    (grey levels per px, central differences) over its ``window`` x ``window``
+    neighbourhood: a match is only as good as the texture along the epipolar line, and on
+    a horizontal edge or a blank wall any disparity fits about as well (float32, HxW)."""
+    import cv2
+
+    g = _grey(image).astype(np.float32)
+    gx = np.zeros_like(g)
+    gx[:, 1:-1] = 0.5 * (g[:, 2:] - g[:, :-2])
+    t = cv2.boxFilter(gx * gx, -1, (window, window), borderType=cv2.BORDER_REFLECT)
+    return (t / (t + np.float32(texture_grey * texture_grey))).astype(np.float32)
 
 
 class SgbmEstimator:
@@ -220,5 +243,9 @@ class SgbmEstimator:
                 x = np.arange(disp.shape[1], dtype=np.float32)
                 searched = np.clip(x / np.float32(partial), 0, 1)
                 conf *= (searched * searched)[None, :]
+        if c.confidence_texture_grey is not None:
+            texture = texture_confidence(frame.left, c.confidence_texture_grey)
+            conf = texture if conf is None else conf * texture
+            conf = np.where(valid, conf, 0.0).astype(np.float32)
         return DepthFrame(disparity=disp, depth_m=np.where(valid, depth, 0.0).astype(np.float32),
                           valid=valid, confidence=conf, partial_search_columns=partial)

@@ -142,6 +142,37 @@ def test_spread_confidence_drops_at_depth_edges():
     assert c[5, 5] == 0.0
 
 
+def test_texture_confidence_by_hand():
+    from tsmap.depth.sgbm import texture_confidence
+
+    y, x = np.mgrid[0:30, 0:60].astype(np.float32)
+    ramp = 2.0 * x  # 2 grey levels per px along the epipolar line
+    c = texture_confidence(np.repeat(ramp[..., None], 3, axis=2).astype(np.uint8), 1.0)
+    assert c[15, 10:50] == pytest.approx(4.0 / 5.0, abs=1e-4)  # t = 4, 4 / (4 + 1)
+    rows = (y % 8 < 4) * 200.0  # horizontal stripes: texture across the line only
+    assert np.abs(texture_confidence(rows.astype(np.uint8), 1.0)).max() == 0.0
+    assert texture_confidence(np.full((30, 60), 255, np.uint8), 1.0).max() == 0.0
+
+
+def test_kitti_blown_out_sky_gets_no_confidence():
+    if not DRIVE.is_dir():
+        pytest.skip(f"real KITTI drive not found at {DRIVE}")
+    from tsmap.app.datasets.kitti_raw import KittiRawSequence
+
+    frame = KittiRawSequence(DRIVE)[30]
+    sky = (slice(0, 10), slice(900, 1240))  # saturated at 255 in both eyes
+    assert (frame.left[sky] == 255).all()
+    plain = SgbmEstimator(SgbmConfig(confidence_texture_grey=None))(frame)
+    out = SgbmEstimator()(frame)
+    # SGBM propagates a disparity of ~30 px (13 m) into it, with a confident spread.
+    assert plain.valid[sky].mean() > 0.9 and np.median(plain.confidence[sky]) > 0.5
+    assert out.confidence[sky].max() < 0.01
+    assert (out.confidence <= plain.confidence + 1e-6).all()
+    road = (slice(300, 370), slice(400, 800))
+    v = plain.valid[road]
+    assert np.median(out.confidence[road][v] / plain.confidence[road][v]) > 0.9
+
+
 def test_depth_follows_disparity_and_invalid_is_zero(pair):
     left, right, _, _ = pair
     frame = _frame(left, right, fx=300.0, baseline=0.5)
@@ -161,7 +192,8 @@ def test_downscale_keeps_full_resolution_and_accuracy(pair):
 
 
 @pytest.mark.parametrize("kw", [dict(num_disparities=100), dict(block_size=4),
-                                dict(mode="fast"), dict(downscale=0.0), dict(lr_max_diff=-1)])
+                                dict(mode="fast"), dict(downscale=0.0), dict(lr_max_diff=-1),
+                                dict(confidence_texture_grey=0.0)])
 def test_config_validation(kw):
     with pytest.raises(ConfigError):
         SgbmConfig(**kw)
