@@ -90,7 +90,10 @@ def _adapting_estimator(net_cfg, depth_cfg):
     precision = resolve_precision(net_cfg.precision, device)
     expected = TemporalStereoConfig.named(net_cfg.config) if net_cfg.config else None
     model = load_checkpoint(net_cfg.weights, expected_config=expected)
-    sgbm = SgbmEstimator(depth_cfg.sgbm) if depth_cfg.adapt.proxy > 0 else None
+    # The labels are chosen by the spread confidence their threshold was set for: with the
+    # texture term too, the road's labels fall under it (KITTI 0009: D1 18.3 -> 20.0 %).
+    sgbm = (SgbmEstimator(dataclasses.replace(depth_cfg.sgbm, confidence_texture_grey=None))
+            if depth_cfg.adapt.proxy > 0 else None)
     adapter = OnlineAdapter(model, depth_cfg.adapt, device, precision, sgbm=sgbm)
     est = TemporalStereoEstimator(dataclasses.replace(net_cfg, device=device.type,
                                                       precision=precision),

@@ -345,3 +345,19 @@ def test_adapted_weights_save_load_and_continue(make_pair, tmp_path):
         ad.step(out, left, right, f)
         outs.append(next(ad.model.parameters()).detach().clone())
     torch.testing.assert_close(outs[0], outs[1])
+
+
+def test_proxy_labels_are_chosen_by_the_spread_confidence():
+    """The labels' threshold was set for SGBM's spread confidence; the texture term the map
+    uses would drop the road's labels under it (KITTI 0009: D1 18.3 -> 20.0 %)."""
+    from tsmap.app.config import DepthConfig
+    from tsmap.app.estimators import make_estimator
+    from tsmap.depth.adapt import AdaptConfig
+
+    if not BUNDLED_WEIGHTS.is_file():
+        pytest.skip("no bundled weights")
+    cfg = DepthConfig(method="temporalstereo", adapt=AdaptConfig(enabled=True, compare=False))
+    assert cfg.sgbm.confidence_texture_grey is not None
+    est = make_estimator(cfg, device="cpu")
+    assert est.adapter.sgbm.config.confidence_texture_grey is None
+    assert est.adapter.sgbm.config.confidence_spread_px == cfg.sgbm.confidence_spread_px
