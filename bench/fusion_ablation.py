@@ -33,9 +33,9 @@ and variants of the default:
                      (multi-view consistency)
   mv_freespace       pixels dropped where one of the 2 previous frames sees past them by
                      more than 1 px (a free-space violation)
-  default_texture05/2/4  the texture term's scale 0.5 / 2 / 4 grey levels per px
-  default_blank1     no texture term; instead pixels whose horizontal gradient is under 1
-                     grey level per px (rms over 7 x 7) dropped
+  default_texture05/15/2/4/8  the texture term's scale 0.5 / 1.5 / 2 / 4 / 8 grey levels per px
+  default_blank1/2   no texture term; instead pixels whose horizontal gradient is under 1 / 2
+                     grey levels per px (rms over 7 x 7) dropped
 """
 
 from __future__ import annotations
@@ -147,8 +147,11 @@ ROWS.update({
     "mv_freespace": {**_DEFAULT, "filter": "freespace"},
     "default_texture05": {**_DEFAULT, "texture": 0.5},
     "default_texture2": {**_DEFAULT, "texture": 2.0},
+    "default_texture15": {**_DEFAULT, "texture": 1.5},
     "default_texture4": {**_DEFAULT, "texture": 4.0},
+    "default_texture8": {**_DEFAULT, "texture": 8.0},
     "default_blank1": {**_DEFAULT, "texture": None, "blank": 1.0},
+    "default_blank2": {**_DEFAULT, "texture": None, "blank": 2.0},
 })
 
 
