@@ -219,10 +219,11 @@ def test_real_drive_map_and_trajectory_against_its_lidar(tmp_path, real_drive):
     ml = m["map_lidar"]
     assert ml["reference"]["scans"] == 11 and ml["reference"]["motion_compensated"]
     at = ml["at"]["0.2"]
-    # Measured 82 / 78 % and 0.076 m (README); floors with a margin below that.
-    assert at["precision"] >= 0.78, ml
-    assert at["recall"] >= 0.72, ml
-    assert ml["error_median_m"] <= 0.09, ml
+    # Measured 86.2 / 84.9 % and 0.072 m (README; 82 / 78 % and 0.076 m before the disparity
+    # offset, the fusion delay and SGBM's texture term); floors with a margin below that.
+    assert at["precision"] >= 0.82, ml
+    assert at["recall"] >= 0.81, ml
+    assert ml["error_median_m"] <= 0.085, ml
     traj = m["trajectory_lidar"]
     # The stereo VO ends within 0.3 % of the path of the LiDAR chain; OXTS 2.5 % away.
     assert traj["estimated"]["endpoint_drift_pct"] < 0.3, traj
