@@ -137,8 +137,8 @@ ROWS = {
     "fill_left": dict(tsdf={}, conf=True, fill_left=True),
     "vo_offset": dict(tsdf={}, conf=True, fill_left=True, offset=True),
     "vo_offset_delay10": dict(tsdf={}, conf=True, fill_left=True, offset=True, delay=10),
-    "texture": dict(tsdf={}, conf=True, fill_left=True, offset=True, delay=10, texture=1.0),
 }
+ROWS["texture"] = {**ROWS["vo_offset_delay10"], "texture": 1.0}
 _DEFAULT = ROWS["texture"]
 ROWS.update({
     "default_dmax20": {**_DEFAULT, "tsdf": {"depth_max": 20.0}},

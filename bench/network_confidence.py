@@ -134,7 +134,7 @@ def plane_spread_confidence(d: np.ndarray, valid: np.ndarray, s: float,
     return np.where(valid, 1.0 / (1.0 + r / np.float32(s * s)), 0.0).astype(np.float32)
 
 
-def row_depth(row: dict, net, sgbm, offsets, frames=None) -> tuple[list, list]:
+def row_depth(row: dict, net, sgbm, offsets, frames) -> tuple[list, list]:
     from tsmap.depth.estimator import lr_disagreement
     from tsmap.depth.sgbm import spread_confidence, texture_confidence
 

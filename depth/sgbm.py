@@ -245,7 +245,8 @@ class SgbmEstimator:
                 conf *= (searched * searched)[None, :]
         if c.confidence_texture_grey is not None:
             texture = texture_confidence(frame.left, c.confidence_texture_grey)
-            conf = texture if conf is None else conf * texture
-            conf = np.where(valid, conf, 0.0).astype(np.float32)
+            # The spread term is already 0 where invalid; alone, the texture term is not.
+            conf = (np.where(valid, texture, 0.0).astype(np.float32) if conf is None
+                    else conf * texture)
         return DepthFrame(disparity=disp, depth_m=np.where(valid, depth, 0.0).astype(np.float32),
                           valid=valid, confidence=conf, partial_search_columns=partial)
