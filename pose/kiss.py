@@ -181,7 +181,8 @@ class KissIcpConfig:
     the room from 61 % to 22 % drift but KITTI 0009 (offset given) from 0.8 % to 1.9 % (its
     speed changes), so it is off for ``kiss``; ``vo+kiss`` uses VO's uncertainty instead."""
     motion_prior_deg: float | None = None
-    """Standard deviation (deg) of the rotation prior around the guess; None: no prior."""
+    """Standard deviation (deg) of the rotation prior around the guess; None: no prior.
+    Either prior works without the other (the other half then gets no information)."""
     bootstrap_forward_m: tuple[float, ...] = (0.0, 0.5, 1.0, 1.5, 2.0, 2.5)
     """Camera-forward (z) motions tried as starts of the first registration when no velocity
     is known and no guess is given; the one with the most residuals inside 2 sigma on
@@ -897,10 +898,12 @@ class KissIcpOdometry:
         c = self.config
         self._surfels = [m.surfels(c.min_surfel_points, min(c.min_surfel_frames, self._committed),
                                    c.max_planarity) for m in self.maps]
-        if prior_information is None and c.motion_prior_m is not None and self._committed >= 2:
-            rot = c.motion_prior_deg if c.motion_prior_deg is not None else 1e6
-            prior_information = np.diag([c.motion_prior_m ** -2] * 3
-                                        + [math.radians(rot) ** -2] * 3)
+        if (prior_information is None and self._committed >= 2
+                and (c.motion_prior_m is not None or c.motion_prior_deg is not None)):
+            # Either half alone: the other gets no information.
+            pos = 0.0 if c.motion_prior_m is None else c.motion_prior_m ** -2
+            rot = 0.0 if c.motion_prior_deg is None else math.radians(c.motion_prior_deg) ** -2
+            prior_information = np.diag([pos] * 3 + [rot] * 3)
         if len(source) < c.min_points or min(map(len, self._surfels)) < c.min_points // 4:
             return Registration(guess.copy(), 0, int(len(source)), np.zeros((6, 6)), 0)
         if not bootstrap:

@@ -280,6 +280,25 @@ def test_kiss_starts_from_the_given_guess(street_run):
     assert results["none"] > 0.5
 
 
+def test_kiss_rotation_prior_alone_holds_the_rotation(street_run):
+    # motion_prior_deg without motion_prior_m: the rotation is held at the guess, the position
+    # is left to the data. Without a prior ICP turns a 0.5 deg wrong guess back to the truth.
+    from tsmap.core.geometry import rotation_angle, rotation_from_axis_angle
+
+    f, d, P = street_run.frames, street_run.depths, street_run.poses
+    wrong = P[2] @ make_pose(rotation_from_axis_angle([0.0, math.radians(0.5), 0.0]))
+    turned = {}
+    for name, deg in (("free", None), ("held", 1e-3)):
+        odo = KissIcpOdometry(KissIcpConfig(**EXACT, motion_prior_deg=deg))
+        odo.update(f[0], d[0])
+        odo.update(f[1], d[1], initial_guess=P[1])
+        e = odo.update(f[2], d[2], initial_guess=wrong)
+        assert e.valid
+        turned[name] = math.degrees(rotation_angle(invert(wrong) @ e.world_from_cam))
+    assert turned["free"] > 0.3
+    assert turned["held"] < 0.01
+
+
 def test_kiss_bootstrap_finds_the_first_motion(street_run):
     f, d, P = street_run.frames, street_run.depths, street_run.poses
     odo = KissIcpOdometry(KissIcpConfig(**EXACT))
