@@ -38,9 +38,10 @@ defaults except the range window, the voxel size and deskewing), for comparison.
 The pair's disparity offset (``estimate_disparity_offset``): disparities short by a constant
 (KITTI raw's, ~0.6-0.8 px) make every depth too long, the more so the farther, and the path
 too long (3.5 % on KITTI 0009). Each frame 6-9 frames after the current first view is
-fitted to that view's own surfels, motion and offset together; each view's median pair
-offset goes into a Cauchy mean; once two views put it over 0.3 px from the configured value
-it is applied:
+fitted to that view's own surfels (on the map's shifted grids), motion and offset together,
+both from their pixels away from disparity edges, where a matcher smears the near side over
+the far one, more so in the farther view; each view's median pair offset goes into a Cauchy
+mean; once two views put it over 0.3 px from the configured value it is applied:
 the map moves with it (each voxel keeps its points' mean derivative by the offset), the
 frames before it are registered again with it, and from then on the offset follows the
 estimate. The pipeline takes it as it takes VO's (``depth.disparity_offset_px`` null).
@@ -125,6 +126,17 @@ class KissIcpConfig:
     degenerate view, a moving object) hardly moves the estimate."""
     disparity_offset_gap: int = 10
     """Frames an earlier view serves as the first view of the pairs before the next replaces it."""
+    disparity_offset_edge_px: float | None = 1.0
+    """The offset is estimated from pixels away from disparity edges: a pixel whose 3 x 3
+    neighbourhood spans more than this (px), and every pixel within
+    ``disparity_offset_edge_margin_px`` of one, is left out (None: none is). A matcher
+    smears the near side's disparity over the far side of an edge, and the farther view of a
+    pair has more of that smear on each surface: on held-out street 90000000 (SGBM depth,
+    true offset 0) the estimate read 0.17-0.19 px with those pixels and 0.06-0.07 px
+    without; on KITTI 0009 it ends at 0.65-0.71 px over 6 draws, where it ended anywhere
+    from 0.75 to 1.04 px."""
+    disparity_offset_edge_margin_px: int = 3
+    """Pixels around a disparity edge also left out of the offset estimate."""
     disparity_offset_min_gap: int = 6
     """Fewest frames between the two views of a pair."""
     disparity_offset_min_views: int = 2
@@ -237,7 +249,11 @@ class KissIcpConfig:
                      "disparity_offset_replay_px"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"KissIcpConfig.{name}={getattr(self, name)}; expected > 0")
-        for name in ("voxel_size_m", "max_depth_m", "motion_prior_m", "motion_prior_deg"):
+        if self.disparity_offset_edge_margin_px < 0:
+            raise ConfigError(f"KissIcpConfig.disparity_offset_edge_margin_px="
+                              f"{self.disparity_offset_edge_margin_px}; expected >= 0")
+        for name in ("voxel_size_m", "max_depth_m", "motion_prior_m", "motion_prior_deg",
+                     "disparity_offset_edge_px"):
             v = getattr(self, name)
             if v is not None and not v > 0:
                 raise ConfigError(f"KissIcpConfig.{name}={v}; expected > 0 or null")
@@ -251,6 +267,21 @@ def stereo_max_depth(calib: StereoCalib, disparity_sigma_px: float, max_sigma_m:
             "must be > 0"
         )
     return math.sqrt(max_sigma_m * calib.fx * calib.baseline_m / disparity_sigma_px)
+
+
+def disparity_edges(disparity: np.ndarray, valid: np.ndarray, jump_px: float,
+                    margin_px: int) -> np.ndarray:
+    """HxW bool: pixels whose 3 x 3 neighbourhood of valid disparities spans more than
+    ``jump_px``, grown by ``margin_px``."""
+    import cv2
+
+    d = np.where(valid, disparity, 0.0).astype(np.float32)
+    hi = cv2.dilate(d, np.ones((3, 3), np.uint8))
+    lo = -cv2.dilate(np.where(valid, -d, -np.float32(1e6)), np.ones((3, 3), np.uint8))
+    edge = ((hi - lo) > jump_px).astype(np.uint8)
+    if margin_px:
+        edge = cv2.dilate(edge, np.ones((2 * margin_px + 1, 2 * margin_px + 1), np.uint8))
+    return edge.astype(bool)
 
 
 def robust_mean(values, scale: float, iterations: int = 20) -> float:
@@ -545,8 +576,11 @@ class KissIcpOdometry:
         """The constant-velocity guess for the next frame: last_pose @ last_delta."""
         return self.last_pose @ self.last_delta
 
-    def points(self, frame: StereoFrame, depth: DepthFrame) -> np.ndarray:
-        """Camera-frame points (N x 3 float64) this source registers for ``frame``."""
+    def points(self, frame: StereoFrame, depth: DepthFrame, *,
+               away_from_edges: bool = False) -> np.ndarray:
+        """Camera-frame points (N x 3 float64) this source registers for ``frame``;
+        ``away_from_edges``: only those the offset is estimated from (see
+        ``disparity_offset_edge_px``)."""
         if self._calib is None:
             self._setup(frame.calib)
         c = self.config
@@ -570,6 +604,10 @@ class KissIcpOdometry:
             # synthetic street: ATE 0.18 m with those columns, 0.05 m without).
             valid = valid.copy()
             valid[:, :depth.partial_search_columns] = False
+        if away_from_edges and c.disparity_offset_edge_px is not None:
+            valid = valid & ~disparity_edges(depth.disparity, depth.valid,
+                                             c.disparity_offset_edge_px,
+                                             c.disparity_offset_edge_margin_px)
         pts, _ = backproject(z, frame.calib.K, valid=valid, max_depth=self.max_depth_m,
                              min_depth=c.min_depth_m, stride=c.stride)
         return np.ascontiguousarray(pts, dtype=np.float64)
@@ -580,14 +618,17 @@ class KissIcpOdometry:
         constant-velocity guess. Returns world_from_cam of the left camera."""
         if depth is None:
             raise ValueError("KissIcpOdometry.update needs the frame's depth (needs_depth=True)")
-        return self.register(self.points(frame, depth), initial_guess)
+        offset_points = (self.points(frame, depth, away_from_edges=True)
+                         if self._estimating() else None)
+        return self.register(self.points(frame, depth), initial_guess, offset_points)
 
-    def register(self, points_cam: np.ndarray, initial_guess: np.ndarray | None = None
-                 ) -> PoseEstimate:
+    def register(self, points_cam: np.ndarray, initial_guess: np.ndarray | None = None,
+                 offset_points: np.ndarray | None = None) -> PoseEstimate:
         """Register camera-frame points against the local map, starting from ``initial_guess``
         (world_from_cam; None: constant velocity), and add them to the map. On too few points,
         too few inliers or divergence the guess is returned with ``valid=False`` and the map
-        is left untouched."""
+        is left untouched. ``offset_points``: the frame's points the disparity offset is
+        estimated from (None: ``points_cam``)."""
         if self._calib is None:
             raise RuntimeError("register() before the first update(): the range is not set")
         if self.config.registration == "kiss":
@@ -595,13 +636,15 @@ class KissIcpOdometry:
         guess = (self.predicted_world_from_cam() if initial_guess is None
                  else np.asarray(initial_guess, dtype=np.float64).reshape(4, 4))
         pts = np.ascontiguousarray(points_cam, dtype=np.float64).reshape(-1, 3)
+        opts = (pts if offset_points is None
+                else np.ascontiguousarray(offset_points, dtype=np.float64).reshape(-1, 3))
         if self._committed == 0:
             self.stats["frames"] += 1
             if len(_downsample(pts, self.voxel_size_m)) < self.config.min_points:
                 self.stats["too_few_points"] += 1
                 return self._fail(guess)
             self.commit(pts, guess)
-            self._remember_view(pts)
+            self._remember_view(opts)
             self._keep_for_replay(pts)
             return PoseEstimate(world_from_cam=guess.copy(), valid=True, source=self.name)
         bootstrap = (self._committed == 1 and initial_guess is None
@@ -613,14 +656,15 @@ class KissIcpOdometry:
         view = self._previous_view
         if (self._estimating() and view is not None
                 and self._committed - view.frame >= self.config.disparity_offset_min_gap):
-            pts = self._follow_offset(pts, invert(view.world_from_cam) @ reg.world_from_cam)
+            pts, opts = self._follow_offset(pts, opts,
+                                            invert(view.world_from_cam) @ reg.world_from_cam)
             if (self._offset_applied and self._replay_frames
                     and (self._replay_offset is None or abs(self.disparity_offset_px
                                                             - self._replay_offset)
                          > self.config.disparity_offset_replay_px)):
                 return self._replay(pts)
         self.commit(pts, reg.world_from_cam)
-        self._remember_view(pts)
+        self._remember_view(opts)
         self._keep_for_replay(pts)
         return PoseEstimate(world_from_cam=reg.world_from_cam.copy(), valid=True,
                             source=self.name)
@@ -724,15 +768,23 @@ class KissIcpOdometry:
         self._previous_view = _View(pts, self._points_offset, self.last_pose.copy(),
                                     self._committed - 1)
 
-    def _view_surfels(self, offset: float) -> Surfels:
-        """The held view's own surfels (its camera frame) with its depths at ``offset``."""
+    def _view_surfels(self, offset: float) -> list[Surfels]:
+        """The held view's own surfels (its camera frame) with its depths at ``offset``, one
+        set per grid of ``grids``, shifted as the map's are: on one grid a pair's offset
+        depended on where the voxel borders fell (the same pair fitted from 0.4, 0.8 and
+        1.2 px ended up to 0.4 px apart on KITTI 0009)."""
         view = self._previous_view
         pts = self._rescaled(view.points, offset - view.offset)
-        grid = StereoSurfelMap(self.voxel_size_m)
         weights, noise6, _, _ = self._point_statistics(pts, np.eye(3))
-        grid.add(pts, weights, noise6, self._offset_gradient(pts))
+        grad = self._offset_gradient(pts)
         c = self.config
-        return grid.surfels(c.min_surfel_points, 1, c.max_planarity)
+        voxel, grids = self.voxel_size_m, c.grids
+        out = []
+        for k in range(grids):
+            grid = StereoSurfelMap(voxel, voxel * k / grids)
+            grid.add(pts, weights, noise6, grad)
+            out.append(grid.surfels(c.min_surfel_points, 1, c.max_planarity))
+        return out
 
     def estimate_offset(self, points_cam: np.ndarray, prev_from_cur: np.ndarray
                         ) -> tuple[float, float, np.ndarray] | None:
@@ -760,12 +812,14 @@ class KissIcpOdometry:
         for _ in range(3):
             start = offset
             surf = self._view_surfels(start)
-            if surf.tree is None or len(surf) < c.min_points // 4:
+            if any(x.tree is None or len(x) < c.min_points // 4 for x in surf):
                 return None
             found = self._fit_pair(source, base, surf, start, T)
             if found is None:
                 return None
             offset, H, T = found
+            if abs(offset - base) > 1.0:
+                return None  # a px away from where the fit began: a fit that runs off
             if abs(offset - start) < 0.02:
                 break
         c0 = np.asarray(prev_from_cur, dtype=np.float64)[:3, 3]
@@ -779,17 +833,19 @@ class KissIcpOdometry:
             return None
         return offset, max(information, 0.0), T
 
-    def _fit_pair(self, source: np.ndarray, base: float, surf: Surfels, surf_offset: float,
-                  T: np.ndarray) -> tuple[float, np.ndarray, np.ndarray] | None:
+    def _fit_pair(self, source: np.ndarray, base: float, surfs: list[Surfels],
+                  surf_offset: float, T: np.ndarray
+                  ) -> tuple[float, np.ndarray, np.ndarray] | None:
         """One Gauss-Newton fit of (prev_from_cur, offset); ``source`` holds this frame's
-        points at offset ``base``, ``surf`` the earlier view's at ``surf_offset``. Returns
-        (offset, the 7 x 7 information, prev_from_cur)."""
+        points at offset ``base``, ``surfs`` the earlier view's surfels (one set per grid) at
+        ``surf_offset``. Returns (offset, the 7 x 7 information, prev_from_cur)."""
         from scipy.spatial import cKDTree
 
         c = self.config
         offset = surf_offset
         T = T.copy()
-        tree, tree_offset = surf.tree, surf_offset
+        trees = [(surf.tree, surf_offset) for surf in surfs]
+        share = 1.0 / len(surfs)  # every grid gives each point one residual
         H = np.zeros((7, 7))
         for _ in range(c.max_iterations):
             pts = self._rescaled(source, offset - base)
@@ -798,40 +854,49 @@ class KissIcpOdometry:
             R, t = T[:3, :3], T[:3, 3]
             world = pts @ R.T + t
             ray = pts @ R.T
-            mean = surf.mean + surf.mean_grad * (offset - surf_offset)
-            if abs(offset - tree_offset) > 0.05:
-                tree, tree_offset = cKDTree(mean), offset
-            moved = Surfels(mean=mean, normal=surf.normal, variance=surf.variance, tree=tree)
-            ok, j, n, r, var = self._residuals(moved, world, ray, along_per_m, lateral)
-            if len(ok) < c.min_points // 4:
-                return None
-            z = r / np.sqrt(var)
-            w = 1.0 / (var * (1.0 + (z / c.robust_sigmas) ** 2))
-            dr = (np.einsum("ni,ni->n", n, grad[ok] @ R.T)
-                  - np.einsum("ni,ni->n", n, surf.mean_grad[j]))
-            J = np.concatenate([n, np.cross(world[ok], n), dr[:, None]], axis=1)
-            Jw = J * w[:, None]
-            H = Jw.T @ J
+            H, g = np.zeros((7, 7)), np.zeros(7)
+            for k, surf in enumerate(surfs):
+                mean = surf.mean + surf.mean_grad * (offset - surf_offset)
+                tree, tree_offset = trees[k]
+                if abs(offset - tree_offset) > 0.05:
+                    tree = cKDTree(mean)
+                    trees[k] = (tree, offset)
+                moved = Surfels(mean=mean, normal=surf.normal, variance=surf.variance, tree=tree)
+                ok, j, n, r, var = self._residuals(moved, world, ray, along_per_m, lateral)
+                if len(ok) < c.min_points // 4:
+                    return None
+                z = r / np.sqrt(var)
+                w = share / (var * (1.0 + (z / c.robust_sigmas) ** 2))
+                dr = (np.einsum("ni,ni->n", n, grad[ok] @ R.T)
+                      - np.einsum("ni,ni->n", n, surf.mean_grad[j]))
+                J = np.concatenate([n, np.cross(world[ok], n), dr[:, None]], axis=1)
+                Jw = J * w[:, None]
+                H += Jw.T @ J
+                g += Jw.T @ r
             try:
-                step = -np.linalg.solve(H + 1e-9 * np.eye(7), Jw.T @ r)
+                step = -np.linalg.solve(H + 1e-9 * np.eye(7), g)
             except np.linalg.LinAlgError:
                 return None
             T = make_pose(rotation_from_axis_angle(step[3:6]), step[:3]) @ T
             T[:3, :3] = orthonormalize(T[:3, :3])
             offset += float(step[6])
-            if abs(offset - surf_offset) > 1.0:
-                return None  # a px away from where the view was built: a fit that runs off
+            if abs(offset - surf_offset) > 0.5:
+                # The surfels move by their linearised derivative: far from where they were
+                # built, end the pass and let them be rebuilt here.
+                break
             if np.linalg.norm(step) < c.convergence:
                 break
         return offset, H, T
 
-    def _follow_offset(self, pts: np.ndarray, prev_from_cur: np.ndarray) -> np.ndarray:
-        """Fold this pair's offset into the running estimate; when the estimate moves, move
-        the map with it and return the frame's points at the new offset."""
+    def _follow_offset(self, pts: np.ndarray, offset_pts: np.ndarray,
+                       prev_from_cur: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Fold this pair's offset (fitted on ``offset_pts``) into the running estimate; when
+        the estimate moves, move the map with it. Returns both point sets at the offset now
+        applied."""
         c = self.config
-        found = self.estimate_offset(pts, prev_from_cur)
+        found = self.estimate_offset(offset_pts, prev_from_cur)
         if found is None:
-            return pts
+            return pts, offset_pts
         offset = found[0]
         view = self._previous_view.frame
         # One value per first view (the median of its pairs): its pairs share its errors.
@@ -848,16 +913,16 @@ class KissIcpOdometry:
         if not self._offset_applied:
             if (len(views) < c.disparity_offset_min_views
                     or abs(new - c.disparity_offset_px) <= c.disparity_offset_min_px):
-                return pts
+                return pts, offset_pts
             self._offset_applied = True
         delta = new - self._points_offset
         self.disparity_offset_px = new
         if not delta:
-            return pts
+            return pts, offset_pts
         for grid in self.maps:
             grid.shift(delta)
         self._points_offset = new
-        return self._rescaled(pts, delta)
+        return self._rescaled(pts, delta), self._rescaled(offset_pts, delta)
 
     # -- the stereo registration -------------------------------------------------------------
     def _point_statistics(self, pts: np.ndarray, R: np.ndarray):

@@ -21,6 +21,7 @@ from tsmap.pose.kiss import (  # noqa: E402
     KissIcpConfig,
     KissIcpOdometry,
     StereoSurfelMap,
+    disparity_edges,
     stereo_max_depth,
 )
 
@@ -51,7 +52,9 @@ def test_stereo_max_depth_rule():
 
 @pytest.mark.parametrize("field, value", [("registration", "p2p"), ("stride", 0),
                                           ("disparity_sigma_px", 0.0), ("voxel_size_m", -1.0),
-                                          ("min_surfel_frames", 0)])
+                                          ("min_surfel_frames", 0),
+                                          ("disparity_offset_edge_px", 0.0),
+                                          ("disparity_offset_edge_margin_px", -1)])
 def test_kiss_config_check_names_the_field(field, value):
     with pytest.raises(ConfigError, match=field):
         KissIcpOdometry(KissIcpConfig(**{field: value}))
@@ -120,6 +123,34 @@ def test_surfel_map_follows_the_disparity_offset():
     np.testing.assert_allclose(after.mean - before.mean, [[0.0, 0.0, -0.15]], atol=1e-9)
     np.testing.assert_allclose(after.variance, before.variance, rtol=1e-6)
     np.testing.assert_allclose(np.abs(after.normal), np.abs(before.normal), atol=1e-9)
+
+
+def test_disparity_edges_by_hand():
+    pytest.importorskip("cv2")
+    # A 10 px step between columns 19 and 20 on a road-like ramp of 0.3 px per row (which
+    # spans 0.6 px in a 3 x 3 neighbourhood: no edge), and a hole that is no edge either.
+    rows = np.arange(30, dtype=np.float32)[:, None]
+    d = np.where(np.arange(40)[None, :] < 20, 20.0, 30.0) + 0.3 * rows
+    valid = np.ones(d.shape, dtype=bool)
+    valid[5:8, 5:8] = False
+    edge = disparity_edges(d, valid, 1.0, 0)
+    assert np.flatnonzero(edge.any(axis=0)).tolist() == [19, 20]
+    grown = disparity_edges(d, valid, 1.0, 3)
+    assert np.flatnonzero(grown.any(axis=0)).tolist() == list(range(16, 24))
+    assert not disparity_edges(d, valid, 11.0, 3).any()
+
+
+def test_kiss_offset_points_leave_the_edges_out(street_run):
+    pytest.importorskip("cv2")
+    f, d = street_run.frames[0], street_run.depths[0]
+    cfg = KissIcpConfig(max_depth_m=1e6, min_depth_m=0.01, stride=1)
+    every = KissIcpOdometry(cfg).points(f, d)
+    away = KissIcpOdometry(cfg).points(f, d, away_from_edges=True)
+    keep = d.valid & (d.depth_m > 0) & ~disparity_edges(d.disparity, d.valid, 1.0, 3)
+    assert len(away) == int(keep.sum()) < len(every)
+    off = KissIcpConfig(max_depth_m=1e6, min_depth_m=0.01, stride=1,
+                        disparity_offset_edge_px=None)
+    assert len(KissIcpOdometry(off).points(f, d, away_from_edges=True)) == len(every)
 
 
 def test_robust_mean_ignores_the_odd_pair():
