@@ -581,9 +581,16 @@ class KissIcpOdometry:
         """Camera-frame points (N x 3 float64) this source registers for ``frame``;
         ``away_from_edges``: only those the offset is estimated from (see
         ``disparity_offset_edge_px``)."""
+        z, valid = self._range_input(frame, depth)
+        if away_from_edges:
+            valid = valid & ~self._edges(depth)
+        return self._backproject(frame, z, valid)
+
+    def _range_input(self, frame: StereoFrame, depth: DepthFrame
+                     ) -> tuple[np.ndarray, np.ndarray]:
+        """The depth at the offset this source registers with, and the pixels it may use."""
         if self._calib is None:
             self._setup(frame.calib)
-        c = self.config
         z = depth.depth_m
         valid = depth.valid
         applied = float(depth.disparity_offset_px or 0.0)
@@ -604,10 +611,18 @@ class KissIcpOdometry:
             # synthetic street: ATE 0.18 m with those columns, 0.05 m without).
             valid = valid.copy()
             valid[:, :depth.partial_search_columns] = False
-        if away_from_edges and c.disparity_offset_edge_px is not None:
-            valid = valid & ~disparity_edges(depth.disparity, depth.valid,
-                                             c.disparity_offset_edge_px,
-                                             c.disparity_offset_edge_margin_px)
+        return z, valid
+
+    def _edges(self, depth: DepthFrame) -> np.ndarray:
+        """The pixels left out of the offset estimate (``disparity_offset_edge_px``)."""
+        c = self.config
+        if c.disparity_offset_edge_px is None:
+            return np.zeros_like(depth.valid)
+        return disparity_edges(depth.disparity, depth.valid, c.disparity_offset_edge_px,
+                               c.disparity_offset_edge_margin_px)
+
+    def _backproject(self, frame: StereoFrame, z: np.ndarray, valid: np.ndarray) -> np.ndarray:
+        c = self.config
         pts, _ = backproject(z, frame.calib.K, valid=valid, max_depth=self.max_depth_m,
                              min_depth=c.min_depth_m, stride=c.stride)
         return np.ascontiguousarray(pts, dtype=np.float64)
@@ -618,9 +633,12 @@ class KissIcpOdometry:
         constant-velocity guess. Returns world_from_cam of the left camera."""
         if depth is None:
             raise ValueError("KissIcpOdometry.update needs the frame's depth (needs_depth=True)")
-        offset_points = (self.points(frame, depth, away_from_edges=True)
-                         if self._estimating() else None)
-        return self.register(self.points(frame, depth), initial_guess, offset_points)
+        # One range input for both point sets; the offset's only differs where edges are cut.
+        z, valid = self._range_input(frame, depth)
+        offset_points = None
+        if self._estimating() and self.config.disparity_offset_edge_px is not None:
+            offset_points = self._backproject(frame, z, valid & ~self._edges(depth))
+        return self.register(self._backproject(frame, z, valid), initial_guess, offset_points)
 
     def register(self, points_cam: np.ndarray, initial_guess: np.ndarray | None = None,
                  offset_points: np.ndarray | None = None) -> PoseEstimate:
@@ -778,10 +796,8 @@ class KissIcpOdometry:
         weights, noise6, _, _ = self._point_statistics(pts, np.eye(3))
         grad = self._offset_gradient(pts)
         c = self.config
-        voxel, grids = self.voxel_size_m, c.grids
         out = []
-        for k in range(grids):
-            grid = StereoSurfelMap(voxel, voxel * k / grids)
+        for grid in self._new_maps():
             grid.add(pts, weights, noise6, grad)
             out.append(grid.surfels(c.min_surfel_points, 1, c.max_planarity))
         return out
