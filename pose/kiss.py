@@ -621,11 +621,24 @@ class KissIcpOdometry:
         return disparity_edges(depth.disparity, depth.valid, c.disparity_offset_edge_px,
                                c.disparity_offset_edge_margin_px)
 
-    def _backproject(self, frame: StereoFrame, z: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    def _backproject(self, frame: StereoFrame, z: np.ndarray, valid: np.ndarray,
+                     wide: bool = False) -> np.ndarray:
+        """Points of the valid pixels inside the range window (``wide``: out to the depth
+        the window's far end reaches with ``disparity_offset_max_px`` less disparity)."""
         c = self.config
-        pts, _ = backproject(z, frame.calib.K, valid=valid, max_depth=self.max_depth_m,
+        max_depth = self.max_depth_m
+        if wide:
+            fb = frame.calib.fx * frame.calib.baseline_m
+            far_d = fb / max_depth
+            max_depth = fb / max(far_d - c.disparity_offset_max_px, 0.25 * far_d)
+        pts, _ = backproject(z, frame.calib.K, valid=valid, max_depth=max_depth,
                              min_depth=c.min_depth_m, stride=c.stride)
         return np.ascontiguousarray(pts, dtype=np.float64)
+
+    def _window(self, pts: np.ndarray) -> np.ndarray:
+        """The points inside the range window."""
+        z = pts[:, 2]
+        return pts[(z > self.config.min_depth_m) & (z <= self.max_depth_m)]
 
     def update(self, frame: StereoFrame, depth: DepthFrame | None,
                initial_guess: np.ndarray | None = None) -> PoseEstimate:
@@ -635,10 +648,15 @@ class KissIcpOdometry:
             raise ValueError("KissIcpOdometry.update needs the frame's depth (needs_depth=True)")
         # One range input for both point sets; the offset's only differs where edges are cut.
         z, valid = self._range_input(frame, depth)
+        # While the offset is estimated the points reach past the range window (register()
+        # applies it): a frame's points are rescaled when the offset moves, and those the
+        # window cut at the old offset would be missing at the new one.
+        wide = self._estimating()
         offset_points = None
-        if self._estimating() and self.config.disparity_offset_edge_px is not None:
-            offset_points = self._backproject(frame, z, valid & ~self._edges(depth))
-        return self.register(self._backproject(frame, z, valid), initial_guess, offset_points)
+        if wide and self.config.disparity_offset_edge_px is not None:
+            offset_points = self._backproject(frame, z, valid & ~self._edges(depth), wide)
+        return self.register(self._backproject(frame, z, valid, wide), initial_guess,
+                             offset_points)
 
     def register(self, points_cam: np.ndarray, initial_guess: np.ndarray | None = None,
                  offset_points: np.ndarray | None = None) -> PoseEstimate:
@@ -653,9 +671,12 @@ class KissIcpOdometry:
             return self._register_kiss(points_cam, initial_guess)
         guess = (self.predicted_world_from_cam() if initial_guess is None
                  else np.asarray(initial_guess, dtype=np.float64).reshape(4, 4))
-        pts = np.ascontiguousarray(points_cam, dtype=np.float64).reshape(-1, 3)
-        opts = (pts if offset_points is None
-                else np.ascontiguousarray(offset_points, dtype=np.float64).reshape(-1, 3))
+        # held: the points as given, kept to be rescaled when the offset moves; the range
+        # window is applied to what is registered, mapped and fitted.
+        held = np.ascontiguousarray(points_cam, dtype=np.float64).reshape(-1, 3)
+        held_opts = (held if offset_points is None
+                     else np.ascontiguousarray(offset_points, dtype=np.float64).reshape(-1, 3))
+        pts, opts = self._window(held), self._window(held_opts)
         if self._committed == 0:
             self.stats["frames"] += 1
             if len(_downsample(pts, self.voxel_size_m)) < self.config.min_points:
@@ -663,7 +684,7 @@ class KissIcpOdometry:
                 return self._fail(guess)
             self.commit(pts, guess)
             self._remember_view(opts)
-            self._keep_for_replay(pts)
+            self._keep_for_replay(held)
             return PoseEstimate(world_from_cam=guess.copy(), valid=True, source=self.name)
         bootstrap = (self._committed == 1 and initial_guess is None
                      and bool(self.config.bootstrap_forward_m))
@@ -674,16 +695,18 @@ class KissIcpOdometry:
         view = self._previous_view
         if (self._estimating() and view is not None
                 and self._committed - view.frame >= self.config.disparity_offset_min_gap):
-            pts, opts = self._follow_offset(pts, opts,
-                                            invert(view.world_from_cam) @ reg.world_from_cam)
+            delta = self._follow_offset(opts, invert(view.world_from_cam) @ reg.world_from_cam)
+            if delta:
+                held, held_opts = self._rescaled(held, delta), self._rescaled(held_opts, delta)
+                pts, opts = self._window(held), self._window(held_opts)
             if (self._offset_applied and self._replay_frames
                     and (self._replay_offset is None or abs(self.disparity_offset_px
                                                             - self._replay_offset)
                          > self.config.disparity_offset_replay_px)):
-                return self._replay(pts)
+                return self._replay(held)
         self.commit(pts, reg.world_from_cam)
         self._remember_view(opts)
-        self._keep_for_replay(pts)
+        self._keep_for_replay(held)
         return PoseEstimate(world_from_cam=reg.world_from_cam.copy(), valid=True,
                             source=self.name)
 
@@ -712,9 +735,11 @@ class KissIcpOdometry:
         return (self._estimating() and not self._offset_applied
                 and self._replay_frames is not None)
 
+    def _estimates_offset(self) -> bool:
+        return self.config.estimate_disparity_offset and self.config.registration == "stereo"
+
     def _estimating(self) -> bool:
-        return (self.config.estimate_disparity_offset and self.config.registration == "stereo"
-                and not self._replaying)
+        return self._estimates_offset() and not self._replaying
 
     def _keep_for_replay(self, pts: np.ndarray) -> None:
         """Hold the first frames (four pair gaps of them) to register them again when the
@@ -904,15 +929,14 @@ class KissIcpOdometry:
                 break
         return offset, H, T
 
-    def _follow_offset(self, pts: np.ndarray, offset_pts: np.ndarray,
-                       prev_from_cur: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _follow_offset(self, offset_pts: np.ndarray, prev_from_cur: np.ndarray) -> float:
         """Fold this pair's offset (fitted on ``offset_pts``) into the running estimate; when
-        the estimate moves, move the map with it. Returns both point sets at the offset now
-        applied."""
+        the estimate moves, move the map with it. Returns how far the applied offset moved
+        (px; the frame's points are to be rescaled by it)."""
         c = self.config
         found = self.estimate_offset(offset_pts, prev_from_cur)
         if found is None:
-            return pts, offset_pts
+            return 0.0
         offset = found[0]
         view = self._previous_view.frame
         # One value per first view (the median of its pairs): its pairs share its errors.
@@ -929,16 +953,15 @@ class KissIcpOdometry:
         if not self._offset_applied:
             if (len(views) < c.disparity_offset_min_views
                     or abs(new - c.disparity_offset_px) <= c.disparity_offset_min_px):
-                return pts, offset_pts
+                return 0.0
             self._offset_applied = True
         delta = new - self._points_offset
         self.disparity_offset_px = new
-        if not delta:
-            return pts, offset_pts
-        for grid in self.maps:
-            grid.shift(delta)
-        self._points_offset = new
-        return self._rescaled(pts, delta), self._rescaled(offset_pts, delta)
+        if delta:
+            for grid in self.maps:
+                grid.shift(delta)
+            self._points_offset = new
+        return delta
 
     # -- the stereo registration -------------------------------------------------------------
     def _point_statistics(self, pts: np.ndarray, R: np.ndarray):
@@ -1105,7 +1128,8 @@ class KissIcpOdometry:
         world = pts @ R.T + t
         ray = pts @ R.T  # the viewing ray, |p| long, in world axes
         weights, noise6, along_per_m, lateral = self._point_statistics(pts, R)
-        grad = self._offset_gradient(pts) @ R.T if self._estimating() else None
+        # Frames registered again keep their derivative too: the offset moves on after.
+        grad = self._offset_gradient(pts) @ R.T if self._estimates_offset() else None
         gate = c.map_gate_sigmas > 0 and len(self._surfels) == len(self.maps)
         for k, grid in enumerate(self.maps):
             keep = np.ones(len(pts), dtype=bool)

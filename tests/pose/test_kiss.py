@@ -228,6 +228,42 @@ def test_kiss_estimates_the_offset_and_registers_again_with_it(kitti_size_street
     assert not any(pending[0.5, False]) and all(pending[0.0, True])
 
 
+def test_kiss_registers_again_with_what_the_applied_offset_brings_in(kitti_size_street):
+    """When the offset is applied, the first frames are registered again with the very points
+    a source given that offset from the start registers, the far ones the old offset put
+    beyond the range window included; and their voxels keep their derivative by the offset,
+    so that they follow it when it moves on."""
+    frames, _ = kitti_size_street
+    odo = KissIcpOdometry(KissIcpConfig(**EXACT))
+    replayed = []
+    register = odo.register
+
+    def recording(points_cam, *args, **kwargs):
+        if odo._replaying:
+            replayed.append((np.array(points_cam), odo.disparity_offset_px))
+        return register(points_cam, *args, **kwargs)
+
+    odo.register = recording
+    for f in frames:
+        odo.update(f, _short(f, 0.5))
+        if replayed:
+            break
+    assert replayed, "the offset was never applied"
+    points, offset = replayed[0]
+    given = KissIcpOdometry(KissIcpConfig(disparity_offset_px=offset,
+                                          estimate_disparity_offset=False, **EXACT))
+    expected = given.points(frames[0], _short(frames[0], 0.5))
+    inside = points[points[:, 2] <= given.max_depth_m]
+    # Same pixels in the same order; the source's depth is float32, the rescaled float64.
+    assert len(inside) == len(expected)
+    np.testing.assert_allclose(inside, expected, rtol=1e-5)
+    # The test means something only if the old offset's window cut points the new one has.
+    at_old = KissIcpOdometry(KissIcpConfig(estimate_disparity_offset=False, **EXACT))
+    assert len(expected) > len(at_old.points(frames[0], _short(frames[0], 0.5))) + 50
+    for grid in odo.maps:
+        assert np.all(np.linalg.norm(grid.mg, axis=1) > 0)
+
+
 def test_kiss_continues_with_an_offset_it_had_applied(kitti_size_street):
     """A resumed run's re-started source registers with the offset the run had reached from
     its first frame (no 16 frames without it, nothing to register again)."""
