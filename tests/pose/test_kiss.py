@@ -544,7 +544,7 @@ def test_kiss_and_vo_kiss_on_kitti_sgbm():
     """The real drive (51 frames, ~55 m, OXTS truth) on SGBM depth; see bench/kiss_kitti.py
     for the comparison against the Velodyne chain. Measured against OXTS (whose first heading
     is ~1 deg off, so VO shows 2.6 % here and 0.14 % against the Velodyne chain): KISS drift
-    2.0 % with the disparity offset it estimates (0.66 px; 3.9 % without it, the depth too
+    2.07 % with the disparity offset it estimates (0.67 px; 3.9 % without it, the depth too
     long); VO+KISS and VO 2.64 %."""
     if not KITTI_DRIVE.is_dir():
         pytest.skip(f"KITTI drive not found at {KITTI_DRIVE}")
