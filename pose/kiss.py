@@ -640,6 +640,12 @@ class KissIcpOdometry:
         z = pts[:, 2]
         return pts[(z > self.config.min_depth_m) & (z <= self.max_depth_m)]
 
+    def _windowed(self, held: np.ndarray, held_opts: np.ndarray
+                  ) -> tuple[np.ndarray, np.ndarray]:
+        """Both point sets inside the range window; the second is the first when it was."""
+        pts = self._window(held)
+        return pts, (pts if held_opts is held else self._window(held_opts))
+
     def update(self, frame: StereoFrame, depth: DepthFrame | None,
                initial_guess: np.ndarray | None = None) -> PoseEstimate:
         """Register ``depth`` of ``frame``; ``initial_guess`` (world_from_cam) overrides the
@@ -664,7 +670,9 @@ class KissIcpOdometry:
         (world_from_cam; None: constant velocity), and add them to the map. On too few points,
         too few inliers or divergence the guess is returned with ``valid=False`` and the map
         is left untouched. ``offset_points``: the frame's points the disparity offset is
-        estimated from (None: ``points_cam``)."""
+        estimated from (None: ``points_cam``). Points outside the range window are not
+        registered, mapped or fitted; they are held with the frame, to be rescaled when the
+        offset moves."""
         if self._calib is None:
             raise RuntimeError("register() before the first update(): the range is not set")
         if self.config.registration == "kiss":
@@ -676,7 +684,7 @@ class KissIcpOdometry:
         held = np.ascontiguousarray(points_cam, dtype=np.float64).reshape(-1, 3)
         held_opts = (held if offset_points is None
                      else np.ascontiguousarray(offset_points, dtype=np.float64).reshape(-1, 3))
-        pts, opts = self._window(held), self._window(held_opts)
+        pts, opts = self._windowed(held, held_opts)
         if self._committed == 0:
             self.stats["frames"] += 1
             if len(_downsample(pts, self.voxel_size_m)) < self.config.min_points:
@@ -697,8 +705,10 @@ class KissIcpOdometry:
                 and self._committed - view.frame >= self.config.disparity_offset_min_gap):
             delta = self._follow_offset(opts, invert(view.world_from_cam) @ reg.world_from_cam)
             if delta:
-                held, held_opts = self._rescaled(held, delta), self._rescaled(held_opts, delta)
-                pts, opts = self._window(held), self._window(held_opts)
+                same = held_opts is held
+                held = self._rescaled(held, delta)
+                held_opts = held if same else self._rescaled(held_opts, delta)
+                pts, opts = self._windowed(held, held_opts)
             if (self._offset_applied and self._replay_frames
                     and (self._replay_offset is None or abs(self.disparity_offset_px
                                                             - self._replay_offset)
