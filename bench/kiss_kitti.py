@@ -3,7 +3,7 @@
 Usage: python bench/kiss_kitti.py [DRIVE_DIR] [--frames N] [--sources LIST] [--synthetic N]
                                   [--synthetic-frames N] [--disparity-offset PX]
                                   [--spread FIELD=V1,V2,...] [--draws N]
-                                  [--draw-pixels P] [--json PATH]
+                                  [--draw-pixels P] [--bias] [--json PATH]
 
 SGBM depth (tsmap.depth.sgbm defaults) is computed once per sequence; then every pose source
 in ``--sources`` (default ``vo,kiss,vo+kiss``; ``kiss-package`` is KISS-ICP's own pipeline,
@@ -23,6 +23,15 @@ start-to-end direction, lateral (level, to the left of it) and up. ``--synthetic
 first N held-out streets of the trainer (tsmap.app.train.held_out_synthetic, full KITTI
 size), against their exact poses.
 ``--disparity-offset PX`` gives ``kiss`` a known disparity offset (``vo+kiss`` takes VO's).
+
+``--bias``: each ``kiss`` source's registration apart from its drift. Its map is built at
+reference poses (VO's on KITTI, whose heading stays within 0.07 deg of the Velodyne chain's;
+the exact ones on the streets) and every frame is registered from its reference pose, the
+offset fixed at the source's ``disparity_offset_px`` (``--disparity-offset``). An unbiased
+registration stays there on average; the mean deviation per third of the sequence (yaw, +
+to the right; lateral, + right; forward) is what each frame adds to the drift. It takes a
+fraction of a tracking run and separates what a setting does to one registration from what
+the chain does with it.
 
 ``--spread FIELD=V1,V2,...`` (KITTI): every ``kiss`` / ``vo+kiss`` source also runs once per
 value of that KissIcpConfig field, and a table gives its drift at each, their mean, median
@@ -165,6 +174,61 @@ def draw_table(first: dict, draws: dict, pixels: int) -> dict:
     return out
 
 
+def registration_bias(spec: str, frames, depths, reference: np.ndarray,
+                      disparity_offset_px: float = 0.0, parts: int = 3) -> dict:
+    """A kiss source's per-frame registration bias against ``reference`` (world_from_cam per
+    frame): the map is built at the reference poses, every frame after the first registered
+    from its own reference pose, the disparity offset fixed. Returns the per-frame deviations
+    (yaw deg, + to the right; lateral and forward mm in the camera's axes) and their mean and
+    standard deviation over ``parts`` consecutive parts of the sequence."""
+    import dataclasses
+
+    from tsmap.core.geometry import axis_angle_from_rotation, invert
+    from tsmap.pose.kiss import KissIcpOdometry
+
+    src = make_source(spec, disparity_offset_px)
+    if not isinstance(src, KissIcpOdometry) or src.config.registration != "stereo":
+        raise SystemExit(f"--bias {spec}: expected a kiss source with registration=stereo")
+    src.config = dataclasses.replace(src.config, estimate_disparity_offset=False)
+    rows = []
+    for i, (f, d) in enumerate(zip(frames, depths, strict=True)):
+        pts = src.points(f, d)
+        if i:
+            reg = src.align(pts, reference[i])
+            dev = invert(reference[i]) @ reg.world_from_cam
+            rows.append((i, float(np.degrees(axis_angle_from_rotation(dev[:3, :3]))[1]),
+                         1000.0 * dev[0, 3], 1000.0 * dev[2, 3]))
+        src.commit(pts, reference[i])
+    r = np.array(rows)
+    summary = []
+    for part in np.array_split(r, parts):
+        summary.append({"frames": [int(part[0, 0]), int(part[-1, 0])],
+                        **{f"{k}_mean": float(part[:, j].mean()) for j, k in
+                           ((1, "yaw_deg"), (2, "lateral_mm"), (3, "forward_mm"))},
+                        **{f"{k}_sd": float(part[:, j].std()) for j, k in
+                           ((1, "yaw_deg"), (2, "lateral_mm"), (3, "forward_mm"))}})
+    return {"source": spec, "offset_px": float(src.disparity_offset_px), "parts": summary,
+            "frames": [{"frame": int(a), "yaw_deg": b, "lateral_mm": c, "forward_mm": e}
+                       for a, b, c, e in rows]}
+
+
+def bias_table(title: str, biases: list[dict]) -> None:
+    print(f"\nregistration bias, {title} (map at the reference poses, each frame registered "
+          "from its own; mean ± sd per part):")
+    print(f"{'source':40s} {'frames':>7s} {'yaw deg':>16s} {'lateral mm':>14s} "
+          f"{'forward mm':>14s}")
+    for b in biases:
+        for p in b["parts"]:
+            print(f"{b['source']:40s} {p['frames'][0]:3d}-{p['frames'][1]:<3d} "
+                  f"{p['yaw_deg_mean']:+7.3f} ± {p['yaw_deg_sd']:.3f} "
+                  f"{p['lateral_mm_mean']:+6.1f} ± {p['lateral_mm_sd']:4.1f} "
+                  f"{p['forward_mm_mean']:+6.1f} ± {p['forward_mm_sd']:4.1f}")
+
+
+def bias_specs(specs: list[str]) -> list[str]:
+    return [s for s in specs if s.startswith("kiss") and s != "kiss-package"]
+
+
 def endpoint_pct(est_end: np.ndarray, ref_end: np.ndarray, length_m: float) -> float:
     return float(100.0 * np.linalg.norm(est_end[:3, 3] - ref_end[:3, 3]) / length_m)
 
@@ -285,6 +349,12 @@ def kitti(args, specs) -> dict:
                 "lateral_m": [axes[v][1] for _, v in vs],
                 "offset_px": [None if np.isnan(results[v][5][-1]) else float(results[v][5][-1])
                               for _, v in vs]}
+    if args.bias:
+        if "vo" not in results:
+            raise SystemExit("--bias on KITTI: VO's poses are the reference; add vo to --sources")
+        out["bias"] = [registration_bias(s, frames, depths, results["vo"][0],
+                                         args.disparity_offset) for s in bias_specs(specs)]
+        bias_table(f"KITTI {drive.name}, against VO's poses", out["bias"])
     if args.draws > 1:
         draws = run_draws(args, specs, frames, sgbm,
                           lambda est: endpoint_pct(est[scans[-1]], lidar[-1], length))
@@ -311,6 +381,10 @@ def synthetic(args, specs) -> list[dict]:
         rows = report(f"held-out street {k} (seed {90_000_000 + k}): {len(frames)} frames, "
                       f"{length:.1f} m; against the exact poses", results, scores)
         out.append({"sequence": f"street {90_000_000 + k}", "path_m": length, "rows": rows})
+        if args.bias:
+            out[-1]["bias"] = [registration_bias(s, frames, depths, gt, args.disparity_offset)
+                               for s in bias_specs(specs)]
+            bias_table(f"street {90_000_000 + k}, against the exact poses", out[-1]["bias"])
         if args.draws > 1:
             draws = run_draws(args, specs, frames, sgbm,
                               lambda est, gt=gt: endpoint_drift(est, gt)["percent"])
@@ -333,6 +407,9 @@ def main(argv=None) -> dict:
     ap.add_argument("--spread", default=None, metavar="FIELD=V1,V2,...",
                     help="KITTI: also run every kiss source once per value of a KissIcpConfig "
                          "field and report the spread of its drift")
+    ap.add_argument("--bias", action="store_true",
+                    help="also measure each kiss source's per-frame registration bias against "
+                         "a map built at reference poses (VO's on KITTI, exact on the streets)")
     ap.add_argument("--draws", type=int, default=1,
                     help="run every sequence N times, all but the first on frames with "
                          "--draw-pixels pixels an image moved by one grey level")

@@ -196,6 +196,31 @@ def test_pair_fit_finds_the_offset_wherever_the_estimate_stood(kitti_size_street
         assert np.linalg.norm(fitted[:3, 3] - truth[:3, 3]) < 0.05
 
 
+def test_registration_bias_is_nil_on_exact_depth_and_sees_a_wrong_offset(kitti_size_street):
+    """bench/kiss_kitti.py --bias: a map built at the exact poses and each frame registered
+    from its own. Exact depth: every frame stays put (measured on 7 frames: -0.001 deg,
+    +0.7 mm lateral, -2.4 mm forward). Disparities 0.4 px short, registered as they are:
+    every depth is too long, the more so the farther, and each frame comes out ahead of where
+    it was (measured: +53 mm)."""
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "bench"))
+    from kiss_kitti import registration_bias
+
+    frames, poses = kitti_size_street
+    frames, poses = frames[:8], poses[:8]
+    spec = "kiss[disparity_sigma_px=0.12]"
+    exact = registration_bias(spec, frames, [_short(f, 0.0) for f in frames], poses, parts=1)
+    (part,) = exact["parts"]
+    assert part["frames"] == [1, 7]
+    assert abs(part["yaw_deg_mean"]) < 0.01
+    assert abs(part["lateral_mm_mean"]) < 3 and abs(part["forward_mm_mean"]) < 5
+    short = registration_bias(spec, frames, [_short(f, 0.4) for f in frames], poses, parts=1)
+    assert short["parts"][0]["forward_mm_mean"] > 25
+    with pytest.raises(SystemExit, match="registration=stereo"):
+        registration_bias("vo", frames, [], poses)
+
+
 def test_kiss_estimates_the_offset_and_registers_again_with_it(kitti_size_street):
     """Disparities 0.5 px short throughout: the estimate finds it once two first views have
     pairs (frame 16), the frames before are registered again, and the drift stays near that
