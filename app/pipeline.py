@@ -219,6 +219,7 @@ class MappingRun:
         # Maps the pose source's world into the run's world (identity unless resumed).
         self.world_from_source = np.eye(4)
         self.prev_world_from_cam: np.ndarray | None = None
+        self.revised_poses = 0  # earlier frames' poses the pose source revised (_revise_poses)
         self._pending: collections.deque[_PendingFusion] = collections.deque()
         self.fusion_error: Exception | None = None
         """An integration of a waiting depth that failed (save_progress drops its frames)."""
@@ -307,6 +308,7 @@ class MappingRun:
                 if self.reference is not None:
                     self.reference.reanchor(correction)
         timings["pose"] = pose_ms
+        self._revise_poses()
         world_from_cam = self.world_from_source @ est.world_from_cam
         pose_source = str(getattr(self.pose, "frame_info", {}).get("winner", est.source))
 
@@ -375,6 +377,32 @@ class MappingRun:
             rec.map_offset_px = pending.fused_offset_px
             pending.record = rec
         return rec
+
+    def _revise_poses(self) -> None:
+        """Take the poses the pose source has revised for earlier frames (KISS-ICP registers
+        the first frames again once it applies its disparity offset): their records, the
+        depths still waiting to be fused and the viewer's path get them, so the trajectory
+        and the map follow the source's better estimate (0009 with ``--pose kiss``: frames
+        0-15, tracked before the offset was known, were 0.4 m long by frame 15, and the path
+        stepped 0.53 m at frame 16 where its neighbours step 1.1 m)."""
+        take = getattr(self.pose, "take_revised_poses", None)
+        revised = take() if take is not None else None
+        if not revised:
+            return
+        changed = 0
+        for rec in self.records:
+            pose = revised.get(rec.index)
+            if pose is not None:
+                rec.world_from_cam = self.world_from_source @ pose
+                changed += 1
+        for item in self._pending:
+            if item.record is not None and item.record.index in revised:
+                item.world_from_cam = item.record.world_from_cam
+        self.revised_poses += changed
+        log.info("pose source revised %d earlier poses", changed)
+        revise = getattr(self.viewer, "revise_trajectory", None)
+        if revise is not None:
+            revise([r.world_from_cam for r in self.records])
 
     def _fusion_delay(self) -> int:
         """Frames a depth waits before it is fused: ``pipeline.fuse_delay_frames`` while the

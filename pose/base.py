@@ -18,6 +18,11 @@ A source may also keep ``frame_info``, a dict about its last frame; its ``winner
 frame's ``pose_source`` (frames.csv, metrics.json, the Rerun timeline); without it the
 estimate's ``source`` is recorded.
 
+A source that revises earlier frames' poses (KISS-ICP registers its first frames again once
+it applies its estimated offset) exposes ``take_revised_poses()``: {frame index:
+world_from_cam} since the last call. After each update the pipeline takes them into its
+records, the depths still waiting to be fused and the viewer's path.
+
 This module is light (numpy and tsmap.core only); the sources that need kiss_icp or cv2 are
 imported inside :func:`make_pose_source`.
 """

@@ -509,7 +509,9 @@ class KissIcpOdometry:
         self._previous_view: _View | None = None
         # The first frames' points and offsets, and where the first began (None: no longer
         # held), and the offset they were last registered again with.
-        self._replay_frames: list[tuple[np.ndarray, float]] | None = []
+        self._replay_frames: list[tuple[np.ndarray, float, int | None]] | None = []
+        self._frame_index: int | None = None  # the frame update() registers (None: register())
+        self._revised: dict[int, np.ndarray] = {}  # see take_revised_poses
         self._replay_start = np.eye(4)
         self._replay_offset: float | None = None
         self._replaying = False
@@ -661,8 +663,12 @@ class KissIcpOdometry:
         offset_points = None
         if wide and self.config.disparity_offset_edge_px is not None:
             offset_points = self._backproject(frame, z, valid & ~self._edges(depth), wide)
-        return self.register(self._backproject(frame, z, valid, wide), initial_guess,
-                             offset_points)
+        self._frame_index = int(frame.index)
+        try:
+            return self.register(self._backproject(frame, z, valid, wide), initial_guess,
+                                 offset_points)
+        finally:
+            self._frame_index = None
 
     def register(self, points_cam: np.ndarray, initial_guess: np.ndarray | None = None,
                  offset_points: np.ndarray | None = None) -> PoseEstimate:
@@ -736,6 +742,14 @@ class KissIcpOdometry:
         # 0.6 px off (seen after a resume on KITTI 0009), does not move it alone.
         self._continued_views = [float(offset_px)] * self.config.disparity_offset_min_views
 
+    def take_revised_poses(self) -> dict[int, np.ndarray]:
+        """{frame index: world_from_cam} of earlier frames registered again since the last
+        call (the first frames, once the estimated offset is applied), and forget them. Only
+        frames given to :meth:`update` have an index; a caller that keeps poses (the
+        pipeline: its records, the depths waiting to be fused) replaces theirs with these."""
+        revised, self._revised = self._revised, {}
+        return revised
+
     # -- the pair's disparity offset ---------------------------------------------------------
     @property
     def offset_pending(self) -> bool:
@@ -761,27 +775,37 @@ class KissIcpOdometry:
         if len(self._replay_frames) >= 4 * self.config.disparity_offset_min_gap:
             self._replay_frames = None  # the first frames stay as they were registered
             return
-        self._replay_frames.append((pts, self._points_offset))
+        self._replay_frames.append((pts, self._points_offset, self._frame_index))
 
     def _replay(self, points_cam: np.ndarray) -> PoseEstimate:
         """Register the held frames and then this one again from where the first began, with
         the offset now applied: the motion of those frames, measured with depths that were
-        too long or too short, would otherwise stay in every later pose. Poses already given
-        out are not changed; this frame's is the first of the new chain."""
+        too long or too short, would otherwise stay in every later pose. This frame's pose is
+        the first of the new chain; the held frames' new poses wait for
+        :meth:`take_revised_poses` (the estimates already returned are not changed)."""
         frames = self._replay_frames
         kept = (self.stats, self._previous_view)
+        current = self._frame_index
+        revised = {}
         self.stats = new_stats()
         self.stats.update(kept[0])
         self.maps, self._surfels, self._committed = self._new_maps(), [], 0
         self.last_pose, self.last_delta = self._replay_start.copy(), np.eye(4)
         self._replaying = True
         try:
-            for pts, offset in frames:
-                self.register(self._rescaled(pts, self._points_offset - offset))
+            for pts, offset, index in frames:
+                self._frame_index = index
+                again = self.register(self._rescaled(pts, self._points_offset - offset))
+                if again.valid and index is not None:
+                    revised[index] = again.world_from_cam.copy()
+            self._frame_index = current
             estimate = self.register(points_cam)
         finally:
             self._replaying = False
+            self._frame_index = current
             self.stats, self._previous_view = kept
+        self._revised.update(revised)
+        self.stats["revised_poses"] = self.stats.get("revised_poses", 0) + len(revised)
         self._replay_offset = self._points_offset
         self.stats["replays"] = self.stats.get("replays", 0) + 1
         self.stats["replayed_frames"] = self.stats.get("replayed_frames", 0) + len(frames)

@@ -495,6 +495,13 @@ class RerunViewer:
             if value is not None:
                 rec.log(paths.pose_error_path(name), rr.Scalars(value))
 
+    def revise_trajectory(self, world_from_cams: list[np.ndarray]) -> None:
+        """Replace the estimated path so far (the pose source revised earlier poses); it is
+        drawn with the next frame. The cameras logged on the timeline keep the poses they had
+        when they were logged."""
+        self._est_positions = [np.asarray(T, dtype=np.float64)[:3, 3].copy()
+                               for T in world_from_cams]
+
     def log_map(self, points: np.ndarray, colors: np.ndarray, frame_index: int) -> None:
         """Log the fused cloud at ``frame_index`` (thinned to ``max_map_points``)."""
         if self._closed:

@@ -354,6 +354,46 @@ def test_depth_waits_while_the_pose_source_says_its_offset_may_still_arrive(tmp_
     assert TsdfMap.load(out / "tsdf.npz").num_integrated == 8
 
 
+def test_poses_the_pose_source_revises_reach_the_trajectory_and_the_map(tmp_path,
+                                                                        monkeypatch):
+    """KISS-ICP registers its first frames again once it applies its offset and hands their
+    new poses back (take_revised_poses): the run's trajectory takes them, and so do the
+    depths still waiting to be fused; frames not revised keep theirs."""
+    from tsmap.core.geometry import make_pose
+    from tsmap.fusion.tsdf import TsdfMap
+    from tsmap.pose.kiss import KissIcpOdometry
+
+    new = {i: make_pose(translation=[10.0 + i, 0.0, 0.0]) for i in range(3)}
+    calls = []
+
+    def take(self):
+        calls.append(self._committed)
+        return dict(new) if len(calls) == 4 else {}  # on frame 3: frames 0-2 revised
+
+    fused, integrate = [], TsdfMap.integrate
+
+    def recording(self, depth_m, color, calib, world_from_cam, weight=None):
+        fused.append(np.array(world_from_cam))
+        return integrate(self, depth_m, color, calib, world_from_cam, weight=weight)
+
+    monkeypatch.setattr(KissIcpOdometry, "take_revised_poses", take)
+    monkeypatch.setattr(TsdfMap, "integrate", recording)
+    out = tmp_path / "run"
+    # At this size ICP holds few poses; the test is about where the poses go, not ICP.
+    cfg = synth_config(tmp_path, 5, extra="  fuse_invalid_poses: true\n")
+    assert main(["run", "synthetic", "--config", str(cfg), "--pose", "kiss", "--depth", "sgbm",
+                 "--out", str(out), *SMALL]) == 0
+    assert len(calls) == 5
+    poses = np.loadtxt(out / "poses_kitti.txt").reshape(-1, 3, 4)
+    for i, pose in new.items():
+        np.testing.assert_allclose(poses[i], pose[:3], atol=1e-6)
+    assert all(abs(p[0, 3]) < 5.0 for p in poses[3:])  # not revised: kiss's own
+    # Every depth waits while kiss's estimate may still arrive (the whole run here).
+    assert len(fused) == 5
+    for i, pose in new.items():
+        np.testing.assert_allclose(fused[i], pose, atol=1e-9)
+
+
 def test_negative_fusion_delay_is_a_config_error(tmp_path, capsys):
     cfg = tmp_path / "bad.yaml"
     cfg.write_text("pipeline:\n  fuse_delay_frames: -1\n")

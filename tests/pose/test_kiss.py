@@ -225,22 +225,37 @@ def test_kiss_estimates_the_offset_and_registers_again_with_it(kitti_size_street
     """Disparities 0.5 px short throughout: the estimate finds it once two first views have
     pairs (frame 16), the frames before are registered again, and the drift stays near that
     of exact depth (measured 0.19 %, 0.06 % exact; estimate 0.515 px); without the estimate
-    the path is 3.5 % too long. On exact depth the estimate stays below what is applied."""
+    the path is 3.5 % too long. On exact depth the estimate stays below what is applied.
+    The frames registered again are handed back with their new poses (by frame index), which
+    lie nearer the truth than those given out first (measured: 0.03 m at worst, against
+    0.60 m)."""
     frames, poses = kitti_size_street
-    runs, pending = {}, {}
+    runs, pending, revised, given = {}, {}, {}, {}
     for offset, estimate in ((0.5, True), (0.5, False), (0.0, True)):
         odo = KissIcpOdometry(KissIcpConfig(estimate_disparity_offset=estimate, **EXACT))
         assert odo.offset_pending == estimate
-        est, pending[offset, estimate] = [], []
+        est, pending[offset, estimate], got = [], [], {}
         for f in frames:
             est.append(odo.update(f, _short(f, offset)))
             pending[offset, estimate].append(odo.offset_pending)
+            for index, pose in odo.take_revised_poses().items():
+                assert index < f.index  # earlier frames only
+                got[index] = pose
+        assert odo.take_revised_poses() == {}
+        revised[offset, estimate] = got
         assert all(e.valid for e in est)
-        drift = trajectory_metrics(np.array([e.world_from_cam for e in est]),
-                                   poses)["drift"]["percent"]
+        given[offset, estimate] = np.array([e.world_from_cam for e in est])
+        drift = trajectory_metrics(given[offset, estimate], poses)["drift"]["percent"]
         runs[offset, estimate] = (odo, drift)
     odo, drift = runs[0.5, True]
     assert odo.disparity_offset_px == pytest.approx(0.5, abs=0.05)
+    again = sorted(revised[0.5, True])
+    assert len(again) >= 10 and again == list(range(len(again)))
+    first = np.linalg.norm(given[0.5, True][again, :3, 3] - poses[again, :3, 3], axis=1)
+    better = np.linalg.norm(np.array([revised[0.5, True][i][:3, 3] for i in again])
+                            - poses[again, :3, 3], axis=1)
+    assert better.max() < 0.5 * first.max()
+    assert revised[0.5, False] == {} and revised[0.0, True] == {}
     assert odo.stats["replayed_frames"] >= odo.config.disparity_offset_min_gap
     assert drift < 0.4 and runs[0.5, False][1] > 2.5
     exact, drift = runs[0.0, True]

@@ -175,6 +175,26 @@ def test_trajectory_is_thinned_on_long_runs(tmp_path, calib):
     np.testing.assert_allclose(strip[[0, -1], 2], [0.0, 11.0])  # first and last kept
 
 
+def test_revised_trajectory_is_drawn_with_the_next_frame(tmp_path, calib):
+    """The pose source revised earlier poses: the path drawn from the next frame on is the
+    revised one plus that frame; the strips logged before stay as they were."""
+    path = tmp_path / "revised.rrd"
+    with RerunViewer(RerunConfig(path=str(path)), calib) as viewer:
+        for i in range(3):
+            viewer.log_frame(*make_frame(i, calib), {})
+        revised = [np.eye(4) for _ in range(3)]
+        for i, T in enumerate(revised):
+            T[0, 3] = 5.0 + i
+        viewer.revise_trajectory(revised)
+        frame, depth, pose = make_frame(3, calib)
+        viewer.log_frame(frame, depth, pose, {})
+    strips = [np.array(r["LineStrips3D:strips"][0])
+              for r in read_rrd(path)[paths.TRAJECTORY_ESTIMATED]]
+    np.testing.assert_allclose(strips[-1][:3, 0], [5.0, 6.0, 7.0])
+    np.testing.assert_allclose(strips[-1][3], pose.world_from_cam[:3, 3])
+    np.testing.assert_allclose(strips[-2][:, 0], 0.0)  # as logged before the revision
+
+
 def test_colorize_disparity_range_and_invalid():
     disp = np.array([[0.0, 10.0, 20.0, np.nan]], np.float32)
     out = colorize_disparity(disp, np.array([[True, True, False, True]]), 20.0)
