@@ -102,7 +102,8 @@ def make_source(spec: str, disparity_offset_px: float = 0.0):
 
 def run_interleaved(specs: list[str], frames, depths, disparity_offset_px: float = 0.0):
     """{spec: (poses N x 4 x 4, valid N, wall ms N, cpu ms N, winners N, offset px N)}: the
-    offset is the disparity offset the source held after each frame (nan: none)."""
+    offset is the disparity offset the source held after each frame (nan: none); the poses
+    are the last each source gave a frame (kiss revises its first frames')."""
     from tsmap.pose.base import update_with_depth
 
     sources = {s: make_source(s, disparity_offset_px) for s in specs}
@@ -113,13 +114,18 @@ def run_interleaved(specs: list[str], frames, depths, disparity_offset_px: float
     cpu = {s: np.zeros(n) for s in specs}
     winners = {s: [] for s in specs}
     offsets = {s: np.full(n, np.nan) for s in specs}
+    position = {}  # frame index -> position in the sequence
     for i, (f, d) in enumerate(zip(frames, depths, strict=True)):
+        position[int(f.index)] = i
         for s, src in sources.items():
             t0, c0 = time.perf_counter(), time.process_time()
             e = update_with_depth(src, f, d)
             wall[s][i] = 1000.0 * (time.perf_counter() - t0)
             cpu[s][i] = 1000.0 * (time.process_time() - c0)
             est[s].append(e.world_from_cam)
+            # Poses the source revised for earlier frames replace theirs, as in a run.
+            for index, pose in getattr(src, "take_revised_poses", dict)().items():
+                est[s][position[index]] = pose
             valid[s].append(e.valid)
             winners[s].append(getattr(src, "frame_info", {}).get("winner", e.source))
             offsets[s][i] = float(getattr(src, "disparity_offset_px", np.nan))
