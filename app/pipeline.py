@@ -219,7 +219,6 @@ class MappingRun:
         # Maps the pose source's world into the run's world (identity unless resumed).
         self.world_from_source = np.eye(4)
         self.prev_world_from_cam: np.ndarray | None = None
-        self.revised_poses = 0  # earlier frames' poses the pose source revised (_revise_poses)
         self._pending: collections.deque[_PendingFusion] = collections.deque()
         self.fusion_error: Exception | None = None
         """An integration of a waiting depth that failed (save_progress drops its frames)."""
@@ -398,7 +397,6 @@ class MappingRun:
         for item in self._pending:
             if item.record is not None and item.record.index in revised:
                 item.world_from_cam = item.record.world_from_cam
-        self.revised_poses += changed
         log.info("pose source revised %d earlier poses", changed)
         revise = getattr(self.viewer, "revise_trajectory", None)
         if revise is not None:

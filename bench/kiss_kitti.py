@@ -206,13 +206,12 @@ def registration_bias(spec: str, frames, depths, reference: np.ndarray,
                          1000.0 * dev[0, 3], 1000.0 * dev[2, 3]))
         src.commit(pts, reference[i])
     r = np.array(rows)
+    columns = ((1, "yaw_deg"), (2, "lateral_mm"), (3, "forward_mm"))
     summary = []
     for part in np.array_split(r, parts):
         summary.append({"frames": [int(part[0, 0]), int(part[-1, 0])],
-                        **{f"{k}_mean": float(part[:, j].mean()) for j, k in
-                           ((1, "yaw_deg"), (2, "lateral_mm"), (3, "forward_mm"))},
-                        **{f"{k}_sd": float(part[:, j].std()) for j, k in
-                           ((1, "yaw_deg"), (2, "lateral_mm"), (3, "forward_mm"))}})
+                        **{f"{k}_mean": float(part[:, j].mean()) for j, k in columns},
+                        **{f"{k}_sd": float(part[:, j].std()) for j, k in columns}})
     return {"source": spec, "offset_px": float(src.disparity_offset_px), "parts": summary,
             "frames": [{"frame": int(a), "yaw_deg": b, "lateral_mm": c, "forward_mm": e}
                        for a, b, c, e in rows]}

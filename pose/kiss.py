@@ -798,7 +798,6 @@ class KissIcpOdometry:
                 again = self.register(self._rescaled(pts, self._points_offset - offset))
                 if again.valid and index is not None:
                     revised[index] = again.world_from_cam.copy()
-            self._frame_index = current
             estimate = self.register(points_cam)
         finally:
             self._replaying = False
