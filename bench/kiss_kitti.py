@@ -3,7 +3,8 @@
 Usage: python bench/kiss_kitti.py [DRIVE_DIR] [--frames N] [--sources LIST] [--synthetic N]
                                   [--synthetic-frames N] [--disparity-offset PX]
                                   [--spread FIELD=V1,V2,...] [--draws N]
-                                  [--draw-pixels P] [--bias] [--json PATH]
+                                  [--draw-pixels P] [--bias] [--bias-noise PX]
+                                  [--bias-seed N] [--bias-exact-map] [--json PATH]
 
 SGBM depth (tsmap.depth.sgbm defaults) is computed once per sequence; then every pose source
 in ``--sources`` (default ``vo,kiss,vo+kiss``; ``kiss-package`` is KISS-ICP's own pipeline,
@@ -32,6 +33,13 @@ registration stays there on average; the mean deviation per third of the sequenc
 to the right; lateral, + right; forward) is what each frame adds to the drift. It takes a
 fraction of a tracking run and separates what a setting does to one registration from what
 the chain does with it.
+
+``--bias-noise PX`` (streets): the bias on each street's exact disparity plus zero-mean
+Gaussian noise of PX (``--bias-seed``) instead of on SGBM's, a lab for what noise alone does;
+``--bias-exact-map`` builds the map from the exact disparity, so that only the registered
+frame is noisy. ``--no-kitti --synthetic 3 --bias --bias-noise 0.3 --bias-exact-map``, with
+``--sources kiss,kiss[source_points=random]``: the first point of each voxel in pixel order
+turns the heading, a point drawn at random much less.
 
 ``--spread FIELD=V1,V2,...`` (KITTI): every ``kiss`` / ``vo+kiss`` source also runs once per
 value of that KissIcpConfig field, and a table gives its drift at each, their mean, median
@@ -180,13 +188,30 @@ def draw_table(first: dict, draws: dict, pixels: int) -> dict:
     return out
 
 
+def noisy_exact_depth(frame, sigma_px: float, seed):
+    """The frame's exact disparity plus zero-mean Gaussian noise of ``sigma_px`` (seeded);
+    pixels the noise takes to 0 or below are invalid."""
+    from tsmap.core.geometry import disparity_to_depth
+    from tsmap.core.types import DepthFrame
+
+    d = frame.gt_disparity.astype(np.float64)
+    noisy = d + np.random.default_rng(seed).normal(0.0, sigma_px, d.shape)
+    valid = (d > 0) & (noisy > 0)
+    disp = np.where(valid, noisy, 0.0).astype(np.float32)
+    return DepthFrame(disp, disparity_to_depth(disp, frame.calib.fx, frame.calib.baseline_m),
+                      valid)
+
+
 def registration_bias(spec: str, frames, depths, reference: np.ndarray,
-                      disparity_offset_px: float = 0.0, parts: int = 3) -> dict:
+                      disparity_offset_px: float = 0.0, parts: int = 3,
+                      map_depths=None) -> dict:
     """A kiss source's per-frame registration bias against ``reference`` (world_from_cam per
     frame): the map is built at the reference poses, every frame after the first registered
-    from its own reference pose, the disparity offset fixed. Returns the per-frame deviations
-    (yaw deg, + to the right; lateral and forward mm in the camera's axes) and their mean and
-    standard deviation over ``parts`` consecutive parts of the sequence."""
+    from its own reference pose, the disparity offset fixed. ``map_depths``: the depths the
+    map is built from (None: ``depths``; the exact ones make a noise-free map for noisy
+    frames). Returns the per-frame deviations (yaw deg, + to the right; lateral and forward
+    mm in the camera's axes) and their mean and standard deviation over ``parts``
+    consecutive parts of the sequence."""
     import dataclasses
 
     from tsmap.core.geometry import axis_angle_from_rotation, invert
@@ -197,14 +222,14 @@ def registration_bias(spec: str, frames, depths, reference: np.ndarray,
         raise SystemExit(f"--bias {spec}: expected a kiss source with registration=stereo")
     src.config = dataclasses.replace(src.config, estimate_disparity_offset=False)
     rows = []
-    for i, (f, d) in enumerate(zip(frames, depths, strict=True)):
+    for i, (f, d, m) in enumerate(zip(frames, depths, map_depths or depths, strict=True)):
         pts = src.points(f, d)
         if i:
             reg = src.align(pts, reference[i])
             dev = invert(reference[i]) @ reg.world_from_cam
             rows.append((i, float(np.degrees(axis_angle_from_rotation(dev[:3, :3]))[1]),
                          1000.0 * dev[0, 3], 1000.0 * dev[2, 3]))
-        src.commit(pts, reference[i])
+        src.commit(pts if m is d else src.points(f, m), reference[i])
     r = np.array(rows)
     columns = ((1, "yaw_deg"), (2, "lateral_mm"), (3, "forward_mm"))
     summary = []
@@ -387,9 +412,20 @@ def synthetic(args, specs) -> list[dict]:
                       f"{length:.1f} m; against the exact poses", results, scores)
         out.append({"sequence": f"street {90_000_000 + k}", "path_m": length, "rows": rows})
         if args.bias:
-            out[-1]["bias"] = [registration_bias(s, frames, depths, gt, args.disparity_offset)
+            seq_name = f"street {90_000_000 + k}"
+            bias_depths, map_depths = depths, None
+            if args.bias_noise is not None:
+                # The noise lab: exact disparity plus Gaussian noise, seeded by street and frame.
+                bias_depths = [noisy_exact_depth(f, args.bias_noise, [k, i, args.bias_seed])
+                               for i, f in enumerate(frames)]
+                seq_name += f", exact disparity + {args.bias_noise} px noise"
+                if args.bias_exact_map:
+                    map_depths = [noisy_exact_depth(f, 0.0, 0) for f in frames]
+                    seq_name += ", map from the exact disparity"
+            out[-1]["bias"] = [registration_bias(s, frames, bias_depths, gt,
+                                                 args.disparity_offset, map_depths=map_depths)
                                for s in bias_specs(specs)]
-            bias_table(f"street {90_000_000 + k}, against the exact poses", out[-1]["bias"])
+            bias_table(f"{seq_name}, against the exact poses", out[-1]["bias"])
         if args.draws > 1:
             draws = run_draws(args, specs, frames, sgbm,
                               lambda est, gt=gt: endpoint_drift(est, gt)["percent"])
@@ -415,12 +451,22 @@ def main(argv=None) -> dict:
     ap.add_argument("--bias", action="store_true",
                     help="also measure each kiss source's per-frame registration bias against "
                          "a map built at reference poses (VO's on KITTI, exact on the streets)")
+    ap.add_argument("--bias-noise", type=float, default=None, metavar="PX",
+                    help="streets: measure the bias on the exact disparity plus Gaussian noise "
+                         "of PX instead of SGBM's")
+    ap.add_argument("--bias-seed", type=int, default=1, help="seed of --bias-noise")
+    ap.add_argument("--bias-exact-map", action="store_true",
+                    help="with --bias-noise: build the map from the exact disparity")
     ap.add_argument("--draws", type=int, default=1,
                     help="run every sequence N times, all but the first on frames with "
                          "--draw-pixels pixels an image moved by one grey level")
     ap.add_argument("--draw-pixels", type=int, default=8)
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
+    if args.bias_exact_map and args.bias_noise is None:
+        raise SystemExit("--bias-exact-map: expected --bias-noise PX with it")
+    if args.bias_noise is not None and not args.bias_noise >= 0:
+        raise SystemExit(f"--bias-noise {args.bias_noise}: expected px >= 0")
     if args.draws < 1 or args.draw_pixels < 1:
         raise SystemExit(f"--draws {args.draws} / --draw-pixels {args.draw_pixels}: expected "
                          "integers >= 1")

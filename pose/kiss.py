@@ -76,6 +76,7 @@ from tsmap.core.types import DepthFrame, PoseEstimate, StereoCalib, StereoFrame
 from tsmap.pose.base import new_stats
 
 REGISTRATIONS = ("stereo", "kiss")
+SOURCE_POINTS = ("first", "random")
 
 
 @dataclass
@@ -159,6 +160,23 @@ class KissIcpConfig:
     source_voxel_factor: float = 1.0
     """Registration points: one per voxel of this multiple of the voxel size (KISS-ICP: 1.5;
     1.0 gives (1.5)^3 = 3.4x more points, which the per-point weights can use)."""
+    source_points: str = "first"
+    """Which point of a voxel of the frame is registered: "first", the first in pixel order
+    (KISS-ICP's voxel filter); "random", one drawn at random. Which noisy points fall into a
+    voxel depends on their noise, and the first in pixel order is the one farthest left: on
+    exact disparity plus 0.3 px of Gaussian noise against a noise-free map, "first" turns the
+    registration by up to +0.07 deg a frame, "random" by at most +0.035 (bench/kiss_kitti.py
+    --bias-noise 0.3 --bias-exact-map, README). On SGBM depth "first" stays: "random" drifts
+    1.04 +- 0.33 % over KITTI 0009's 12 draws, against 0.72 +- 0.17 % (the path 0.7 m short)."""
+    surfel_support_voxels: int = 0
+    """A surfel's plane (normal, offset, thickness) comes from the moments of its voxel and
+    of the used voxels within this many voxels of it; its mean is its own voxel's, moved
+    onto that plane. A voxel keeps the part of a surface's noisy points that fell inside it,
+    whose mean is pulled off the surface towards the voxel's centre; on exact disparity plus
+    0.3 px of Gaussian noise 1 voxel of support takes the registration's yaw bias on the
+    streets from 0.037 to 0.025 deg a frame (RMS over their thirds). 0 stays: on SGBM depth
+    1 pushes every frame 40-75 mm ahead on the streets (2.0-2.7 % drift) and KITTI 0009's
+    offset estimate to 0.93 px (2.1 %)."""
     max_correspondence_voxels: float = 2.5
     """Largest distance (in voxels) from a registration point to its surfel's mean."""
     min_sigma_m: float = 0.02
@@ -240,6 +258,12 @@ class KissIcpConfig:
             raise ConfigError(f"KissIcpConfig.disparity_offset_min_px="
                               f"{self.disparity_offset_min_px} and disparity_offset_max_px="
                               f"{self.disparity_offset_max_px}; expected 0 <= min <= max")
+        if self.source_points not in SOURCE_POINTS:
+            raise ConfigError(f"KissIcpConfig.source_points={self.source_points!r}; expected one "
+                              f"of {', '.join(SOURCE_POINTS)}")
+        if self.surfel_support_voxels < 0:
+            raise ConfigError(f"KissIcpConfig.surfel_support_voxels={self.surfel_support_voxels}"
+                              "; expected >= 0")
         if self.bootstrap_iterations < 0:
             raise ConfigError(f"KissIcpConfig.bootstrap_iterations={self.bootstrap_iterations}; "
                               "expected >= 0")
@@ -298,12 +322,23 @@ def robust_mean(values, scale: float, iterations: int = 20) -> float:
     return m
 
 
-def _downsample(points: np.ndarray, voxel: float) -> np.ndarray:
-    """KISS-ICP's voxel filter (one point per voxel); empty input stays empty."""
+def _pack_keys(cells: np.ndarray) -> np.ndarray:
+    """One int64 per integer voxel coordinate triple (each within +-2^20)."""
+    c = cells.astype(np.int64) + (1 << 20)
+    return (c[:, 0] << 42) | (c[:, 1] << 21) | c[:, 2]
+
+
+def _downsample(points: np.ndarray, voxel: float, how: str = "first") -> np.ndarray:
+    """One point per voxel by KISS-ICP's voxel filter (the first it meets), the points in
+    their order ("first") or shuffled ("random", the same shuffle for the same number of
+    points, so that runs repeat); see ``KissIcpConfig.source_points``. Empty input stays
+    empty."""
     if len(points) == 0:
         return points
     from kiss_icp.voxelization import voxel_down_sample
 
+    if how == "random":
+        points = points[np.random.default_rng(len(points)).permutation(len(points))]
     return np.asarray(voxel_down_sample(points, voxel), dtype=np.float64).reshape(-1, 3)
 
 
@@ -389,8 +424,7 @@ class StereoSurfelMap:
         return len(self.keys)
 
     def _keys(self, points: np.ndarray) -> np.ndarray:
-        c = np.floor((points + self.offset) / self.voxel).astype(np.int64) + (1 << 20)
-        return (c[:, 0] << 42) | (c[:, 1] << 21) | c[:, 2]
+        return _pack_keys(np.floor((points + self.offset) / self.voxel))
 
     def add(self, points: np.ndarray, weights: np.ndarray, noise6: np.ndarray,
             grad: np.ndarray | None = None) -> None:
@@ -448,23 +482,51 @@ class StereoSurfelMap:
         self.m2 += self.w[:, None] * (_outer6(moved) - _outer6(mean))
         self.m1 += self.w[:, None] * step
 
-    def surfels(self, min_points: int, min_frames: int, max_planarity: float) -> Surfels:
-        """The voxels with enough points and frames that are flat enough to have a normal."""
+    def _support(self, use: np.ndarray, radius: int) -> np.ndarray:
+        """Per used voxel the sums of (w, m1, m2, noise, count, mg) over the used voxels
+        within ``radius`` voxels of it (N x 20)."""
+        keys = self.keys[use]
+        moments = np.concatenate([self.w[use, None], self.m1[use], self.m2[use],
+                                  self.noise[use], self.count[use, None], self.mg[use]], axis=1)
+        total = np.zeros_like(moments)
+        steps = range(-radius, radius + 1)
+        for dx in steps:
+            for dy in steps:
+                for dz in steps:
+                    near = keys + ((dx << 42) + (dy << 21) + dz)
+                    pos = np.minimum(np.searchsorted(keys, near), len(keys) - 1)
+                    hit = keys[pos] == near
+                    total[hit] += moments[pos[hit]]
+        return total
+
+    def surfels(self, min_points: int, min_frames: int, max_planarity: float,
+                support_voxels: int = 0) -> Surfels:
+        """The voxels with enough points and frames that are flat enough to have a normal;
+        ``support_voxels``: see ``KissIcpConfig.surfel_support_voxels``."""
         from scipy.spatial import cKDTree
 
         use = (self.count >= min_points) & (self.frames >= min_frames)
-        w = self.w[use]
-        mean = self.m1[use] / w[:, None]
-        cov = _full3(self.m2[use] / w[:, None] - _outer6(mean))
+        own = self.m1[use] / self.w[use, None]
+        w, m1, m2, noise6, count, mg = (self.w[use], self.m1[use], self.m2[use],
+                                        self.noise[use], self.count[use], self.mg[use])
+        if support_voxels and use.any():
+            s = self._support(use, support_voxels)
+            w, m1, m2, noise6, count, mg = (s[:, 0], s[:, 1:4], s[:, 4:10], s[:, 10:16],
+                                            s[:, 16], s[:, 17:20])
+        mean = m1 / w[:, None]
+        cov = _full3(m2 / w[:, None] - _outer6(mean))
         evals, evecs = np.linalg.eigh(cov)
         flat = evals[:, 0] < max_planarity * evals[:, 1]
         normal = evecs[flat, :, 0]
         # The mean's own noise along the normal: the points' mean noise / their count.
-        noise = _full3(self.noise[use][flat] / w[flat, None])
-        mean_var = np.einsum("ni,nij,nj->n", normal, noise, normal) / self.count[use][flat]
+        noise = _full3(noise6[flat] / w[flat, None])
+        mean_var = np.einsum("ni,nij,nj->n", normal, noise, normal) / count[flat]
         variance = np.maximum(evals[flat, 0], 0.0) + mean_var
-        mean = mean[flat]
-        mean_grad = self.mg[use][flat] / w[flat, None]
+        mean, own = mean[flat], own[flat]
+        if support_voxels:
+            # The voxel's own place on the supporting plane: residuals and pairing stay local.
+            mean = own - normal * np.einsum("ni,ni->n", normal, own - mean)[:, None]
+        mean_grad = mg[flat] / w[flat, None]
         return Surfels(mean=mean, normal=normal, variance=variance, mean_grad=mean_grad,
                        tree=cKDTree(mean) if len(mean) else None)
 
@@ -857,7 +919,8 @@ class KissIcpOdometry:
         out = []
         for grid in self._new_maps():
             grid.add(pts, weights, noise6, grad)
-            out.append(grid.surfels(c.min_surfel_points, 1, c.max_planarity))
+            out.append(grid.surfels(c.min_surfel_points, 1, c.max_planarity,
+                                    c.surfel_support_voxels))
         return out
 
     def estimate_offset(self, points_cam: np.ndarray, prev_from_cur: np.ndarray
@@ -877,7 +940,7 @@ class KissIcpOdometry:
         """
         c = self.config
         source = _downsample(np.ascontiguousarray(points_cam, dtype=np.float64).reshape(-1, 3),
-                             self.voxel_size_m * c.source_voxel_factor)
+                             self.voxel_size_m * c.source_voxel_factor, c.source_points)
         if len(source) < c.min_points:
             return None
         base = self._points_offset
@@ -1030,11 +1093,12 @@ class KissIcpOdometry:
             raise RuntimeError("align() needs registration='stereo' and a first frame")
         self.stats["frames"] += 1
         source = _downsample(np.ascontiguousarray(points_cam, dtype=np.float64).reshape(-1, 3),
-                             self.voxel_size_m * self.config.source_voxel_factor)
+                             self.voxel_size_m * self.config.source_voxel_factor,
+                             self.config.source_points)
         self.stats["points"] += int(len(source))
         c = self.config
         self._surfels = [m.surfels(c.min_surfel_points, min(c.min_surfel_frames, self._committed),
-                                   c.max_planarity) for m in self.maps]
+                                   c.max_planarity, c.surfel_support_voxels) for m in self.maps]
         if (prior_information is None and self._committed >= 2
                 and (c.motion_prior_m is not None or c.motion_prior_deg is not None)):
             # Either half alone: the other gets no information.

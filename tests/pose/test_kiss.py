@@ -54,7 +54,9 @@ def test_stereo_max_depth_rule():
                                           ("disparity_sigma_px", 0.0), ("voxel_size_m", -1.0),
                                           ("min_surfel_frames", 0),
                                           ("disparity_offset_edge_px", 0.0),
-                                          ("disparity_offset_edge_margin_px", -1)])
+                                          ("disparity_offset_edge_margin_px", -1),
+                                          ("source_points", "mean"),
+                                          ("surfel_support_voxels", -1)])
 def test_kiss_config_check_names_the_field(field, value):
     with pytest.raises(ConfigError, match=field):
         KissIcpOdometry(KissIcpConfig(**{field: value}))
@@ -123,6 +125,50 @@ def test_surfel_map_follows_the_disparity_offset():
     np.testing.assert_allclose(after.mean - before.mean, [[0.0, 0.0, -0.15]], atol=1e-9)
     np.testing.assert_allclose(after.variance, before.variance, rtol=1e-6)
     np.testing.assert_allclose(np.abs(after.normal), np.abs(before.normal), atol=1e-9)
+
+
+def test_surfel_support_keeps_a_noisy_plane_where_it_is():
+    """A frontal plane at z = 2.13 m, its points noisy along z by 0.2 m, on 1 m voxels: the
+    voxel [2, 3) keeps the points that fell into it, whose mean is pulled towards its centre
+    (a normal distribution cut 0.65 sigma below its mean: +0.087 m); with the voxels around
+    it supporting the plane it stays on the surface."""
+    rng = np.random.default_rng(3)
+    n = 20000
+    pts = np.column_stack([rng.uniform(0.0, 3.0, size=(n, 2)), 2.13 + rng.normal(0.0, 0.2, n)])
+    grid = StereoSurfelMap(1.0)
+    grid.add(pts, np.ones(n), _noise6(n, 0.2))
+    centre = np.array([[1.5, 1.5, 2.5]])  # the middle voxel of the 3 x 3 at z in [2, 3)
+
+    def offset(support):
+        s = grid.surfels(min_points=3, min_frames=1, max_planarity=0.3, support_voxels=support)
+        j = int(s.tree.query(centre)[1][0])
+        assert abs(s.normal[j, 2]) == pytest.approx(1.0, abs=0.02)
+        return float(s.mean[j, 2]), s.mean[j, :2]
+
+    own, _ = offset(0)
+    assert own - 2.13 == pytest.approx(0.087, abs=0.015)
+    supported, xy = offset(1)
+    assert abs(supported - 2.13) < 0.012
+    # The surfel stays at its own voxel's place on that plane.
+    np.testing.assert_allclose(xy, [1.5, 1.5], atol=0.05)
+
+
+def test_random_source_points_are_one_per_voxel_and_repeat():
+    from tsmap.pose.kiss import _downsample
+
+    rng = np.random.default_rng(4)
+    pts = rng.uniform(0.0, 2.0, size=(4000, 3))  # 64 voxels of 0.5 m, ~60 points each
+    first = _downsample(pts, 0.5, "first")
+    drawn = _downsample(pts, 0.5, "random")
+    assert len(first) == len(drawn) == 64
+    cells = {tuple(c) for c in np.floor(drawn / 0.5).astype(int)}
+    assert len(cells) == 64
+    given = {tuple(p) for p in pts}
+    assert {tuple(p) for p in drawn} <= given
+    # Not the first in order: the draw picks other points, and the same ones each time.
+    assert len({tuple(p) for p in drawn} & {tuple(p) for p in first}) < 16
+    np.testing.assert_array_equal(_downsample(pts, 0.5, "random"), drawn)
+    assert _downsample(pts[:0], 0.5, "random").shape == (0, 3)
 
 
 def test_disparity_edges_by_hand():
@@ -219,6 +265,30 @@ def test_registration_bias_is_nil_on_exact_depth_and_sees_a_wrong_offset(kitti_s
     assert short["parts"][0]["forward_mm_mean"] > 25
     with pytest.raises(SystemExit, match="registration=stereo"):
         registration_bias("vo", frames, [], poses)
+
+
+def test_registration_bias_builds_the_map_from_the_depths_it_is_given(kitti_size_street):
+    """``map_depths``: exact frames against a map from disparities 0.4 px short (every
+    surface ahead lies beyond where it is, the more so the farther) come out ahead of where
+    they were (measured: +388 mm); the noise lab's depth is the exact disparity plus the
+    noise asked for."""
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "bench"))
+    from kiss_kitti import noisy_exact_depth, registration_bias
+
+    frames, poses = kitti_size_street
+    frames, poses = frames[:8], poses[:8]
+    exact = [_short(f, 0.0) for f in frames]
+    far_map = registration_bias("kiss[disparity_sigma_px=0.12]", frames, exact, poses, parts=1,
+                                map_depths=[_short(f, 0.4) for f in frames])
+    assert far_map["parts"][0]["forward_mm_mean"] > 150
+    same = noisy_exact_depth(frames[3], 0.0, 0)
+    np.testing.assert_array_equal(same.disparity, exact[3].disparity)
+    noisy = noisy_exact_depth(frames[3], 0.3, [0, 3])
+    both = exact[3].valid & noisy.valid
+    assert np.std(noisy.disparity[both] - exact[3].disparity[both]) == pytest.approx(0.3, rel=0.02)
+    assert not noisy.valid[~exact[3].valid].any()
 
 
 def test_kiss_estimates_the_offset_and_registers_again_with_it(kitti_size_street):
