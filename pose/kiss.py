@@ -175,7 +175,7 @@ class KissIcpConfig:
     whose mean is pulled off the surface towards the voxel's centre; on exact disparity plus
     0.3 px of Gaussian noise 1 voxel of support takes the registration's yaw bias on the
     streets from 0.037 to 0.025 deg a frame (RMS over their thirds). 0 stays: on SGBM depth
-    1 pushes every frame 40-75 mm ahead on the streets (2.0-2.7 % drift) and KITTI 0009's
+    1 pushes every frame 40-77 mm ahead on the streets (2.0-2.7 % drift) and KITTI 0009's
     offset estimate to 0.93 px (2.1 %)."""
     max_correspondence_voxels: float = 2.5
     """Largest distance (in voxels) from a registration point to its surfel's mean."""
