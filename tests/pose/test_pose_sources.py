@@ -8,19 +8,21 @@ is held to VO's own drift on the same sequence. Measured (see bench/kiss_kitti.p
 
 | sequence | path | vo | kiss | vo+kiss |
 |---|---|---|---|---|
-| street 90000000 | 40.9 m | 0.21 % (0.13-0.21) | 0.66 % (0.52-0.66) | 0.22 % |
-| street 90000001 | 38.6 m | 0.58 % (0.37-0.65) | 0.75 % (0.59-1.12) | 0.58 % |
-| street 90000002 | 35.2 m | 0.17 % (0.11-0.17) | 0.32 % (0.25-0.65; 0.76 % unapplied *) | 0.19 % |
+| street 90000000 | 40.9 m | 0.21 % (0.13-0.21) | 0.66 % (0.56-0.66) | 0.22 % |
+| street 90000001 | 38.6 m | 0.58 % (0.37-0.65) | 0.65 % (0.59-0.85) | 0.58 % |
+| street 90000002 | 35.2 m | 0.17 % (0.11-0.17) | 0.48 % (0.34-0.63 *) | 0.19 % |
 | room 90000000 | 1.28 m | 1.17 % | 154 % | 1.17 % |
 
-In brackets the range over 6 draws (bench/kiss_kitti.py --draws: 8 pixels of each image one
-grey level off), so the bounds are not set at one lucky figure. The bounds were set before
+In brackets the range over draws (bench/kiss_kitti.py --draws: 8 pixels of each image one
+grey level off; vo over 6, kiss over 4, re-measured 2026-12-24), so the bounds are not set at
+one lucky figure. The bounds were set before
 a fix to the renderer changed a few pixels a frame by one grey level (street 90000000's vo
 read 0.14 %, 90000001's 0.42 %); every draw above is inside them.
 
 (*) kiss's bounds hold either figure: on these exactly rectified streets its estimate of the
 pair's disparity offset (README, KISS-ICP on stereo depth) settles at 0-0.3 px, on the
-threshold of being applied (0.28 px on street 90000002).
+threshold of being applied (0.16 px on street 90000002 now; at 0.28 px, applied, it
+drifted 0.32 %, unapplied 0.76 %).
 
 In the room (fx b = 38 px m, disparities of ~10 px at 4 m) SGBM's 0.3 px of noise is 3 % of
 the depth and ICP on it does not hold a pose; the bound only catches a worse failure.
