@@ -506,10 +506,11 @@ class StereoSurfelMap:
         from scipy.spatial import cKDTree
 
         use = (self.count >= min_points) & (self.frames >= min_frames)
-        own = self.m1[use] / self.w[use, None]
         w, m1, m2, noise6, count, mg = (self.w[use], self.m1[use], self.m2[use],
                                         self.noise[use], self.count[use], self.mg[use])
+        own = None
         if support_voxels and use.any():
+            own = m1 / w[:, None]
             s = self._support(use, support_voxels)
             w, m1, m2, noise6, count, mg = (s[:, 0], s[:, 1:4], s[:, 4:10], s[:, 10:16],
                                             s[:, 16], s[:, 17:20])
@@ -522,9 +523,10 @@ class StereoSurfelMap:
         noise = _full3(noise6[flat] / w[flat, None])
         mean_var = np.einsum("ni,nij,nj->n", normal, noise, normal) / count[flat]
         variance = np.maximum(evals[flat, 0], 0.0) + mean_var
-        mean, own = mean[flat], own[flat]
-        if support_voxels:
+        mean = mean[flat]
+        if own is not None:
             # The voxel's own place on the supporting plane: residuals and pairing stay local.
+            own = own[flat]
             mean = own - normal * np.einsum("ni,ni->n", normal, own - mean)[:, None]
         mean_grad = mg[flat] / w[flat, None]
         return Surfels(mean=mean, normal=normal, variance=variance, mean_grad=mean_grad,
