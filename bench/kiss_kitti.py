@@ -420,7 +420,9 @@ def synthetic(args, specs) -> list[dict]:
                                for i, f in enumerate(frames)]
                 seq_name += f", exact disparity + {args.bias_noise} px noise"
                 if args.bias_exact_map:
-                    map_depths = [noisy_exact_depth(f, 0.0, 0) for f in frames]
+                    from tsmap.app.estimators import GroundTruthDepth
+
+                    map_depths = [GroundTruthDepth()(f) for f in frames]
                     seq_name += ", map from the exact disparity"
             out[-1]["bias"] = [registration_bias(s, frames, bias_depths, gt,
                                                  args.disparity_offset, map_depths=map_depths)

@@ -493,7 +493,7 @@ class StereoSurfelMap:
         for dx in steps:
             for dy in steps:
                 for dz in steps:
-                    near = keys + ((dx << 42) + (dy << 21) + dz)
+                    near = keys + ((dx << 42) + (dy << 21) + dz)  # _pack_keys' layout
                     pos = np.minimum(np.searchsorted(keys, near), len(keys) - 1)
                     hit = keys[pos] == near
                     total[hit] += moments[pos[hit]]
