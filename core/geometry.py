@@ -250,3 +250,20 @@ def transform_points(a_from_b: np.ndarray, points_b: np.ndarray) -> np.ndarray:
     T = np.asarray(a_from_b, dtype=np.float64)
     P = np.asarray(points_b, dtype=np.float64).reshape(-1, 3)
     return P @ T[:3, :3].T + T[:3, 3]
+
+
+# ----------------------------------------------------------------------------- voxels
+
+
+def pack_voxel_keys(cells: np.ndarray) -> np.ndarray:
+    """One int64 per integer voxel coordinate triple (each within +-2^20), for set
+    operations and sorting: 21 bits per axis, x highest."""
+    c = np.asarray(cells).astype(np.int64) + (1 << 20)
+    return (c[:, 0] << 42) | (c[:, 1] << 21) | c[:, 2]
+
+
+def voxel_keys(points: np.ndarray, voxel_size: float) -> np.ndarray:
+    """One packed key per point: the voxel of side ``voxel_size`` (grid at the origin) it
+    lies in."""
+    cells = np.floor(np.asarray(points, np.float64) / float(voxel_size)).astype(np.int64)
+    return pack_voxel_keys(cells)
