@@ -280,7 +280,11 @@ class FrameCache:
         from .datasets import synthetic
 
         if self._renderer is None:
-            self._renderer = hashlib.sha1(Path(synthetic.__file__).read_bytes()).hexdigest()
+            # the renderer is the whole package: a change to any of its modules is a new one
+            source = hashlib.sha1()
+            for module in sorted(Path(synthetic.__file__).parent.glob("*.py")):
+                source.update(module.name.encode() + b"\0" + module.read_bytes())
+            self._renderer = source.hexdigest()
         fields = {k: v for k, v in dataclasses.asdict(config).items() if k != "threads"}
         digest = hashlib.sha1((json.dumps(fields, sort_keys=True, default=str)
                                + self._renderer).encode()).hexdigest()[:12]

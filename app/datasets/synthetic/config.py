@@ -1,0 +1,89 @@
+"""What synthetic sequence to generate, and the renderer constants its modules share."""
+
+from __future__ import annotations
+
+import math
+import typing
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+from tsmap.core import ConfigError
+from tsmap.core.config import check_literals
+
+Scene = Literal["street", "handheld"]
+"""A scene name: one world of :mod:`.worlds` each."""
+
+SCENES: tuple[str, ...] = typing.get_args(Scene)
+"""Scene names :class:`SyntheticConfig` accepts."""
+
+MIN_SIZE = 96
+"""Smallest image height and width the renderer accepts."""
+
+NEAR = 0.05
+"""Nearest depth (m) a ray may hit; no primitive is ever closer to a camera."""
+
+CHUNK = 32768
+"""Pixels per block in the renderer's inner loops: small enough to stay in cache."""
+
+SMALL = 2048
+"""Primitives covering fewer pixels than this are hit-tested and shaded in batches (per kind)
+rather than one by one."""
+
+
+@dataclass
+class SyntheticConfig:
+    """What synthetic sequence to generate."""
+
+    scene: Scene = "street"
+    """``street`` (car on a road, KITTI geometry) or ``handheld`` (6-DoF motion in a room)."""
+    frames: int = 60
+    """Number of stereo pairs."""
+    height: int | None = None
+    """Image height in pixels; None -> the scene default (375 street, 480 handheld)."""
+    width: int | None = None
+    """Image width in pixels; None -> the scene default (1242 street, 640 handheld)."""
+    seed: int = 0
+    """Seed of the world layout, the motion and the sensor noise (same seed -> same bytes)."""
+    noise_std: float = 2.0
+    """Gaussian sensor noise, standard deviation in uint8 levels (independent per eye/frame)."""
+    exposure_gain_right: float = 1.04
+    """Brightness gain of the right eye relative to the left (exposure difference)."""
+    dynamic: bool = True
+    """Include independently moving objects (cars in street, a floating box in handheld)."""
+    fps: float = 10.0
+    """Frame rate (Hz); sets the timestamps and the distance moved between frames."""
+    threads: int = 2
+    """Render the two eyes in parallel threads when > 1 (the same bytes as one thread)."""
+
+    def __post_init__(self) -> None:
+        check_literals(self)
+        if not _is_int(self.frames) or self.frames < 1:
+            raise ConfigError.field("frames", self.frames, "an integer >= 1")
+        for name in ("height", "width"):
+            v = getattr(self, name)
+            if v is not None and (not _is_int(v) or v < MIN_SIZE):
+                raise ConfigError.field(name, v, f"an integer >= {MIN_SIZE} (or None for the "
+                                        "scene default)")
+        for name in ("noise_std", "exposure_gain_right", "fps"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float, np.number)):
+                raise ConfigError.field(name, v, "a number")
+        if not (self.noise_std >= 0 and math.isfinite(self.noise_std)):
+            raise ConfigError.field("noise_std", self.noise_std, "a finite value >= 0")
+        if not (self.exposure_gain_right > 0 and math.isfinite(self.exposure_gain_right)):
+            raise ConfigError.field("exposure_gain_right", self.exposure_gain_right,
+                                    "a finite value > 0")
+        if not _is_int(self.threads) or self.threads < 1:
+            raise ConfigError.field("threads", self.threads, "an integer >= 1")
+        if not (self.fps > 0 and math.isfinite(self.fps)):
+            raise ConfigError.field("fps", self.fps, "a finite value > 0")
+
+
+def _is_int(v) -> bool:
+    """An integer value (int, numpy integer or integral float), not a bool."""
+    if isinstance(v, bool):
+        return False
+    if isinstance(v, (int, np.integer)):
+        return True
+    return isinstance(v, (float, np.floating)) and math.isfinite(v) and float(v).is_integer()

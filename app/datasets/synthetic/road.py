@@ -1,0 +1,83 @@
+"""The street's road: a gently curving centre line in the world W, lanes, kerb and sidewalk."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass
+class Road:
+    """A road whose centre line is the graph x = f(y) of a sum of sinusoids (gentle turns)."""
+
+    amps: tuple[float, ...] = (0.0,)
+    lengths: tuple[float, ...] = (400.0,)
+    phases: tuple[float, ...] = (0.0,)
+    lane_edge: float = 3.5
+    """|lateral| of the solid edge lines; lanes are 3.5 m wide, centred at +-1.75 m."""
+    kerb: float = 5.0
+    """|lateral| where the asphalt (with its parking strip) ends and the sidewalk begins."""
+    sidewalk: float = 8.0
+    """|lateral| where the sidewalk ends and grass begins."""
+
+    def x(self, y):
+        out = np.zeros_like(np.asarray(y, dtype=np.float64))
+        for a, L, p in zip(self.amps, self.lengths, self.phases, strict=True):
+            out = out + a * np.sin(2 * np.pi * np.asarray(y, np.float64) / L + p)
+        return out
+
+    def dxdy(self, y):
+        out = np.zeros_like(np.asarray(y, dtype=np.float64))
+        for a, L, p in zip(self.amps, self.lengths, self.phases, strict=True):
+            out = out + a * 2 * np.pi / L * np.cos(2 * np.pi * np.asarray(y, np.float64) / L + p)
+        return out
+
+    def lateral(self, x, y):
+        """Signed distance to the right of the centre line (small-slope approximation)."""
+        y = np.asarray(y, np.float64)
+        return (np.asarray(x, np.float64) - self.x(y)) / np.sqrt(1.0 + self.dxdy(y) ** 2)
+
+    def lateral_fast(self, x, y):
+        """:meth:`lateral` through a 0.25 m lookup table (float32 in, float32 out).
+
+        The nodes sit on the fixed lattice y = k / 4 and the weight between two nodes is taken
+        from y alone (y * 4 and its fractional part are exact in float32), so a point gets the
+        same value whichever range the table was last built for. It had been interpolated from
+        y minus the table's start: the render of a frame then depended on which frames were
+        rendered before it, and with two threads on which eye rebuilt the table first."""
+        g = np.asarray(y, np.float32) * np.float32(4.0)
+        k = np.floor(g)
+        g -= k
+        k0, k1 = int(k.min()), int(k.max())
+        tab = getattr(self, "_tab", None)
+        if tab is None or k0 < tab[0] or k1 + 1 >= tab[0] + len(tab[1]):
+            start = k0 - 400  # 100 m of margin each way: frames move by metres
+            ys = 0.25 * np.arange(start, k1 + 402, dtype=np.float64)
+            tab = (start, self.x(ys).astype(np.float32),
+                   (1.0 / np.sqrt(1.0 + self.dxdy(ys) ** 2)).astype(np.float32))
+            self._tab = tab
+        start, xs, inv = tab
+        i = k.astype(np.int64)
+        i -= start
+        cx = xs[i]
+        cx += g * (xs[i + 1] - cx)
+        ci = inv[i]
+        ci += g * (inv[i + 1] - ci)
+        return (x - cx) * ci
+
+    def arc_table(self, y0: float, y1: float, step: float = 0.1):
+        ys = np.arange(y0, y1 + step, step)
+        ds = np.sqrt(1.0 + self.dxdy(ys) ** 2) * step
+        s = np.concatenate([[0.0], np.cumsum(0.5 * (ds[1:] + ds[:-1]))])
+        return s, ys
+
+    def frame_at(self, s, lat, table):
+        """Position on the ground and heading (rad, clockwise from +y) at arc length s."""
+        s_tab, y_tab = table
+        y = np.interp(s, s_tab, y_tab)
+        psi = np.arctan(self.dxdy(y))
+        x = self.x(y)
+        pos = np.stack([x + lat * np.cos(psi), y - lat * np.sin(psi), np.zeros_like(x)], -1)
+        return pos, psi
+
