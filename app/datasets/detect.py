@@ -149,7 +149,11 @@ def _open_synthetic(options: dict) -> StereoSequence:
         if bad:
             raise ConfigError(f"synthetic: unknown option(s) {', '.join(bad)}; known: "
                               f"{', '.join(sorted(fields))}")
-    return synthetic.make_synthetic(options.get("config"), **overrides)
+    try:
+        return synthetic.make_synthetic(options.get("config"), **overrides)
+    except ConfigError as exc:
+        # the config names the field; here it sits under the synthetic options
+        raise exc.under("synthetic") from None
 
 
 def _open_layout(layout: str, path: Path, options: dict) -> StereoSequence:

@@ -141,6 +141,9 @@ def test_real_synthetic_world_opens():
     seq = open_sequence("synthetic", frames=2, height=96, width=160, seed=1)
     assert len(seq) == 2 and seq.calib.width == 160 and seq.calib.height == 96
     assert "synthetic" in describe(seq)
+    # the world's own check, named under the synthetic options
+    with pytest.raises(ConfigError, match=r"^synthetic\.height=50: expected an integer >= 96"):
+        open_sequence("synthetic", frames=2, height=50)
 
 
 def test_describe_fake_drive(tmp_path, fake):

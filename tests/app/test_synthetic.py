@@ -2,10 +2,21 @@
 
 from __future__ import annotations
 
+import dataclasses
+import typing
+
 import numpy as np
 import pytest
 from tsmap.app.datasets.base import StereoSequence
-from tsmap.app.datasets.synthetic import Road, SyntheticConfig, make_synthetic
+from tsmap.app.datasets.synthetic import (
+    SCENES,
+    WORLDS,
+    Road,
+    Scene,
+    SyntheticConfig,
+    default_calib,
+    make_synthetic,
+)
 from tsmap.core import ConfigError
 from tsmap.core.geometry import backproject, relative_pose, rotation_angle
 
@@ -77,6 +88,24 @@ def test_invalid_config_names_the_value(bad):
         make_synthetic(SyntheticConfig(**{"frames": 2, **bad}))
     key, value = next(iter(bad.items()))
     assert key in str(e.value) and str(value) in str(e.value)
+
+
+def test_config_checks_itself_where_it_is_made():
+    """Validation runs on construction and on dataclasses.replace, naming the field only (the
+    caller says where the config sits)."""
+    with pytest.raises(ConfigError, match=r"^frames=0: expected an integer >= 1"):
+        SyntheticConfig(frames=0)
+    with pytest.raises(ConfigError, match=r"^scene='moon': expected one of street, handheld"):
+        dataclasses.replace(SyntheticConfig(), scene="moon")
+    assert not hasattr(SyntheticConfig, "validate")
+
+
+def test_every_scene_name_has_a_world():
+    assert set(WORLDS) == set(SCENES) == set(typing.get_args(Scene))
+    for scene in SCENES:
+        assert default_calib(scene) == WORLDS[scene].calib
+    with pytest.raises(ConfigError, match="scene='moon'"):
+        default_calib("moon")
 
 
 def test_unknown_override():

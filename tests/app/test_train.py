@@ -139,6 +139,28 @@ def test_frame_cache_serves_what_the_renderer_gives(tmp_path):
     assert cache.misses == 2
 
 
+def test_frame_cache_key_follows_every_renderer_module(tmp_path, monkeypatch):
+    """The renderer is a package: an edit to any of its modules (not only its __init__) must
+    move the cache to a new folder."""
+    import shutil
+    from pathlib import Path
+
+    from tsmap.app.datasets import synthetic
+    from tsmap.app.datasets.synthetic import SyntheticConfig
+    from tsmap.app.train import FrameCache
+
+    copy = tmp_path / "renderer"
+    shutil.copytree(Path(synthetic.__file__).parent, copy,
+                    ignore=shutil.ignore_patterns("__pycache__"))
+    monkeypatch.setattr(synthetic, "__file__", str(copy / "__init__.py"))
+    config = SyntheticConfig(frames=2, height=96, width=160)
+    before = FrameCache(tmp_path / "c").key(config)
+    assert FrameCache(tmp_path / "c").key(config) == before
+    shading = copy / "shading.py"
+    shading.write_text(shading.read_text() + "\n# edited\n")
+    assert FrameCache(tmp_path / "c").key(config) != before
+
+
 def test_frame_cache_stops_growing_with_one_message(tmp_path, monkeypatch):
     import shutil
     from collections import namedtuple

@@ -25,7 +25,7 @@ class HandheldWorld(World):
     def _build(self, dynamic: bool) -> None:
         rng, mt, b = self.rng, self.mt, self.b
         self.light = Light(np.array([0.3, -0.4, 0.87]) / np.linalg.norm([0.3, -0.4, 0.87]),
-                            0.6, 0.4)
+                           0.6, 0.4)
         hx, hy, hz = 3.6, 4.6, 1.4
         floor = mt.add("floor_planks", [150, 105, 65], 0.2, 1.5, PAT_PLANKS)
         ceiling = mt.add("ceiling", [225, 225, 220], 0.03, 0.5)

@@ -1,8 +1,9 @@
 """Closed-form ray-primitive intersections in a primitive's local frame, in float32.
 
 A ray is ``o + t * dl`` with ``dl = (dx, dy, 1)`` turned into the local frame, so ``t`` is the
-camera depth. Each test takes one primitive's parameters or per-ray ones (n x ...), returns
-the depth of the first hit (the exit for an enclosure around the camera), inf for a miss.
+camera depth. Each ray test takes one primitive's parameters or per-ray ones (n x ...) and
+returns the depth of the first hit (the exit for an enclosure around the camera), inf for a
+miss.
 """
 
 from __future__ import annotations

@@ -21,6 +21,8 @@ from .primitives import BOX, CYL, INNER_BOX, INNER_CYL, PLANE, SPHERE, Primitive
 
 @dataclass
 class Hits:
+    """The nearest hit of every pixel's ray: its depth and which primitive it is on."""
+
     t: np.ndarray  # HxW float32 depth (camera z), inf = none
     pid: np.ndarray  # HxW int32, -1 = none
 
@@ -94,6 +96,7 @@ class Caster:
         return out, zmin
 
     def cast(self, prims: Primitives, cam_from_w: np.ndarray) -> Hits:
+        """The nearest hit of every pixel's ray among ``prims`` seen from ``cam_from_w``."""
         H, W = self.H, self.W
         t = np.full((H, W), np.inf, np.float32)
         pid = np.full((H, W), -1, np.int32)

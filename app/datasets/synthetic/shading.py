@@ -158,7 +158,7 @@ def shade_hits(scene: SyntheticScene, prims: Primitives, hits: Hits, w_from_cam,
                     continue
                 idx = np.nonzero(pat == pk)[0]
                 rgb[:, idx] = _pattern(pk, rgb[:, idx], ca[sl][idx], cb[sl][idx], x[idx], y[idx],
-                                    z[idx], fp[idx], scene)
+                                       z[idx], fp[idx], scene)
         noise *= M.noise_amp[m]
         noise += 1.0
         noise *= shade[sl]
@@ -309,7 +309,7 @@ def _pattern(pk, base, a, b, X, Y, Z, fp, scene):
         alat = np.abs(lat)
         # regions: asphalt | sidewalk (tiled) | grass, box-filtered at the borders
         on_walk = smooth_band(alat - 0.5 * (road.kerb + road.sidewalk),
-                               0.5 * (road.sidewalk - road.kerb), fp)
+                              0.5 * (road.sidewalk - road.kerb), fp)
         on_grass = np.clip((alat - road.sidewalk) / (2 * fp) + 0.5, 0, 1)
         col = np.empty((3, len(X)), np.float32)
         col[:] = ASPHALT[:, None]

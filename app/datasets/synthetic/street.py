@@ -29,7 +29,7 @@ class StreetWorld(World):
     def _build(self, dynamic: bool) -> None:
         rng, mt, b = self.rng, self.mt, self.b
         self.light = Light(np.array([0.45, -0.35, 0.82]) / np.linalg.norm([0.45, -0.35, 0.82]),
-                            0.55, 0.5)
+                           0.55, 0.5)
         self.road = road = Road(amps=(float(rng.uniform(12, 22)), float(rng.uniform(2, 5))),
                                 lengths=(float(rng.uniform(350, 550)), float(rng.uniform(90, 160))),
                                 phases=(float(rng.uniform(0, 2 * np.pi)),
@@ -173,7 +173,7 @@ class StreetWorld(World):
                     return s_meet - v_onc * (t - meet)
 
                 self.dyn.append(DynamicObject(car_parts(),
-                                               self._road_mover(onc_s, -1.75, True)))
+                                              self._road_mover(onc_s, -1.75, True)))
                 meet += rng.uniform(5.0, 9.0)
 
     @staticmethod
