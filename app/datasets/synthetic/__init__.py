@@ -49,14 +49,14 @@ from .road import Road
 from .scene import SyntheticScene
 from .sequence import SyntheticRender, SyntheticSequence, make_synthetic
 from .textures import (
-                       PAT_BRICKS,
-                       PAT_GROUND,
-                       PAT_NONE,
-                       PAT_PLANKS,
-                       PAT_SKY,
-                       PAT_TILES,
-                       PAT_WINDOWS,
-                       Materials,
+    PAT_BRICKS,
+    PAT_GROUND,
+    PAT_NONE,
+    PAT_PLANKS,
+    PAT_SKY,
+    PAT_TILES,
+    PAT_WINDOWS,
+    Materials,
 )
 from .world import World
 from .worlds import WORLDS, default_calib
