@@ -6,7 +6,7 @@ BIN    := $(VENV)/bin
 # The tested torch pair; pinned here so no resolver pulls another build.
 TORCH  := torch==2.14.1 torchvision==0.29.1
 
-.PHONY: setup run test test-fast lint browser-deps clean
+.PHONY: setup run test test-fast lint browser-deps docs clean
 
 setup: $(VENV)/.installed
 
@@ -41,6 +41,12 @@ test-fast: setup
 
 lint: setup
 	$(BIN)/ruff check .
+
+# The docs site (mkdocs.yml, docs/) into site/; --strict turns every warning (a broken link,
+# a nav entry without its page) into a failure. Installs the `docs` extra into .venv if missing.
+docs: setup
+	@$(BIN)/python -c 'import mkdocs, material' 2>/dev/null || $(BIN)/python -m pip install -q -e '.[docs]'
+	$(BIN)/mkdocs build --strict --site-dir site
 
 clean:
 	rm -rf $(VENV) .pytest_cache
