@@ -3,6 +3,8 @@ site_description: Dense 3D maps from stereo video
 docs_dir: docs
 site_dir: site
 strict: true
+# Page links end in .html, so the built site/ reads straight from disk (file://), no server needed.
+use_directory_urls: false
 # The generator of the configuration page lives beside it; it is not a page.
 exclude_docs: |
   gen_config_reference.py
