@@ -317,7 +317,7 @@ def build_run_config(*, source: str, frames: int | None, start: int, pose: str, 
     _choice(viewer, VIEWER_KINDS, "--viewer")
     _choice(device, DEVICES, "--device")
     _choice(precision, PRECISIONS, "--precision")
-    from tsmap.pose.base import POSE_SPECS
+    from tsmap.pose import POSE_SPECS
 
     if not (pose in POSE_SPECS or pose.startswith("file:")):
         raise ConfigError(f"--pose {pose!r} is not valid; expected one of {', '.join(POSE_SPECS)}")

@@ -3,26 +3,25 @@
 Usage: python bench/kiss_kitti.py [DRIVE_DIR] [--frames N] [--sources LIST] [--synthetic N]
                                   [--synthetic-frames N] [--disparity-offset PX]
                                   [--spread FIELD=V1,V2,...] [--draws N]
-                                  [--draw-pixels P] [--bias] [--bias-noise PX]
-                                  [--bias-seed N] [--bias-exact-map] [--json PATH]
+                                  [--draw-pixels P] [--bias] [--json PATH]
 
 SGBM depth (tsmap.depth.sgbm defaults) is computed once per sequence; then every pose source
-in ``--sources`` (default ``vo,kiss,vo+kiss``; ``kiss-package`` is KISS-ICP's own pipeline,
-``registration=kiss``; ``kiss[FIELD=VALUE;...]`` sets KissIcpConfig fields, so settings
-compare side by side) runs over the same frames, interleaved: on each frame every source
-takes its turn, so the machine's load falls on all of them alike. Printed per source and
-sequence: endpoint drift (% of the path, both trajectories anchored at the first frame, no
-alignment), ATE RMSE after rigid alignment, invalid frames, and the median time per frame of
-the source's updates (wall and CPU; the first frame, which sets up the map, left out), with
-the time relative to ``vo``'s.
+in ``--sources`` (default ``vo,kiss,vo+kiss``; ``kiss[FIELD=VALUE;...]`` sets KissIcpConfig
+fields, so settings compare side by side) runs over the same frames, interleaved: on each
+frame every source takes its turn, so the machine's load falls on all of them alike.
+Printed per source and sequence: endpoint drift (% of the path, both trajectories anchored at
+the first frame, no alignment), ATE RMSE after rigid alignment, invalid frames, and the
+median time per frame of the source's updates (wall and CPU; the first frame, which sets up
+the map, left out), with the time relative to ``vo``'s.
 
 KITTI: the reference is the chain of point-to-plane ICP between consecutive Velodyne scans
 (every 5th frame, seeded by OXTS; bench/vo_kitti.py ``lidar_icp_trajectory``): OXTS's first
-heading is ~1 deg off the drive's direction, which alone is ~1.7 % over 55 m. Drift against
-OXTS is printed beside it, and the endpoint error split into the chain's own axes: along its
-start-to-end direction, lateral (level, to the left of it) and up. ``--synthetic N``: the
-first N held-out streets of the trainer (tsmap.app.train.held_out_synthetic, full KITTI
-size), against their exact poses.
+heading is off the drive's direction by about a degree, which alone is a drift of more than
+a percent (``bench/vo_kitti.py`` prints it). Drift against OXTS is printed beside it, and
+the endpoint error split into the chain's own axes: along its start-to-end direction,
+lateral (level, to the left of it) and up. ``--synthetic N``: the first N held-out streets
+of the trainer (tsmap.app.train.held_out_synthetic, full KITTI size), against their exact
+poses.
 ``--disparity-offset PX`` gives ``kiss`` a known disparity offset (``vo+kiss`` takes VO's).
 
 ``--bias``: each ``kiss`` source's registration apart from its drift. Its map is built at
@@ -34,13 +33,6 @@ to the right; lateral, + right; forward) is what each frame adds to the drift. I
 fraction of a tracking run and separates what a setting does to one registration from what
 the chain does with it.
 
-``--bias-noise PX`` (streets): the bias on each street's exact disparity plus zero-mean
-Gaussian noise of PX (``--bias-seed``) instead of on SGBM's, a lab for what noise alone does;
-``--bias-exact-map`` builds the map from the exact disparity, so that only the registered
-frame is noisy. ``--no-kitti --synthetic 3 --bias --bias-noise 0.3 --bias-exact-map``, with
-``--sources kiss,kiss[source_points=random]``: the first point of each voxel in pixel order
-turns the heading, a point drawn at random much less.
-
 ``--spread FIELD=V1,V2,...`` (KITTI): every ``kiss`` / ``vo+kiss`` source also runs once per
 value of that KissIcpConfig field, and a table gives its drift at each, their mean, median
 and range, the mean along / lateral error and the offset each run ended with. One drift
@@ -50,10 +42,10 @@ figure on one 55 m drive is one draw: settings a few percent apart (a max depth 
 ``--draws N``: every sequence is also run N - 1 more times on copies of its frames in which
 ``--draw-pixels`` pixels of each image (8 by default, of ~466k) are one grey level brighter
 or darker (seeded by draw, frame and eye), SGBM recomputed on them. A change that small is
-far below the sensor's own noise, yet it moves VO's drift on a held-out street from 0.14 to
-0.21 %: which corner a bucket keeps, which match RANSAC draws. The table gives each source's
-drift on the frames as they are and its mean, standard deviation, median and range over the
-draws: what one figure can be trusted to.
+far below the sensor's own noise, yet it moves VO's drift on a held-out street by a tenth
+of a point or so: which corner a bucket keeps, which match RANSAC draws. The table gives
+each source's drift on the frames as they are and its mean, standard deviation, median and
+range over the draws: what one figure can be trusted to.
 """
 
 from __future__ import annotations
@@ -76,8 +68,7 @@ def make_source(spec: str, disparity_offset_px: float = 0.0):
     KissIcpConfig fields, so variants run side by side on the same depth."""
     import dataclasses
 
-    from tsmap.pose.base import PoseConfig, make_pose_source
-    from tsmap.pose.kiss import KissIcpConfig
+    from tsmap.pose import KissIcpConfig, PoseConfig, make_pose_source
 
     if spec.endswith("]") and "[" in spec:
         base, body = spec[:-1].split("[", 1)
@@ -99,9 +90,6 @@ def make_source(spec: str, disparity_offset_px: float = 0.0):
                                 else 0.0, **overrides})
         return make_pose_source(base, config=PoseConfig(kiss=kiss))
 
-    if spec == "kiss-package":
-        return make_pose_source("kiss", config=PoseConfig(kiss=KissIcpConfig(
-            registration="kiss", disparity_offset_px=disparity_offset_px)))
     if spec == "kiss":
         return make_pose_source("kiss", config=PoseConfig(kiss=KissIcpConfig(
             disparity_offset_px=disparity_offset_px)))
@@ -112,7 +100,7 @@ def run_interleaved(specs: list[str], frames, depths, disparity_offset_px: float
     """{spec: (poses N x 4 x 4, valid N, wall ms N, cpu ms N, winners N, offset px N)}: the
     offset is the disparity offset the source held after each frame (nan: none); the poses
     are the last each source gave a frame (kiss revises its first frames')."""
-    from tsmap.pose.base import update_with_depth
+    from tsmap.pose import update_with_depth
 
     sources = {s: make_source(s, disparity_offset_px) for s in specs}
     n = len(frames)
@@ -132,11 +120,12 @@ def run_interleaved(specs: list[str], frames, depths, disparity_offset_px: float
             cpu[s][i] = 1000.0 * (time.process_time() - c0)
             est[s].append(e.world_from_cam)
             # Poses the source revised for earlier frames replace theirs, as in a run.
-            for index, pose in getattr(src, "take_revised_poses", dict)().items():
+            for index, pose in src.take_revised_poses().items():
                 est[s][position[index]] = pose
             valid[s].append(e.valid)
-            winners[s].append(getattr(src, "frame_info", {}).get("winner", e.source))
-            offsets[s][i] = float(getattr(src, "disparity_offset_px", np.nan))
+            winners[s].append(src.frame_label(e))
+            if src.disparity_offset_px is not None:
+                offsets[s][i] = float(src.disparity_offset_px)
     return {s: (np.stack(est[s]), np.array(valid[s]), wall[s], cpu[s], winners[s], offsets[s])
             for s in specs}
 
@@ -188,48 +177,31 @@ def draw_table(first: dict, draws: dict, pixels: int) -> dict:
     return out
 
 
-def noisy_exact_depth(frame, sigma_px: float, seed):
-    """The frame's exact disparity plus zero-mean Gaussian noise of ``sigma_px`` (seeded);
-    pixels the noise takes to 0 or below are invalid."""
-    from tsmap.core.geometry import disparity_to_depth
-    from tsmap.core.types import DepthFrame
-
-    d = frame.gt_disparity.astype(np.float64)
-    noisy = d + np.random.default_rng(seed).normal(0.0, sigma_px, d.shape)
-    valid = (d > 0) & (noisy > 0)
-    disp = np.where(valid, noisy, 0.0).astype(np.float32)
-    return DepthFrame(disp, disparity_to_depth(disp, frame.calib.fx, frame.calib.baseline_m),
-                      valid)
-
-
 def registration_bias(spec: str, frames, depths, reference: np.ndarray,
-                      disparity_offset_px: float = 0.0, parts: int = 3,
-                      map_depths=None) -> dict:
+                      disparity_offset_px: float = 0.0, parts: int = 3) -> dict:
     """A kiss source's per-frame registration bias against ``reference`` (world_from_cam per
     frame): the map is built at the reference poses, every frame after the first registered
-    from its own reference pose, the disparity offset fixed. ``map_depths``: the depths the
-    map is built from (None: ``depths``; the exact ones make a noise-free map for noisy
-    frames). Returns the per-frame deviations (yaw deg, + to the right; lateral and forward
-    mm in the camera's axes) and their mean and standard deviation over ``parts``
-    consecutive parts of the sequence."""
+    from its own reference pose, the disparity offset fixed. Returns the per-frame deviations
+    (yaw deg, + to the right; lateral and forward mm in the camera's axes) and their mean and
+    standard deviation over ``parts`` consecutive parts of the sequence."""
     import dataclasses
 
     from tsmap.core.geometry import axis_angle_from_rotation, invert
-    from tsmap.pose.kiss import KissIcpOdometry
+    from tsmap.pose import KissIcpOdometry
 
-    src = make_source(spec, disparity_offset_px)
-    if not isinstance(src, KissIcpOdometry) or src.config.registration != "stereo":
-        raise SystemExit(f"--bias {spec}: expected a kiss source with registration=stereo")
-    src.config = dataclasses.replace(src.config, estimate_disparity_offset=False)
+    given = make_source(spec, disparity_offset_px)
+    if not isinstance(given, KissIcpOdometry):
+        raise SystemExit(f"--bias {spec}: expected a kiss source")
+    src = KissIcpOdometry(dataclasses.replace(given.config, estimate_disparity_offset=False))
     rows = []
-    for i, (f, d, m) in enumerate(zip(frames, depths, map_depths or depths, strict=True)):
+    for i, (f, d) in enumerate(zip(frames, depths, strict=True)):
         pts = src.points(f, d)
         if i:
             reg = src.align(pts, reference[i])
             dev = invert(reference[i]) @ reg.world_from_cam
             rows.append((i, float(np.degrees(axis_angle_from_rotation(dev[:3, :3]))[1]),
                          1000.0 * dev[0, 3], 1000.0 * dev[2, 3]))
-        src.commit(pts if m is d else src.points(f, m), reference[i])
+        src.commit(pts, reference[i])
     r = np.array(rows)
     columns = ((1, "yaw_deg"), (2, "lateral_mm"), (3, "forward_mm"))
     summary = []
@@ -256,7 +228,7 @@ def bias_table(title: str, biases: list[dict]) -> None:
 
 
 def bias_specs(specs: list[str]) -> list[str]:
-    return [s for s in specs if s.startswith("kiss") and s != "kiss-package"]
+    return [s for s in specs if s.startswith("kiss")]
 
 
 def endpoint_pct(est_end: np.ndarray, ref_end: np.ndarray, length_m: float) -> float:
@@ -287,7 +259,7 @@ def spread_specs(specs: list[str], spread: str | None
     field, values = spread.split("=", 1)
     out = {}
     for s in specs:
-        if not (s.startswith("kiss") or s.startswith("vo+kiss")) or s == "kiss-package":
+        if not (s.startswith("kiss") or s.startswith("vo+kiss")):
             continue
         variants = []
         for v in filter(None, (x.strip() for x in values.split(","))):
@@ -327,7 +299,7 @@ def kitti(args, specs) -> dict:
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     from tsmap.app.datasets.kitti_raw import KittiRawSequence
     from tsmap.depth.sgbm import SgbmEstimator
-    from tsmap.pose.metrics import ate, endpoint_drift
+    from tsmap.pose import ate, endpoint_drift
     from vo_kitti import lidar_icp_trajectory
 
     drive = Path(args.drive)
@@ -395,7 +367,7 @@ def kitti(args, specs) -> dict:
 def synthetic(args, specs) -> list[dict]:
     from tsmap.app.train import held_out_synthetic
     from tsmap.depth.sgbm import SgbmEstimator
-    from tsmap.pose.metrics import ate, endpoint_drift
+    from tsmap.pose import ate, endpoint_drift
 
     sgbm = SgbmEstimator()
     out = []
@@ -412,22 +384,9 @@ def synthetic(args, specs) -> list[dict]:
                       f"{length:.1f} m; against the exact poses", results, scores)
         out.append({"sequence": f"street {90_000_000 + k}", "path_m": length, "rows": rows})
         if args.bias:
-            seq_name = f"street {90_000_000 + k}"
-            bias_depths, map_depths = depths, None
-            if args.bias_noise is not None:
-                # The noise lab: exact disparity plus Gaussian noise, seeded by street and frame.
-                bias_depths = [noisy_exact_depth(f, args.bias_noise, [k, i, args.bias_seed])
-                               for i, f in enumerate(frames)]
-                seq_name += f", exact disparity + {args.bias_noise} px noise"
-                if args.bias_exact_map:
-                    from tsmap.app.estimators import GroundTruthDepth
-
-                    map_depths = [GroundTruthDepth()(f) for f in frames]
-                    seq_name += ", map from the exact disparity"
-            out[-1]["bias"] = [registration_bias(s, frames, bias_depths, gt,
-                                                 args.disparity_offset, map_depths=map_depths)
+            out[-1]["bias"] = [registration_bias(s, frames, depths, gt, args.disparity_offset)
                                for s in bias_specs(specs)]
-            bias_table(f"{seq_name}, against the exact poses", out[-1]["bias"])
+            bias_table(f"street {90_000_000 + k}, against the exact poses", out[-1]["bias"])
         if args.draws > 1:
             draws = run_draws(args, specs, frames, sgbm,
                               lambda est, gt=gt: endpoint_drift(est, gt)["percent"])
@@ -453,22 +412,12 @@ def main(argv=None) -> dict:
     ap.add_argument("--bias", action="store_true",
                     help="also measure each kiss source's per-frame registration bias against "
                          "a map built at reference poses (VO's on KITTI, exact on the streets)")
-    ap.add_argument("--bias-noise", type=float, default=None, metavar="PX",
-                    help="streets: measure the bias on the exact disparity plus Gaussian noise "
-                         "of PX instead of SGBM's")
-    ap.add_argument("--bias-seed", type=int, default=1, help="seed of --bias-noise")
-    ap.add_argument("--bias-exact-map", action="store_true",
-                    help="with --bias-noise: build the map from the exact disparity")
     ap.add_argument("--draws", type=int, default=1,
                     help="run every sequence N times, all but the first on frames with "
                          "--draw-pixels pixels an image moved by one grey level")
     ap.add_argument("--draw-pixels", type=int, default=8)
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
-    if args.bias_exact_map and args.bias_noise is None:
-        raise SystemExit("--bias-exact-map: expected --bias-noise PX with it")
-    if args.bias_noise is not None and not args.bias_noise >= 0:
-        raise SystemExit(f"--bias-noise {args.bias_noise}: expected px >= 0")
     if args.draws < 1 or args.draw_pixels < 1:
         raise SystemExit(f"--draws {args.draws} / --draw-pixels {args.draw_pixels}: expected "
                          "integers >= 1")

@@ -27,7 +27,7 @@ def run(drive: Path, frames: int | None, config=None, repeat: int = 1):
     runs (the poses are identical run to run), which filters out the other processes of a
     shared machine."""
     from tsmap.app.datasets.kitti_raw import KittiRawSequence
-    from tsmap.pose.stereo_vo import StereoVO
+    from tsmap.pose import StereoVO
 
     seq = KittiRawSequence(drive)
     n = len(seq) if frames is None else min(frames, len(seq))
@@ -57,7 +57,7 @@ def start_aligned_drift(est: np.ndarray, gt: np.ndarray, frames: int = 10) -> fl
     KITTI raw that comes from the OXTS yaw, which on drive 0009 disagrees with the OXTS's own
     direction of travel by ~1 deg. Aligning on the first metres uses positions only.
     """
-    from tsmap.pose.metrics import umeyama_alignment
+    from tsmap.pose import umeyama_alignment
 
     R, t, _ = umeyama_alignment(est[:frames, :3, 3], gt[:frames, :3, 3])
     end = R @ est[-1, :3, 3] + t
@@ -235,7 +235,7 @@ def main() -> None:
         import cv2
 
         cv2.setNumThreads(args.threads)
-    from tsmap.pose.metrics import ate, endpoint_drift
+    from tsmap.pose import ate, endpoint_drift
 
     est, gt, valid, times, stats, cpu = run(args.drive, args.frames, repeat=args.repeat)
     drift = endpoint_drift(est, gt)

@@ -1,4 +1,4 @@
-"""The pose room's contract: the PoseSource protocol, a constant-velocity prior, the factory.
+"""The pose room's contract: the PoseSource protocol, its defaults, a constant-velocity prior.
 
 Every pose source returns ``world_from_cam`` of the left camera with world = the first camera
 of the run (so the first frame is identity). The pipeline (app/pipeline.py) calls, per frame:
@@ -9,45 +9,27 @@ of the run (so the first frame is identity). The pipeline (app/pipeline.py) call
 3. ``update(frame, depth)`` when ``needs_depth`` (e.g. KISS-ICP registers the back-projected
    depth). A source with both flags (``vo+kiss``) sees both calls for the same frame.
 
-A source that estimates the stereo pair's disparity offset (StereoVO's bundle adjustment,
-and so ``vo+kiss``) exposes ``disparity_offset_px`` (float, its running estimate); the
-pipeline adds it to every estimated disparity when ``depth.disparity_offset_px`` is null.
+Around these it asks every source the same questions (:class:`PoseSource`), and
+:class:`PoseSourceBase` answers those a source has nothing to say to: no offset estimate, no
+revised poses, nothing to save for a resume.
 
-A source may also keep ``frame_info``, a dict about its last frame; its ``winner`` (for
-``vo+kiss``: ``vo``, ``fused``, ``kiss`` or ``prior``) is what the pipeline records as the
-frame's ``pose_source`` (frames.csv, metrics.json, the Rerun timeline); without it the
-estimate's ``source`` is recorded.
-
-A source that revises earlier frames' poses (KISS-ICP registers its first frames again once
-it applies its estimated offset) exposes ``take_revised_poses()``: {frame index:
-world_from_cam} since the last call. After each update the pipeline takes them into its
-records, the depths still waiting to be fused and the viewer's path.
-
-This module is light (numpy and tsmap.core only); the sources that need kiss_icp or cv2 are
-imported inside :func:`make_pose_source`.
+This module is light (numpy and tsmap.core only) and imports no source; the factory that
+builds them is :mod:`tsmap.pose.factory`.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
+from abc import ABC, abstractmethod
+from typing import Protocol, runtime_checkable
 
 import numpy as np
-from tsmap.core.errors import ConfigError
 from tsmap.core.geometry import invert
 from tsmap.core.types import DepthFrame, PoseEstimate, StereoFrame
-
-if TYPE_CHECKING:
-    from tsmap.pose.combined import VoKissConfig
-    from tsmap.pose.kiss import KissIcpConfig
-
-#: The pose specs :func:`make_pose_source` understands (``file:PATH`` takes a path).
-POSE_SPECS = ("vo", "kiss", "vo+kiss", "gt", "identity", "file:PATH")
 
 
 @runtime_checkable
 class PoseSource(Protocol):
-    """What the pipeline needs from a pose source."""
+    """Everything the pipeline asks of a pose source."""
 
     name: str
     """Short name written to PoseEstimate.source and the run's metrics ("vo", "kiss", ...)."""
@@ -57,6 +39,13 @@ class PoseSource(Protocol):
     """The pipeline calls ``update(frame, depth)`` after the depth network runs."""
     stats: dict
     """Counters for the run's metrics: at least ``frames`` and ``invalid``."""
+    disparity_offset_px: float | None
+    """The source's running estimate of the stereo pair's disparity offset (px); None: it makes
+    none. With ``depth.disparity_offset_px`` null the pipeline adds it to every estimated
+    disparity."""
+    offset_pending: bool
+    """True while the source's offset estimate may still arrive: the pipeline then holds the
+    depths back rather than fuse them with an offset about to change."""
 
     def prior(self, index: int) -> np.ndarray:
         """cur_from_prev for frame ``index`` by constant velocity (identity at start)."""
@@ -69,6 +58,69 @@ class PoseSource(Protocol):
     def reset(self) -> None:
         """Forget all state; the next frame becomes the new world origin."""
         ...
+
+    def frame_label(self, estimate: PoseEstimate) -> str:
+        """What frames.csv records as the frame's ``pose_source``: for ``vo+kiss`` which of
+        the two carried it (``vo``, ``fused``, ``kiss`` or ``prior``), else
+        ``estimate.source``."""
+        ...
+
+    def take_revised_poses(self) -> dict[int, np.ndarray]:
+        """{frame index: world_from_cam} of earlier frames revised since the last call."""
+        ...
+
+    def continue_with_offset(self, offset_px: float) -> None:
+        """A re-started source of a resumed run continues with the offset the run reached."""
+        ...
+
+    def snapshot(self) -> dict[str, np.ndarray]:
+        """The source's state as arrays for the run's resume file ({}: nothing to restore)."""
+        ...
+
+    def restore(self, arrays: dict[str, np.ndarray]) -> None:
+        """Continue from a :meth:`snapshot` of a source with the same config."""
+        ...
+
+
+class PoseSourceBase(ABC):
+    """The defaults of :class:`PoseSource`'s optional capabilities; a source subclasses it
+    and overrides what it does."""
+
+    name: str = "base"
+    before_depth: bool = False
+    needs_depth: bool = False
+    stats: dict
+    disparity_offset_px: float | None = None
+    offset_pending: bool = False
+
+    @abstractmethod
+    def prior(self, index: int) -> np.ndarray:
+        """cur_from_prev for frame ``index`` by constant velocity (identity at start)."""
+
+    @abstractmethod
+    def update(self, frame: StereoFrame, depth: DepthFrame | None) -> PoseEstimate:
+        """world_from_cam of the left camera for ``frame`` (identity on the first frame)."""
+
+    @abstractmethod
+    def reset(self) -> None:
+        """Forget all state; the next frame becomes the new world origin."""
+
+    def frame_label(self, estimate: PoseEstimate) -> str:
+        return estimate.source
+
+    def take_revised_poses(self) -> dict[int, np.ndarray]:
+        return {}
+
+    def continue_with_offset(self, offset_px: float) -> None:  # noqa: B027 (a default)
+        """Nothing to continue: the source makes no offset estimate of its own."""
+
+    def snapshot(self) -> dict[str, np.ndarray]:
+        return {}
+
+    def restore(self, arrays: dict[str, np.ndarray]) -> None:
+        if arrays:
+            raise ValueError(f"{type(self).__name__} keeps no state to restore; got arrays "
+                             f"{', '.join(sorted(arrays))}")
 
 
 class ConstantVelocityPrior:
@@ -145,65 +197,3 @@ def update_with_depth(source: PoseSource, frame, depth):
 def new_stats() -> dict:
     """The counters every pose source keeps (sources may add their own keys)."""
     return {"frames": 0, "invalid": 0, "reinitialisations": 0}
-
-
-@dataclass
-class PoseConfig:
-    """Configuration of the pose stage, one sub-config per source kind.
-
-    ``None`` sub-configs mean that source's defaults.
-    """
-
-    vo: Any = None
-    """StereoVOConfig for ``vo`` and the VO half of ``vo+kiss`` (None: its defaults)."""
-    kiss: KissIcpConfig | None = None
-    """KissIcpConfig for ``kiss`` and the ICP half of ``vo+kiss`` (None: its defaults)."""
-    combined: VoKissConfig | None = None
-    """VoKissConfig: how ``vo+kiss`` weighs and gates the two (None: its defaults)."""
-    file_tolerance_s: float = 0.02
-    """``file:PATH`` with TUM poses: the largest timestamp gap accepted when matching frames."""
-
-
-def make_pose_source(spec: str, *, sequence=None, config: PoseConfig | None = None) -> PoseSource:
-    """Build the pose source named by ``spec`` (the ``--pose`` flag).
-
-    ``spec`` is one of ``vo``, ``kiss``, ``vo+kiss``, ``gt``, ``identity`` or ``file:PATH``.
-    ``sequence`` (a StereoSequence) is needed by ``gt`` (its ground-truth poses) and lends
-    timestamps to ``file:PATH`` with TUM files.
-    """
-    cfg = config or PoseConfig()
-    text = str(spec).strip()
-    key = text.lower()
-    if key == "vo":
-        from tsmap.pose.stereo_vo import StereoVO, StereoVOConfig
-
-        return StereoVO(cfg.vo if cfg.vo is not None else StereoVOConfig())
-    if key == "kiss":
-        from tsmap.pose.kiss import KissIcpConfig, KissIcpOdometry
-
-        return KissIcpOdometry(cfg.kiss if cfg.kiss is not None else KissIcpConfig())
-    if key in ("vo+kiss", "kiss+vo"):
-        from tsmap.pose.combined import VoKissOdometry
-
-        return VoKissOdometry(cfg.combined, vo_config=cfg.vo, kiss_config=cfg.kiss)
-    if key == "gt":
-        from tsmap.pose.sources import GroundTruthPoses
-
-        if sequence is None:
-            raise ConfigError("--pose gt needs a sequence with ground-truth poses; none was given")
-        return GroundTruthPoses(sequence)
-    if key == "identity":
-        from tsmap.pose.sources import IdentityPoses
-
-        return IdentityPoses()
-    if key.startswith("file:"):
-        from tsmap.pose.sources import FilePoses
-
-        path = text[len("file:"):].strip()
-        if not path:
-            raise ConfigError("--pose file:PATH needs a path after 'file:'")
-        timestamps = None
-        if sequence is not None and hasattr(sequence, "timestamps"):
-            timestamps = np.asarray(sequence.timestamps(), dtype=np.float64)
-        return FilePoses(path, timestamps=timestamps, tolerance_s=cfg.file_tolerance_s)
-    raise ConfigError(f"unknown pose source {text!r}; expected one of {', '.join(POSE_SPECS)}")

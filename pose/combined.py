@@ -18,7 +18,8 @@ consistency test then decides the frame:
 
 The output trajectory is this source's own: VO's relative motion since the previous frame is
 composed onto the previous output pose, so the prior never carries VO's accumulated drift.
-The frame's decision is ``frame_info["winner"]`` (frames.csv's ``pose_source``); the map
+The frame's decision is :meth:`VoKissOdometry.frame_label` (frames.csv's ``pose_source``; its
+details in ``frame_info``); the map
 always grows at the output pose. VO's running estimate of the pair's disparity offset is
 handed to the ICP half, whose depth would otherwise be too long (KITTI raw: ~0.45 px).
 """
@@ -29,10 +30,14 @@ import math
 from dataclasses import dataclass, replace
 
 import numpy as np
+from tsmap.core.config import check_literals
 from tsmap.core.errors import ConfigError
 from tsmap.core.geometry import axis_angle_from_rotation, invert
 from tsmap.core.types import DepthFrame, PoseEstimate, StereoFrame
-from tsmap.pose.base import ConstantVelocityPrior, new_stats
+from tsmap.pose.base import ConstantVelocityPrior, PoseSourceBase, new_stats
+from tsmap.pose.kiss import KissIcpConfig, KissIcpOdometry
+from tsmap.pose.stereo_vo import StereoVO
+from tsmap.pose.vo_config import StereoVOConfig
 
 WINNERS = ("vo", "fused", "kiss", "prior")
 
@@ -41,69 +46,61 @@ WINNERS = ("vo", "fused", "kiss", "prior")
 class VoKissConfig:
     """How KISS-ICP and the visual odometry are weighed and when ICP's correction is refused."""
 
+    # --- user settings
+    gate_sigmas: float = 3.0
+    """ICP's correction is refused when the fused pose lies further than this from VO's, in
+    VO's sigmas (Mahalanobis over position and rotation)."""
+    use_vo_disparity_offset: bool = True
+    """Give the ICP half VO's running estimate of the disparity offset of the pair."""
+
+    # --- advanced
     vo_sigma_per_m: float = 0.002
     """Uncertainty of VO's position for a frame, per metre VO moved in it (at
     ``vo_reference_inliers`` inliers), against which ICP's correction is weighed. Not VO's
-    per-frame error (measured 0.003-0.019 m on the synthetic streets): VO's errors largely
-    cancel over its bundle adjustment window (drift 0.07-0.2 %), ICP's do not (0.8-1.7 %),
-    so VO's weight reflects its drift, which grows with the distance travelled. Measured on
-    three synthetic streets and KITTI 0009 (~1 m per frame): 0.005 m made the drift 0.07-0.15
-    points worse than VO's, 0.003 m 0.003-0.065 worse, 0.002 m 0.02-0.03 (KITTI: 0.02 better).
-    A fixed 0.002 m cost the room (3 cm per frame) 0.9 points."""
+    per-frame error: VO's errors largely cancel over its bundle adjustment window, ICP's do
+    not, so VO's weight reflects its drift, which grows with the distance travelled. Larger
+    values let ICP's per-frame errors into the path; a fixed sigma instead of one per metre
+    holds a slow handheld camera too tight."""
     vo_sigma_min_m: float = 0.0002
     """Floor of VO's position uncertainty (m) for frames that barely move."""
     vo_sigma_deg: float | None = None
     """Rotation uncertainty of VO (deg); None keeps VO's rotation. Feature bearings fix the
-    rotation far better than ICP on stereo points (per-frame 0.006-0.015 deg for VO on the
-    synthetic streets, 0.1-0.3 deg for ICP): weighing the rotation at 0.01 deg still made the
-    drift 0.04 points worse than with VO's rotation."""
+    rotation far better than ICP on stereo points: weighing ICP's rotation in at all made
+    the drift worse."""
     vo_reference_inliers: int = 300
     """VO's uncertainty grows as sqrt(this / the frame's tracked inliers) when fewer are
     tracked (blur, texture-poor views): ICP's weight grows where VO weakens."""
     icp_sigma_scale: float = 5.0
-    """ICP's real per-frame error over the sigma of its Gauss-Newton covariance (which treats
-    every point as independent while SGBM's errors come in patches): measured 3x laterally,
-    6x forward on the synthetic street."""
-    gate_sigmas: float = 3.0
-    """ICP's correction is refused when the fused pose lies further than this from VO's, in
-    VO's sigmas (Mahalanobis over position and rotation)."""
+    """ICP's real per-frame error over the sigma of its Gauss-Newton covariance, which treats
+    every point as independent while SGBM's errors come in patches."""
     max_deviation_m: float = 0.5
     """ICP ending farther than this from VO's pose for the frame (m) is refused outright."""
     max_deviation_deg: float = 3.0
     """ICP ending rotated more than this from VO's pose for the frame (deg) is refused."""
-    use_vo_disparity_offset: bool = True
-    """Give the ICP half VO's running estimate of the disparity offset of the pair."""
 
-    def check(self) -> None:
-        """ConfigError naming the field when a value cannot work."""
+    def __post_init__(self) -> None:
+        check_literals(self)
         for name in ("vo_sigma_per_m", "vo_sigma_min_m", "icp_sigma_scale", "gate_sigmas",
                      "max_deviation_m", "max_deviation_deg", "vo_reference_inliers"):
             if not getattr(self, name) > 0:
-                raise ConfigError(f"VoKissConfig.{name}={getattr(self, name)}; expected > 0")
+                raise ConfigError.field(name, getattr(self, name), "a number > 0")
         if self.vo_sigma_deg is not None and not self.vo_sigma_deg > 0:
-            raise ConfigError(f"VoKissConfig.vo_sigma_deg={self.vo_sigma_deg}; expected > 0 "
-                              "or null")
+            raise ConfigError.field("vo_sigma_deg", self.vo_sigma_deg, "degrees > 0 or null")
 
 
-class VoKissOdometry:
+class VoKissOdometry(PoseSourceBase):
     """PoseSource: StereoVO (before depth) fused with KISS-ICP (after depth)."""
 
     name = "vo+kiss"
     before_depth = True
     needs_depth = True
 
-    def __init__(self, config: VoKissConfig | None = None, *, vo_config=None,
-                 kiss_config=None) -> None:
-        from tsmap.pose.kiss import KissIcpConfig, KissIcpOdometry
-        from tsmap.pose.stereo_vo import StereoVO, StereoVOConfig
-
+    def __init__(self, config: VoKissConfig | None = None, *,
+                 vo_config: StereoVOConfig | None = None,
+                 kiss_config: KissIcpConfig | None = None) -> None:
         self.config = config or VoKissConfig()
-        self.config.check()
         kcfg = kiss_config if kiss_config is not None else KissIcpConfig()
-        if kcfg.registration != "stereo":
-            raise ConfigError("vo+kiss fuses the stereo registration: pose.kiss.registration "
-                              f"must be 'stereo', got {kcfg.registration!r}")
-        # The ICP guess is VO's pose, so KISS-ICP's divergence test is the VO jump test.
+        # The ICP guess is VO's pose, so KISS-ICP's divergence test is the VO jump test,
         # and the disparity offset is VO's (its bundle adjustment measures it from many views).
         kcfg = replace(kcfg, max_deviation_m=self.config.max_deviation_m,
                        max_deviation_deg=self.config.max_deviation_deg,
@@ -130,6 +127,10 @@ class VoKissOdometry:
     def prior(self, index: int) -> np.ndarray:
         return self._prior.predict()
 
+    def frame_label(self, estimate: PoseEstimate) -> str:
+        """Which of the two carried the last frame: vo, fused, kiss or prior."""
+        return str(self.frame_info.get("winner", estimate.source))
+
     def _vo_step(self, frame: StereoFrame) -> tuple[np.ndarray, PoseEstimate]:
         vo_est = self.vo.update(frame, None)
         if self._last_out is None or self._vo_prev is None:
@@ -145,7 +146,7 @@ class VoKissOdometry:
         """Information of VO's pose for a frame in which VO moved ``step_m`` (position,
         rotation; world axes)."""
         c = self.config
-        state = getattr(self.vo, "state", None)
+        state = self.vo.state
         tracked = len(state.track_uv) if state is not None else 0
         scale = max(1.0, c.vo_reference_inliers / max(tracked, 1))  # variance ratio
         sigma = max(c.vo_sigma_per_m * step_m, c.vo_sigma_min_m)

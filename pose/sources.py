@@ -12,11 +12,11 @@ import numpy as np
 from tsmap.core.errors import ConfigError, SourceError
 from tsmap.core.geometry import invert
 from tsmap.core.types import DepthFrame, PoseEstimate, StereoFrame
-from tsmap.pose.base import ConstantVelocityPrior, new_stats
+from tsmap.pose.base import ConstantVelocityPrior, PoseSourceBase, new_stats
 from tsmap.pose.trajectory import read_trajectory
 
 
-class _AnchoredSource:
+class _AnchoredSource(PoseSourceBase):
     """Shared behaviour: anchoring at the first frame, the prior, counters."""
 
     name = "base"

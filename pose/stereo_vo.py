@@ -7,14 +7,13 @@ and on keyframes add new bucketed corners triangulated from the stereo pair and 
 windowed stereo bundle adjustment over the last keyframes. Failures (too few inliers, an
 implausible jump) fall back to the prior, re-initialise the map and are logged and counted.
 
-Choices measured on KITTI raw 2011_09_26_drive_0009 (1242x375, one core):
+Choices (measured on KITTI raw 2011_09_26_drive_0009 at 1242x375, one core):
 - GFTT corners in grid buckets + KLT rather than ORB + descriptor matching: on frame pairs
-  KLT gave 0.56 px inlier RMS and 87 % PnP inliers in 34 ms, ORB (2000 features, brute-force
-  Hamming) 0.85 px, 62 % in 300 ms.
-- Stereo by KLT along the row with a row/left-right check: agrees with SGBM at the corners
-  to a median 0.01 px.
+  KLT gives a lower inlier reprojection error and more PnP inliers in a fraction of the time
+  (bench/vo_kitti.py --features-check).
+- Stereo by KLT along the row with a row/left-right check: it agrees with SGBM at the corners.
 - The bundle adjustment also estimates a disparity offset of the pair: KITTI's measured
-  disparities are ~0.5 px short, which otherwise makes the path 2.8 % too long (checked
+  disparities are about half a pixel short, which otherwise makes the path too long (checked
   against Velodyne ICP, bench/vo_kitti.py --lidar-check).
 """
 
@@ -23,250 +22,29 @@ from __future__ import annotations
 import json
 import logging
 import time
-from dataclasses import dataclass, field
 
 import numpy as np
-from tsmap.core.errors import ConfigError
 from tsmap.core.geometry import invert, rotation_angle, translation_norm
 from tsmap.core.types import DepthFrame, PoseEstimate, StereoCalib, StereoFrame
-from tsmap.pose.base import ConstantVelocityPrior, new_stats
+from tsmap.pose.base import ConstantVelocityPrior, PoseSourceBase, new_stats
+from tsmap.pose.vo_config import StereoVOConfig
+from tsmap.pose.vo_state import (
+    Keyframe,
+    VOState,
+    VOStateError,
+    check_state,
+    state_arrays,
+    state_from_arrays,
+)
 
 from . import bundle, features
 
+__all__ = ["Keyframe", "StereoVO", "StereoVOConfig", "VOState", "VOStateError", "check_state"]
+
 log = logging.getLogger("tsmap.pose.vo")
 
-_PNP_METHODS = ("iterative", "sqpnp", "epnp", "ap3p")
 
-
-@dataclass
-class StereoVOConfig:
-    """Tuning of StereoVO; the defaults are measured on KITTI raw at 1242x375."""
-
-    cell_px: int = 0
-    """Bucket size (px) of the detection grid that spreads corners over the image; 0: the
-    image width / 26 (48 px at KITTI's 1242), so the corner count does not depend on size."""
-    per_cell: int = 6
-    """Most tracked corners per bucket; new corners only fill buckets below this."""
-    min_distance_px: int = 0
-    """Smallest distance between corners (px); 0: a fifth of the bucket size."""
-    gftt_quality: float = 0.005
-    """Shi-Tomasi quality level, relative to the strongest corner of the image."""
-    detect_half_resolution: bool = True
-    """Compute the corner response on the half-resolution image (4x cheaper detection)."""
-    border_px: int = 12
-    """No corners this close to the image border (KLT windows must fit)."""
-    klt_win: int = 11
-    """KLT window size (px) for temporal tracking."""
-    klt_levels: int = 2
-    """KLT pyramid levels above the full image for temporal tracking (the prior's seed leaves
-    only the prediction error to find)."""
-    klt_iterations: int = 10
-    """Most KLT iterations per pyramid level (temporal and stereo)."""
-    klt_fb_px: float = 1.0
-    """Forward-backward tracking error (px) above which a temporal track is dropped."""
-    stereo_win: int = 11
-    """KLT window size (px) for left-to-right stereo matching (11 matches SGBM at the corners
-    to a median 0.01 px, with fewer gross errors than 21 on KITTI)."""
-    stereo_levels: int = 4
-    """Pyramid levels for stereo matching of new corners (4 covers ~150 px without a seed)."""
-    seeded_stereo_levels: int = 1
-    """Pyramid levels for stereo matching of tracks, seeded by their landmark's disparity."""
-    stereo_lr_px: float = 0.5
-    """Left-right consistency: a right match must track back within this many px."""
-    stereo_check_tracks: bool = False
-    """Left-right check the stereo matches of tracks too; off, a track's right match is
-    vetted by its reprojection error against the landmark instead (one KLT pass fewer)."""
-    stereo_vertical_px: float = 1.0
-    """Largest row difference (px) of a stereo match in the rectified pair."""
-    min_disparity_px: float = 1.0
-    """Smallest disparity (px) triangulated into a landmark (depth below fx*b/this)."""
-    max_disparity_px: float = 200.0
-    """Largest disparity (px) accepted from stereo matching."""
-    pnp_method: str = "iterative"
-    """Solver inside RANSAC: iterative (seeded by the prior), sqpnp, epnp or ap3p."""
-    pnp_reprojection_px: float = 1.5
-    """RANSAC inlier threshold (px)."""
-    pnp_iterations: int = 100
-    """RANSAC iterations."""
-    inlier_px: float = 2.0
-    """Reprojection error (px, left and right) of a track after refinement to stay a track."""
-    refine_iterations: int = 4
-    """Gauss-Newton iterations of the motion-only stereo refinement."""
-    huber_px: float = 1.0
-    """Huber threshold (px) of refinement and bundle adjustment."""
-    min_inliers: int = 20
-    """Fewer PnP inliers than this make the frame invalid."""
-    keyframe_ratio: float = 0.6
-    """A frame becomes a keyframe when its inlier tracks fall below this share of the last
-    keyframe's tracks."""
-    keyframe_min_tracks: int = 150
-    """... or below this many tracks."""
-    keyframe_max_gap: int = 2
-    """... or this many frames have passed since the last keyframe (1: every frame; 2 was as
-    accurate on KITTI as 1 and halves the bundle adjustments)."""
-    ba_window: int = 5
-    """Keyframes in the windowed bundle adjustment (the oldest is fixed); below 2 disables it."""
-    ba_iterations: int = 3
-    """Levenberg-Marquardt iterations per bundle adjustment."""
-    ba_max_points: int = 300
-    """Most landmarks in one bundle adjustment (those seen in the most keyframes first)."""
-    estimate_disparity_offset: bool = True
-    """Estimate a constant disparity offset of the rectified pair inside bundle adjustment
-    On KITTI raw the measured disparities are ~0.5 px short of the metric
-    ones, which inflates the translation scale by ~3 %."""
-    disparity_offset_px: float = 0.0
-    """Disparity offset (px) added to every measured disparity; the starting value when it is
-    estimated."""
-    disparity_offset_weight: float = 50.0
-    """Weight (1/px^2) tying each bundle adjustment's offset to the running estimate."""
-    disparity_offset_min_points: int = 150
-    """The offset is only estimated by a bundle adjustment with at least this many stereo
-    landmarks (with fewer it soaks up noise: measured 0.18 px on an exact synthetic pair)."""
-    max_translation_m: float = 5.0
-    """Largest plausible camera travel between consecutive frames (m)."""
-    max_rotation_deg: float = 20.0
-    """Largest plausible camera rotation between consecutive frames (degrees)."""
-    max_prior_deviation_m: float = 2.0
-    """Largest plausible difference (m) between the estimate and the constant-velocity prior,
-    once the prior is established (two valid frames)."""
-    max_prior_deviation_deg: float = 10.0
-    """Largest plausible rotation (degrees) between estimate and prior, once established."""
-    reinit_min_points: int = 40
-    """A failed frame re-initialises the map from its own stereo pair only when the pair
-    gives this many landmarks; otherwise (blank or blurred pair) the old map is kept."""
-    use_depth: bool = True
-    """When ``update`` gets a DepthFrame, take its disparity for corners without a stereo match."""
-
-    def check(self) -> None:
-        """ConfigError naming the field when a value cannot work."""
-        if self.pnp_method not in _PNP_METHODS:
-            raise ConfigError(f"StereoVOConfig.pnp_method={self.pnp_method!r}; expected one of "
-                              f"{', '.join(_PNP_METHODS)}")
-        for name in ("per_cell", "klt_win", "stereo_win", "min_inliers",
-                     "keyframe_max_gap", "pnp_iterations"):
-            if getattr(self, name) < 1:
-                raise ConfigError(f"StereoVOConfig.{name}={getattr(self, name)}; expected >= 1")
-        if self.min_inliers < 6:
-            raise ConfigError(f"StereoVOConfig.min_inliers={self.min_inliers}; PnP needs >= 6")
-        if not 0.0 < self.min_disparity_px < self.max_disparity_px:
-            raise ConfigError(
-                f"StereoVOConfig disparity range [{self.min_disparity_px}, "
-                f"{self.max_disparity_px}] px; expected 0 < min < max")
-
-
-@dataclass
-class Keyframe:
-    """A keyframe of the local map: its pose and what it observed."""
-
-    index: int
-    """Frame index."""
-    cam_from_world: np.ndarray
-    """4x4 pose (updated by bundle adjustment)."""
-    landmarks: np.ndarray
-    """Landmark ids observed (int64)."""
-    uv: np.ndarray
-    """Left pixel of each observation (N x 2)."""
-    ur: np.ndarray
-    """Right column of each observation, NaN without a stereo match (N)."""
-
-
-class VOStateError(RuntimeError):
-    """The VO state broke one of its invariants (a bug in StereoVO, never bad input)."""
-
-
-@dataclass
-class VOState:
-    """Everything StereoVO carries from one frame to the next.
-
-    Invariants (``check_state``, run by StereoVO after every kind of update):
-    - ``track_uv`` and ``track_lm`` have one row per track; track landmark ids are unique
-      and index ``points``.
-    - ``points`` is a finite M x 3 table; landmark ids are row numbers of it, so any step
-      that compacts or replaces it remaps every id held anywhere in the state.
-    - ``keyframes`` is non-empty and at most the window long; each keyframe has one
-      ``uv``/``ur`` row per landmark id, ids unique and valid for ``points``.
-    - When the current frame is the newest keyframe, every track is one of its observations
-      at the same pixel (the tracks are what the keyframe saw, minus culled ones).
-    """
-
-    index: int
-    """Index of the frame whose image the tracks live in."""
-    cam_from_world: np.ndarray
-    """Pose of that frame."""
-    image: np.ndarray
-    """Its left grey image (what the next frame is tracked from)."""
-    track_uv: np.ndarray
-    """Tracked corners in that frame (N x 2 float32)."""
-    track_lm: np.ndarray
-    """The landmark id of each track (N int64)."""
-    points: np.ndarray
-    """Landmark positions in the world (M x 3), indexed by landmark id."""
-    keyframes: list[Keyframe] = field(default_factory=list)
-    """The local window, oldest first."""
-    keyframe_tracks: int = 0
-    """Tracks at the last keyframe (for the track-ratio keyframe rule)."""
-    since_keyframe: int = 0
-    """Frames since the last keyframe."""
-    valid_run: int = 0
-    """Consecutive valid frames (the prior is trusted after two)."""
-
-
-def check_state(st: VOState, window: int) -> str:
-    """The first invariant of ``st`` that does not hold ('' when all hold; see VOState)."""
-    n_pts = len(st.points)
-    if st.points.ndim != 2 or st.points.shape[1] != 3:
-        return f"points has shape {st.points.shape}, expected M x 3"
-    if not np.all(np.isfinite(st.points)):
-        return "points holds non-finite positions"
-    problem = _check_ids(st.track_lm, n_pts, "track_lm")
-    if problem:
-        return problem
-    if st.track_uv.shape != (len(st.track_lm), 2):
-        return (f"track_uv has shape {st.track_uv.shape} for {len(st.track_lm)} track "
-                "landmarks")
-    if not st.keyframes:
-        return "no keyframe"
-    if len(st.keyframes) > max(window, 1):
-        return f"{len(st.keyframes)} keyframes in a window of {max(window, 1)}"
-    for kf in st.keyframes:
-        what = f"keyframe {kf.index} landmarks"
-        problem = _check_ids(kf.landmarks, n_pts, what)
-        if problem:
-            return problem
-        if kf.uv.shape != (len(kf.landmarks), 2) or kf.ur.shape != (len(kf.landmarks),):
-            return (f"keyframe {kf.index}: uv {kf.uv.shape} / ur {kf.ur.shape} for "
-                    f"{len(kf.landmarks)} landmarks")
-    newest = st.keyframes[-1]
-    if newest.index == st.index and len(st.track_lm):
-        order = np.argsort(newest.landmarks, kind="stable")
-        ids = newest.landmarks[order]
-        pos = np.searchsorted(ids, st.track_lm)
-        seen = pos < len(ids)
-        seen[seen] = ids[pos[seen]] == st.track_lm[seen]
-        if not np.all(seen):
-            return (f"{int((~seen).sum())} tracks are not observations of the current "
-                    f"keyframe {newest.index}")
-        if not np.allclose(newest.uv[order[pos]], st.track_uv, atol=1e-3):
-            return f"tracks disagree with the pixels of keyframe {newest.index}"
-    return ""
-
-
-def _check_ids(ids: np.ndarray, n_points: int, what: str) -> str:
-    if ids.ndim != 1 or ids.dtype.kind not in "iu":
-        return f"{what}: expected a 1-D integer array, got {ids.dtype} {ids.shape}"
-    if len(ids) == 0:
-        return ""
-    lo, hi = int(ids.min()), int(ids.max())
-    if lo < 0 or hi >= n_points:
-        return f"{what}: ids {lo}..{hi} outside the {n_points} landmarks"
-    marks = np.zeros(n_points, bool)  # a table of marks: 10x cheaper than np.unique here
-    marks[ids] = True
-    if int(np.count_nonzero(marks)) != len(ids):
-        return f"{what}: repeated landmark ids"
-    return ""
-
-
-class StereoVO:
+class StereoVO(PoseSourceBase):
     """Stereo visual odometry from images only (see module docstring)."""
 
     name = "vo"
@@ -275,7 +53,6 @@ class StereoVO:
 
     def __init__(self, config: StereoVOConfig | None = None):
         self.config = config or StereoVOConfig()
-        self.config.check()
         self.state: VOState | None = None
         self._motion = ConstantVelocityPrior()
         self.stats: dict = {}
@@ -362,23 +139,8 @@ class StereoVO:
             out["last_world_from_cam"] = self._last.world_from_cam.copy()
             out["last_valid"] = np.array(self._last.valid)
         out.update({f"motion.{k}": v for k, v in self._motion.snapshot().items()})
-        st = self.state
-        if st is None:
-            return out
-        out.update({
-            "state.ints": np.array([st.index, st.keyframe_tracks, st.since_keyframe,
-                                    st.valid_run], dtype=np.int64),
-            "state.cam_from_world": st.cam_from_world.copy(),
-            "state.image": np.asarray(st.image).copy(),
-            "state.track_uv": st.track_uv.copy(), "state.track_lm": st.track_lm.copy(),
-            "state.points": st.points.copy(),
-            "state.keyframes": np.array(len(st.keyframes)),
-        })
-        for i, kf in enumerate(st.keyframes):
-            out.update({f"kf{i}.index": np.array(kf.index),
-                        f"kf{i}.cam_from_world": kf.cam_from_world.copy(),
-                        f"kf{i}.landmarks": kf.landmarks.copy(), f"kf{i}.uv": kf.uv.copy(),
-                        f"kf{i}.ur": kf.ur.copy()})
+        if self.state is not None:
+            out.update(state_arrays(self.state))
         return out
 
     def restore(self, arrays: dict[str, np.ndarray]) -> None:
@@ -397,21 +159,9 @@ class StereoVO:
                                       valid=bool(a["last_valid"]), source=self.name)
         self._motion.restore({k[len("motion."):]: v for k, v in a.items()
                               if k.startswith("motion.")})
-        if "state.ints" not in a:
-            return
-        index, kf_tracks, since_kf, valid_run = (int(v) for v in a["state.ints"])
-        keyframes = [Keyframe(int(a[f"kf{i}.index"]), np.array(a[f"kf{i}.cam_from_world"]),
-                              np.array(a[f"kf{i}.landmarks"]), np.array(a[f"kf{i}.uv"]),
-                              np.array(a[f"kf{i}.ur"]))
-                     for i in range(int(a["state.keyframes"]))]
-        self.state = VOState(index=index, cam_from_world=np.array(a["state.cam_from_world"]),
-                             image=np.array(a["state.image"]),
-                             track_uv=np.array(a["state.track_uv"]),
-                             track_lm=np.array(a["state.track_lm"]),
-                             points=np.array(a["state.points"]), keyframes=keyframes,
-                             keyframe_tracks=kf_tracks, since_keyframe=since_kf,
-                             valid_run=valid_run)
-        self._checked("restore", index)
+        self.state = state_from_arrays(a)
+        if self.state is not None:
+            self._checked("restore", self.state.index)
 
     # ------------------------------------------------------------------ map building
 

@@ -1,4 +1,5 @@
-"""The pose protocol: constant-velocity prior, factory, lightness of the package."""
+"""The pose protocol and its defaults, the constant-velocity prior, the factory, lightness of
+the package."""
 
 from __future__ import annotations
 
@@ -9,7 +10,14 @@ import numpy as np
 import pytest
 from tsmap.core.errors import ConfigError
 from tsmap.core.geometry import make_pose, relative_pose, rotation_from_axis_angle
-from tsmap.pose.base import ConstantVelocityPrior, PoseSource, make_pose_source
+from tsmap.core.types import PoseEstimate
+from tsmap.pose import (
+    ConstantVelocityPrior,
+    PoseConfig,
+    PoseSource,
+    PoseSourceBase,
+    make_pose_source,
+)
 from tsmap.pose.trajectory import write_kitti
 
 
@@ -91,17 +99,49 @@ def test_factory_builds_every_source(tmp_path):
 
     expected = {"identity": "identity", "gt": "gt", f"file:{path}": "file", "kiss": "kiss",
                 "vo": "vo", "vo+kiss": "vo+kiss"}
+    offsets = {}
     for spec, name in expected.items():
         src = make_pose_source(spec, sequence=Seq())
-        assert isinstance(src, PoseSource)
+        assert isinstance(src, PoseSource) and isinstance(src, PoseSourceBase)
         assert src.name == name
         assert isinstance(src.before_depth, bool) and isinstance(src.needs_depth, bool)
+        assert isinstance(src.offset_pending, bool)
         np.testing.assert_array_equal(src.prior(0), np.eye(4))
+        assert src.take_revised_poses() == {}
+        offsets[name] = src.disparity_offset_px
     assert make_pose_source("VO+KISS").name == "vo+kiss"
+    # The sources that estimate the pair's disparity offset hold a float, the others None.
+    assert {k: type(v) for k, v in offsets.items()} == {
+        "identity": type(None), "gt": type(None), "file": type(None), "kiss": float,
+        "vo": float, "vo+kiss": float}
+    # Only KISS-ICP, estimating its own offset, makes the pipeline wait for it.
+    assert make_pose_source("kiss").offset_pending
+    assert not make_pose_source("vo").offset_pending
+
+
+def test_base_defaults_cover_the_optional_capabilities():
+    src = make_pose_source("identity")
+    est = PoseEstimate(world_from_cam=np.eye(4), valid=True, source="file")
+    assert src.frame_label(est) == "file"  # the estimate's own source
+    assert src.snapshot() == {}
+    src.restore({})  # nothing saved, nothing to restore
+    with pytest.raises(ValueError, match="no state"):
+        src.restore({"stats": np.zeros(1)})
+    src.continue_with_offset(0.5)
+    assert src.disparity_offset_px is None
+    with pytest.raises(TypeError):
+        PoseSourceBase()  # prior, update and reset have no default
+
+
+def test_pose_config_checks_its_fields():
+    assert PoseConfig().file_tolerance_s == 0.02
+    with pytest.raises(ConfigError, match="file_tolerance_s") as err:
+        PoseConfig(file_tolerance_s=-1.0)
+    assert err.value.key == "file_tolerance_s"
 
 
 def test_package_import_is_light():
-    code = ("import sys, tsmap.pose, tsmap.pose.base; "
+    code = ("import sys, tsmap.pose, tsmap.pose.base, tsmap.pose.factory; "
             "heavy = [m for m in ('kiss_icp', 'cv2', 'scipy', 'torch', 'open3d') "
             "if m in sys.modules]; print(','.join(heavy))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,

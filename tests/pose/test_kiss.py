@@ -1,8 +1,9 @@
 """KISS-ICP on stereo depth: range rule, surfel map, registration on exact synthetic depth,
-the package's own pipeline, failure handling, and the VO+KISS fusion and its decisions."""
+the disparity offset, failure handling, and the VO+KISS fusion and its decisions."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from pathlib import Path
 
@@ -50,18 +51,27 @@ def test_stereo_max_depth_rule():
         stereo_max_depth(KITTI_CALIB, 0.0, 1.0)
 
 
-@pytest.mark.parametrize("field, value", [("registration", "p2p"), ("stride", 0),
+@pytest.mark.parametrize("field, value", [("stride", 0), ("grids", 0),
                                           ("disparity_sigma_px", 0.0), ("voxel_size_m", -1.0),
                                           ("min_surfel_frames", 0),
                                           ("disparity_offset_edge_px", 0.0),
                                           ("disparity_offset_edge_margin_px", -1),
-                                          ("source_points", "mean"),
-                                          ("surfel_support_voxels", -1)])
-def test_kiss_config_check_names_the_field(field, value):
+                                          ("disparity_offset_min_px", 4.0)])
+def test_kiss_config_names_the_field(field, value):
+    with pytest.raises(ConfigError, match=field) as err:
+        KissIcpConfig(**{field: value})
+    assert err.value.key == field
+    # dataclasses.replace builds the config again, so the check runs there too.
     with pytest.raises(ConfigError, match=field):
-        KissIcpOdometry(KissIcpConfig(**{field: value}))
-    with pytest.raises(ConfigError, match="gate_sigmas"):
-        VoKissConfig(gate_sigmas=0.0).check()
+        dataclasses.replace(KissIcpConfig(), **{field: value})
+
+
+@pytest.mark.parametrize("field, value", [("gate_sigmas", 0.0), ("vo_sigma_deg", -1.0),
+                                          ("vo_reference_inliers", 0)])
+def test_vo_kiss_config_names_the_field(field, value):
+    with pytest.raises(ConfigError, match=field) as err:
+        VoKissConfig(**{field: value})
+    assert err.value.key == field
 
 
 def _plane_points(rng, n, z, sigma):
@@ -125,50 +135,6 @@ def test_surfel_map_follows_the_disparity_offset():
     np.testing.assert_allclose(after.mean - before.mean, [[0.0, 0.0, -0.15]], atol=1e-9)
     np.testing.assert_allclose(after.variance, before.variance, rtol=1e-6)
     np.testing.assert_allclose(np.abs(after.normal), np.abs(before.normal), atol=1e-9)
-
-
-def test_surfel_support_keeps_a_noisy_plane_where_it_is():
-    """A frontal plane at z = 2.13 m, its points noisy along z by 0.2 m, on 1 m voxels: the
-    voxel [2, 3) keeps the points that fell into it, whose mean is pulled towards its centre
-    (a normal distribution cut 0.65 sigma below its mean: +0.087 m); with the voxels around
-    it supporting the plane it stays on the surface."""
-    rng = np.random.default_rng(3)
-    n = 20000
-    pts = np.column_stack([rng.uniform(0.0, 3.0, size=(n, 2)), 2.13 + rng.normal(0.0, 0.2, n)])
-    grid = StereoSurfelMap(1.0)
-    grid.add(pts, np.ones(n), _noise6(n, 0.2))
-    centre = np.array([[1.5, 1.5, 2.5]])  # the middle voxel of the 3 x 3 at z in [2, 3)
-
-    def offset(support):
-        s = grid.surfels(min_points=3, min_frames=1, max_planarity=0.3, support_voxels=support)
-        j = int(s.tree.query(centre)[1][0])
-        assert abs(s.normal[j, 2]) == pytest.approx(1.0, abs=0.02)
-        return float(s.mean[j, 2]), s.mean[j, :2]
-
-    own, _ = offset(0)
-    assert own - 2.13 == pytest.approx(0.087, abs=0.015)
-    supported, xy = offset(1)
-    assert abs(supported - 2.13) < 0.012
-    # The surfel stays at its own voxel's place on that plane.
-    np.testing.assert_allclose(xy, [1.5, 1.5], atol=0.05)
-
-
-def test_random_source_points_are_one_per_voxel_and_repeat():
-    from tsmap.pose.kiss import _downsample
-
-    rng = np.random.default_rng(4)
-    pts = rng.uniform(0.0, 2.0, size=(4000, 3))  # 64 voxels of 0.5 m, ~60 points each
-    first = _downsample(pts, 0.5, "first")
-    drawn = _downsample(pts, 0.5, "random")
-    assert len(first) == len(drawn) == 64
-    cells = {tuple(c) for c in np.floor(drawn / 0.5).astype(int)}
-    assert len(cells) == 64
-    given = {tuple(p) for p in pts}
-    assert {tuple(p) for p in drawn} <= given
-    # Not the first in order: the draw picks other points, and the same ones each time.
-    assert len({tuple(p) for p in drawn} & {tuple(p) for p in first}) < 16
-    np.testing.assert_array_equal(_downsample(pts, 0.5, "random"), drawn)
-    assert _downsample(pts[:0], 0.5, "random").shape == (0, 3)
 
 
 def test_disparity_edges_by_hand():
@@ -263,32 +229,8 @@ def test_registration_bias_is_nil_on_exact_depth_and_sees_a_wrong_offset(kitti_s
     assert abs(part["lateral_mm_mean"]) < 3 and abs(part["forward_mm_mean"]) < 5
     short = registration_bias(spec, frames, [_short(f, 0.4) for f in frames], poses, parts=1)
     assert short["parts"][0]["forward_mm_mean"] > 25
-    with pytest.raises(SystemExit, match="registration=stereo"):
+    with pytest.raises(SystemExit, match="expected a kiss source"):
         registration_bias("vo", frames, [], poses)
-
-
-def test_registration_bias_builds_the_map_from_the_depths_it_is_given(kitti_size_street):
-    """``map_depths``: exact frames against a map from disparities 0.4 px short (every
-    surface ahead lies beyond where it is, the more so the farther) come out ahead of where
-    they were (measured: +388 mm); the noise lab's depth is the exact disparity plus the
-    noise asked for."""
-    import sys
-
-    sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "bench"))
-    from kiss_kitti import noisy_exact_depth, registration_bias
-
-    frames, poses = kitti_size_street
-    frames, poses = frames[:8], poses[:8]
-    exact = [_short(f, 0.0) for f in frames]
-    far_map = registration_bias("kiss[disparity_sigma_px=0.12]", frames, exact, poses, parts=1,
-                                map_depths=[_short(f, 0.4) for f in frames])
-    assert far_map["parts"][0]["forward_mm_mean"] > 150
-    same = noisy_exact_depth(frames[3], 0.0, 0)
-    np.testing.assert_array_equal(same.disparity, exact[3].disparity)
-    noisy = noisy_exact_depth(frames[3], 0.3, [0, 3])
-    both = exact[3].valid & noisy.valid
-    assert np.std(noisy.disparity[both] - exact[3].disparity[both]) == pytest.approx(0.3, rel=0.02)
-    assert not noisy.valid[~exact[3].valid].any()
 
 
 def test_kiss_estimates_the_offset_and_registers_again_with_it(kitti_size_street):
@@ -349,7 +291,7 @@ def test_kiss_registers_again_with_what_the_applied_offset_brings_in(kitti_size_
     register = odo.register
 
     def recording(points_cam, *args, **kwargs):
-        if odo._replaying:
+        if odo._first.replaying:
             replayed.append((np.array(points_cam), odo.disparity_offset_px))
         return register(points_cam, *args, **kwargs)
 
@@ -370,7 +312,7 @@ def test_kiss_registers_again_with_what_the_applied_offset_brings_in(kitti_size_
     # The test means something only if the old offset's window cut points the new one has.
     at_old = KissIcpOdometry(KissIcpConfig(estimate_disparity_offset=False, **EXACT))
     assert len(expected) > len(at_old.points(frames[0], _short(frames[0], 0.5))) + 50
-    for grid in odo.maps:
+    for grid in odo.local_map.grids:
         assert np.all(np.linalg.norm(grid.mg, axis=1) > 0)
 
 
@@ -428,19 +370,6 @@ def test_kiss_recovers_synthetic_street(street_run):
         atol=1e-9)
 
 
-def test_kiss_package_pipeline_runs_on_the_street(street_run):
-    # registration="kiss" is kiss_icp's own KissICP; started from the true motion each frame
-    # it must stay near it (measured: 0.17 m at most over 8 frames, its point-to-point pull).
-    odo = KissIcpOdometry(KissIcpConfig(**EXACT, registration="kiss"))
-    n = 8
-    est = _run(odo, type(street_run)(street_run.frames[:n], street_run.depths[:n],
-                                     street_run.poses[:n]), guesses=street_run.poses[:n])
-    assert all(e.valid for e in est)
-    err = [np.linalg.norm(e.world_from_cam[:3, 3] - p[:3, 3])
-           for e, p in zip(est, street_run.poses, strict=False)]
-    assert max(err) < 0.3
-
-
 def test_kiss_starts_from_the_given_guess(street_run):
     # Frame 1 moves ~1.1 m along the street, where the clouds slide: without a guess (and
     # without the forward bootstrap) ICP starts at rest and stays near it; from the true pose
@@ -458,22 +387,28 @@ def test_kiss_starts_from_the_given_guess(street_run):
 
 
 def test_kiss_rotation_prior_alone_holds_the_rotation(street_run):
-    # motion_prior_deg without motion_prior_m: the rotation is held at the guess, the position
-    # is left to the data. Without a prior ICP turns a 0.5 deg wrong guess back to the truth.
+    # A prior on the rotation only (the information vo+kiss gives when it weighs VO's
+    # rotation): the rotation is held at the guess, the position is left to the data. Without
+    # a prior ICP turns a 0.5 deg wrong guess back to the truth.
     from tsmap.core.geometry import rotation_angle, rotation_from_axis_angle
 
     f, d, P = street_run.frames, street_run.depths, street_run.poses
     wrong = P[2] @ make_pose(rotation_from_axis_angle([0.0, math.radians(0.5), 0.0]))
-    turned = {}
-    for name, deg in (("free", None), ("held", 1e-3)):
-        odo = KissIcpOdometry(KissIcpConfig(**EXACT, motion_prior_deg=deg))
+    held = np.diag([0.0] * 3 + [math.radians(1e-3) ** -2] * 3)
+    turned, moved = {}, {}
+    for name, prior in (("free", None), ("held", held)):
+        odo = KissIcpOdometry(KissIcpConfig(**EXACT))
         odo.update(f[0], d[0])
         odo.update(f[1], d[1], initial_guess=P[1])
-        e = odo.update(f[2], d[2], initial_guess=wrong)
-        assert e.valid
-        turned[name] = math.degrees(rotation_angle(invert(wrong) @ e.world_from_cam))
+        pts = odo.points(f[2], d[2])
+        shifted = wrong @ make_pose(translation=[0.2, 0.0, 0.0])  # 0.2 m to the right
+        reg = odo.align(pts, shifted, prior_information=prior)
+        assert odo.check(reg, shifted)
+        turned[name] = math.degrees(rotation_angle(invert(shifted) @ reg.world_from_cam))
+        moved[name] = np.linalg.norm(reg.world_from_cam[:3, 3] - shifted[:3, 3])
     assert turned["free"] > 0.3
     assert turned["held"] < 0.01
+    assert moved["held"] > 0.1  # the position still follows the data
 
 
 def test_kiss_bootstrap_finds_the_first_motion(street_run):
@@ -577,7 +512,7 @@ def test_vo_kiss_fuses_on_the_synthetic_street(street_run):
         # VO's rotation is kept (vo_sigma_deg None).
         assert math.degrees(np.arccos(np.clip((np.trace(rel[:3, :3]) - 1) / 2, -1, 1))) < 1e-3
         est.append(after.world_from_cam)
-        winners.append(src.frame_info["winner"])
+        winners.append(src.frame_label(after))
     assert winners[0] == "vo" and winners[1:].count("fused") >= len(winners) - 3
     assert src.stats["winner_fused"] == winners.count("fused")
     m = trajectory_metrics(np.array(est), street_run.poses)
@@ -600,7 +535,7 @@ def test_vo_kiss_lets_kiss_carry_frames_vo_loses(street_run):
                             calib=f.calib)
         src.update(f, None)
         out.append(src.update(f, d))
-        winners.append(src.frame_info["winner"])
+        winners.append(src.frame_label(out[-1]))
     assert [winners[i] for i in sorted(blind)] == ["kiss"] * len(blind)
     assert all(e.valid for e in out)
     err = [np.linalg.norm(e.world_from_cam[:3, 3] - p[:3, 3])
@@ -608,28 +543,6 @@ def test_vo_kiss_lets_kiss_carry_frames_vo_loses(street_run):
     # The trajectory stays on the street through and after the gap (measured: 0.30 m).
     assert max(err) < 0.5
     assert src.stats["winner_kiss"] == len(blind) and src.stats["vo_invalid"] >= len(blind)
-
-
-def test_vo_kiss_refuses_the_package_registration():
-    with pytest.raises(ConfigError, match="registration"):
-        VoKissOdometry(kiss_config=KissIcpConfig(registration="kiss"))
-
-
-@pytest.mark.slow
-def test_stereo_registration_against_the_package_on_noisy_depth(street_run):
-    """0.15 px of Gaussian disparity noise on the exact street (fx b = 150 px m here, so as much
-    depth noise as 0.39 px on KITTI): the stereo registration stays on the street while
-    kiss_icp's point-to-point registration loses the forward motion. Measured: stereo drift
-    1.0 %, the package's pipeline 9.0 % (0.1 px: 0.21 % and 7.7 %)."""
-    depths = _noisy(street_run, 0.15)
-    drift = {}
-    for reg in ("stereo", "kiss"):
-        odo = KissIcpOdometry(KissIcpConfig(registration=reg, disparity_sigma_px=0.15))
-        est = [odo.update(f, d).world_from_cam for f, d in
-               zip(street_run.frames, depths, strict=True)]
-        drift[reg] = trajectory_metrics(np.array(est), street_run.poses)["drift"]["percent"]
-    assert drift["stereo"] < 2.0
-    assert drift["kiss"] > 3 * drift["stereo"]
 
 
 @pytest.mark.slow

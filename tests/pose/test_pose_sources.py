@@ -3,26 +3,13 @@
 The sequences are the trainer's validation streets (tsmap.app.train.held_out_synthetic: seeds
 no training or tuning run used) at full KITTI resolution, 40 frames, and a 40-frame room.
 Each bound is the measured drift (endpoint error, % of the path) with a margin; ``vo+kiss``
-is held to VO's own drift on the same sequence. Measured (see bench/kiss_kitti.py
---synthetic for the same numbers with timings):
+is held to VO's own drift on the same sequence. bench/kiss_kitti.py --synthetic 3 measures
+the same figures with timings, and ``--draws`` their spread when a few pixels of each image
+move by one grey level: the bounds hold every draw, so they are not set at one lucky figure.
 
-| sequence | path | vo | kiss | vo+kiss |
-|---|---|---|---|---|
-| street 90000000 | 40.9 m | 0.21 % (0.13-0.21) | 0.66 % (0.56-0.66) | 0.22 % |
-| street 90000001 | 38.6 m | 0.58 % (0.37-0.65) | 0.65 % (0.59-0.85) | 0.58 % |
-| street 90000002 | 35.2 m | 0.17 % (0.11-0.17) | 0.48 % (0.34-0.63 *) | 0.19 % |
-| room 90000000 | 1.28 m | 1.17 % | 154 % | 1.17 % |
-
-In brackets the range over draws (bench/kiss_kitti.py --draws: 8 pixels of each image one
-grey level off; vo over 6, kiss over 4, re-measured 2026-12-24), so the bounds are not set at
-one lucky figure. The bounds were set before
-a fix to the renderer changed a few pixels a frame by one grey level (street 90000000's vo
-read 0.14 %, 90000001's 0.42 %); every draw above is inside them.
-
-(*) kiss's bounds hold either figure: on these exactly rectified streets its estimate of the
-pair's disparity offset (README, KISS-ICP on stereo depth) settles at 0-0.3 px, on the
-threshold of being applied (0.16 px on street 90000002 now; at 0.28 px, applied, it
-drifted 0.32 %, unapplied 0.76 %).
+kiss's bounds hold its drift whether or not its estimate of the pair's disparity offset is
+applied: on these exactly rectified streets the estimate settles near the threshold of being
+applied (``pose.kiss.disparity_offset_min_px``).
 
 In the room (fx b = 38 px m, disparities of ~10 px at 4 m) SGBM's 0.3 px of noise is 3 % of
 the depth and ICP on it does not hold a pose; the bound only catches a worse failure.
@@ -32,7 +19,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from tsmap.pose.metrics import endpoint_drift
+from tsmap.pose import endpoint_drift
 
 pytest.importorskip("kiss_icp")
 pytest.importorskip("cv2")
@@ -48,9 +35,8 @@ BOUNDS = {
     "street 90000002": {"vo": 0.29, "kiss": 1.69},
     "room 90000000": {"vo": 1.86, "kiss": 250.0},
 }
-# vo+kiss against VO on the same sequence: the issue asks for at most +0.05 points; measured
-# +0.006, +0.003, +0.014 on the streets (+0.003 to +0.022 in each draw) and +0.005 in the
-# room.
+# vo+kiss against VO on the same sequence: at most +0.05 points is the aim, and the measured
+# excess stays well inside it on every draw; the margin adds room for SGBM's last bits.
 VO_KISS_MARGIN = {"street 90000000": 0.08, "street 90000001": 0.08, "street 90000002": 0.08,
                   "room 90000000": 0.1}
 
@@ -67,7 +53,7 @@ def _sequences():
 def measure_drifts() -> dict:
     """{sequence: {source: drift %, "path_m": ...}} with SGBM depth computed once each."""
     from tsmap.depth.sgbm import SgbmEstimator
-    from tsmap.pose.base import make_pose_source, update_with_depth
+    from tsmap.pose import make_pose_source, update_with_depth
 
     sgbm = SgbmEstimator()
     out = {}

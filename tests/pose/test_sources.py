@@ -121,3 +121,55 @@ def test_keyframes_zero_thresholds_take_every_frame():
     assert all(ks.is_keyframe(np.eye(4)) for _ in range(4))
     with pytest.raises(ConfigError):
         KeyframeSelector(translation_m=-1)
+
+
+def _pipeline_rule(translation_m: float, rotation_deg: float, poses) -> list[bool]:
+    """The keyframe rule the pipeline's fusion kept, written out from its definition: the
+    first pose, then every pose whose motion since the last keyframe reaches either bound."""
+    from tsmap.core.geometry import relative_pose, rotation_angle
+
+    last, out = None, []
+    for T in poses:
+        if last is None:
+            take = True
+        else:
+            rel = relative_pose(last, T)
+            take = (np.linalg.norm(rel[:3, 3]) >= translation_m
+                    or rotation_angle(rel) >= np.radians(rotation_deg))
+        if take:
+            last = T
+        out.append(bool(take))
+    return out
+
+
+def test_keyframes_decide_as_the_fusion_rule_did():
+    rng = np.random.default_rng(5)
+    poses, T = [], np.eye(4)
+    for _ in range(300):
+        # Steps around the thresholds, so both bounds decide some frames.
+        step = make_pose(rotation_from_axis_angle(rng.normal(0.0, np.radians(3.0), 3)),
+                         rng.normal(0.0, 0.04, 3))
+        T = T @ step
+        poses.append(T.copy())
+    for translation_m, rotation_deg in ((0.1, 15.0), (0.0, 0.0), (0.05, 4.0), (1e9, 5.0)):
+        ks = KeyframeSelector(translation_m, rotation_deg)
+        got = [ks.is_keyframe(T) for T in poses]
+        assert got == _pipeline_rule(translation_m, rotation_deg, poses)
+        assert 0 < sum(got) and ks.count == sum(got)
+    assert sum(_pipeline_rule(0.05, 4.0, poses)) < len(poses)
+
+
+def test_keyframes_snapshot_and_restore_continue_the_decisions():
+    poses = [make_pose(translation=[0, 0, 0.04 * k]) for k in range(12)]
+    ks = KeyframeSelector(0.1, 15.0)
+    assert ks.snapshot().shape == (0, 4)
+    decided = [ks.is_keyframe(T) for T in poses[:7]]
+    assert decided == [True, False, False, True, False, False, True]  # every 0.12 m
+    saved = ks.snapshot()
+    np.testing.assert_array_equal(saved, poses[6])
+    resumed = KeyframeSelector(0.1, 15.0)
+    resumed.restore(saved)
+    assert [resumed.is_keyframe(T) for T in poses[7:]] == [ks.is_keyframe(T) for T in poses[7:]]
+    empty = KeyframeSelector(0.1, 15.0)
+    empty.restore(np.zeros((0, 4)))
+    assert empty.last is None and empty.is_keyframe(poses[3])

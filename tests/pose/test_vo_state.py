@@ -7,7 +7,7 @@ tracks, gross outliers, blank frames). Everything else is StereoVO's own code: P
 stereo refinement, keyframes, the windowed bundle adjustment, culling, compaction and
 re-initialisation. That makes a drive of hundreds of frames cost a second or two, so many
 seeds with dropped and duplicated frames fit in the suite; the checks below are written
-from the invariants' definition, independently of ``stereo_vo.check_state``.
+from the invariants' definition, independently of ``vo_state.check_state``.
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 from tsmap.core.geometry import invert, make_pose, rotation_from_axis_angle
 from tsmap.core.types import StereoCalib, StereoFrame
-from tsmap.pose import bundle, features, stereo_vo
+from tsmap.pose import bundle, features, vo_state
 from tsmap.pose.stereo_vo import StereoVO, StereoVOConfig
 
 CALIB = StereoCalib(fx=360.0, fy=360.0, cx=310.0, cy=94.0, baseline_m=0.54, width=620,
@@ -287,16 +287,16 @@ def test_every_update_step_is_checked_and_holds(monkeypatch):
 
 def test_the_check_names_a_broken_state():
     """check_state reports an out-of-range track id and tracks that left their keyframe."""
-    st = stereo_vo.VOState(index=3, cam_from_world=np.eye(4), image=None,
+    st = vo_state.VOState(index=3, cam_from_world=np.eye(4), image=None,
                            track_uv=np.zeros((2, 2), np.float32),
                            track_lm=np.array([0, 5]), points=np.zeros((4, 3)))
-    st.keyframes = [stereo_vo.Keyframe(3, np.eye(4), np.array([0, 1]), np.zeros((2, 2)),
+    st.keyframes = [vo_state.Keyframe(3, np.eye(4), np.array([0, 1]), np.zeros((2, 2)),
                                        np.zeros(2))]
-    assert "ids 0..5 outside the 4 landmarks" in stereo_vo.check_state(st, 5)
+    assert "ids 0..5 outside the 4 landmarks" in vo_state.check_state(st, 5)
     st.track_lm = np.array([0, 2])
     assert "1 tracks are not observations of the current keyframe 3" in (
-        stereo_vo.check_state(st, 5))
+        vo_state.check_state(st, 5))
     st.track_lm = np.array([0, 1])
-    assert stereo_vo.check_state(st, 5) == ""
+    assert vo_state.check_state(st, 5) == ""
     st.track_uv = np.ones((2, 2), np.float32)
-    assert "disagree with the pixels" in stereo_vo.check_state(st, 5)
+    assert "disagree with the pixels" in vo_state.check_state(st, 5)
