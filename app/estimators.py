@@ -1,7 +1,8 @@
 """Depth estimator selection for the pipeline (``--depth``, ``--weights``, ``--mode``).
 
-Every estimator is called as ``estimator(frame, cur_from_prev) -> DepthFrame | None`` and has
-``reset()``; None means "no depth for this frame" (ground truth missing on that frame).
+Every estimator keeps the protocol of tsmap.depth.base.DepthEstimator: it is called as
+``estimator(frame, cur_from_prev) -> DepthFrame | None`` (None: no depth for this frame, e.g.
+ground truth missing there) and has ``reset()`` and ``reanchor()``.
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ from pathlib import Path
 import numpy as np
 from tsmap.core import ConfigError, DepthFrame, StereoFrame, WeightsError
 from tsmap.core.geometry import disparity_to_depth
+from tsmap.depth.base import DepthEstimatorBase
 
 log = logging.getLogger("tsmap.app")
 
@@ -20,7 +22,7 @@ log = logging.getLogger("tsmap.app")
 BUNDLED_WEIGHTS = Path(__file__).resolve().parents[1] / "depth" / "weights" / "default.pt"
 
 
-class GroundTruthDepth:
+class GroundTruthDepth(DepthEstimatorBase):
     """The source's own ground-truth disparity (``--depth gt``), to evaluate pose and fusion
     alone. Frames without ground truth yield None (nothing is fused for them)."""
 
@@ -35,8 +37,6 @@ class GroundTruthDepth:
                           depth_m=disparity_to_depth(disp, frame.calib.fx, frame.calib.baseline_m),
                           valid=valid)
 
-    def reset(self) -> None:
-        return None
 
 
 def resolve_method(method: str, weights: str | None) -> str:
@@ -70,7 +70,7 @@ def make_estimator(depth_cfg, device: str = "auto", sequence=None):
                 f"checkpoint or the authors' .ckpt); the bundled {BUNDLED_WEIGHTS} is missing"
             )
         net_cfg = dataclasses.replace(depth_cfg.network, weights=weights, device=device)
-        if getattr(depth_cfg, "adapt", None) is not None and depth_cfg.adapt.enabled:
+        if depth_cfg.adapt.enabled:
             return _adapting_estimator(net_cfg, depth_cfg)
         return TemporalStereoEstimator(net_cfg)
     raise ConfigError(f"--depth {method!r} is not valid; expected temporalstereo, sgbm, gt or auto")
@@ -79,14 +79,15 @@ def make_estimator(depth_cfg, device: str = "auto", sequence=None):
 def _adapting_estimator(net_cfg, depth_cfg):
     """TemporalStereo with an OnlineAdapter: the weights as loaded (fp32 master, BatchNorm
     kept) are what it trains and saves; the estimator runs their prepared copy."""
+    from tsmap.core.device import torch_device
     from tsmap.depth.adapt import OnlineAdapter
     from tsmap.depth.checkpoint import load_checkpoint
-    from tsmap.depth.estimator import TemporalStereoEstimator, resolve_device
+    from tsmap.depth.estimator import TemporalStereoEstimator
     from tsmap.depth.precision import resolve_precision
     from tsmap.depth.sgbm import SgbmEstimator
     from tsmap.depth.types import TemporalStereoConfig
 
-    device = resolve_device(net_cfg.device)
+    device = torch_device(net_cfg.device, "depth.network.device")
     precision = resolve_precision(net_cfg.precision, device)
     expected = TemporalStereoConfig.named(net_cfg.config) if net_cfg.config else None
     model = load_checkpoint(net_cfg.weights, expected_config=expected)

@@ -35,14 +35,13 @@ import copy
 import logging
 import time
 from dataclasses import dataclass, field, fields
+from typing import Literal
 
 import numpy as np
+from tsmap.core.config import check_literals
 from tsmap.core.errors import ConfigError
 
 log = logging.getLogger(__name__)
-
-_TRAIN = ("all", "aggregation")
-
 
 @dataclass
 class AdaptConfig:
@@ -55,7 +54,7 @@ class AdaptConfig:
     lr: float = 3e-4
     """Adam learning rate (KITTI 0009, aggregation with proxy labels: 1e-3 gave D1 18.9 %,
     3e-4 18.2 %)."""
-    train: str = "aggregation"
+    train: Literal["all", "aggregation"] = "aggregation"
     """What is updated: 'all' or 'aggregation' (the cost-volume stages; no trunk backward).
     On KITTI 0009 with proxy labels, aggregation at 3e-4 reached D1 18.2 % at +60 % time a
     frame; the whole network at 1e-4 18.3 % at +98 %."""
@@ -90,25 +89,24 @@ class AdaptConfig:
     """Relative rise of a window's mean photometric loss that restores the last good weights."""
 
     def __post_init__(self) -> None:
-        if self.train not in _TRAIN:
-            raise ConfigError(f"adapt train={self.train!r}: expected one of {_TRAIN}")
+        check_literals(self)
         if int(self.warmup) < 0:
-            raise ConfigError(f"adapt warmup={self.warmup!r}: expected an integer >= 0")
+            raise ConfigError.field("warmup", self.warmup, "an integer >= 0")
         self.warmup = int(self.warmup)
         for name in ("every", "guard_window"):
             if int(getattr(self, name)) < 1:
-                raise ConfigError(f"adapt {name}={getattr(self, name)!r}: expected an integer >= 1")
+                raise ConfigError.field(name, getattr(self, name), "an integer >= 1")
             setattr(self, name, int(getattr(self, name)))
         if not self.lr > 0:
-            raise ConfigError(f"adapt lr={self.lr!r}: expected a positive learning rate")
+            raise ConfigError.field("lr", self.lr, "a positive learning rate")
         for name in ("smoothness", "proxy", "guard_rise"):
             if not getattr(self, name) >= 0:
-                raise ConfigError(f"adapt {name}={getattr(self, name)!r}: expected >= 0")
+                raise ConfigError.field(name, getattr(self, name), ">= 0")
         if not 1 <= int(self.levels) <= 4:
-            raise ConfigError(f"adapt levels={self.levels!r}: expected 1..4")
+            raise ConfigError.field("levels", self.levels, "1..4")
         self.levels = int(self.levels)
         if not 0 <= self.ssim_alpha <= 1:
-            raise ConfigError(f"adapt ssim_alpha={self.ssim_alpha!r}: expected 0..1")
+            raise ConfigError.field("ssim_alpha", self.ssim_alpha, "0..1")
 
 
 # ----------------------------------------------------------------------------- losses

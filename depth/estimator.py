@@ -25,17 +25,18 @@ from __future__ import annotations
 import contextlib
 import logging
 from dataclasses import dataclass, replace
+from typing import Literal
 
 import numpy as np
+from tsmap.core.config import check_literals
+from tsmap.core.device import DeviceName, torch_device
 from tsmap.core.errors import ConfigError
 from tsmap.core.types import DepthFrame, StereoCalib, StereoFrame
 
+from .base import DepthEstimatorBase
+
 log = logging.getLogger(__name__)
 
-_MODES = ("temporal", "single")
-_RESIZE = ("resize", "pad")
-_PRECISIONS = ("auto", "fp32", "bf16", "fp16")
-_DEVICES = ("auto", "cpu", "cuda")
 
 
 @dataclass
@@ -50,13 +51,13 @@ class EstimatorConfig:
     network_size: tuple[int, int] | None = (384, 1248)
     """(height, width) the frames are resized to (multiples of 32); None = the frame size
     rounded up to a multiple of 32. Ignored when padding."""
-    resize_mode: str = "resize"
+    resize_mode: Literal["resize", "pad"] = "resize"
     """'resize' (the authors' evaluation) or 'pad' (bottom/right to a multiple of 32)."""
-    mode: str = "temporal"
+    mode: Literal["temporal", "single"] = "temporal"
     """'temporal' (state carried between frames) or 'single' (every frame a single pair)."""
-    device: str = "auto"
+    device: DeviceName = "auto"
     """'auto' (CUDA when present), 'cpu' or 'cuda'."""
-    precision: str = "auto"
+    precision: Literal["auto", "fp32", "bf16", "fp16"] = "auto"
     """'auto' (bf16 on a CPU with AMX/AVX512-BF16 or a CUDA device with bf16, else fp32),
     'fp32', 'bf16', or 'fp16' (CUDA only). Weights the estimator loads are prepared for it
     (BatchNorm folded, channels-last, bf16 conv weights); a model passed in runs as it is,
@@ -89,51 +90,37 @@ class EstimatorConfig:
     the network blends two surfaces. None leaves this term out."""
 
     def __post_init__(self) -> None:
-        for name, value, allowed in (("mode", self.mode, _MODES),
-                                     ("resize_mode", self.resize_mode, _RESIZE),
-                                     ("precision", self.precision, _PRECISIONS),
-                                     ("device", self.device, _DEVICES)):
-            if value not in allowed:
-                raise ConfigError(f"estimator {name}={value!r}: expected one of {allowed}")
+        check_literals(self)
         if self.network_size is not None:
             h, w = (int(v) for v in self.network_size)
             if h % 32 or w % 32 or h < 96 or w < 96:
-                raise ConfigError(f"estimator network_size={self.network_size}: expected "
-                                  "multiples of 32, at least 96 x 96")
+                raise ConfigError.field("network_size", self.network_size,
+                                        "multiples of 32, at least 96 x 96")
             self.network_size = (h, w)
         for name in ("confidence_spread_px", "neighbourhood_spread_px", "lr_threshold"):
             value = getattr(self, name)
             if value is not None and not value > 0:
-                raise ConfigError(f"estimator {name}={value!r}: expected a positive number "
-                                  "of pixels or null")
+                raise ConfigError.field(name, value, "a positive number of pixels or null")
         if not 0 < self.lr_scale <= 1:
-            raise ConfigError(f"estimator lr_scale={self.lr_scale!r}: expected a fraction in "
-                              "(0, 1]")
+            raise ConfigError.field("lr_scale", self.lr_scale, "a fraction in (0, 1]")
         if not self.lr_spread_px > 0:
-            raise ConfigError(f"estimator lr_spread_px={self.lr_spread_px!r}: expected a "
-                              "positive number of pixels")
+            raise ConfigError.field("lr_spread_px", self.lr_spread_px,
+                                    "a positive number of pixels")
 
 
 def _ceil32(v: int) -> int:
     return max(96, -(-int(v) // 32) * 32)
 
 
-def resolve_device(name: str):
-    """The torch device an estimator runs on for ``auto`` | ``cpu`` | ``cuda``."""
-    import torch
-
-    if name == "cuda" and not torch.cuda.is_available():
-        raise ConfigError("estimator device='cuda' but no CUDA device is available")
-    cuda = name == "cuda" or (name == "auto" and torch.cuda.is_available())
-    return torch.device("cuda" if cuda else "cpu")
-
-
-class TemporalStereoEstimator:
+class TemporalStereoEstimator(DepthEstimatorBase):
     """Numpy StereoFrame in, DepthFrame out; keeps the temporal state between calls.
 
     Give either ``model`` (a built TemporalStereo, e.g. randomly initialised by the app) or
     ``config.weights``.
     """
+
+    name = "temporalstereo"
+    stateful = True
 
     def __init__(self, config: EstimatorConfig | None = None, model=None):
 
@@ -142,7 +129,7 @@ class TemporalStereoEstimator:
         from .types import TemporalStereoConfig
 
         self.config = cfg = config or EstimatorConfig()
-        self.device = resolve_device(cfg.device)
+        self.device = torch_device(cfg.device, "depth.network.device")
         self.precision = resolve_precision(cfg.precision, self.device)
         """The precision the network runs at: 'fp32', 'bf16' or 'fp16' ('auto' resolved)."""
         if model is None:
@@ -162,6 +149,11 @@ class TemporalStereoEstimator:
         """The AdaptRecord of the last call when it adapted, else None."""
         self.last_adapt_ms = 0.0
         """Milliseconds the last call spent adapting (warm-up, loss, backward, step)."""
+
+    @property
+    def weights(self) -> str:
+        """The weights file the network was loaded from ("" for a model given directly)."""
+        return str(self.config.weights or "")
 
     # ------------------------------------------------------------------ state control
     @property

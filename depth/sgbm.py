@@ -10,12 +10,14 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 from tsmap.core import ConfigError, DepthFrame, StereoFrame
+from tsmap.core.config import check_literals
 from tsmap.core.geometry import disparity_to_depth
 
-_MODES = ("sgbm", "hh", "sgbm_3way", "hh4")
+from .base import DepthEstimatorBase
 
 
 @dataclass
@@ -28,7 +30,7 @@ class SgbmConfig:
     """Smallest disparity searched (px); results at or below it are invalid."""
     block_size: int = 5
     """Matching window side (odd, >= 1)."""
-    mode: str = "sgbm_3way"
+    mode: Literal["sgbm", "hh", "sgbm_3way", "hh4"] = "sgbm_3way"
     """OpenCV mode: ``sgbm`` (5 paths), ``hh`` (8 paths, slow), ``sgbm_3way`` or ``hh4``."""
     p1: int | None = None
     """Smoothness penalty for disparity changes of 1 px; None = 8 * 3 * block_size^2."""
@@ -67,23 +69,22 @@ class SgbmConfig:
     it, which the fusion then builds into planks. None: no texture term."""
 
     def __post_init__(self) -> None:
+        check_literals(self)
         if self.num_disparities <= 0 or self.num_disparities % 16:
-            raise ConfigError(f"sgbm num_disparities={self.num_disparities}: expected a "
-                              "positive multiple of 16")
+            raise ConfigError.field("num_disparities", self.num_disparities,
+                                    "a positive multiple of 16")
         if self.block_size < 1 or self.block_size % 2 == 0:
-            raise ConfigError(f"sgbm block_size={self.block_size}: expected an odd number >= 1")
-        if self.mode not in _MODES:
-            raise ConfigError(f"sgbm mode={self.mode!r}: expected one of {_MODES}")
+            raise ConfigError.field("block_size", self.block_size, "an odd number >= 1")
         if not 0.0 < self.downscale <= 1.0:
-            raise ConfigError(f"sgbm downscale={self.downscale}: expected 0 < downscale <= 1")
+            raise ConfigError.field("downscale", self.downscale, "0 < downscale <= 1")
         if self.lr_max_diff < 0:
-            raise ConfigError(f"sgbm lr_max_diff={self.lr_max_diff}: expected >= 0")
+            raise ConfigError.field("lr_max_diff", self.lr_max_diff, ">= 0")
         if self.confidence_spread_px is not None and not self.confidence_spread_px > 0:
-            raise ConfigError(f"sgbm confidence_spread_px={self.confidence_spread_px}: "
-                              "expected a positive number of pixels or null")
+            raise ConfigError.field("confidence_spread_px", self.confidence_spread_px,
+                                    "a positive number of pixels or null")
         if self.confidence_texture_grey is not None and not self.confidence_texture_grey > 0:
-            raise ConfigError(f"sgbm confidence_texture_grey={self.confidence_texture_grey}: "
-                              "expected a positive number of grey levels or null")
+            raise ConfigError.field("confidence_texture_grey", self.confidence_texture_grey,
+                                    "a positive number of grey levels or null")
 
 
 def _grey(rgb: np.ndarray) -> np.ndarray:
@@ -143,7 +144,7 @@ def texture_confidence(image: np.ndarray, texture_grey: float, window: int = 7) 
     return (t / (t + np.float32(texture_grey * texture_grey))).astype(np.float32)
 
 
-class SgbmEstimator:
+class SgbmEstimator(DepthEstimatorBase):
     """Disparity of a stereo frame from OpenCV StereoSGBM; stateless across frames."""
 
     name = "sgbm"
@@ -151,9 +152,6 @@ class SgbmEstimator:
     def __init__(self, config: SgbmConfig | None = None):
         self.config = config or SgbmConfig()
         self._matchers: dict[int, object] = {}
-
-    def reset(self) -> None:
-        """Nothing is carried between frames; present for the estimator protocol."""
 
     def _matcher(self, num_disp: int):
         import cv2

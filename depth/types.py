@@ -7,14 +7,13 @@ written (YAML, checkpoints) by code that never builds the network.
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field, fields
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Literal
 
+from tsmap.core.config import check_literals
 from tsmap.core.errors import ConfigError
 
 if TYPE_CHECKING:  # pragma: no cover - typing only
     import torch
-
-_SAMPLINGS = ("fixed", "gaussian")
 
 
 @dataclass
@@ -47,7 +46,7 @@ class TemporalStereoConfig:
     """Largest disparity (input px) the coarse stage covers: max_disp / 16 candidates."""
     offsets: tuple[float, ...] = (-4.0, -1.0, 0.0, 1.0, 4.0)
     """Fixed candidate offsets (stage px) around the upsampled disparity (fine, precise)."""
-    candidate_sampling: str = "fixed"
+    candidate_sampling: Literal["fixed", "gaussian"] = "fixed"
     """'fixed' (the public code: ``offsets``) or 'gaussian' (the paper: inverse transform
     sampling of N(d, sampling_sigma) truncated to [d - search_radius, d + search_radius],
     len(offsets) samples at the quantiles (i + 0.5) / n)."""
@@ -88,29 +87,22 @@ class TemporalStereoConfig:
     def __post_init__(self) -> None:
         self.fpn_channels = tuple(int(c) for c in self.fpn_channels)  # type: ignore[assignment]
         self.offsets = tuple(float(o) for o in self.offsets)
-        self.validate()
-
-    def validate(self) -> None:
-        """Raise ConfigError for a value the network cannot be built with."""
+        check_literals(self)
         if len(self.fpn_channels) != 4:
-            raise ConfigError(f"fpn_channels={self.fpn_channels}: expected 4 widths (H/4..H/32)")
+            raise ConfigError.field("fpn_channels", self.fpn_channels, "4 widths (H/4..H/32)")
         g = self.group_channels
-        for name, c in (("fpn_channels[0]", self.fpn_channels[0]),
-                        ("fpn_channels[1]", self.fpn_channels[1]),
-                        ("fpn_channels[2]", self.fpn_channels[2])):
-            if c % g:
-                raise ConfigError(f"{name}={c}: expected a multiple of group_channels={g}")
-        if self.candidate_sampling not in _SAMPLINGS:
-            raise ConfigError(f"candidate_sampling={self.candidate_sampling!r}: expected one of "
-                              f"{_SAMPLINGS}")
+        for i in range(3):
+            if self.fpn_channels[i] % g:
+                raise ConfigError.field(f"fpn_channels[{i}]", self.fpn_channels[i],
+                                        f"a multiple of group_channels={g}")
         if self.max_disp % 16 or self.max_disp < 32:
-            raise ConfigError(f"max_disp={self.max_disp}: expected a multiple of 16, >= 32")
+            raise ConfigError.field("max_disp", self.max_disp, "a multiple of 16, >= 32")
         if self.topk < 1 or len(self.offsets) < self.topk:
-            raise ConfigError(f"topk={self.topk}: expected 1 <= topk <= len(offsets)")
+            raise ConfigError.field("topk", self.topk, "1 <= topk <= len(offsets)")
         if not 0.0 <= self.shift_fraction < 1.0:
-            raise ConfigError(f"shift_fraction={self.shift_fraction}: expected 0 <= p < 1")
+            raise ConfigError.field("shift_fraction", self.shift_fraction, "0 <= p < 1")
         if self.local_map_size < 0:
-            raise ConfigError(f"local_map_size={self.local_map_size}: expected >= 0")
+            raise ConfigError.field("local_map_size", self.local_map_size, ">= 0")
 
     @property
     def coarse_candidates(self) -> int:

@@ -5,7 +5,7 @@ lazily so importing this package never imports rerun or cv2.
 """
 
 from . import paths
-from .base import DEFAULT_CONNECT_URL, RERUN_MODES, NullViewer, RerunConfig, Viewer
+from .base import DEFAULT_CONNECT_URL, RERUN_MODES, NullViewer, RerunConfig, Viewer, ViewerBase
 
 _LAZY = {"RerunViewer", "open_viewer", "build_blueprint", "APPLICATION_ID"}
 
@@ -17,6 +17,7 @@ __all__ = [
     "RerunConfig",
     "RerunViewer",
     "Viewer",
+    "ViewerBase",
     "build_blueprint",
     "open_viewer",
     "paths",

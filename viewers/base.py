@@ -5,14 +5,17 @@ Light on purpose (numpy and core only): the CLI and the config loader import it 
 
 from __future__ import annotations
 
+import typing
 from dataclasses import dataclass
-from typing import Protocol, runtime_checkable
+from typing import Literal, Protocol, runtime_checkable
 
 import numpy as np
 from tsmap.core import ConfigError, DepthFrame, PoseEstimate, StereoFrame
+from tsmap.core.config import check_literals
 
-RERUN_MODES = ("save", "spawn", "connect", "serve")
+RerunMode = Literal["save", "spawn", "connect", "serve"]
 """The ways a RerunViewer can deliver its data."""
+RERUN_MODES: tuple[str, ...] = typing.get_args(RerunMode)
 
 DEFAULT_CONNECT_URL = "rerun+http://127.0.0.1:9876/proxy"
 """Where connect mode looks for a running viewer when no URL is given."""
@@ -52,15 +55,39 @@ class Viewer(Protocol):
         """Log the final metrics (nested dicts of numbers/strings)."""
         ...
 
+    def revise_trajectory(self, world_from_cams: list[np.ndarray]) -> None:
+        """Redraw the whole path after the pose source revised earlier frames' poses."""
+        ...
+
     def close(self) -> None:
         """Flush everything and release files, connections and servers. Idempotent."""
         ...
 
+    web_url: str | None
+    """Serve mode: the web viewer's URL, for the user to open; None elsewhere."""
 
-class NullViewer:
-    """A viewer that drops everything (``--viewer none``); costs a method call per frame."""
+
+class ViewerBase:
+    """Defaults of the optional parts of :class:`Viewer`, for viewers that do not need them:
+    no web address, nothing to redraw, and use as a context manager."""
 
     web_url: str | None = None
+
+    def revise_trajectory(self, world_from_cams: list[np.ndarray]) -> None:
+        return None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        return None
+
+
+class NullViewer(ViewerBase):
+    """A viewer that drops everything (``--viewer none``); costs a method call per frame."""
 
     def log_frame(
         self,
@@ -88,21 +115,12 @@ class NullViewer:
     def log_metrics(self, metrics: dict) -> None:
         return None
 
-    def close(self) -> None:
-        return None
-
-    def __enter__(self) -> NullViewer:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
-
 
 @dataclass
 class RerunConfig:
     """How the Rerun viewer receives the run and how much of each frame it gets."""
 
-    mode: str = "save"
+    mode: RerunMode = "save"
     """"save" (write an .rrd file), "spawn" (start the desktop viewer), "connect" (stream to a
     running viewer at ``url``) or "serve" (host gRPC + the web viewer on localhost)."""
 
@@ -149,35 +167,26 @@ class RerunConfig:
     """Serve mode: also print the web viewer URL to stderr (it is always logged and exposed
     as ``viewer.web_url``, which the app prints)."""
 
-    def validate(self) -> RerunConfig:
-        """Raise ConfigError naming the first invalid field; return self."""
-        if self.mode not in RERUN_MODES:
-            raise ConfigError(
-                f"viewer mode {self.mode!r} is not one of {', '.join(RERUN_MODES)}"
-            )
-        if self.mode == "save" and not self.path:
-            raise ConfigError("viewer mode 'save' needs a path to an .rrd file")
+    def __post_init__(self) -> None:
+        check_literals(self)
         for name in ("image_scale", "depth_scale"):
             value = float(getattr(self, name))
             if not 0.0 < value <= 1.0:
-                raise ConfigError(f"viewer {name} {value} must be in (0, 1]")
+                raise ConfigError.field(name, value, "a scale in (0, 1]")
         if self.jpeg_quality is not None and not 1 <= int(self.jpeg_quality) <= 100:
-            raise ConfigError(f"viewer jpeg_quality {self.jpeg_quality} must be 1-100 or None")
+            raise ConfigError.field("jpeg_quality", self.jpeg_quality, "1-100 or null")
         for name in ("grpc_port", "web_port"):
             port = int(getattr(self, name))
             if not 0 <= port <= 65535:
-                raise ConfigError(f"viewer {name} {port} must be 0-65535")
+                raise ConfigError.field(name, port, "a port 0-65535")
         if self.map_every < 0:
-            raise ConfigError(f"viewer map_every {self.map_every} must be >= 0")
+            raise ConfigError.field("map_every", self.map_every, ">= 0")
         if self.max_map_points < 1:
-            raise ConfigError(f"viewer max_map_points {self.max_map_points} must be >= 1")
+            raise ConfigError.field("max_map_points", self.max_map_points, ">= 1")
         if self.max_trajectory_points < 2:
-            raise ConfigError(
-                f"viewer max_trajectory_points {self.max_trajectory_points} must be >= 2"
-            )
+            raise ConfigError.field("max_trajectory_points", self.max_trajectory_points, ">= 2")
         if not 0 < self.max_depth_m <= 255:
             # Depth is logged as uint16 in 1/256 m.
-            raise ConfigError(f"viewer max_depth_m {self.max_depth_m} must be in (0, 255]")
+            raise ConfigError.field("max_depth_m", self.max_depth_m, "in (0, 255]")
         if self.connect_timeout_s <= 0:
-            raise ConfigError(f"viewer connect_timeout_s {self.connect_timeout_s} must be > 0")
-        return self
+            raise ConfigError.field("connect_timeout_s", self.connect_timeout_s, "> 0")

@@ -21,10 +21,17 @@ from typing import Any
 from urllib.parse import quote, urlsplit
 
 import numpy as np
-from tsmap.core import DepthFrame, PoseEstimate, StereoCalib, StereoFrame, ViewerError
+from tsmap.core import (
+    ConfigError,
+    DepthFrame,
+    PoseEstimate,
+    StereoCalib,
+    StereoFrame,
+    ViewerError,
+)
 
 from . import paths
-from .base import DEFAULT_CONNECT_URL, NullViewer, RerunConfig, Viewer
+from .base import DEFAULT_CONNECT_URL, NullViewer, RerunConfig, Viewer, ViewerBase
 
 __all__ = [
     "APPLICATION_ID",
@@ -210,7 +217,7 @@ def _format_value(value: Any) -> str:
     return str(value).replace("|", "\\|").replace("\n", " ")
 
 
-class RerunViewer:
+class RerunViewer(ViewerBase):
     """Logs a tsmap run to its own ``rr.RecordingStream`` (never the global one).
 
     Construction connects the sink chosen by ``config.mode`` and logs the static parts (view
@@ -225,7 +232,9 @@ class RerunViewer:
 
         self._rr = rr
         self._cv2 = cv2
-        self.config = config.validate()
+        if config.mode == "save" and not config.path:
+            raise ConfigError.field("path", config.path, "the .rrd file of save mode")
+        self.config = config
         self.calib = calib
         self.web_url: str | None = None
         """Serve mode: the address to open in a browser."""
@@ -257,7 +266,7 @@ class RerunViewer:
     def _open_sink(self, blueprint: Any) -> None:
         rr, cfg = self._rr, self.config
         if cfg.mode == "save":
-            path = Path(cfg.path)  # validate() guarantees a path in save mode
+            path = Path(cfg.path)  # __init__ checked that save mode has one
             if not path.parent.is_dir():
                 raise ViewerError(f"{path.parent}: folder for the recording does not exist")
             if not os.access(path.parent, os.W_OK):
@@ -570,11 +579,6 @@ class RerunViewer:
             log.warning("Rerun flush did not finish: %s", exc)
         self.rec.disconnect()
 
-    def __enter__(self) -> RerunViewer:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
 
 def open_viewer(config: RerunConfig | None, calib: StereoCalib, recording_name: str = "tsmap",

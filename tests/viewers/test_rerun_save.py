@@ -206,7 +206,7 @@ def test_colorize_disparity_range_and_invalid():
 def test_save_errors(tmp_path, calib):
     with pytest.raises(ViewerError, match="does not exist"):
         RerunViewer(RerunConfig(path=str(tmp_path / "missing" / "r.rrd")), calib)
-    with pytest.raises(ConfigError, match="needs a path"):
+    with pytest.raises(ConfigError, match="^path=None: expected the .rrd file of save mode"):
         RerunViewer(RerunConfig(mode="save", path=None), calib)
 
 
@@ -215,9 +215,8 @@ def test_save_errors(tmp_path, calib):
                                          ("grpc_port", 70000), ("max_map_points", 0),
                                          ("max_depth_m", 300.0)])
 def test_config_validation(field, value):
-    cfg = RerunConfig(path="x.rrd", **{field: value})
-    with pytest.raises(ConfigError, match=field if field != "mode" else "window"):
-        cfg.validate()
+    with pytest.raises(ConfigError, match=f"^{field}=.*: expected"):
+        RerunConfig(path="x.rrd", **{field: value})
 
 
 def test_protocol_and_null_viewer(tmp_path, calib):
