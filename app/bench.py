@@ -35,7 +35,7 @@ def _pipeline_timings(size: tuple[int, int], frames: int, depth: str, pose: str,
     from rich.console import Console
 
     from .config import AppConfig
-    from .pipeline import MappingRun, _make_viewer
+    from .pipeline import MappingRun, make_viewer
     from .runfolder import RunManifest
 
     cfg = AppConfig()
@@ -61,7 +61,7 @@ def _pipeline_timings(size: tuple[int, int], frames: int, depth: str, pose: str,
 
             raise RangeError(f"{source}: has {len(run.sequence)} frames, the bench needs "
                              f"--frames + 1 = {frames + 1}")
-        run.viewer = _make_viewer(cfg, Path(tmp), run.sequence.calib, console)
+        run.viewer = make_viewer(cfg, Path(tmp), run.sequence.calib, console)
         records = []
         for k in range(frames + 1):
             rec = run.step(k)

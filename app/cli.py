@@ -341,7 +341,7 @@ def main(argv: list[str] | None = None) -> int:
         return 130
     except typer.TyperException as exc:
         # Usage errors (unknown option, bad value): one line, like every other user error.
-        message = exc.format_message() if hasattr(exc, "format_message") else str(exc)
+        message = exc.format_message()
         typer.echo(f"tsmap: error: {message}", err=True)
         return 2
     except KeyboardInterrupt:

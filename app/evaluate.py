@@ -58,10 +58,11 @@ def _open_run_source(run_dir: Path, data_roots):
 
 
 def _scene_of(sequence):
-    scene = getattr(sequence, "scene", None)
-    if scene is not None:
-        return scene
-    drive = getattr(sequence, "path", None) or getattr(sequence, "drive", None)
+    """The exact scene: the synthetic world's own, or one ``tsmap synth`` wrote beside a
+    drive (``gt/scene.json``); None elsewhere."""
+    if sequence.scene is not None:
+        return sequence.scene
+    drive = sequence.path
     if drive is not None and (Path(drive) / "gt" / "scene.json").is_file():
         from .datasets.synth_writer import load_scene_from_gt
 
@@ -291,9 +292,10 @@ def _visible_surface_samples(sequence, positions, stride: int, max_depth: float)
     """
     from tsmap.core.geometry import backproject, disparity_to_depth, transform_points
 
-    own = getattr(sequence, "visible_surface_samples", None)
-    if callable(own):
-        return own(frames=positions, stride=stride, max_depth=max_depth)
+    own = sequence.visible_surface_samples(frames=positions, stride=stride,
+                                           max_depth=max_depth)
+    if own is not None:
+        return own
     poses = sequence.gt_poses()
     if poses is None:
         raise OutputError("map accuracy needs ground-truth poses to place the visible surface")
@@ -435,11 +437,12 @@ def _plots(run_dir: Path, est: np.ndarray, gt: np.ndarray | None, positions) -> 
 
 def _mesh_views(mesh_path: Path, run_dir: Path) -> list[str]:
     """Offscreen renders of the mesh (software rasteriser: no GPU or display needed)."""
+    from tsmap.fusion import Mesh
     from tsmap.fusion.export import read_ply
     from tsmap.fusion.render import render_mesh_png
 
     mesh = read_ply(mesh_path)
-    if not len(getattr(mesh, "triangles", [])):
+    if not isinstance(mesh, Mesh) or not len(mesh.triangles):
         return []
     written = []
     for view in ("perspective", "top"):

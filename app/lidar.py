@@ -65,25 +65,26 @@ class LidarEvalConfig:
     icp_range_m: list[float] = field(default_factory=lambda: [3.0, 60.0])
     """ICP chain: sensor range of the points used for registration."""
 
-    def validate(self) -> None:
-        def bad(name: str, expected: str) -> ConfigError:
-            return ConfigError(f"eval.lidar.{name}={getattr(self, name)!r}: expected {expected}")
-
+    def __post_init__(self) -> None:
         if not 0 <= self.range_min_m < self.range_max_m:
-            raise bad("range_max_m", f"greater than range_min_m={self.range_min_m}")
+            raise ConfigError.field("range_max_m", self.range_max_m,
+                                    f"greater than range_min_m={self.range_min_m}")
         if self.elevation_deg is not None and (len(self.elevation_deg) != 2 or
                                                not self.elevation_deg[0] < self.elevation_deg[1]):
-            raise bad("elevation_deg", "[lowest, highest] degrees, lowest < highest")
+            raise ConfigError.field("elevation_deg", self.elevation_deg,
+                                    "[lowest, highest] degrees, lowest < highest")
         if not self.voxel_m > 0:
-            raise bad("voxel_m", "a positive number of metres")
+            raise ConfigError.field("voxel_m", self.voxel_m, "a positive number of metres")
         if not self.tolerances_m or min(self.tolerances_m) <= 0:
-            raise bad("tolerances_m", "a list of positive distances")
+            raise ConfigError.field("tolerances_m", self.tolerances_m,
+                                    "a list of positive distances")
         if not self.icp_voxel_m > 0:
-            raise bad("icp_voxel_m", "a positive number of metres")
+            raise ConfigError.field("icp_voxel_m", self.icp_voxel_m, "a positive number of metres")
         if not self.icp_distances_m or min(self.icp_distances_m) <= 0:
-            raise bad("icp_distances_m", "a list of positive distances")
+            raise ConfigError.field("icp_distances_m", self.icp_distances_m,
+                                    "a list of positive distances")
         if len(self.icp_range_m) != 2 or not 0 <= self.icp_range_m[0] < self.icp_range_m[1]:
-            raise bad("icp_range_m", "[nearest, farthest] metres")
+            raise ConfigError.field("icp_range_m", self.icp_range_m, "[nearest, farthest] metres")
 
 
 @dataclass
@@ -119,9 +120,8 @@ class LidarReference:
 
 
 def has_lidar(sequence) -> bool:
-    """Whether the source can give LiDAR scans (a loader with ``lidar_frames``) and has any."""
-    frames = getattr(sequence, "lidar_frames", None)
-    return callable(frames) and len(frames()) > 0
+    """Whether the source has LiDAR scans."""
+    return len(sequence.lidar_frames()) > 0
 
 
 # ---------------------------------------------------------------------------- deskew
@@ -221,7 +221,6 @@ def build_lidar_reference(sequence, positions: list[int], run_world_from_cam: np
     and seeds the chain when the source has no ground-truth poses.
     """
     cfg = config or LidarEvalConfig()
-    cfg.validate()
     if not has_lidar(sequence):
         return None
     run_pose = {int(p): np.asarray(T, dtype=np.float64)
@@ -238,7 +237,7 @@ def build_lidar_reference(sequence, positions: list[int], run_world_from_cam: np
     deskewed = False
     for p in scan_pos:
         pts = np.asarray(sequence.lidar_scan(p), dtype=np.float64)[:, :3]
-        sweep = getattr(sequence, "lidar_sweep", lambda _i: None)(p)
+        sweep = sequence.lidar_sweep(p)
         if cfg.deskew and sweep is not None:
             vel = _velocity(seed, times, p, cam_from_lidar)
             if vel is not None:
@@ -248,9 +247,8 @@ def build_lidar_reference(sequence, positions: list[int], run_world_from_cam: np
                 deskewed = True
         scans.append(pts)
 
-    elevation = tuple(cfg.elevation_deg or getattr(sequence, "lidar_elevation_deg",
-                                                   (-24.8, 2.0)))
-    use_gt = getattr(sequence, "format", "") == "kitti_odometry" and gt is not None
+    elevation = tuple(cfg.elevation_deg or sequence.lidar_elevation_deg or (-24.8, 2.0))
+    use_gt = sequence.format == "kitti_odometry" and gt is not None
     fitness: list[float] = []
     if use_gt:
         rel = [invert(gt[scan_pos[0]]) @ gt[p] for p in scan_pos]
@@ -306,7 +304,6 @@ def score_map(points: np.ndarray, reference: LidarReference, calib,
     )
 
     cfg = config or LidarEvalConfig()
-    cfg.validate()
     P = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     rng = (cfg.range_min_m, cfg.range_max_m)
     K, W, H = calib.K, calib.width, calib.height

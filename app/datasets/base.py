@@ -42,7 +42,8 @@ class SequenceInfo:
 
 @runtime_checkable
 class StereoSequence(Protocol):
-    """A rectified stereo video. Frames are addressed by position 0..len-1."""
+    """A rectified stereo video. Frames are addressed by position 0..len-1. Loaders
+    subclass :class:`SequenceBase`, which gives the optional parts their defaults."""
 
     format: str
     calib: StereoCalib
@@ -62,6 +63,22 @@ class StereoSequence(Protocol):
     def timestamps(self) -> np.ndarray:
         """N timestamps in seconds (from the start of the sequence)."""
         ...
+
+    # The optional parts, with defaults in SequenceBase:
+    path: Path | None
+    scene: Any
+    lidar_elevation_deg: tuple[float, float] | None
+
+    def prefetch(self, index: int) -> None: ...
+
+    def lidar_frames(self) -> list[int]: ...
+
+    def lidar_scan(self, position: int) -> np.ndarray: ...
+
+    def lidar_sweep(self, position: int) -> tuple[float, float] | None: ...
+
+    def visible_surface_samples(self, frames=None, stride: int = 4,
+                                max_depth: float | None = None) -> np.ndarray | None: ...
 
 
 def check_range(n_frames: int, start: int, count: int | None, source: str) -> range:
@@ -273,11 +290,44 @@ def calib_from_projections(P_left: np.ndarray, P_right: np.ndarray, path: Path,
                        height=int(height))
 
 
+class SequenceBase:
+    """Defaults of a sequence's optional parts, for loaders that lack them: no read-ahead,
+    no LiDAR, no exact scene."""
+
+    path: Path | None = None
+    """The folder the sequence was read from (None: made in memory)."""
+    scene = None
+    """The exact scene geometry (the synthetic world's SyntheticScene), or None."""
+    lidar_elevation_deg: tuple[float, float] | None = None
+    """The LiDAR's vertical field of view (deg), where the loader knows its sensor."""
+
+    def prefetch(self, index: int) -> None:
+        """Start reading frame ``index`` ahead of time, where the loader can (it cannot)."""
+
+    def lidar_frames(self) -> list[int]:
+        """Sequence positions that have a LiDAR scan (none)."""
+        return []
+
+    def lidar_scan(self, position: int) -> np.ndarray:
+        """The scan of ``position`` (N x 4 in the LiDAR's frame); only for lidar_frames()."""
+        raise SourceError(f"{self.path or 'this source'}: has no LiDAR scans")
+
+    def lidar_sweep(self, position: int) -> tuple[float, float] | None:
+        """(start, end) time of the scan's sweep (s), where the loader knows it (it does not)."""
+        return None
+
+    def visible_surface_samples(self, frames=None, stride: int = 4,
+                                max_depth: float | None = None) -> np.ndarray | None:
+        """Exact points on the static surfaces the left camera saw, where the source can
+        render them (None: derive them from the ground-truth disparity)."""
+        return None
+
+
 _READER = None
 """The background image reader of :meth:`ImagePairSequence.prefetch`."""
 
 
-class ImagePairSequence:
+class ImagePairSequence(SequenceBase):
     """What every file-backed loader shares: a list of left/right image files (same length,
     matched by name), the sequence protocol's length and iteration, and reading one pair.
 

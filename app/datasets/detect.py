@@ -141,14 +141,12 @@ def _open_synthetic(options: dict) -> StereoSequence:
     from . import synthetic
 
     overrides = dict(options.get("synthetic") or {})
-    cfg_cls = getattr(synthetic, "SyntheticConfig", None)
-    if cfg_cls is not None:
-        fields = _config_fields(cfg_cls)
-        overrides.update({k: v for k, v in options.items() if k in fields})
-        bad = sorted(set(overrides) - fields)
-        if bad:
-            raise ConfigError(f"synthetic: unknown option(s) {', '.join(bad)}; known: "
-                              f"{', '.join(sorted(fields))}")
+    fields = _config_fields(synthetic.SyntheticConfig)
+    overrides.update({k: v for k, v in options.items() if k in fields})
+    bad = sorted(set(overrides) - fields)
+    if bad:
+        raise ConfigError(f"synthetic: unknown option(s) {', '.join(bad)}; known: "
+                          f"{', '.join(sorted(fields))}")
     try:
         return synthetic.make_synthetic(options.get("config"), **overrides)
     except ConfigError as exc:

@@ -341,7 +341,7 @@ def test_depth_waits_while_the_pose_source_says_its_offset_may_still_arrive(tmp_
 
     def step(self, *args, **kwargs):
         rec = real(self, *args, **kwargs)
-        waiting.append(len(self._pending))
+        waiting.append(len(self.fusion))
         return rec
 
     monkeypatch.setattr(MappingRun, "step", step)

@@ -21,6 +21,11 @@ class Road:
     sidewalk: float = 8.0
     """|lateral| where the sidewalk ends and grass begins."""
 
+    def __post_init__(self) -> None:
+        # lateral_fast's lookup table (start node, x, 1 / sqrt(1 + x'^2)); not a field, so
+        # the scene's dict holds the road's shape only.
+        self._tab: tuple[int, np.ndarray, np.ndarray] | None = None
+
     def x(self, y):
         out = np.zeros_like(np.asarray(y, dtype=np.float64))
         for a, L, p in zip(self.amps, self.lengths, self.phases, strict=True):
@@ -50,7 +55,7 @@ class Road:
         k = np.floor(g)
         g -= k
         k0, k1 = int(k.min()), int(k.max())
-        tab = getattr(self, "_tab", None)
+        tab = self._tab
         if tab is None or k0 < tab[0] or k1 + 1 >= tab[0] + len(tab[1]):
             start = k0 - 400  # 100 m of margin each way: frames move by metres
             ys = 0.25 * np.arange(start, k1 + 402, dtype=np.float64)

@@ -9,7 +9,7 @@ import numpy as np
 from tsmap.core import ConfigError, StereoFrame
 from tsmap.core.geometry import backproject, invert, transform_points
 
-from ..base import SequenceInfo
+from ..base import SequenceBase, SequenceInfo
 from .config import CHUNK, SyntheticConfig
 from .raycast import Caster
 from .scene import SyntheticScene
@@ -32,7 +32,7 @@ class SyntheticRender:
     world_from_cam: np.ndarray  # 4x4, sequence world
 
 
-class SyntheticSequence:
+class SyntheticSequence(SequenceBase):
     """A rendered synthetic stereo sequence with exact ground truth (a StereoSequence)."""
 
     format = "synthetic"

@@ -1,0 +1,122 @@
+"""What a run writes into its folder at each checkpoint and at its end; every file goes
+through an atomic rename, so an interrupted run leaves valid files."""
+
+from __future__ import annotations
+
+import io
+import logging
+
+import numpy as np
+
+from ..io import write_bytes, write_json
+from .records import write_metrics_before, write_tables
+from .step import MappingRun
+
+log = logging.getLogger("tsmap.app")
+
+ADAPTED_WEIGHTS = "adapted.pt"
+"""``--adapt``: the adapted weights in the run folder (a checkpoint ``--weights`` loads)."""
+ADAPT_STATE = "adapt_state.pt"
+"""``--adapt``: the adapter's optimiser and guard state, for ``--resume``."""
+
+
+def save_progress(run: MappingRun, final: bool) -> list[str]:
+    """Write what was computed so far; returns the names written."""
+    from tsmap.pose.trajectory import write_kitti, write_tum
+
+    # The map on disk holds every frame recorded so far (a resume continues from it).
+    try:
+        run.fuse_waiting()
+    except Exception as exc:  # the caller raises it once the files are written
+        log.error("fusing the waiting depth failed: %s", exc)
+        run.forget_unfused(exc)
+    written = []
+    d = run.run_dir
+    if run.records:
+        poses = np.stack([r.world_from_cam for r in run.records])
+        write_kitti(d / "poses_kitti.txt", poses)
+        write_tum(d / "poses_tum.txt", np.array([r.timestamp_s for r in run.records]), poses)
+        written += ["poses_kitti.txt", "poses_tum.txt"]
+    write_tables(d, run.records)
+    written += ["timings.csv", "frames.csv"]
+    run.tsdf.save(d / "tsdf.npz")
+    written.append("tsdf.npz")
+    if run.samples:
+        buf = io.BytesIO()
+        np.savez_compressed(buf, **{f"{k}_{s['index']}": v for s in run.samples
+                                    for k, v in s.items() if k != "index"})
+        write_bytes(d / "eval_samples.npz", buf.getvalue())
+    if run.adapter is not None:
+        written += _save_adaptation(run)
+    if final:
+        written += _export_map(run)
+    run.manifest.frames_done = len(run.records) + len(run.manifest.skipped)
+    run.manifest.save(d)
+    return written
+
+
+def _save_adaptation(run: MappingRun) -> list[str]:
+    """adapted.pt (a checkpoint --weights loads), adapt_state.pt (what --resume needs
+    beyond it: optimiser, guard, records) and adapt.json (what metrics.json reports)."""
+    import torch
+    from tsmap.core.io import atomic_write
+    from tsmap.depth.checkpoint import save_checkpoint
+
+    d = run.run_dir
+    save_checkpoint(run.adapter.model, d / ADAPTED_WEIGHTS)
+    state = run.adapter.state()
+    atomic_write(d / ADAPT_STATE, lambda fh: torch.save(state, fh))
+    summary = run.adapter.summary()
+    summary["per_frame"] = [{"index": r.index, "ms": r.ms, **r.loss}
+                            for r in run.adapter.records]
+    write_json(d / "adapt.json", summary)
+    write_metrics_before(d, run.records)
+    return [ADAPTED_WEIGHTS, ADAPT_STATE, "adapt.json"]
+
+
+def _export_map(run: MappingRun) -> list[str]:
+    # Streamed from the rolled-out parts and the grid: the whole route, in bounded memory,
+    # without the floating pieces under tsdf.min_component_triangles.
+    run.map_sizes = run.tsdf.write_map(run.run_dir / "cloud.ply", run.run_dir / "mesh.ply",
+                                       run.tsdf.config.min_component_triangles)
+    if run.viewer is not None and run.cfg.viewer.kind != "none":
+        cloud = run.tsdf.extract_point_cloud()
+        run.viewer.log_map(cloud.points, cloud.colors,
+                           run.records[-1].index if run.records else 0)
+        mesh = run.tsdf.extract_mesh()
+        run.viewer.log_mesh(mesh.vertices, mesh.triangles, mesh.colors, mesh.normals)
+    return ["cloud.ply", "mesh.ply"]
+
+
+def restore_saved(run: MappingRun) -> int:
+    """Load a partial run's records, TSDF and adaptation; returns how many planned frames
+    are done."""
+    from tsmap.fusion.tsdf import PARTS_DIRNAME, TsdfMap
+
+    from .records import read_records
+
+    d = run.run_dir
+    done = run.manifest.frames_done
+    if done == 0:
+        return 0
+    run.records.extend(read_records(d))
+    run.tsdf = TsdfMap.load(d / "tsdf.npz", parts_dir=d / PARTS_DIRNAME)
+    if run.adapter is not None:
+        _restore_adaptation(run)
+    return done
+
+
+def _restore_adaptation(run: MappingRun) -> None:
+    """Continue from the adapted weights and the adapter's state the run saved."""
+    import torch
+    from tsmap.depth.checkpoint import load_checkpoint
+
+    d = run.run_dir
+    if not (d / ADAPTED_WEIGHTS).is_file() or not (d / ADAPT_STATE).is_file():
+        return
+    run.adapter.load_weights(load_checkpoint(d / ADAPTED_WEIGHTS))
+    run.adapter.load_state(torch.load(d / ADAPT_STATE, map_location="cpu",
+                                      weights_only=False))
+    # The cadence continues from the frames saved (a stop mid-frame counted one more).
+    run.adapter.frames_seen = len(run.records)
+    run.estimator.model = run.adapter.inference_model
