@@ -54,7 +54,8 @@ def run(
     pose: str = typer.Option("vo", "--pose", help="vo | kiss | vo+kiss | gt | identity | "
                              "file:PATH"),
     depth: str = typer.Option("auto", "--depth", help="temporalstereo | sgbm | gt | auto "
-                              "(temporalstereo when weights are given or bundled, else sgbm)."),
+                              "(temporalstereo when --weights are given, else sgbm; the "
+                              "bundled weights run only with --depth temporalstereo)."),
     weights: Path | None = typer.Option(None, "--weights", help="TemporalStereo weights: a "
                                            "tsmap checkpoint or the authors' .ckpt."),
     mode: str = typer.Option("temporal", "--mode", help="temporal | single (network state "
@@ -75,6 +76,9 @@ def run(
                                "while mapping (self-supervised; the adapted weights are saved "
                                "in the run folder as adapted.pt)."),
     config: Path | None = typer.Option(None, "--config", help="YAML config file."),
+    settings: list[str] | None = typer.Option(None, "--set", help="section.key=value, any "
+                                              "config setting (repeatable; wins over --config "
+                                              "and the flags), e.g. --set tsdf.voxel_size=0.05."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Allow writing into an existing "
                                    "folder."),
     resume: Path | None = typer.Option(None, "--resume", help="Continue an interrupted run."),
@@ -96,6 +100,7 @@ def run(
             weights=weights, mode=mode, viewer=viewer, viewer_url=viewer_url, voxel=voxel,
             max_depth=max_depth, save_disparity=save_disparity, device=device,
             config_file=config, data_roots=data_root, precision=precision, adapt=adapt,
+            overrides=settings,
         )
         summary = run_mapping(cfg, out=out, overwrite=overwrite)
     if summary.status != "complete":
@@ -127,6 +132,8 @@ def _as_run_argv(name: str, value, info) -> list[str] | None:
         return [flag, str(Path(value).expanduser().resolve())]
     if name == "data_root":
         return [item for p in value for item in (flag, str(Path(p).expanduser().resolve()))]
+    if isinstance(value, list):
+        return [item for v in value for item in (flag, str(v))]
     if name == "pose" and str(value).startswith("file:"):
         return [flag, "file:" + str(Path(str(value)[5:]).expanduser().resolve())]
     return [flag, str(value)]
@@ -144,7 +151,7 @@ def batch(sources, out, workers, cpus_per_run, gpus_per_run, address, merge_reco
     check = {k: v for k, v in run_options.items() if k != "overwrite"}
     build_run_config(source="synthetic", viewer_url=check.pop("viewer_url"),
                      config_file=check.pop("config"), data_roots=check.pop("data_root"),
-                     **check)
+                     overrides=check.pop("settings"), **check)
     infos = {p.name: p.default for p in _shared_run_parameters()}
     argv = {name: _as_run_argv(name, value, infos[name]) for name, value in run_options.items()
             if name != "overwrite"}
@@ -234,13 +241,17 @@ def synth(
 def eval_cmd(
     run_dir: Path = typer.Argument(..., help="A tsmap run folder."),
     data_root: list[str] | None = typer.Option(None, "--data-root"),
+    settings: list[str] | None = typer.Option(None, "--set", help="section.key=value over "
+                                              "the run's config.yaml (repeatable), e.g. --set "
+                                              "eval.lidar.range_max_m=40."),
     debug: bool = _debug_option(),
 ) -> None:
     """Metrics of a run against its source's ground truth (writes metrics.json, report.md)."""
     _state["debug"] = debug
     from .evaluate import evaluate_run
 
-    report = evaluate_run(run_dir, data_roots=[Path(p) for p in data_root or []])
+    report = evaluate_run(run_dir, data_roots=[Path(p) for p in data_root or []],
+                          overrides=settings)
     typer.echo(report)
 
 

@@ -14,8 +14,11 @@ import types
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Literal
 
 from tsmap.core import ConfigError
+from tsmap.core.config import check_literals, choices
+from tsmap.core.device import DEVICES, DeviceName
 
 
 def to_dict(obj) -> dict:
@@ -48,6 +51,11 @@ def _coerce(value, annotation, where: str):
             except ConfigError as exc:
                 errors.append(str(exc))
         raise ConfigError(errors[0] if errors else f"{where}: invalid value {value!r}")
+    if origin is typing.Literal:
+        allowed = typing.get_args(annotation)
+        if value in allowed:
+            return value
+        raise ConfigError(f"{where}={value!r}: expected one of {', '.join(map(str, allowed))}")
     if dataclasses.is_dataclass(annotation):
         if not isinstance(value, dict):
             raise ConfigError(f"{where}: expected a mapping, got {value!r}")
@@ -101,7 +109,15 @@ def from_dict(cls, data: dict, where: str = ""):
             kwargs[key] = merge(current, value, sub)
         else:
             kwargs[key] = _coerce(value, hints[key], sub)
-    return dataclasses.replace(base, **kwargs)
+    return _replaced(base, kwargs, where)
+
+
+def _replaced(obj, changes: dict, where: str):
+    """``dataclasses.replace`` whose field errors name their whole key path."""
+    try:
+        return dataclasses.replace(obj, **changes)
+    except ConfigError as exc:
+        raise exc.under(where) from None
 
 
 def merge(obj, data: dict, where: str = ""):
@@ -118,7 +134,39 @@ def merge(obj, data: dict, where: str = ""):
             kwargs[key] = merge(current, value, sub)
         else:
             kwargs[key] = _coerce(value, hints[key], sub)
-    return dataclasses.replace(obj, **kwargs)
+    return _replaced(obj, kwargs, where)
+
+
+def parse_overrides(items: list[str] | tuple[str, ...]) -> dict:
+    """``--set section.key=value`` items as a nested dict; each value is read as YAML
+    (``0.05``, ``true``, ``null``, ``[1, 2]``, ``kiss``)."""
+    import yaml
+
+    out: dict = {}
+    for item in items:
+        key, sep, text = str(item).partition("=")
+        parts = key.strip().split(".")
+        if not sep or not all(parts):
+            raise ConfigError(f"--set {item!r}: expected section.key=value "
+                              "(e.g. --set tsdf.voxel_size=0.05)")
+        try:
+            value = yaml.safe_load(text)
+        except yaml.YAMLError:
+            raise ConfigError(f"--set {item!r}: the value is not valid YAML") from None
+        node = out
+        for part in parts[:-1]:
+            node = node.setdefault(part, {})
+            if not isinstance(node, dict):
+                raise ConfigError(f"--set {item!r}: {part} is set to a value elsewhere")
+        if isinstance(node.get(parts[-1]), dict):
+            raise ConfigError(f"--set {item!r}: {key.strip()} is a section; set its keys")
+        node[parts[-1]] = value
+    return out
+
+
+def apply_overrides(cfg, items: list[str] | tuple[str, ...] | None):
+    """``cfg`` (any config dataclass tree) with the ``--set`` items applied."""
+    return merge(cfg, parse_overrides(items)) if items else cfg
 
 
 def load_yaml(path: Path) -> dict:
@@ -153,11 +201,10 @@ from tsmap.pose.kiss import KissIcpConfig  # noqa: E402
 from tsmap.pose.stereo_vo import StereoVOConfig  # noqa: E402
 from tsmap.viewers.rerun_viewer import RerunConfig  # noqa: E402
 
-DEPTH_METHODS = ("auto", "temporalstereo", "sgbm", "gt")
-VIEWER_KINDS = ("none", "save", "spawn", "connect", "serve")
-MODES = ("temporal", "single")
-DEVICES = ("auto", "cpu", "cuda")
+DepthMethod = Literal["auto", "temporalstereo", "sgbm", "gt"]
+ViewerKind = Literal["none", "save", "spawn", "connect", "serve"]
 PRECISIONS = ("auto", "fp32", "bf16")
+"""What ``--precision`` offers (the network config also takes fp16, for CUDA)."""
 
 
 def _demo_synthetic() -> SyntheticConfig:
@@ -184,18 +231,26 @@ class SourceConfig:
     """How many frames (None: to the end)."""
     data_roots: list[str] = field(default_factory=list)
     """Folders searched for KITTI raw drive names (plus TSMAP_DATA)."""
-    camera: str = "auto"
+    camera: Literal["auto", "color", "gray"] = "auto"
     """KITTI: 'color' (image_02/03), 'gray' (image_00/01) or 'auto' (colour when present)."""
     synthetic: SyntheticConfig = field(default_factory=_demo_synthetic)
     """The synthetic world used when path is 'synthetic'."""
+
+    def __post_init__(self) -> None:
+        check_literals(self)
+        if self.start < 0:
+            raise ConfigError.field("start", self.start, "a frame position >= 0")
+        if self.frames is not None and self.frames <= 0:
+            raise ConfigError.field("frames", self.frames, "a positive number of frames")
 
 
 @dataclass
 class DepthConfig:
     """Which depth estimator runs and how."""
 
-    method: str = "auto"
-    """temporalstereo | sgbm | gt | auto (temporalstereo when weights exist, else sgbm)."""
+    method: DepthMethod = "auto"
+    """temporalstereo | sgbm | gt | auto (temporalstereo when weights are given, else sgbm;
+    the bundled weights do not count)."""
     weights: str | None = None
     """TemporalStereo weights: a tsmap checkpoint or the authors' Lightning .ckpt."""
     network: EstimatorConfig = field(default_factory=EstimatorConfig)
@@ -207,8 +262,16 @@ class DepthConfig:
     disparity_offset_px: float | None = None
     """Added to every estimated disparity (SGBM, TemporalStereo; never to ``gt``) before pose,
     fusion, viewer and files see it. null: the pose source's running estimate of the pair's
-    offset where it makes one (``vo`` and ``vo+kiss``: StereoVO's bundle adjustment; KITTI
-    raw's pairs come out ~0.45 px short), 0 elsewhere; a number: that offset, fixed."""
+    offset where it makes one (``vo`` and ``vo+kiss``: StereoVO's bundle adjustment;
+    ``kiss``: its own estimate from the depth), 0 elsewhere; a number: that offset, fixed."""
+
+    def __post_init__(self) -> None:
+        check_literals(self)
+        off = self.disparity_offset_px
+        if off is not None and not (isinstance(off, int | float) and math.isfinite(off)
+                                    and abs(off) <= 16):
+            raise ConfigError.field("disparity_offset_px", off, "null (the pose source's "
+                                    "estimate) or a number of pixels within +-16")
 
 
 @dataclass
@@ -224,22 +287,31 @@ class PoseStageConfig:
     combined: VoKissConfig = field(default_factory=VoKissConfig)
     """vo+kiss fallback rules."""
 
+    def __post_init__(self) -> None:
+        from tsmap.pose import POSE_SPECS
+
+        if not (self.source in POSE_SPECS or self.source.startswith("file:")):
+            raise ConfigError.field("source", self.source, "one of " + ", ".join(POSE_SPECS))
+
 
 @dataclass
 class ViewerConfig:
     """Live view."""
 
-    kind: str = "none"
+    kind: ViewerKind = "none"
     """none | save (recording.rrd) | spawn | connect | serve"""
     rerun: RerunConfig = field(default_factory=RerunConfig)
     """Rerun settings (URL, ports, image scale, map cadence)."""
+
+    def __post_init__(self) -> None:
+        check_literals(self)
 
 
 @dataclass
 class PipelineConfig:
     """The per-frame loop."""
 
-    fuse: str = "every"
+    fuse: Literal["every", "keyframes"] = "every"
     """every | keyframes: which frames are integrated into the TSDF."""
     keyframe_translation_m: float = 0.1
     """Keyframe fusion: minimum translation since the last keyframe."""
@@ -264,8 +336,21 @@ class PipelineConfig:
     """Save poses, timings and the TSDF every N frames so a crash loses little."""
     eval_samples: int = 3
     """Frames kept for the disparity/error strip of the report."""
-    device: str = "auto"
+    device: DeviceName = "auto"
     """auto | cpu | cuda for the network and the TSDF."""
+
+    def __post_init__(self) -> None:
+        check_literals(self)
+        delay = self.fuse_delay_frames
+        if not (isinstance(delay, int) and not isinstance(delay, bool) and 0 <= delay <= 1000):
+            raise ConfigError.field("fuse_delay_frames", delay,
+                                    "an integer number of frames from 0 to 1000")
+        for name in ("keyframe_translation_m", "keyframe_rotation_deg"):
+            if not getattr(self, name) >= 0:
+                raise ConfigError.field(name, getattr(self, name), ">= 0")
+        for name in ("checkpoint_every", "eval_samples"):
+            if getattr(self, name) < 0:
+                raise ConfigError.field(name, getattr(self, name), "an integer >= 0")
 
 
 @dataclass
@@ -309,12 +394,13 @@ def build_run_config(*, source: str, frames: int | None, start: int, pose: str, 
                      voxel: float | None, max_depth: float | None, save_disparity: bool,
                      device: str, config_file: Path | None,
                      data_roots: list[str] | None, precision: str = "auto",
-                     adapt: bool = False) -> AppConfig:
-    """AppConfig from defaults, then the YAML file, then the flags (flags win)."""
+                     adapt: bool = False, overrides: list[str] | None = None) -> AppConfig:
+    """AppConfig from defaults, then the YAML file, then the flags, then ``--set``'s
+    ``section.key=value`` items (each later one wins)."""
     cfg = AppConfig.from_yaml_file(config_file) if config_file is not None else AppConfig()
-    _choice(depth, DEPTH_METHODS, "--depth")
-    _choice(mode, MODES, "--mode")
-    _choice(viewer, VIEWER_KINDS, "--viewer")
+    _choice(depth, choices(DepthConfig, "method"), "--depth")
+    _choice(mode, choices(EstimatorConfig, "mode"), "--mode")
+    _choice(viewer, choices(ViewerConfig, "kind"), "--viewer")
     _choice(device, DEVICES, "--device")
     _choice(precision, PRECISIONS, "--precision")
     from tsmap.pose import POSE_SPECS
@@ -354,15 +440,6 @@ def build_run_config(*, source: str, frames: int | None, start: int, pose: str, 
         elif cfg.depth.method != "temporalstereo":
             raise ConfigError(f"--adapt adapts TemporalStereo; --depth {cfg.depth.method} has "
                               "no network to adapt (use --depth temporalstereo or auto)")
-    off = cfg.depth.disparity_offset_px
-    if off is not None and not (isinstance(off, int | float) and math.isfinite(off)
-                                and abs(off) <= 16):
-        raise ConfigError(f"depth.disparity_offset_px={off!r}: expected null (the pose "
-                          "source's estimate) or a number of pixels within +-16")
-    delay = cfg.pipeline.fuse_delay_frames
-    if not (isinstance(delay, int) and not isinstance(delay, bool) and 0 <= delay <= 1000):
-        raise ConfigError(f"pipeline.fuse_delay_frames={delay!r}: expected an integer number "
-                          "of frames from 0 to 1000")
     if precision != "auto" or config_file is None:
         cfg.depth.network = dataclasses.replace(cfg.depth.network, precision=precision)
     if viewer != "none" or config_file is None:
@@ -376,4 +453,4 @@ def build_run_config(*, source: str, frames: int | None, start: int, pose: str, 
         cfg.pose.kiss = dataclasses.replace(cfg.pose.kiss, max_depth_m=float(max_depth))
     cfg.pipeline.save_disparity = save_disparity or cfg.pipeline.save_disparity
     cfg.pipeline.device = device
-    return cfg
+    return apply_overrides(cfg, overrides)

@@ -47,11 +47,11 @@ def _read_frames(run_dir: Path) -> list[dict]:
     return list(csv.DictReader(path.open()))
 
 
-def _open_run_source(run_dir: Path, data_roots):
-    from .config import AppConfig, from_dict, load_yaml
+def _open_run_source(run_dir: Path, data_roots, overrides=None):
+    from .config import AppConfig, apply_overrides, from_dict, load_yaml
     from .sources import open_source
 
-    cfg = from_dict(AppConfig, load_yaml(run_dir / "config.yaml"))
+    cfg = apply_overrides(from_dict(AppConfig, load_yaml(run_dir / "config.yaml")), overrides)
     if data_roots:
         cfg.source.data_roots = [str(p) for p in data_roots] + cfg.source.data_roots
     return cfg, open_source(cfg)
@@ -71,8 +71,9 @@ def _scene_of(sequence):
 
 
 def evaluate_run(run_dir: Path, sequence=None, data_roots=None, quiet: bool = False,
-                 as_dict: bool = False):
-    """Compute and write the metrics of ``run_dir``; returns the report text (or the dict)."""
+                 as_dict: bool = False, overrides: list[str] | None = None):
+    """Compute and write the metrics of ``run_dir``; returns the report text (or the dict).
+    ``overrides``: ``--set section.key=value`` items over the run's config.yaml."""
     from tsmap.pose.trajectory import read_kitti
 
     run_dir = Path(run_dir)
@@ -84,7 +85,7 @@ def evaluate_run(run_dir: Path, sequence=None, data_roots=None, quiet: bool = Fa
         raise OutputError(f"{run_dir}: the run has no mapped frames to evaluate")
     cfg = None
     if sequence is None:
-        cfg, sequence = _open_run_source(run_dir, data_roots)
+        cfg, sequence = _open_run_source(run_dir, data_roots, overrides)
     positions = [int(r["position"]) for r in rows]
     est = read_kitti(run_dir / "poses_kitti.txt")
     if len(est) != len(rows):
@@ -140,13 +141,13 @@ def evaluate_run(run_dir: Path, sequence=None, data_roots=None, quiet: bool = Fa
     if adapt_path.is_file():
         metrics["adapt"] = _adapt_metrics(run_dir, adapt_path, metrics.get("disparity"))
 
+    cfg = _run_config(run_dir, cfg, overrides)
     scene = _scene_of(sequence)
     mesh_path = run_dir / "mesh.ply"
     if scene is not None and mesh_path.is_file():
         metrics["map"] = _map_metrics(run_dir, sequence, scene, positions, mesh_path,
                                       manifest.frames_planned[0], cfg)
 
-    cfg = _run_config(run_dir, cfg)
     lidar_plots: list[str] = []
     cloud_path = run_dir / "cloud.ply"
     if cfg.eval.lidar.enabled and has_lidar(sequence) and cloud_path.is_file():
@@ -334,12 +335,12 @@ def _lidar_metrics(run_dir: Path, sequence, positions, est, gt, cfg, metrics: di
     return lidar_pictures(run_dir, score, reference, lcfg)
 
 
-def _run_config(run_dir: Path, cfg):
+def _run_config(run_dir: Path, cfg, overrides=None):
     if cfg is not None:
         return cfg
-    from .config import AppConfig, from_dict, load_yaml
+    from .config import AppConfig, apply_overrides, from_dict, load_yaml
 
-    return from_dict(AppConfig, load_yaml(run_dir / "config.yaml"))
+    return apply_overrides(from_dict(AppConfig, load_yaml(run_dir / "config.yaml")), overrides)
 
 
 def _voxel_size(run_dir: Path, cfg) -> float:
