@@ -11,8 +11,8 @@ import importlib
 _EXPORTS = {
     "TsdfConfig": "tsdf",
     "TsdfMap": "tsdf",
-    "PointCloud": "tsdf",
-    "Mesh": "tsdf",
+    "PointCloud": "types",
+    "Mesh": "types",
     "write_ply": "export",
     "write_pcd": "export",
     "read_ply": "export",

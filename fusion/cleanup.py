@@ -9,10 +9,11 @@ lies on a kept component (within half a voxel of one of its vertices).
 from __future__ import annotations
 
 import numpy as np
+from tsmap.core.geometry import voxel_keys
 
-from .tsdf import Mesh, PointCloud, _pack
+from .types import Mesh, PointCloud
 
-__all__ = ["remove_floaters", "small_components", "voxel_keys", "on_kept_voxels"]
+__all__ = ["remove_floaters", "small_components", "on_kept_voxels"]
 
 
 def small_components(triangles: np.ndarray, n_vertices: int,
@@ -56,22 +57,13 @@ def remove_floaters(mesh: Mesh, cloud: PointCloud | None, min_triangles: int,
     stats["components_removed"] = removed
     stats["triangles_removed"] = int(np.count_nonzero(~keep_tri))
     new_id = np.cumsum(keep_vert) - 1
-    kept = Mesh(mesh.vertices[keep_vert], new_id[mesh.triangles[keep_tri]].astype(np.int32),
-                mesh.colors[keep_vert],
-                None if mesh.normals is None else mesh.normals[keep_vert])
+    kept = mesh.with_vertices(keep_vert, new_id[mesh.triangles[keep_tri]].astype(np.int32))
     if cloud is None or len(cloud) == 0:
         return kept, cloud, stats
     on = on_kept_voxels(cloud.points, np.unique(voxel_keys(kept.vertices, voxel_size)),
                         voxel_size)
     stats["points_removed"] = int(np.count_nonzero(~on))
-    out = PointCloud(cloud.points[on], cloud.colors[on],
-                     None if cloud.normals is None else cloud.normals[on])
-    return kept, out, stats
-
-
-def voxel_keys(points: np.ndarray, voxel_size: float) -> np.ndarray:
-    """One int64 per point: the voxel it lies in."""
-    return _pack(np.floor(np.asarray(points, np.float64) / float(voxel_size)).astype(np.int64))
+    return kept, cloud.select(on), stats
 
 
 def on_kept_voxels(points: np.ndarray, kept_keys: np.ndarray, voxel_size: float) -> np.ndarray:

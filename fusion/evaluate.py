@@ -15,6 +15,7 @@ from __future__ import annotations
 from collections.abc import Callable
 
 import numpy as np
+from tsmap.core.geometry import pack_voxel_keys
 
 __all__ = ["cloud_to_reference", "compare_to_reference", "lidar_region", "map_accuracy",
            "nearest_distance", "voxel_mean"]
@@ -178,7 +179,7 @@ class _CellIndex:
         self.cell = float(cell)
         r = np.arange(-reach, reach + 1)
         self.offsets = np.stack(np.meshgrid(r, r, r, indexing="ij"), -1).reshape(-1, 3)
-        packed = _pack_cells(np.floor(points / self.cell).astype(np.int64))
+        packed = pack_voxel_keys(np.floor(points / self.cell).astype(np.int64))
         self.order = np.argsort(packed, kind="stable")
         sorted_keys = packed[self.order]
         uniq, starts = np.unique(sorted_keys, return_index=True)
@@ -189,16 +190,11 @@ class _CellIndex:
     def around(self, position: np.ndarray) -> np.ndarray:
         c = np.floor(np.asarray(position, dtype=np.float64) / self.cell).astype(np.int64)
         parts = []
-        for key in _pack_cells(c[None] + self.offsets).tolist():
+        for key in pack_voxel_keys(c[None] + self.offsets).tolist():
             span = self.slices.get(key)
             if span is not None:
                 parts.append(self.order[span[0]:span[1]])
         return np.concatenate(parts) if parts else np.zeros(0, np.int64)
-
-
-def _pack_cells(keys: np.ndarray) -> np.ndarray:
-    k = np.asarray(keys, dtype=np.int64) + (1 << 20)
-    return (k[:, 0] << 42) | (k[:, 1] << 21) | k[:, 2]
 
 
 def voxel_mean(points: np.ndarray, voxel: float) -> np.ndarray:
@@ -208,7 +204,7 @@ def voxel_mean(points: np.ndarray, voxel: float) -> np.ndarray:
         return P
     keys = np.floor(P / float(voxel)).astype(np.int64)
     if np.abs(keys).max() < (1 << 20):  # one int64 per cube: a 1-D unique, far faster
-        _, inverse, counts = np.unique(_pack_cells(keys), return_inverse=True,
+        _, inverse, counts = np.unique(pack_voxel_keys(keys), return_inverse=True,
                                        return_counts=True)
     else:
         _, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)

@@ -11,10 +11,13 @@ from pathlib import Path
 
 import numpy as np
 from tsmap.core import OutputError, TsmapError
+from tsmap.core.geometry import voxel_keys
+from tsmap.core.io import atomic_write
 
-from .tsdf import Mesh, PointCloud, _atomic_write_bytes, _to_uint8
+from .cleanup import on_kept_voxels, small_components
+from .types import MapPieces, Mesh, PointCloud, to_uint8
 
-__all__ = ["read_ply", "write_npz", "write_pcd", "write_ply", "write_ply_stream"]
+__all__ = ["read_ply", "write_map_ply", "write_pcd", "write_ply", "write_ply_stream"]
 
 
 def _check_vertices(points, colors, normals, what: str):
@@ -23,7 +26,7 @@ def _check_vertices(points, colors, normals, what: str):
     if C.shape != P.shape:
         raise OutputError(f"{what}: colours of shape {C.shape}, expected {P.shape}")
     if C.dtype != np.uint8:
-        C = _to_uint8(C) if np.issubdtype(C.dtype, np.floating) else C.astype(np.uint8)
+        C = to_uint8(C) if np.issubdtype(C.dtype, np.floating) else C.astype(np.uint8)
     N = None
     if normals is not None:
         N = np.asarray(normals, dtype=np.float32)
@@ -32,19 +35,33 @@ def _check_vertices(points, colors, normals, what: str):
     return P, C, N
 
 
-def _vertex_record(P, C, N) -> tuple[np.ndarray, list[str]]:
-    names = ["x", "y", "z"] + (["nx", "ny", "nz"] if N is not None else []) + [
-        "red", "green", "blue"]
-    dtype = [(n, "<f4") for n in names[:-3]] + [(n, "u1") for n in names[-3:]]
-    rec = np.empty(len(P), dtype=dtype)
+def _vertex_names(normals: bool) -> tuple[list[str], list[str]]:
+    """(float properties, uchar properties) of a vertex, in file order."""
+    return ["x", "y", "z"] + (["nx", "ny", "nz"] if normals else []), ["red", "green", "blue"]
+
+
+def _vertex_record(P, C, N) -> np.ndarray:
+    floats, uchars = _vertex_names(N is not None)
+    rec = np.empty(len(P), dtype=[(n, "<f4") for n in floats] + [(n, "u1") for n in uchars])
     rec["x"], rec["y"], rec["z"] = P[:, 0], P[:, 1], P[:, 2]
     if N is not None:
         rec["nx"], rec["ny"], rec["nz"] = N[:, 0], N[:, 1], N[:, 2]
     rec["red"], rec["green"], rec["blue"] = C[:, 0], C[:, 1], C[:, 2]
-    header = [f"element vertex {len(P)}"]
-    header += [f"property float {n}" for n in names[:-3]]
-    header += [f"property uchar {n}" for n in names[-3:]]
-    return rec, header
+    return rec
+
+
+def _ply_header(n_vertices: int, normals: bool, n_faces: int | None) -> bytes:
+    """The header of a binary PLY of ``n_vertices`` coloured vertices and, unless
+    ``n_faces`` is None, that many triangles."""
+    floats, uchars = _vertex_names(normals)
+    lines = ["ply", "format binary_little_endian 1.0", "comment written by tsmap",
+             f"element vertex {int(n_vertices)}"]
+    lines += [f"property float {n}" for n in floats]
+    lines += [f"property uchar {n}" for n in uchars]
+    if n_faces is not None:
+        lines += [f"element face {int(n_faces)}", "property list uchar int vertex_indices"]
+    lines.append("end_header")
+    return ("\n".join(lines) + "\n").encode("ascii")
 
 
 def write_ply(path, geometry: PointCloud | Mesh) -> Path:
@@ -53,32 +70,15 @@ def write_ply(path, geometry: PointCloud | Mesh) -> Path:
     if isinstance(geometry, Mesh):
         P, C, N = _check_vertices(geometry.vertices, geometry.colors, geometry.normals, str(path))
         F = np.asarray(geometry.triangles).reshape(-1, 3)
-        if F.size and (F.min() < 0 or F.max() >= len(P)):
-            raise OutputError(f"{path}: triangle indices outside [0, {len(P)})")
-        faces = np.empty(len(F), dtype=[("n", "u1"), ("idx", "<i4", (3,))])
-        faces["n"] = 3
-        faces["idx"] = F
+        faces, n_faces = (lambda: (F,)), len(F)
     elif isinstance(geometry, PointCloud):
         P, C, N = _check_vertices(geometry.points, geometry.colors, geometry.normals, str(path))
-        faces = None
+        faces, n_faces = None, None
     else:
         raise OutputError(f"{path}: cannot write a {type(geometry).__name__} as PLY; expected "
                           "PointCloud or Mesh")
-    rec, vheader = _vertex_record(P, C, N)
-    lines = ["ply", "format binary_little_endian 1.0", "comment written by tsmap", *vheader]
-    if faces is not None:
-        lines += [f"element face {len(faces)}", "property list uchar int vertex_indices"]
-    lines.append("end_header")
-    head = ("\n".join(lines) + "\n").encode("ascii")
-
-    def write(fh) -> None:
-        fh.write(head)
-        fh.write(rec.tobytes())
-        if faces is not None:
-            fh.write(faces.tobytes())
-
-    _atomic_write_bytes(path, write)
-    return path
+    return write_ply_stream(path, len(P), lambda: ((P, C, N),), normals=N is not None,
+                            n_faces=n_faces, faces=faces)
 
 
 def write_ply_stream(path, n_vertices: int, vertices, normals: bool, n_faces: int | None = None,
@@ -87,19 +87,10 @@ def write_ply_stream(path, n_vertices: int, vertices, normals: bool, n_faces: in
 
     ``vertices()`` yields (points, colours, normals-or-None) chunks, ``faces()`` triangle
     index chunks (global vertex numbers); both are called once and must yield exactly
-    ``n_vertices`` / ``n_faces`` rows. With ``normals`` every chunk must carry them. The same
-    file layout as write_ply.
+    ``n_vertices`` / ``n_faces`` rows. With ``normals`` every chunk must carry them.
     """
     path = Path(path)
-    names = ["x", "y", "z"] + (["nx", "ny", "nz"] if normals else []) + ["red", "green", "blue"]
-    lines = ["ply", "format binary_little_endian 1.0", "comment written by tsmap",
-             f"element vertex {int(n_vertices)}"]
-    lines += [f"property float {n}" for n in names[:-3]]
-    lines += [f"property uchar {n}" for n in names[-3:]]
-    if faces is not None:
-        lines += [f"element face {int(n_faces)}", "property list uchar int vertex_indices"]
-    lines.append("end_header")
-    head = ("\n".join(lines) + "\n").encode("ascii")
+    head = _ply_header(n_vertices, normals, n_faces if faces is not None else None)
 
     def write(fh) -> None:
         fh.write(head)
@@ -110,8 +101,7 @@ def write_ply_stream(path, n_vertices: int, vertices, normals: bool, n_faces: in
             P, C, N = _check_vertices(P, C, N if normals else None, str(path))
             if normals and N is None:
                 raise OutputError(f"{path}: a vertex chunk without normals")
-            rec, _ = _vertex_record(P, C, N)
-            fh.write(rec.tobytes())
+            fh.write(_vertex_record(P, C, N).tobytes())
             written += len(P)
         if written != n_vertices:
             raise OutputError(f"{path}: {written} vertices written, {n_vertices} announced")
@@ -132,15 +122,71 @@ def write_ply_stream(path, n_vertices: int, vertices, normals: bool, n_faces: in
         if written != n_faces:
             raise OutputError(f"{path}: {written} triangles written, {n_faces} announced")
 
-    _atomic_write_bytes(path, write)
+    atomic_write(path, write)
     return path
 
 
-def write_npz(path, arrays: dict[str, np.ndarray]) -> Path:
-    """Write arrays as an uncompressed .npz, atomically."""
-    path = Path(path)
-    _atomic_write_bytes(path, lambda fh: np.savez(fh, **arrays))
-    return path
+def write_map_ply(pieces: MapPieces, cloud_path, mesh_path, voxel_size: float,
+                  min_component_triangles: int = 0) -> dict:
+    """Write a map's cloud and mesh as PLY, one piece in memory at a time. With
+    ``min_component_triangles`` > 1 the mesh's pieces of fewer triangles go, and the cloud
+    points outside the voxels of the kept vertices with them; only the triangle indices of
+    the whole map (and a mask per vertex and point) are held at once. Returns the written
+    sizes and what was removed."""
+    nv, nt = pieces.n_vertices, pieces.n_triangles
+    clean = min_component_triangles > 1
+    if clean:
+        tris = np.concatenate([m.triangles.astype(np.int32 if nv < 2 ** 31 else np.int64)
+                               for m in pieces.meshes(False)])
+        keep_tri, keep_vert, removed = small_components(tris, nv, min_component_triangles)
+        del tris
+        new_id = np.cumsum(keep_vert) - 1
+    else:
+        keep_tri, keep_vert, removed = np.ones(nt, bool), np.ones(nv, bool), 0
+    vs = float(voxel_size)
+    kept_keys = []
+
+    def vertices():
+        start = 0
+        for m in pieces.meshes(True):
+            k = keep_vert[start:start + m.num_vertices]
+            start += m.num_vertices
+            if clean:
+                kept_keys.append(np.unique(voxel_keys(m.vertices[k], vs)))
+            yield (m.vertices[k], m.colors[k], None if m.normals is None else m.normals[k])
+
+    def faces():
+        start = 0
+        for m in pieces.meshes(False):
+            k = keep_tri[start:start + m.num_triangles]
+            start += m.num_triangles
+            yield new_id[m.triangles[k]] if clean else m.triangles
+
+    n_vert, n_tri = int(keep_vert.sum()), int(keep_tri.sum())
+    write_ply_stream(mesh_path, n_vert, vertices, normals=pieces.vertex_normals, n_faces=n_tri,
+                     faces=faces)
+
+    if clean:
+        keys = np.unique(np.concatenate(kept_keys)) if kept_keys else np.zeros(0, np.int64)
+        del kept_keys
+        # The PLY header states the number of points: the masks first, kept for the write.
+        masks = [on_kept_voxels(c.points, keys, vs) for c in pieces.clouds()]
+        n_points = int(sum(int(m.sum()) for m in masks))
+    else:
+        n_points = pieces.n_points
+
+    def points():
+        for i, c in enumerate(pieces.clouds()):
+            if clean:
+                c = c.select(masks[i])
+            yield c.points, c.colors, c.normals
+
+    write_ply_stream(cloud_path, n_points, points, normals=pieces.point_normals)
+    return {"cloud_points": n_points, "mesh_vertices": n_vert, "mesh_triangles": n_tri,
+            "min_component_triangles": int(min_component_triangles),
+            "components_removed": removed,
+            "triangles_removed": int(nt - n_tri),
+            "points_removed": int(pieces.n_points - n_points)}
 
 
 def write_pcd(path, cloud: PointCloud) -> Path:
@@ -175,7 +221,7 @@ def write_pcd(path, cloud: PointCloud) -> Path:
         fh.write(head.encode("ascii"))
         fh.write(rec.tobytes())
 
-    _atomic_write_bytes(path, write)
+    atomic_write(path, write)
     return path
 
 
@@ -204,7 +250,7 @@ def read_ply(path) -> PointCloud | Mesh:
     mesh = o3d.io.read_triangle_mesh(str(path)) if _ply_has_faces(path) else None
     if mesh is not None and len(mesh.triangles):
         V = np.asarray(mesh.vertices, dtype=np.float32)
-        C = (_to_uint8(np.asarray(mesh.vertex_colors)) if mesh.has_vertex_colors()
+        C = (to_uint8(np.asarray(mesh.vertex_colors)) if mesh.has_vertex_colors()
              else np.zeros_like(V, dtype=np.uint8))
         N = np.asarray(mesh.vertex_normals, dtype=np.float32) if mesh.has_vertex_normals() else None
         return Mesh(V, np.asarray(mesh.triangles, dtype=np.int32), C, N)
@@ -214,7 +260,7 @@ def read_ply(path) -> PointCloud | Mesh:
         with open(path, "rb") as fh:
             if fh.read(3) != b"ply":
                 raise TsmapError(f"{path}: not a PLY file (no 'ply' magic)")
-    C = (_to_uint8(np.asarray(pcd.colors)) if pcd.has_colors()
+    C = (to_uint8(np.asarray(pcd.colors)) if pcd.has_colors()
          else np.zeros_like(P, dtype=np.uint8))
     N = np.asarray(pcd.normals, dtype=np.float32) if pcd.has_normals() else None
     return PointCloud(P, C, N)

@@ -16,8 +16,9 @@ from pathlib import Path
 
 import numpy as np
 from tsmap.core import OutputError
+from tsmap.core.io import write_bytes
 
-from .tsdf import Mesh, _atomic_write_bytes
+from .types import Mesh
 
 __all__ = ["render_mesh", "render_mesh_png"]
 
@@ -167,5 +168,5 @@ def render_mesh_png(mesh: Mesh, path, width: int = 1280, height: int = 720, view
     if not ok:
         raise OutputError(f"{path}: PNG encoding failed")
     path = Path(path)
-    _atomic_write_bytes(path, lambda fh: fh.write(buf.tobytes()))
+    write_bytes(path, buf.tobytes())
     return path

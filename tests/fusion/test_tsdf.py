@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 from fusion_testlib import PlaneWorld, checker_color, corridor_world, orbit_poses
@@ -19,8 +21,8 @@ def _integrate(tsdf: TsdfMap, world: PlaneWorld, calib, poses, **kw):
 
 def _grid_state(tsdf: TsdfMap) -> dict:
     """Block coordinate -> (tsdf, weight, colour) arrays, independent of buffer order."""
-    keys, buf = tsdf._keys_np()
-    vals = {a: tsdf._values_np(a, buf) for a in ("tsdf", "weight", "color")}
+    keys, buf = tsdf._grid.keys()
+    vals = {a: tsdf._grid.values(a, buf) for a in ("tsdf", "weight", "color")}
     order = np.lexsort(keys.T)
     return {"keys": keys[order], **{a: v[order] for a, v in vals.items()}}
 
@@ -254,8 +256,23 @@ def test_integrate_rejects_bad_inputs(small_calib):
                                           ("device", "tpu"), ("block_resolution", 7),
                                           ("rolling_radius_m", -1.0), ("depth_max", 0.1)])
 def test_config_validation_names_the_field(field, value):
-    with pytest.raises(ConfigError, match=field):
-        TsdfMap(TsdfConfig(**{field: value}))
+    """Made or replaced, a config rejects the value naming its own field alone (the loader
+    prefixes the section)."""
+    with pytest.raises(ConfigError, match=f"^{field}=") as made:
+        TsdfConfig(**{field: value})
+    assert made.value.key == field
+    with pytest.raises(ConfigError, match=f"^{field}="):
+        dataclasses.replace(TsdfConfig(), **{field: value})
+
+
+def test_cuda_without_a_cuda_device_names_the_field():
+    import open3d as o3d
+
+    if o3d.core.cuda.is_available():
+        pytest.skip("this Open3D build sees a CUDA device")
+    with pytest.raises(ConfigError, match="^device='cuda'"):
+        TsdfMap(TsdfConfig(device="cuda"))
+    assert TsdfMap(TsdfConfig(device="auto")).device == "CPU:0"
 
 
 def test_import_is_light():

@@ -9,8 +9,7 @@ import numpy as np
 import pytest
 from fusion_testlib import checker_color, corridor_world
 from tsmap.core.geometry import make_pose
-from tsmap.fusion import TsdfConfig, TsdfMap
-from tsmap.fusion import tsdf as tsdf_module
+from tsmap.fusion import TsdfConfig, TsdfMap, rolling
 from tsmap.fusion.cleanup import remove_floaters
 from tsmap.fusion.export import read_ply
 
@@ -67,7 +66,7 @@ def test_derived_radius_is_the_farthest_fused_voxel(small_calib_module):
 
 def test_streamed_map_equals_the_full_map_in_bounded_memory(tmp_path, monkeypatch,
                                                            small_calib_module, full_map):
-    monkeypatch.setattr(tsdf_module, "_PART_BYTES", 64 << 10)
+    monkeypatch.setattr(rolling, "_PART_BYTES", 64 << 10)
     peak: list = []
     parts = tmp_path / "map_parts"
     rolled = _fuse(TsdfMap(TsdfConfig(rolling_radius_m=0.0, **CFG), parts_dir=parts),
@@ -117,7 +116,7 @@ class _SpeckledCorridor:
 
 def test_streamed_clean_up_drops_what_the_map_in_memory_drops(tmp_path, monkeypatch,
                                                                small_calib_module):
-    monkeypatch.setattr(tsdf_module, "_PART_BYTES", 64 << 10)
+    monkeypatch.setattr(rolling, "_PART_BYTES", 64 << 10)
     full = _fuse(TsdfMap(TsdfConfig(**CFG)), small_calib_module, POSES, _SpeckledCorridor())
     rolled = _fuse(TsdfMap(TsdfConfig(rolling_radius_m=0.0, **CFG),
                            parts_dir=tmp_path / "map_parts"),
@@ -144,7 +143,7 @@ def test_streamed_map_resumes_from_its_checkpoint(tmp_path, monkeypatch, small_c
                                                   full_map):
     """A crash after a checkpoint leaves parts the checkpoint does not know: the map loaded
     from the checkpoint ignores and replaces them, and ends as the uninterrupted map."""
-    monkeypatch.setattr(tsdf_module, "_PART_BYTES", 64 << 10)
+    monkeypatch.setattr(rolling, "_PART_BYTES", 64 << 10)
     world, c = corridor_world(), small_calib_module
     run = tmp_path / "run"
     first = _fuse(TsdfMap(TsdfConfig(rolling_radius_m=0.0, **CFG), parts_dir=run / "map_parts"),
@@ -177,8 +176,8 @@ def test_in_memory_rolling_map_survives_save_and_load(tmp_path, small_calib_modu
 
 def test_preview_thins_the_whole_route_within_its_budget(tmp_path, monkeypatch,
                                                          small_calib_module, full_map):
-    monkeypatch.setattr(tsdf_module, "_PART_BYTES", 64 << 10)
-    monkeypatch.setattr(tsdf_module, "_PREVIEW_POINTS", 3000)
+    monkeypatch.setattr(rolling, "_PART_BYTES", 64 << 10)
+    monkeypatch.setattr(rolling, "_PREVIEW_POINTS", 3000)
     rolled = _fuse(TsdfMap(TsdfConfig(rolling_radius_m=0.0, **CFG), parts_dir=tmp_path / "p"),
                    small_calib_module, POSES, corridor_world())
     full = _points(full_map.extract_point_cloud())
@@ -196,3 +195,28 @@ def test_preview_thins_the_whole_route_within_its_budget(tmp_path, monkeypatch,
     rolled.save(tmp_path / "tsdf.npz")
     again = TsdfMap.load(tmp_path / "tsdf.npz")
     np.testing.assert_array_equal(_points(again.extract_preview_cloud()), pts)
+
+
+def test_a_format_1_map_loads_with_its_rolled_out_pieces_welded(tmp_path, small_calib_module):
+    """Format 1 kept the rolled-out mesh unwelded (every piece its own vertices) and no seam
+    table: it loads as the same map, its rolled-out surface welded once."""
+    rolled = _fuse(TsdfMap(TsdfConfig(rolling_radius_m=0.0, **CFG)), small_calib_module,
+                   POSES[:40], corridor_world())
+    rolled.save(tmp_path / "tsdf.npz")
+    with np.load(tmp_path / "tsdf.npz") as z:
+        data = {k: z[k] for k in z.files}
+    tris = data["kept_triangles"]
+    assert len(tris) > 1000
+    v1 = {k: v for k, v in data.items()
+          if k != "format_version" and not k.startswith(("seam_", "surface_"))}
+    for name in ("kept_vertices", "kept_vertex_colors", "kept_vertex_normals"):
+        v1[name] = data[name][tris].reshape(-1, 3)
+    v1["kept_triangles"] = np.arange(tris.size).reshape(-1, 3)
+    np.savez(tmp_path / "v1.npz", **v1)
+    old = TsdfMap.load(tmp_path / "v1.npz")
+    for count in ("n_points", "n_vertices", "n_triangles"):
+        assert getattr(old._surface, count) == getattr(rolled._surface, count)
+    np.testing.assert_array_equal(_points(old.extract_point_cloud()),
+                                  _points(rolled.extract_point_cloud()))
+    np.testing.assert_array_equal(_canonical(old.extract_mesh()),
+                                  _canonical(rolled.extract_mesh()))
