@@ -259,10 +259,14 @@ def test_implausible_jump_is_rejected():
 def test_config_errors_name_the_field():
     from tsmap.core.errors import ConfigError
 
-    with pytest.raises(ConfigError, match="pnp_method"):
-        StereoVO(StereoVOConfig(pnp_method="magic"))
+    for field, value in (("pnp_method", "magic"), ("min_inliers", 3), ("per_cell", 0),
+                         ("max_disparity_px", 0.5)):
+        with pytest.raises(ConfigError, match=field) as err:
+            StereoVOConfig(**{field: value})
+        assert err.value.key == field
+    # The check runs on dataclasses.replace too.
     with pytest.raises(ConfigError, match="min_inliers"):
-        StereoVO(StereoVOConfig(min_inliers=3))
+        replace(StereoVOConfig(), min_inliers=3)
 
 
 # ------------------------------------------------------------------ real KITTI drive
