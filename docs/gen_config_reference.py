@@ -45,8 +45,10 @@ HEADER = """\
 do not edit this page, edit the docstrings and run `python docs/gen_config_reference.py`.*
 
 A `--config` YAML file may set any subset of these keys, nested as the key paths show
-(`tsdf.voxel_size` is `tsdf: {voxel_size: 0.05}`); an unknown key is an error that names it.
-Command-line flags win over the file. Defaults are what a run gets when neither sets a key.
+(`tsdf.voxel_size` is `tsdf: {voxel_size: 0.05}`), and `--set KEY=VALUE` sets one from the
+command line (`--set tsdf.voxel_size=0.05`); an unknown key is an error that names it. The
+command's flags win over the file, and `--set` over both. Defaults are what a run gets when
+none of them sets a key.
 """
 
 
