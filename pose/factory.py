@@ -25,12 +25,15 @@ class PoseConfig:
     ``None`` sub-configs mean that source's defaults.
     """
 
+    # --- user settings
     vo: StereoVOConfig | None = None
     """StereoVOConfig for ``vo`` and the VO half of ``vo+kiss`` (None: its defaults)."""
     kiss: KissIcpConfig | None = None
     """KissIcpConfig for ``kiss`` and the ICP half of ``vo+kiss`` (None: its defaults)."""
     combined: VoKissConfig | None = None
     """VoKissConfig: how ``vo+kiss`` weighs and gates the two (None: its defaults)."""
+
+    # --- advanced
     file_tolerance_s: float = 0.02
     """``file:PATH`` with TUM poses: the largest timestamp gap accepted when matching frames."""
 

@@ -22,6 +22,7 @@ def _check_thresholds(translation_m: float, rotation_deg: float) -> None:
 class KeyframeConfig:
     """When a frame becomes a keyframe."""
 
+    # --- user settings
     translation_m: float = 0.1
     """Camera travel since the last keyframe that makes a new one (m); 0 and 0: every frame."""
     rotation_deg: float = 15.0
