@@ -97,19 +97,6 @@ class _Seam:
                 | _in_sorted(self.blocks[:, 1], live_sorted))
         self.xyz, self.ids, self.blocks = self.xyz[keep], self.ids[keep], self.blocks[keep]
 
-    def with_live(self, mesh: Mesh, cloud: PointCloud) -> MapPieces:
-        """The whole route: the rolled-out pieces, then the grid's ``mesh`` (numbered by
-        number()) and ``cloud``."""
-        return MapPieces(
-            meshes=lambda vertices=True: itertools.chain(self.meshes(vertices), (mesh,)),
-            clouds=lambda: itertools.chain(self.clouds(), (cloud,)),
-            n_vertices=self.n_vertices + mesh.num_vertices,
-            n_triangles=self.n_triangles + mesh.num_triangles,
-            n_points=self.n_points + len(cloud),
-            vertex_normals=self.vertex_normals and (not mesh.num_vertices
-                                                    or mesh.normals is not None),
-            point_normals=self.point_normals and (not len(cloud) or cloud.normals is not None))
-
     def arrays(self) -> dict[str, np.ndarray]:
         return {"seam_xyz": self.xyz, "seam_ids": self.ids, "seam_blocks": self.blocks}
 
