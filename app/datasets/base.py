@@ -195,7 +195,8 @@ def read_poses_txt(path: Path) -> np.ndarray:
         try:
             vals = [float(x) for x in line.split()]
         except ValueError as err:
-            raise SourceError(f"{path}: line {n} is not numbers ({err})") from None
+            raise SourceError(f"{path}: line {n} is not numbers ({err}); expected 12 (3x4 "
+                              "pose)") from None
         if len(vals) != 12:
             raise SourceError(f"{path}: line {n} has {len(vals)} numbers, expected 12 (3x4 pose)")
         rows.append(vals)
@@ -278,7 +279,7 @@ def calib_from_projections(P_left: np.ndarray, P_right: np.ndarray, path: Path,
     """
     fx = float(P_left[0, 0])
     if fx <= 0:
-        raise CalibrationError(f"{path}: key {keys[0]} has fx <= 0")
+        raise CalibrationError(f"{path}: key {keys[0]} has fx {fx:g}, expected > 0")
     baseline = (P_left[0, 3] - P_right[0, 3]) / fx
     if baseline <= 0:
         raise CalibrationError(

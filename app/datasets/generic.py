@@ -44,7 +44,8 @@ def read_calib_yaml(path: Path) -> dict:
     except yaml.YAMLError as err:
         raise CalibrationError(f"{path}: not valid YAML ({str(err).splitlines()[0]})") from None
     if not isinstance(data, dict):
-        raise CalibrationError(f"{path}: expected a mapping with fx, fy, cx, cy, baseline")
+        raise CalibrationError(f"{path}: expected a mapping with fx, fy, cx, cy, baseline "
+                               f"(got {type(data).__name__})")
     return data
 
 
@@ -113,7 +114,8 @@ class GenericSequence(ImagePairSequence):
         except ValueError:
             raise SourceError(f"{f}: expected one number (seconds) a line") from None
         if len(t) < len(self.left_files):
-            raise SourceError(f"{f}: {len(t)} timestamps for {len(self.left_files)} frames")
+            raise SourceError(f"{f}: {len(t)} timestamps for {len(self.left_files)} frames; "
+                              "expected one a frame")
         t = t[: len(self.left_files)]
         return t - t[0]
 
@@ -123,7 +125,8 @@ class GenericSequence(ImagePairSequence):
             return None
         poses = read_poses_txt(f)
         if len(poses) < len(self.left_files):
-            raise SourceError(f"{f}: {len(poses)} poses for {len(self.left_files)} frames")
+            raise SourceError(f"{f}: {len(poses)} poses for {len(self.left_files)} frames; "
+                              "expected one a frame")
         return anchor_first(poses[: len(self.left_files)])
 
     def timestamps(self) -> np.ndarray:

@@ -166,7 +166,8 @@ class KittiOdometrySequence(ImagePairSequence):
     def cam_from_lidar(self) -> np.ndarray:
         """Left (reference) camera from Velodyne: the camera offset of P_left after ``Tr``."""
         if self._cam0_from_velo is None:
-            raise SourceError(f"{self.path}: no Velodyne scans, so no Tr was read")
+            raise SourceError(f"{self.path}: no Velodyne scans (velodyne/NNNNNN.bin), so no Tr "
+                              "was read")
         return invert(self.cam0_from_cam) @ self._cam0_from_velo
 
     def lidar_scan(self, index: int) -> np.ndarray:
@@ -174,7 +175,9 @@ class KittiOdometrySequence(ImagePairSequence):
         reflectance). The odometry benchmark's scans are already motion compensated."""
         f = self._velo_files.get(index)
         if f is None:
-            raise FrameError(f"{self.path}: frame {index} has no Velodyne scan")
+            where = (f"no velodyne/{self.frame_numbers[index]:06d}.bin"
+                     if 0 <= index < len(self.frame_numbers) else f"frames are 0..{len(self) - 1}")
+            raise FrameError(f"{self.path}: frame {index} has no Velodyne scan ({where})")
         return read_velodyne_bin(f)
 
     def info(self) -> SequenceInfo:

@@ -123,7 +123,8 @@ def read_velodyne_bin(path: Path) -> np.ndarray:
     """A Velodyne scan file: float32 (x, y, z, reflectance) records -> N x 4."""
     raw = np.fromfile(str(path), dtype=np.float32)
     if raw.size % 4:
-        raise FrameError(f"{path}: Velodyne scan size is not a multiple of 4 floats (truncated?)")
+        raise FrameError(f"{path}: Velodyne scan holds {raw.size} float32 values, not a whole "
+                         "number of points (4 each: x, y, z, reflectance); truncated?")
     return raw.reshape(-1, 4)
 
 
@@ -348,7 +349,8 @@ class KittiRawSequence(ImagePairSequence):
         try:
             vals = np.array([float(x) for x in path.read_text().split()], dtype=np.float64)
         except ValueError:
-            raise SourceError(f"{path}: OXTS packet is not numbers") from None
+            raise SourceError(f"{path}: OXTS packet is not numbers (expected 30 separated by "
+                              "spaces)") from None
         if vals.size < 6:
             raise SourceError(f"{path}: OXTS packet has {vals.size} numbers, expected 30")
         return vals[:6]
@@ -395,7 +397,8 @@ class KittiRawSequence(ImagePairSequence):
         """Left (reference) camera from Velodyne: rectified camera offset of P_left applied
         after R_rect_00 @ cam0_from_velo."""
         if self._rect_from_velo is None:
-            raise SourceError(f"{self.path}: no Velodyne calibration was read (no scans)")
+            raise SourceError(f"{self.path}: no Velodyne scans (velodyne_points/data/"
+                              "NNNNNNNNNN.bin), so no LiDAR calibration was read")
         return invert(self.rectcam0_from_cam) @ self._rect_from_velo
 
     def lidar_scan(self, index: int) -> np.ndarray:
@@ -403,7 +406,9 @@ class KittiRawSequence(ImagePairSequence):
         reflectance; x forward, y left, z up), as recorded (not motion compensated)."""
         f = self._velo_files.get(index)
         if f is None:
-            raise FrameError(f"{self.path}: frame {index} has no Velodyne scan")
+            where = (f"no velodyne_points/data/{self.frame_numbers[index]:010d}.bin"
+                     if 0 <= index < len(self.frame_numbers) else f"frames are 0..{len(self) - 1}")
+            raise FrameError(f"{self.path}: frame {index} has no Velodyne scan ({where})")
         return read_velodyne_bin(f)
 
     def lidar_sweep(self, index: int) -> tuple[float, float] | None:

@@ -61,7 +61,8 @@ def read_tartanair_poses(path: Path) -> np.ndarray:
         try:
             v = [float(x) for x in line.split()]
         except ValueError:
-            raise SourceError(f"{path}: line {n} is not numbers") from None
+            raise SourceError(f"{path}: line {n} is not numbers (expected 7: tx ty tz qx qy qz "
+                              "qw)") from None
         if len(v) != 7:
             raise SourceError(f"{path}: line {n} has {len(v)} numbers, expected 7 "
                               "(tx ty tz qx qy qz qw)")
