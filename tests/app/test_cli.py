@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -25,20 +24,24 @@ def one_line_error(err: str) -> str:
     return lines[0]
 
 
-def test_help_is_fast_and_lists_commands():
-    t0 = time.perf_counter()
+HEAVY = ("torch", "open3d", "kiss_icp", "rerun", "cv2")
+"""The imports that would make ``tsmap --help`` slow (each takes a second or more)."""
+
+
+def test_help_lists_commands_and_imports_nothing_heavy():
     res = subprocess.run([sys.executable, "-m", "tsmap.app.cli", "--help"], capture_output=True,
                          text=True, check=True)
-    elapsed = time.perf_counter() - t0
     for command in ("run", "info", "synth", "eval", "bench"):
         assert command in res.stdout
-    # A cold interpreter plus typer; torch/open3d must not be imported for --help.
-    assert elapsed < 3.0
-    probe = subprocess.run(
-        [sys.executable, "-c", "import sys, tsmap.app.cli; "
-         "print(sorted(m for m in ('torch', 'open3d', 'kiss_icp', 'rerun', 'cv2') "
-         "if m in sys.modules))"], capture_output=True, text=True, check=True)
-    assert probe.stdout.strip() == "[]"
+    # Answering --help (of tsmap and of a command) must not import torch, open3d, ...: those
+    # are imported inside the code that needs them.
+    for args in (["--help"], ["run", "--help"]):
+        probe = subprocess.run(
+            [sys.executable, "-c", "import sys\nfrom tsmap.app.cli import main\n"
+             f"code = main({args!r})\n"
+             f"print(code, sorted(m for m in {HEAVY!r} if m in sys.modules))"],
+            capture_output=True, text=True, check=True)
+        assert probe.stdout.splitlines()[-1] == "0 []", (args, probe.stdout[-500:])
 
 
 def test_version(capsys):

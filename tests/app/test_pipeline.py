@@ -265,11 +265,24 @@ def test_kitti_first_frames_every_pose_source(tmp_path, pose):
 
 
 @pytest.mark.skipif(not DRIVE.is_dir(), reason=f"KITTI drive not found at {DRIVE}")
-def test_depth_waits_for_the_offset_estimate_before_fusion(tmp_path):
+def test_depth_waits_for_the_offset_estimate_before_fusion(tmp_path, monkeypatch):
     """While VO's disparity-offset estimate is still moving, a frame is fused with the
     estimate of ``fuse_delay_frames`` frames later (the last ones with the final one); with a
     fixed offset nothing waits. Every recorded frame ends up in the map either way."""
     from tsmap.fusion.tsdf import TsdfMap
+
+    # Each integration moves the clock on by one second: a frame's fusion stage then tells
+    # whose integrations it was charged with (its own only, whenever it ran).
+    shift = [0.0]
+    clock, integrate = time.perf_counter, TsdfMap.integrate
+
+    def integrate_for_a_second(self, *args, **kwargs):
+        result = integrate(self, *args, **kwargs)
+        shift[0] += 1.0
+        return result
+
+    monkeypatch.setattr(time, "perf_counter", lambda: clock() + shift[0])
+    monkeypatch.setattr(TsdfMap, "integrate", integrate_for_a_second)
 
     def run(name: str, extra: str) -> list[dict]:
         cfg = tmp_path / f"{name}.yaml"
@@ -278,9 +291,10 @@ def test_depth_waits_for_the_offset_estimate_before_fusion(tmp_path):
         assert main(["run", str(DRIVE), "--frames", "8", "--pose", "vo", "--depth", "sgbm",
                      "--config", str(cfg), "--out", str(out), *SMALL]) == 0
         assert TsdfMap.load(out / "tsdf.npz").num_integrated == 8
-        # Each frame's fusion stage is its own integration, whenever it ran (a step that
-        # only queues takes well under a millisecond; an integration here over 3 ms).
-        assert min(float(r["fusion"]) for r in read_csv(out / "timings.csv")) > 3.0
+        # One integration's second in every frame's fusion stage (the rest of it is the real
+        # time, well under a second).
+        assert [int(float(r["fusion"]) // 1000) for r in read_csv(out / "timings.csv")] == \
+            [1] * 8
         return read_csv(out / "frames.csv")
 
     rows = run("delayed", "  fuse_delay_frames: 3\n")
