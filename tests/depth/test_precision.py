@@ -195,11 +195,31 @@ def test_bf16_close_to_fp32_and_keeps_float32_where_it_matters(make_pair):
     assert out.disparity.dtype == torch.float32
     stage = out.state.past_candidates
     assert stage.dtype == torch.float32
-    # Random weights amplify differences far more than trained ones (the bf16 vs fp32 check
-    # on trained weights and real frames is bench/network.py --agreement); this guards
+    # Random weights amplify differences far more than trained ones (next test); this guards
     # against a broken path (wrong layout, a lost fp32 cast), which moves pixels by many px.
-    diff = (out.disparity - ref).abs()
-    assert float(diff.median()) < 0.5
+    # Measured here: mean 0.076 px, 99th percentile 1.11 px, max 1.33 px.
+    diff = (out.disparity - ref).abs().flatten()
+    assert float(diff.mean()) < 0.15
+    assert float(torch.quantile(diff, 0.99)) < 2.0
+
+
+def test_bf16_close_to_fp32_with_the_bundled_weights(make_pair):
+    # Trained weights: bf16's rounding stays a fraction of the network's own error (fp32 EPE
+    # 0.72 px on this pair). Measured: mean 0.0095 px, 99th percentile 0.075 px (max 0.14);
+    # the bounds leave 3x for CPUs whose bf16 kernels round in another order.
+    from tsmap.app.estimators import BUNDLED_WEIGHTS
+    from tsmap.depth.checkpoint import load_checkpoint
+
+    fp32 = load_checkpoint(BUNDLED_WEIGHTS).eval()
+    bf = prepare_for_inference(load_checkpoint(BUNDLED_WEIGHTS).eval(), "bf16")
+    left, right, _ = make_pair(96, 160)
+    with torch.inference_mode():
+        ref = fp32(left, right).disparity
+        with autocast("cpu", "bf16"):
+            out = bf(left, right).disparity
+    diff = (out - ref).abs().flatten()
+    assert float(diff.mean()) < 0.03
+    assert float(torch.quantile(diff, 0.99)) < 0.25
 
 
 def test_resolve_precision():
