@@ -267,9 +267,11 @@ def test_stage_outputs(checks, t, stage):
     assert c.unexplained == 0, r["disp"]
     assert r["disp"].frac_over <= FRAC, r["disp"]
     # The upsampling is a convex combination of neighbours, values times the factor: no
-    # pixel moves by more than the factor times the worst one below it.
+    # pixel moves by more than the factor times the worst one below it and the stage's
+    # tolerance (the weights' own rounding; measured up to 1.6e-3 H/4 px in the fine stage of
+    # frame 0 with oneDNN's SSE4.1 kernels, 2.8e-4 H/8 px below it).
     assert r["out"].frac_over <= FRAC, r["out"]
-    assert r["out"].max <= c.factor * r["disp"].max + TOL, r["out"]
+    assert r["out"].max <= c.factor * (r["disp"].max + TOL), r["out"]
 
 
 def test_final_single_pair_disparity(checks, bundle):
@@ -281,7 +283,7 @@ def test_final_single_pair_disparity(checks, bundle):
     c = checks(0)["precise"]
     err = (c.output - returned).abs()
     assert float((err > TOL).float().mean()) <= FRAC
-    assert float(err.max()) <= c.factor * c.rows["disp"].max + TOL, float(err.max())
+    assert float(err.max()) <= c.factor * (c.rows["disp"].max + TOL), float(err.max())
 
 
 @pytest.mark.parametrize("t", [0, 1, 2])
