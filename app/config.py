@@ -90,26 +90,24 @@ def _coerce(value, annotation, where: str):
     return value
 
 
+RETIRED_KEYS: dict[str, object] = {
+    "pose.kiss.registration": "stereo",
+    "pose.kiss.source_points": "first",
+    "pose.kiss.surfel_support_voxels": 0,
+    "pose.kiss.motion_prior_m": None,
+    "pose.kiss.motion_prior_deg": None,
+    "pose.kiss.kiss_max_points_per_voxel": 20,
+    "pose.kiss.kiss_max_iterations": 500,
+    "pose.kiss.threads": 1,
+}
+"""Settings that lost their measurement and were deleted (docs/experiments/), with the value
+that means what the code now does. A run folder's config.yaml from before still loads (for
+``--resume`` and ``tsmap eval``) when it holds that value; any other is an error."""
+
+
 def from_dict(cls, data: dict, where: str = ""):
     """Build dataclass ``cls`` from a (partial) dict; missing fields keep their defaults."""
-    hints = typing.get_type_hints(cls)
-    names = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(data) - names)
-    if unknown:
-        path = f"{where}." if where else ""
-        raise ConfigError(
-            f"unknown config key {path}{unknown[0]} (known: {', '.join(sorted(names))})"
-        )
-    base = cls()
-    kwargs = {}
-    for key, value in data.items():
-        sub = f"{where}.{key}" if where else key
-        current = getattr(base, key)
-        if dataclasses.is_dataclass(current) and isinstance(value, dict):
-            kwargs[key] = merge(current, value, sub)
-        else:
-            kwargs[key] = _coerce(value, hints[key], sub)
-    return _replaced(base, kwargs, where)
+    return merge(cls(), data, where)
 
 
 def _replaced(obj, changes: dict, where: str):
@@ -120,6 +118,16 @@ def _replaced(obj, changes: dict, where: str):
         raise exc.under(where) from None
 
 
+def _retired(key: str, value) -> bool:
+    """True for a retired setting at the value the code keeps; ConfigError at another."""
+    if key not in RETIRED_KEYS:
+        return False
+    if value == RETIRED_KEYS[key]:
+        return True
+    raise ConfigError(f"{key}={value!r}: this setting was retired; only "
+                      f"{RETIRED_KEYS[key]!r} remains (see docs/experiments/)")
+
+
 def merge(obj, data: dict, where: str = ""):
     """A copy of dataclass ``obj`` with the fields in ``data`` replaced (recursively)."""
     hints = typing.get_type_hints(type(obj))
@@ -128,6 +136,8 @@ def merge(obj, data: dict, where: str = ""):
     for key, value in data.items():
         sub = f"{where}.{key}" if where else key
         if key not in names:
+            if _retired(sub, value):
+                continue
             raise ConfigError(f"unknown config key {sub} (known: {', '.join(sorted(names))})")
         current = getattr(obj, key)
         if dataclasses.is_dataclass(current) and isinstance(value, dict):

@@ -106,3 +106,23 @@ def test_batch_forwards_each_set_item_to_its_runs():
                         infos["settings"])
     assert argv == ["--set", "tsdf.voxel_size=0.05", "--set", "pose.source=kiss"]
     assert _as_run_argv("settings", [], infos["settings"]) is None
+
+
+def test_a_run_folder_from_before_a_setting_was_retired_still_loads():
+    """Its config.yaml holds the retired key at the value the code now keeps: it loads (for
+    --resume and tsmap eval); any other value would have meant another behaviour."""
+    import yaml
+    from tsmap.app.config import RETIRED_KEYS
+
+    tree = yaml.safe_load(AppConfig().to_yaml())
+    for key, value in RETIRED_KEYS.items():
+        node = tree
+        *parents, leaf = key.split(".")
+        for part in parents:
+            node = node[part]
+        node[leaf] = value
+    assert from_dict(AppConfig, tree) == AppConfig()
+    tree["pose"]["kiss"]["registration"] = "kiss"
+    with pytest.raises(ConfigError, match=r"^pose\.kiss\.registration='kiss': this setting "
+                                          r"was retired; only 'stereo' remains"):
+        from_dict(AppConfig, tree)
