@@ -233,6 +233,7 @@ def _run_tsdf() -> TsdfConfig:
 class SourceConfig:
     """Where the frames come from."""
 
+    # --- user settings
     path: str = "synthetic"
     """Dataset folder, KITTI raw drive name, or 'synthetic'."""
     start: int = 0
@@ -258,22 +259,23 @@ class SourceConfig:
 class DepthConfig:
     """Which depth estimator runs and how."""
 
+    # --- user settings
     method: DepthMethod = "auto"
     """temporalstereo | sgbm | gt | auto (temporalstereo when weights are given, else sgbm;
     the bundled weights do not count)."""
     weights: str | None = None
     """TemporalStereo weights: a tsmap checkpoint or the authors' Lightning .ckpt."""
+    disparity_offset_px: float | None = None
+    """Added to every estimated disparity (SGBM, TemporalStereo; never to ``gt``) before pose,
+    fusion, viewer and files see it. null: the pose source's running estimate of the pair's
+    offset where it makes one (``vo`` and ``vo+kiss``: StereoVO's bundle adjustment;
+    ``kiss``: its own estimate from the depth), 0 elsewhere; a number: that offset, fixed."""
     network: EstimatorConfig = field(default_factory=EstimatorConfig)
     """TemporalStereo estimator settings (network size, mode, device, precision)."""
     sgbm: SgbmConfig = field(default_factory=SgbmConfig)
     """OpenCV SGBM settings."""
     adapt: AdaptConfig = field(default_factory=AdaptConfig)
     """Online self-supervised adaptation of TemporalStereo while mapping (``--adapt``)."""
-    disparity_offset_px: float | None = None
-    """Added to every estimated disparity (SGBM, TemporalStereo; never to ``gt``) before pose,
-    fusion, viewer and files see it. null: the pose source's running estimate of the pair's
-    offset where it makes one (``vo`` and ``vo+kiss``: StereoVO's bundle adjustment;
-    ``kiss``: its own estimate from the depth), 0 elsewhere; a number: that offset, fixed."""
 
     def __post_init__(self) -> None:
         check_literals(self)
@@ -288,6 +290,7 @@ class DepthConfig:
 class PoseStageConfig:
     """Which pose source runs and its settings."""
 
+    # --- user settings
     source: str = "vo"
     """vo | kiss | vo+kiss | gt | identity | file:PATH"""
     vo: StereoVOConfig = field(default_factory=StereoVOConfig)
@@ -308,6 +311,7 @@ class PoseStageConfig:
 class ViewerConfig:
     """Live view."""
 
+    # --- user settings
     kind: ViewerKind = "none"
     """none | save (recording.rrd) | spawn | connect | serve"""
     rerun: RerunConfig = field(default_factory=RerunConfig)
@@ -321,8 +325,17 @@ class ViewerConfig:
 class PipelineConfig:
     """The per-frame loop."""
 
+    # --- user settings
     fuse: Literal["every", "keyframes"] = "every"
     """every | keyframes: which frames are integrated into the TSDF."""
+    save_disparity: bool = False
+    """Write disparity/NNNNNN.png (uint16, x256)."""
+    checkpoint_every: int = 25
+    """Save poses, timings and the TSDF every N frames so a crash loses little."""
+    device: DeviceName = "auto"
+    """auto | cpu | cuda for the network and the TSDF."""
+
+    # --- advanced
     keyframe_translation_m: float = 0.1
     """Keyframe fusion: minimum translation since the last keyframe."""
     keyframe_rotation_deg: float = 15.0
@@ -334,20 +347,14 @@ class PipelineConfig:
     disparity spread, the network's top-2 split) when it gives one."""
     mask_dynamic: bool = True
     """Leave ground-truth dynamic pixels out of the map when the source provides them."""
-    save_disparity: bool = False
-    """Write disparity/NNNNNN.png (uint16, x256)."""
     fuse_delay_frames: int = 10
     """While the pair's disparity offset is the pose source's running estimate
     (``depth.disparity_offset_px`` null), a frame's depth waits this many frames and is fused
     with the estimate reached by then (each checkpoint fuses what waits). The estimate needs
     the motion after a frame: on KITTI 0009 it is 0 px at frame 0, 0.35 at 6 and 0.4-0.65
     from frame 8 on, and the first frames' depth went into the map too far. 0: at once."""
-    checkpoint_every: int = 25
-    """Save poses, timings and the TSDF every N frames so a crash loses little."""
     eval_samples: int = 3
     """Frames kept for the disparity/error strip of the report."""
-    device: DeviceName = "auto"
-    """auto | cpu | cuda for the network and the TSDF."""
 
     def __post_init__(self) -> None:
         check_literals(self)
@@ -367,6 +374,7 @@ class PipelineConfig:
 class EvalConfig:
     """What the evaluation at the end of a run (and ``tsmap eval``) measures."""
 
+    # --- user settings
     lidar: LidarEvalConfig = field(default_factory=LidarEvalConfig)
     """The map and trajectory against the source's LiDAR scans, where it has them."""
 
@@ -375,6 +383,7 @@ class EvalConfig:
 class AppConfig:
     """Everything a run needs; written resolved to <run>/config.yaml."""
 
+    # --- user settings
     source: SourceConfig = field(default_factory=SourceConfig)
     depth: DepthConfig = field(default_factory=DepthConfig)
     pose: PoseStageConfig = field(default_factory=PoseStageConfig)

@@ -40,22 +40,25 @@ __all__ = ["LidarEvalConfig", "LidarReference", "build_lidar_reference", "has_li
 class LidarEvalConfig:
     """The map-against-LiDAR evaluation (``eval.lidar`` in the config)."""
 
+    # --- user settings
     enabled: bool = True
     """Score the map against the source's LiDAR when the source has scans."""
-    range_min_m: float = 3.0
-    """Region: nearest distance from a scan's sensor at which a point counts (the cameras
-    see no nearer than about 3 m over the bonnet)."""
     range_max_m: float = 25.0
     """Region: farthest distance from a scan's sensor (and depth in that frame's camera) at
     which a point counts; beyond it the scans thin out to rings metres apart on the road."""
+    tolerances_m: list[float] = field(default_factory=lambda: [0.1, 0.2, 0.5])
+    """Distances at which precision, recall and F-score are reported."""
+
+    # --- advanced
+    range_min_m: float = 3.0
+    """Region: nearest distance from a scan's sensor at which a point counts (the cameras
+    see no nearer than about 3 m over the bonnet)."""
     elevation_deg: list[float] | None = None
     """Region: the LiDAR's vertical field of view [lowest, highest] in degrees; None takes
     the sensor's own (HDL-64E: -24.8 to +2.0)."""
     voxel_m: float = 0.05
     """Both clouds are averaged on voxels of this size before scoring, so neither side's
     point density weighs in."""
-    tolerances_m: list[float] = field(default_factory=lambda: [0.1, 0.2, 0.5])
-    """Distances at which precision, recall and F-score are reported."""
     deskew: bool = True
     """Compensate the sensor's motion during a sweep (KITTI raw)."""
     icp_voxel_m: float = 0.25

@@ -47,6 +47,7 @@ log = logging.getLogger(__name__)
 class AdaptConfig:
     """How ``--adapt`` updates the network while mapping."""
 
+    # --- user settings
     enabled: bool = False
     """Adapt the network online (``tsmap run --adapt``)."""
     every: int = 6
@@ -58,6 +59,8 @@ class AdaptConfig:
     """What is updated: 'all' or 'aggregation' (the cost-volume stages; no trunk backward).
     On KITTI 0009 with proxy labels, aggregation at 3e-4 reached D1 18.2 % at +60 % time a
     frame; the whole network at 1e-4 18.3 % at +98 %."""
+
+    # --- advanced
     ssim_alpha: float = 0.85
     """Weight of the SSIM term against the L1 term of the photometric loss."""
     smoothness: float = 0.05

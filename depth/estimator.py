@@ -43,6 +43,22 @@ log = logging.getLogger(__name__)
 class EstimatorConfig:
     """How TemporalStereoEstimator runs the network on frames."""
 
+    # --- user settings
+    mode: Literal["temporal", "single"] = "temporal"
+    """'temporal' (state carried between frames) or 'single' (every frame a single pair)."""
+    precision: Literal["auto", "fp32", "bf16", "fp16"] = "auto"
+    """'auto' (bf16 on a CPU with AMX/AVX512-BF16 or a CUDA device with bf16, else fp32),
+    'fp32', 'bf16', or 'fp16' (CUDA only). Weights the estimator loads are prepared for it
+    (BatchNorm folded, channels-last, bf16 conv weights); a model passed in runs as it is,
+    under autocast for bf16/fp16."""
+    compile: bool = False
+    """torch.compile the backbone of the weights the estimator loads (depth/precision.py):
+    faster frames after minutes of compilation on the first ones, so for long sequences;
+    falls back to eager mode when it cannot compile."""
+
+    # --- advanced
+    device: DeviceName = "auto"
+    """'auto' (CUDA when present), 'cpu' or 'cuda'."""
     weights: str | None = None
     """Checkpoint (ours or the authors' Lightning .ckpt); None = a built model is passed in."""
     config: str | None = None
@@ -53,19 +69,6 @@ class EstimatorConfig:
     rounded up to a multiple of 32. Ignored when padding."""
     resize_mode: Literal["resize", "pad"] = "resize"
     """'resize' (the authors' evaluation) or 'pad' (bottom/right to a multiple of 32)."""
-    mode: Literal["temporal", "single"] = "temporal"
-    """'temporal' (state carried between frames) or 'single' (every frame a single pair)."""
-    device: DeviceName = "auto"
-    """'auto' (CUDA when present), 'cpu' or 'cuda'."""
-    precision: Literal["auto", "fp32", "bf16", "fp16"] = "auto"
-    """'auto' (bf16 on a CPU with AMX/AVX512-BF16 or a CUDA device with bf16, else fp32),
-    'fp32', 'bf16', or 'fp16' (CUDA only). Weights the estimator loads are prepared for it
-    (BatchNorm folded, channels-last, bf16 conv weights); a model passed in runs as it is,
-    under autocast for bf16/fp16."""
-    compile: bool = False
-    """torch.compile the backbone of the weights the estimator loads (depth/precision.py):
-    faster frames after minutes of compilation on the first ones, so for long sequences;
-    falls back to eager mode when it cannot compile."""
     max_disp: float = 192.0
     """Disparities at or above this (network px, scaled to the frame) are invalid."""
     lr_check: bool = True

@@ -24,12 +24,18 @@ from .base import DepthEstimatorBase
 class SgbmConfig:
     """Parameters of :class:`SgbmEstimator` (OpenCV StereoSGBM on grey images)."""
 
+    # --- user settings
     num_disparities: int = 192
     """Disparity search range at full resolution (px); a positive multiple of 16."""
-    min_disparity: int = 0
-    """Smallest disparity searched (px); results at or below it are invalid."""
     block_size: int = 5
     """Matching window side (odd, >= 1)."""
+
+    # --- advanced
+    downscale: float = 1.0
+    """Match on images resized by this factor (<= 1, for speed); disparities are scaled back
+    to full resolution (nearest upsampling, values / downscale)."""
+    min_disparity: int = 0
+    """Smallest disparity searched (px); results at or below it are invalid."""
     mode: Literal["sgbm", "hh", "sgbm_3way", "hh4"] = "sgbm_3way"
     """OpenCV mode: ``sgbm`` (5 paths), ``hh`` (8 paths, slow), ``sgbm_3way`` or ``hh4``."""
     p1: int | None = None
@@ -48,9 +54,6 @@ class SgbmConfig:
     """Invalidate pixels whose left and right disparities disagree (runs the matcher twice)."""
     lr_max_diff: float = 1.0
     """Largest allowed |d_L(x) - d_R(x - d_L(x))| (px at full resolution)."""
-    downscale: float = 1.0
-    """Match on images resized by this factor (<= 1, for speed); disparities are scaled back
-    to full resolution (nearest upsampling, values / downscale)."""
     fill_left_border: bool = True
     """Also match the left image's first num_disparities columns, which OpenCV leaves empty,
     over the part of the range the right image holds there. Their confidence falls with

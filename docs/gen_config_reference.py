@@ -92,6 +92,38 @@ def _own_docstrings(cls: type) -> dict[str, str]:
     return out
 
 
+_TIER_MARK = re.compile(r"^\s*# --- (user settings|advanced)\s*$")
+
+
+def _own_tiers(cls: type) -> dict[str, str]:
+    """Field name -> "user" or "advanced", from the ``# --- user settings`` and
+    ``# --- advanced`` comment lines in the class body (fields above any mark: user)."""
+    node = _class_node(cls)
+    if node is None:
+        return {}
+    lines = Path(inspect.getsourcefile(cls)).read_text(encoding="utf-8").splitlines()
+    marks = []
+    for number in range(node.lineno, node.end_lineno + 1):
+        m = _TIER_MARK.match(lines[number - 1])
+        if m:
+            marks.append((number, "user" if m.group(1) == "user settings" else "advanced"))
+    out = {}
+    for stmt in node.body:
+        if isinstance(stmt, ast.AnnAssign) and isinstance(stmt.target, ast.Name):
+            above = [tier for number, tier in marks if number < stmt.lineno]
+            out[stmt.target.id] = above[-1] if above else "user"
+    return out
+
+
+def field_tiers(cls: type) -> dict[str, str]:
+    """The tier of every field of ``cls`` (a base class's where the subclass has none)."""
+    out: dict[str, str] = {}
+    for klass in reversed(cls.__mro__):
+        if dataclasses.is_dataclass(klass):
+            out.update(_own_tiers(klass))
+    return out
+
+
 def field_docstrings(cls: type) -> dict[str, str]:
     """Docstrings of every field of ``cls``, a base class's where the subclass has none."""
     out: dict[str, str] = {}
@@ -206,6 +238,8 @@ class Section:
     cls: type
     lead: str
     rows: list[tuple[str, str, str, str]]
+    tiers: dict[str, str] = dataclasses.field(default_factory=dict)
+    """Key path -> "user" or "advanced"."""
 
 
 def _hints(cls: type) -> dict[str, object]:
@@ -219,6 +253,7 @@ def walk(obj, path: str, lead: str, out: list[Section]) -> None:
     """Append the section of dataclass instance ``obj`` at ``path``, then its sub-sections."""
     cls = type(obj)
     docs = field_docstrings(cls)
+    tiers = field_tiers(cls)
     hints = _hints(cls)
     section = Section(path, cls, lead, [])
     out.append(section)
@@ -231,6 +266,7 @@ def walk(obj, path: str, lead: str, out: list[Section]) -> None:
             continue
         section.rows.append((key, format_type(hints.get(f.name, f.type)),
                              format_value(value), docs.get(f.name, "")))
+        section.tiers[key] = tiers.get(f.name, "user")
     for value, key, doc in nested:
         walk(value, key, doc, out)
 
@@ -250,6 +286,12 @@ def render_root(title: str, given: str, target: str) -> list[str]:
     summary = _class_summary(cls)
     if summary:
         lines += ["", prose(summary)]
+    user = [key for section in sections for key, *_ in section.rows
+            if section.tiers[key] == "user"]
+    total = sum(len(section.rows) for section in sections)
+    lines += ["", f"**The settings people need** ({len(user)} of {total}; each section lists "
+              "them first, its advanced settings after them):", "",
+              ", ".join(_code(key) for key in user) + "."]
     for section in sections:
         if section.path:
             level = "###" if "." not in section.path else "####"
@@ -261,10 +303,16 @@ def render_root(title: str, given: str, target: str) -> list[str]:
             lines += ["", f"{lead} ({where})" if lead else f"({where})"]
         if not section.rows:
             continue
-        lines += ["", "| key | type | default | meaning |", "|---|---|---|---|"]
-        for key, type_text, default, doc in section.rows:
-            lines.append(f"| {_code(key)} | {_code(type_text)} | {_code(default)} | "
-                         f"{prose(doc)} |")
+        for tier, heading in (("user", None), ("advanced", "Advanced")):
+            rows = [row for row in section.rows if section.tiers[row[0]] == tier]
+            if not rows:
+                continue
+            if heading:
+                lines += ["", f"*{heading}:*"]
+            lines += ["", "| key | type | default | meaning |", "|---|---|---|---|"]
+            for key, type_text, default, doc in rows:
+                lines.append(f"| {_code(key)} | {_code(type_text)} | {_code(default)} | "
+                             f"{prose(doc)} |")
     return lines
 
 

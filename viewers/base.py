@@ -120,49 +120,39 @@ class NullViewer(ViewerBase):
 class RerunConfig:
     """How the Rerun viewer receives the run and how much of each frame it gets."""
 
+    # --- user settings
+    url: str | None = None
+    """Connect mode: the viewer's gRPC URL; None means rerun+http://127.0.0.1:9876/proxy."""
+    web_port: int = 9090
+    """Serve mode: the HTTP port of the web viewer on 127.0.0.1; 0 picks a free port."""
+    map_every: int = 10
+    """The pipeline logs the fused cloud every this many frames (0 = only at the end)."""
+
+    # --- advanced
+    grpc_port: int = 9876
+    """Serve/spawn mode: the gRPC port on 127.0.0.1; 0 picks a free port."""
+    image_scale: float = 0.5
+    """Scale of the left image logged per frame, in (0, 1] (JPEG-encoded it costs little)."""
     mode: RerunMode = "save"
     """"save" (write an .rrd file), "spawn" (start the desktop viewer), "connect" (stream to a
     running viewer at ``url``) or "serve" (host gRPC + the web viewer on localhost)."""
-
     path: str | None = None
     """The .rrd file of save mode (the app passes <run>/recording.rrd)."""
-
-    url: str | None = None
-    """Connect mode: the viewer's gRPC URL; None means rerun+http://127.0.0.1:9876/proxy."""
-
-    grpc_port: int = 9876
-    """Serve/spawn mode: the gRPC port on 127.0.0.1; 0 picks a free port."""
-
-    web_port: int = 9090
-    """Serve mode: the HTTP port of the web viewer on 127.0.0.1; 0 picks a free port."""
-
-    image_scale: float = 0.5
-    """Scale of the left image logged per frame, in (0, 1] (JPEG-encoded it costs little)."""
-
     depth_scale: float = 0.25
     """Scale of the logged disparity and depth maps, in (0, 1]. Depth is raw uint16 and a noisy
     colour-mapped disparity compresses poorly, so this sets most of the bytes per frame
     (at 1242x375, 0.25: about 75 KB for both, 0.5: about 300 KB)."""
-
-    map_every: int = 10
-    """The pipeline logs the fused cloud every this many frames (0 = only at the end)."""
-
     max_map_points: int = 300_000
     """The logged cloud is thinned uniformly to at most this many points."""
-
     jpeg_quality: int | None = 85
     """JPEG quality (1-100) of the logged left image and disparity map; None logs them raw."""
-
     max_depth_m: float = 80.0
     """Upper end of the depth colour map, at most 255; deeper pixels are logged as invalid."""
-
     max_trajectory_points: int = 2000
     """Each frame re-logs the whole path; older points are thinned beyond this many so the cost
     per frame stays bounded on long drives."""
-
     connect_timeout_s: float = 2.0
     """Connect/spawn mode: how long to wait for the viewer's port to answer before giving up."""
-
     announce: bool = False
     """Serve mode: also print the web viewer URL to stderr (it is always logged and exposed
     as ``viewer.web_url``, which the app prints)."""

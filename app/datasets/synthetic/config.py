@@ -35,16 +35,19 @@ rather than one by one."""
 class SyntheticConfig:
     """What synthetic sequence to generate."""
 
+    # --- user settings
     scene: Scene = "street"
     """``street`` (car on a road, KITTI geometry) or ``handheld`` (6-DoF motion in a room)."""
     frames: int = 60
     """Number of stereo pairs."""
+    seed: int = 0
+    """Seed of the world layout, the motion and the sensor noise (same seed -> same bytes)."""
     height: int | None = None
     """Image height in pixels; None -> the scene default (375 street, 480 handheld)."""
     width: int | None = None
     """Image width in pixels; None -> the scene default (1242 street, 640 handheld)."""
-    seed: int = 0
-    """Seed of the world layout, the motion and the sensor noise (same seed -> same bytes)."""
+
+    # --- advanced
     noise_std: float = 2.0
     """Gaussian sensor noise, standard deviation in uint8 levels (independent per eye/frame)."""
     exposure_gain_right: float = 1.04
