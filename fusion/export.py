@@ -1,4 +1,5 @@
-"""Binary PLY (clouds and meshes) and PCD (clouds) writers, plus a PLY reader.
+"""Binary PLY (clouds and meshes) and PCD (clouds) writers, the streamed export of a whole map
+(write_map_ply, with the clean-up of floaters), and a PLY reader.
 
 The writers are plain numpy (structured arrays, binary_little_endian), so exporting needs no
 Open3D; the files open in Open3D, MeshLab and CloudCompare. Every write goes to a temp file
