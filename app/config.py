@@ -189,7 +189,7 @@ def load_yaml(path: Path) -> dict:
     try:
         data = yaml.safe_load(path.read_text()) or {}
     except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
+        mark = exc.problem_mark if isinstance(exc, yaml.MarkedYAMLError) else None
         line = f" (line {mark.line + 1})" if mark is not None else ""
         raise ConfigError(f"{path}: not valid YAML{line}") from None
     if not isinstance(data, dict):
@@ -362,12 +362,14 @@ class PipelineConfig:
         if not (isinstance(delay, int) and not isinstance(delay, bool) and 0 <= delay <= 1000):
             raise ConfigError.field("fuse_delay_frames", delay,
                                     "an integer number of frames from 0 to 1000")
-        for name in ("keyframe_translation_m", "keyframe_rotation_deg"):
-            if not getattr(self, name) >= 0:
-                raise ConfigError.field(name, getattr(self, name), ">= 0")
-        for name in ("checkpoint_every", "eval_samples"):
-            if getattr(self, name) < 0:
-                raise ConfigError.field(name, getattr(self, name), "an integer >= 0")
+        for name, value in (("keyframe_translation_m", self.keyframe_translation_m),
+                            ("keyframe_rotation_deg", self.keyframe_rotation_deg)):
+            if not value >= 0:
+                raise ConfigError.field(name, value, ">= 0")
+        for name, value in (("checkpoint_every", self.checkpoint_every),
+                            ("eval_samples", self.eval_samples)):
+            if value < 0:
+                raise ConfigError.field(name, value, "an integer >= 0")
 
 
 @dataclass
