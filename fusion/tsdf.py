@@ -35,14 +35,29 @@ __all__ = ["PARTS_DIRNAME", "Mesh", "PointCloud", "TsdfConfig", "TsdfMap"]
 class TsdfConfig:
     """Configuration of a TsdfMap."""
 
+    # --- user settings
     voxel_size: float = 0.1
     """Voxel edge length in metres (0.1 suits street scenes at KITTI resolution)."""
+    depth_max: float = 30.0
+    """Depths beyond this many metres are ignored (stereo depth error grows with depth^2)."""
+    rolling_radius_m: float | None = None
+    """Rolling mode: after each frame, blocks farther than this (m) from the camera are
+    extracted into the kept cloud/mesh and dropped from the grid, so the grid's memory stays
+    bounded however long the drive. 0: derived from the first frame's calibration as the
+    farthest a fused voxel can lie (depth_max along the image corner's ray, plus the
+    truncation band and half a block), so nothing in view is ever dropped. None: off (the
+    whole map stays in the grid). A fixed radius below that reach drops blocks still in view
+    and splits their surface. A place revisited after it rolled out is fused anew, not into
+    the old surface."""
+    min_component_triangles: int = 50
+    """At export, mesh components of fewer triangles than this (and the cloud points on
+    them) are dropped as floaters; 0 keeps everything."""
+
+    # --- advanced
     trunc_voxels: float = 6.0
     """Truncation distance in voxels: the signed distance is clipped at trunc_voxels*voxel_size.
     Projective distances shrink on surfaces seen at grazing angles (the road), so a narrow band
     misses the voxels just below them: 4 voxels leave holes in the road 7-15 m ahead."""
-    depth_max: float = 30.0
-    """Depths beyond this many metres are ignored (stereo depth error grows with depth^2)."""
     depth_min: float = 0.3
     """Depths below this many metres are ignored."""
     block_resolution: int = 8
@@ -74,18 +89,6 @@ class TsdfConfig:
     with sigma_z under stereo_full_weight_sigma_voxels counts 1): surfaces seen only from far
     away, where stereo depth is poor, stay out of the cloud/mesh until seen often enough.
     0.0075 admits one confident look from about 20 m at KITTI's geometry."""
-    min_component_triangles: int = 50
-    """At export, mesh components of fewer triangles than this (and the cloud points on
-    them) are dropped as floaters; 0 keeps everything."""
-    rolling_radius_m: float | None = None
-    """Rolling mode: after each frame, blocks farther than this (m) from the camera are
-    extracted into the kept cloud/mesh and dropped from the grid, so the grid's memory stays
-    bounded however long the drive. 0: derived from the first frame's calibration as the
-    farthest a fused voxel can lie (depth_max along the image corner's ray, plus the
-    truncation band and half a block), so nothing in view is ever dropped. None: off (the
-    whole map stays in the grid). A fixed radius below that reach drops blocks still in view
-    and splits their surface. A place revisited after it rolled out is fused anew, not into
-    the old surface."""
 
     def __post_init__(self) -> None:
         check_literals(self)

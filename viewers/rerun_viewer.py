@@ -11,14 +11,12 @@ from __future__ import annotations
 import logging
 import math
 import os
-import shutil
-import socket
 import sys
 import time
 import uuid
 from pathlib import Path
 from typing import Any
-from urllib.parse import quote, urlsplit
+from urllib.parse import quote
 
 import numpy as np
 from tsmap.core import (
@@ -32,6 +30,13 @@ from tsmap.core import (
 
 from . import paths
 from .base import DEFAULT_CONNECT_URL, NullViewer, RerunConfig, Viewer, ViewerBase
+from .network import (
+    find_viewer_executable,
+    free_port,
+    parse_grpc_url,
+    port_answers,
+    port_is_free,
+)
 
 __all__ = [
     "APPLICATION_ID",
@@ -59,47 +64,6 @@ _EPOCH_THRESHOLD_S = 1e8
 
 # How long a freshly spawned desktop viewer gets to fail at opening its window.
 _SPAWN_SETTLE_S = 1.5
-
-
-def free_port(host: str = "127.0.0.1") -> int:
-    """A TCP port that is free on ``host`` right now (the OS picks it)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
-        sock.bind((host, 0))
-        return int(sock.getsockname()[1])
-
-
-def _port_is_free(port: int, host: str = "127.0.0.1") -> bool:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
-        try:
-            sock.bind((host, port))
-        except OSError:
-            return False
-        return True
-
-
-def _port_answers(host: str, port: int, timeout_s: float) -> bool:
-    try:
-        with socket.create_connection((host, port), timeout=timeout_s):
-            return True
-    except OSError:
-        return False
-
-
-def _parse_grpc_url(url: str) -> tuple[str, int]:
-    """(host, port) of a rerun gRPC URL; ViewerError when it is not one."""
-    parts = urlsplit(url)
-    if parts.scheme not in ("rerun", "rerun+http", "rerun+https") or not parts.hostname:
-        raise ViewerError(
-            f"viewer URL {url!r} is not a Rerun gRPC URL "
-            f"(expected e.g. {DEFAULT_CONNECT_URL})"
-        )
-    try:
-        port = parts.port
-    except ValueError:
-        raise ViewerError(f"viewer URL {url!r} has an invalid port") from None
-    if port is None:
-        port = 80 if parts.scheme == "rerun+http" else 443
-    return parts.hostname, port
 
 
 def colorize_disparity(disparity: np.ndarray, valid: np.ndarray | None, max_disparity: float,
@@ -155,16 +119,6 @@ def build_blueprint() -> Any:
         rrb.SelectionPanel(state="collapsed"),
         rrb.TimePanel(state="collapsed"),
     )
-
-
-def _find_viewer_executable() -> str | None:
-    found = shutil.which("rerun")
-    if found:
-        return found
-    # The rerun-sdk wheel installs the viewer next to the interpreter of its venv, which is
-    # not on PATH when the venv is used without activating it.
-    beside = Path(sys.executable).parent / "rerun"
-    return str(beside) if beside.is_file() and os.access(beside, os.X_OK) else None
 
 
 def _thin(points: np.ndarray, limit: int) -> np.ndarray:
@@ -274,10 +228,10 @@ class RerunViewer(ViewerBase):
             self.rec.save(str(path), default_blueprint=blueprint)
         elif cfg.mode == "connect":
             url = cfg.url or DEFAULT_CONNECT_URL
-            host, port = _parse_grpc_url(url)
+            host, port = parse_grpc_url(url)
             # connect_grpc returns at once and buffers silently when nothing listens, so ask
             # the port first: a user who asked for a live view must hear that there is none.
-            if not _port_answers(host, port, cfg.connect_timeout_s):
+            if not port_answers(host, port, cfg.connect_timeout_s):
                 raise ViewerError(
                     f"no Rerun viewer answers at {url} (start one with `rerun`, or use "
                     "--viewer save/serve)"
@@ -292,7 +246,7 @@ class RerunViewer(ViewerBase):
                     "cannot spawn the Rerun desktop viewer: no display (DISPLAY/WAYLAND_DISPLAY "
                     "unset); use --viewer serve or save"
                 )
-            exe = _find_viewer_executable()
+            exe = find_viewer_executable()
             if exe is None:
                 raise ViewerError(
                     "cannot spawn the Rerun desktop viewer: no `rerun` executable on PATH "
@@ -305,10 +259,10 @@ class RerunViewer(ViewerBase):
                      recording=self.rec)
             # The viewer binds its port before it opens a window, and exits when the window
             # fails (a bad DISPLAY), so ask again after it had time to try.
-            alive = _port_answers("127.0.0.1", port, cfg.connect_timeout_s)
+            alive = port_answers("127.0.0.1", port, cfg.connect_timeout_s)
             if alive:
                 time.sleep(_SPAWN_SETTLE_S)
-                alive = _port_answers("127.0.0.1", port, cfg.connect_timeout_s)
+                alive = port_answers("127.0.0.1", port, cfg.connect_timeout_s)
             if not alive:
                 raise ViewerError(
                     f"the Rerun desktop viewer ({exe}) did not start listening on port {port} "
@@ -321,7 +275,7 @@ class RerunViewer(ViewerBase):
             grpc_port = cfg.grpc_port or free_port()
             web_port = cfg.web_port or free_port()
             for name, port in (("gRPC", grpc_port), ("web viewer", web_port)):
-                if not _port_is_free(port):
+                if not port_is_free(port):
                     raise ViewerError(f"port {port} for the Rerun {name} is already in use")
             uri = self.rec.serve_grpc(grpc_port=grpc_port, default_blueprint=blueprint)
             rr.serve_web_viewer(web_port=web_port, open_browser=False, connect_to=uri)
