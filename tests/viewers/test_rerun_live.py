@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import socket
 import sys
-import time
 import urllib.request
 from urllib.parse import parse_qs, urlsplit
 
@@ -15,12 +14,26 @@ from tsmap.viewers.rerun_viewer import RerunViewer, free_port, open_viewer
 from viewer_testlib import make_frame, read_rrd, served_demo
 
 
-def test_connect_unreachable_fails_fast(calib):
-    url = f"rerun+http://127.0.0.1:{free_port()}/proxy"
-    t0 = time.monotonic()
+def test_connect_unreachable_fails_after_one_probe_of_its_timeout(calib, monkeypatch):
+    """Connect mode asks the port once, with the configured timeout, and gives up: it does
+    not hang on a viewer that is not there (the fallback to save mode depends on it)."""
+    import tsmap.viewers.rerun_viewer as rv
+
+    probes = []
+    probe_port = free_port()
+    monkeypatch.setattr(rv, "port_answers", _wrapped(rv.port_answers, probes))
+    url = f"rerun+http://127.0.0.1:{probe_port}/proxy"
     with pytest.raises(ViewerError, match="no Rerun viewer answers"):
         RerunViewer(RerunConfig(mode="connect", url=url, connect_timeout_s=0.5), calib)
-    assert time.monotonic() - t0 < 3.0
+    assert probes == [("127.0.0.1", probe_port, 0.5)]
+
+
+def _wrapped(real, calls: list):
+    def probe(host, port, timeout_s):
+        calls.append((host, port, timeout_s))
+        return real(host, port, timeout_s)
+
+    return probe
 
 
 @pytest.mark.parametrize("url", ["http://127.0.0.1:9876/proxy", "rerun+http://:9876/proxy",
