@@ -202,11 +202,11 @@ def test_training_reuses_cached_frames(tmp_path):
 
 
 def test_camera_effects_differ_per_eye_and_keep_a_window_consistent():
-    from tsmap.app.train import _camera_effects
+    from tsmap.app.train.samples import camera_effects
 
     base = np.full((3, 64, 96, 3), 128, np.uint8)
     base[:, :, 40:56] = 200  # an edge, so blur has something to soften
-    left, right = _camera_effects(base, base.copy(), np.random.default_rng(5))
+    left, right = camera_effects(base, base.copy(), np.random.default_rng(5))
     assert left.shape == base.shape and left.dtype == np.uint8
     # The eyes get their own gains / vignetting, so they no longer match.
     assert np.abs(left.astype(int) - right.astype(int)).mean() > 0.5
@@ -215,7 +215,7 @@ def test_camera_effects_differ_per_eye_and_keep_a_window_consistent():
     eye_diff = np.abs(left.astype(int) - base.astype(int)).mean()
     assert frame_diff < eye_diff
     # Same generator state, same result (training stays reproducible for a seed).
-    again = _camera_effects(base, base.copy(), np.random.default_rng(5))
+    again = camera_effects(base, base.copy(), np.random.default_rng(5))
     assert np.array_equal(again[0], left) and np.array_equal(again[1], right)
 
 
