@@ -4,10 +4,8 @@ A TemporalStereo forward allocates and frees hundreds of tensors of 1-100 MB a f
 serves every request above its mmap threshold (128 KiB at start, raised only when a mapped
 block is freed) with a fresh mapping and returns it to the system when freed, and it trims
 the heap's free top beyond 128 KiB: each frame then touches its whole working set anew, one
-page fault per 4 KiB page. Keeping freed memory for reuse removes most of those faults.
-Measured on this project's 2-core CPU machine (bench/allocator.py: fresh processes in
-alternation, 4 rounds, single-pair forward at 384x1248, 2 threads): full config bf16
-0.697 -> 0.611 s, fp32 1.279 -> 1.164 s; small config bf16 0.316 -> 0.269 s.
+page fault per 4 KiB page. Keeping freed memory for reuse removes most of those faults
+(``bench/allocator.py`` measures it; docs/experiments/network-speed.md has the record).
 
 The cost: the process keeps its peak heap instead of handing freed memory back at once.
 ``TSMAP_ALLOCATOR=system`` in the environment leaves glibc's settings alone.
