@@ -53,12 +53,12 @@ class AdaptConfig:
     every: int = 6
     """Take a step on every ``every``-th frame (1 = every frame)."""
     lr: float = 3e-4
-    """Adam learning rate (KITTI 0009, aggregation with proxy labels: 1e-3 gave D1 18.9 %,
-    3e-4 18.2 %)."""
+    """Adam learning rate, chosen for the aggregation with proxy labels, which 1e-3 adapted
+    worse (docs/experiments/online-adaptation.md)."""
     train: Literal["all", "aggregation"] = "aggregation"
     """What is updated: 'all' or 'aggregation' (the cost-volume stages; no trunk backward).
-    On KITTI 0009 with proxy labels, aggregation at 3e-4 reached D1 18.2 % at +60 % time a
-    frame; the whole network at 1e-4 18.3 % at +98 %."""
+    With proxy labels the aggregation adapts as well as the whole network at well under its
+    time a frame."""
 
     # --- advanced
     ssim_alpha: float = 0.85
@@ -68,20 +68,19 @@ class AdaptConfig:
     proxy: float = 1.0
     """Weight of SGBM's confident disparities as proxy labels (0: photometric only). With
     trained weights the photometric loss alone moves them away from what supervised training
-    found (KITTI 0009: D1 20.5 -> 23.6 %); SGBM's confident pixels are sub-pixel precise
-    where the network is not (D1 6.9 against 16 % on SGBM's pixels), and with them as labels
-    adaptation helps (20.5 -> 18.2 %; weight 3 gave the same)."""
+    found; SGBM's confident pixels are sub-pixel precise where the network is not, and with
+    them as labels adaptation helps (a larger weight does no better)."""
     proxy_confidence: float = 0.5
     """SGBM confidence a pixel needs to be a proxy label."""
     levels: int = 2
     """How many of the full-resolution disparities [final, precise, fine, coarse] the
-    photometric loss and the proxy labels supervise (KITTI 0009, fp32, every 6th frame, in
-    one process: 1: D1 18.27 %, 2: 18.06 % at +7 % step time, 4: 18.00 % at twice it)."""
+    photometric loss and the proxy labels supervise: the precise stage beside the final one
+    helps for little step time, all four hardly more at twice it."""
     warmup: int = 5
     """Steps taken on the first frame before its disparity is computed (test-time training:
-    the run's first frames are then not left to the unadapted weights). KITTI 0009, bf16,
-    every 6th frame (D1 / map F): 0 steps 20.2 % / 77.1 %, 3: 18.7 / 79.0, 5: 18.2 / 79.8,
-    10: 18.3 / 80.1, at ~1.1 s a step."""
+    the run's first frames are then not left to the unadapted weights). 5 steps gain about
+    what 10 do, and the steps are the larger part of the time on a short drive
+    (docs/experiments/online-adaptation.md has each setting's measurement)."""
     compare: bool = True
     """On a source with ground truth (LiDAR, the synthetic world): also run the initial
     weights, frozen, on every frame, for the error before and after adaptation, frame by
@@ -146,7 +145,8 @@ def visible_mask(disp, margin: float = 0.5):
 
 def _box_mean(t):
     """Means over 3x3 windows of ``t`` (BxCxHxW) reflected at the border, as a depthwise
-    convolution: on the CPU avg_pool2d at stride 1 is about 3x slower, forward and backward."""
+    convolution, which on the CPU is faster than avg_pool2d at stride 1, forward and backward
+    (docs/experiments/online-adaptation.md)."""
     import torch.nn.functional as F
 
     C = t.shape[1]

@@ -98,9 +98,9 @@ class Float32ConvTranspose2d(_Float32, nn.ConvTranspose2d):
 class Float32Conv2dNA(_Float32, Conv2dNA):
     """Conv2dNA that always runs in float32: the convolutions that read the image. bf16
     keeps 8 bits of the normalised pixel (about one grey level of 255), and the matching
-    costs downstream resolve less than that: on KITTI 0009 with the bundled weights, the
-    trunk stem and the RGB UNet's first convolution in bf16 account for half the mean
-    bf16-against-fp32 disparity difference, at under 0.5 % of the MACs."""
+    costs downstream resolve less than that: in bf16 the trunk stem and the RGB UNet's first
+    convolution make a large share of the disparity's difference from fp32, at under 0.5 % of
+    the MACs (docs/experiments/network-speed.md)."""
 
 
 def _planar(kernel: tuple[int, ...]) -> str | None:
@@ -302,8 +302,8 @@ def box_pool3d(x: torch.Tensor, k: int, mode: str) -> torch.Tensor:
         raise ValueError(f"box_pool3d mode {mode!r}: expected 'avg' or 'max'")
     p = k // 2
     if mode == "max" and x.requires_grad and torch.is_grad_enabled():
-        # Backward through the shifted maxima costs 5-7x PyTorch's pooling (which routes
-        # gradients by its argmax indices): training keeps F.max_pool3d, channels-last.
+        # Backward through the shifted maxima costs several times PyTorch's pooling (which
+        # routes gradients by its argmax indices): training keeps F.max_pool3d, channels-last.
         return F.max_pool3d(as_volume_layout(x), k, 1, p)
     t = _ndhwc(x)
     if mode == "avg":

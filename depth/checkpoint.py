@@ -200,8 +200,8 @@ def save_checkpoint(model, path: str | os.PathLike, half: bool = False) -> Path:
         v = v.detach().cpu().contiguous()  # channels-last training weights: plain files
         if v.is_floating_point():
             # BatchNorm statistics, and anything else fp16 cannot hold, stay float32: a running
-            # variance past fp16's 65504 became inf and silently broke the network (KITTI 0009
-            # single-pair D1 24.5 -> 39.7 %).
+            # variance past fp16's 65504 became inf and silently broke the network (its KITTI
+            # error, docs/training.md).
             h = v.half() if half and not k.endswith(("running_mean", "running_var")) else None
             v = h if h is not None and bool(torch.isfinite(h).all()) else v.float()
         sd[k] = v

@@ -12,8 +12,8 @@ the final stage's top-2 split, the left-right agreement with a second run on the
 swapped pair, and the spread of the disparity in the pixel's 5 x 5 neighbourhood. The
 network's output is dense and smooth across object borders, so on real video its errors sit
 where the two views disagree and where it blends a foreground into the background; fusion
-weighs each pixel by this confidence (on KITTI 0009 the map's F-score at 0.2 m goes from
-67.4 % with the top-2 term alone to 77.7 %, README "Map accuracy").
+weighs each pixel by this confidence, which on KITTI makes a far more precise map than the
+top-2 term alone (docs/experiments/map-accuracy.md, "The network's confidence").
 
 Temporal mode keeps the network's StereoState between calls; ``cur_from_prev=None`` with a
 state (unknown motion) runs that frame as a single pair and restarts the state, as does a
@@ -79,8 +79,9 @@ class EstimatorConfig:
     """Left-right disagreement (frame px) at which the confidence halves."""
     lr_scale: float = 0.5
     """The mirrored pair runs at this fraction of the network size (rounded up to multiples
-    of 32): at 0.5 it costs a third of a full forward, and on KITTI 0009 the map it gives is
-    as good as the full-size check's (README, "Map accuracy")."""
+    of 32): at 0.5 it costs far less than a full forward, and on KITTI 0009 the map it gives
+    is as good as the full-size check's (docs/experiments/map-accuracy.md, "The network's
+    confidence")."""
     lr_threshold: float | None = None
     """With lr_check, also invalidate pixels whose disagreement exceeds this (frame px);
     None keeps the disparity dense and lets the confidence carry the check."""

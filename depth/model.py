@@ -69,10 +69,10 @@ __all__ = ["TemporalStereo", "StereoOutput", "StereoState", "StageOutput",
 FLOAT32_IN_EVAL = ("aggregation.coarse", "aggregation.fine")
 """Stages that run in float32 at inference even under bf16/fp16 autocast. Their top-k picks
 whole-pixel candidates (coarse) and near-integer offsets (fine) from scores a 3D volume
-aggregates: bf16's rounding of those volumes flips choices by whole pixels (on KITTI 0009
-with the bundled weights: 0.19 px mean change all bf16, 0.045 px with these two in fp32),
-for about 8 % of the network's MACs. Training keeps them under autocast (speed; the loss
-does not care about rare flips)."""
+aggregates: bf16's rounding of those volumes flips choices by whole pixels, and most of the
+network's bf16 difference from fp32 goes with these two in float32
+(docs/experiments/network-speed.md), for about 8 % of the network's MACs. Training keeps
+them under autocast (speed; the loss does not care about rare flips)."""
 
 MIN_HEIGHT = 96
 """Smallest input height (px) with statistical fusion: its 5x5x5 pooling needs H/16 >= 5

@@ -131,10 +131,9 @@ def calibrate_batchnorm(model: nn.Module, left: torch.Tensor, right: torch.Tenso
     cumulative averages), then back to eval mode.
 
     At their initial statistics (mean 0, variance 1) the BatchNorms of a random network pass
-    its activations on unnormalised: in the full config they grow to 1e5, and SiLU's
-    exponential takes a slow path on such values (up to 5x slower a call). Trained weights
-    keep activations near unit scale, as calibrated ones do (small config: random,
-    calibrated and the bundled trained weights time alike, 0.27 s in bf16 at 384x1248).
+    its activations on unnormalised: in the full config they grow by orders of magnitude, and
+    SiLU's exponential takes a slow path on such values. Trained weights keep activations near
+    unit scale, as calibrated ones do, and time alike (docs/experiments/network-speed.md).
     """
     for m in model.modules():
         if isinstance(m, nn.modules.batchnorm._BatchNorm):

@@ -62,7 +62,8 @@ class SgbmConfig:
     confidence_spread_px: float | None = 0.5
     """Per-pixel confidence from the spread of the valid disparities in the pixel's 5 x 5
     neighbourhood: 1 / (1 + (std / this)^2), so depth edges, mixed pixels and noisy
-    patches weigh less in the fusion (fewer floaters on real KITTI; see README). None
+    patches weigh less in the fusion (fewer floaters on real KITTI;
+    docs/experiments/map-accuracy.md, "What fusion does for the map"). None
     leaves the confidence unset (every valid pixel trusted alike)."""
     confidence_texture_grey: float | None = 1.0
     """Scale (grey levels per px) of the texture term of the confidence, t / (t + this^2)
