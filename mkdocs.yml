@@ -56,6 +56,7 @@ nav:
   - Design: design.md
   - Experiments:
       - experiments/index.md
+      - Stereo visual odometry: experiments/stereo-vo.md
       - KISS-ICP on stereo depth: experiments/kiss-icp-on-stereo.md
       - Map accuracy and fusion: experiments/map-accuracy.md
       - SGBM: experiments/sgbm.md

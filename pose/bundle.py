@@ -116,8 +116,8 @@ def refine_pose(cam_from_world: np.ndarray, points_w: np.ndarray, uv: np.ndarray
                             _pose_jacobian(p[st], dur[st])])
         a = np.abs(r)
         w = np.where(a <= huber_px, 1.0, huber_px / np.maximum(a, 1e-12))
-        # einsum, not BLAS: OpenBLAS threads on these tiny products are slower than no threads
-        # on a busy machine (measured: 10x).
+        # einsum, not BLAS: OpenBLAS threads on these tiny products are far slower than no
+        # threads on a busy machine (docs/experiments/stereo-vo.md).
         H = np.einsum("ni,nj->ij", J * w[:, None], J)
         g = np.einsum("ni,n->i", J, w * r)
         try:
@@ -134,8 +134,9 @@ def _gemm_nt(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """a @ b.T for wide a (m x K), b (n x K), in K-chunks that keep OpenBLAS single-threaded.
 
     OpenBLAS threads a GEMM once m*n*K passes ~2.6e5; on a machine whose cores are busy those
-    threads wait on each other and a 25 x 1800 x 25 product takes ~200 ms instead of <1 ms
-    (measured). Chunks below the threshold never start threads.
+    threads wait on each other and a 25 x 1800 x 25 product takes hundreds of times longer
+    than on one thread (docs/experiments/stereo-vo.md). Chunks below the threshold never start
+    threads.
     """
     m, k = a.shape
     n = b.shape[0]
@@ -174,9 +175,9 @@ def bundle_adjust_schur(cam_from_world: np.ndarray, n_fixed: int, points_w: np.n
     all ``points_w``, minimising Huber-robust (threshold ``huber_px``, iteratively
     reweighted) left (u, v) and right (u_R) reprojection residuals of the observations:
     obs_cam[i] sees obs_pt[i] at obs_uv[i], right column obs_ur[i] or NaN. Points are
-    eliminated (3x3 blocks), leaving a dense system over the window's poses: a few ms for
-    5 keyframes and 300 points. (scipy.optimize.least_squares with a sparse Jacobian was
-    measured first: ~100x slower per solve and it stalled on perturbed windows.)
+    eliminated (3x3 blocks), leaving a dense system over the window's few poses, cheap to
+    solve. (scipy.optimize.least_squares with a sparse Jacobian was tried first: far slower per
+    solve, and it stalled on perturbed windows; docs/experiments/stereo-vo.md.)
 
     With ``disparity_offset`` given (px), a global offset of the rectified pair is estimated
     too: the measured right column is modelled as u_R = u - fx b / z + offset. A constant

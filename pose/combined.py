@@ -21,7 +21,8 @@ composed onto the previous output pose, so the prior never carries VO's accumula
 The frame's decision is :meth:`VoKissOdometry.frame_label` (frames.csv's ``pose_source``; its
 details in ``frame_info``); the map
 always grows at the output pose. VO's running estimate of the pair's disparity offset is
-handed to the ICP half, whose depth would otherwise be too long (KITTI raw: ~0.45 px).
+handed to the ICP half, whose depth would otherwise be too long (KITTI raw's pairs are
+short by about half a pixel).
 """
 
 from __future__ import annotations

@@ -7,7 +7,8 @@ and on keyframes add new bucketed corners triangulated from the stereo pair and 
 windowed stereo bundle adjustment over the last keyframes. Failures (too few inliers, an
 implausible jump) fall back to the prior, re-initialise the map and are logged and counted.
 
-Choices (measured on KITTI raw 2011_09_26_drive_0009 at 1242x375, one core):
+Choices (measured on KITTI raw 2011_09_26_drive_0009 at 1242x375, one core; the figures are
+in docs/experiments/stereo-vo.md):
 - GFTT corners in grid buckets + KLT rather than ORB + descriptor matching: on frame pairs
   KLT gives a lower inlier reprojection error and more PnP inliers in a fraction of the time
   (bench/vo_kitti.py --features-check).

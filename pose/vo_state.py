@@ -113,7 +113,7 @@ def _check_ids(ids: np.ndarray, n_points: int, what: str) -> str:
     lo, hi = int(ids.min()), int(ids.max())
     if lo < 0 or hi >= n_points:
         return f"{what}: ids {lo}..{hi} outside the {n_points} landmarks"
-    marks = np.zeros(n_points, bool)  # a table of marks: 10x cheaper than np.unique here
+    marks = np.zeros(n_points, bool)  # a table of marks: far cheaper than np.unique here
     marks[ids] = True
     if int(np.count_nonzero(marks)) != len(ids):
         return f"{what}: repeated landmark ids"
