@@ -140,11 +140,9 @@ class BlockGrid:
         """Grow the hash map before activating ``extra`` blocks, to twice its capacity or
         more (the CUDA backend cannot rehash in the middle of an insertion).
 
-        On the CPU the blocks move into a new grid instead of Open3D's in-place reserve:
-        its rehash costs ~40 us per block of new capacity plus ~100 us per block held (on
-        KITTI 1.4 s at 16k, holding the GIL), where a new grid costs ~7 us per block and
-        the copy ~15 us per block held (measured 1.9-2.1 s against 0.45-0.58 s for 14k
-        blocks into 32k)."""
+        On the CPU the blocks move into a new grid instead of Open3D's in-place reserve,
+        whose rehash costs several times more per block of new capacity and per block held,
+        holding the GIL while it runs (docs/experiments/network-speed.md)."""
         hm = self.vbg.hashmap()
         need = int(hm.size()) + int(extra)
         cap = int(hm.capacity())

@@ -27,9 +27,9 @@ _PART_BYTES = 16 << 20
 # points (~15 MiB): every 2**k-th point of the route, k growing as the route does.
 _PREVIEW_POINTS = 1_000_000
 # Blocks beyond the rolling radius leave the grid in batches, once they are this fraction of
-# it: extracting one frame's thin slice costs its whole neighbour ring each time (fusion CPU
-# +35 % on the 188x620 street), batches cost about what no rolling costs (measured); the
-# grid holds at most this fraction more.
+# it: extracting one frame's thin slice costs its whole neighbour ring each time, batches
+# cost about what no rolling costs (docs/experiments/long-drives.md); the grid holds at most
+# this fraction more.
 _ROLL_BATCH_FRACTION = 0.125
 
 

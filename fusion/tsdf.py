@@ -57,7 +57,8 @@ class TsdfConfig:
     trunc_voxels: float = 6.0
     """Truncation distance in voxels: the signed distance is clipped at trunc_voxels*voxel_size.
     Projective distances shrink on surfaces seen at grazing angles (the road), so a narrow band
-    misses the voxels just below them: 4 voxels leave holes in the road 7-15 m ahead."""
+    misses the voxels just below them: 4 voxels leave holes in the road ahead
+    (docs/experiments/map-accuracy.md)."""
     depth_min: float = 0.3
     """Depths below this many metres are ignored."""
     block_resolution: int = 8
@@ -71,8 +72,8 @@ class TsdfConfig:
     """"stereo" (each observation weighs ~1/sigma_z^2 with sigma_z = z^2*sigma_d/(fx*b), times
     the depth's per-pixel confidence; the weighted running average and the extraction
     threshold ``stereo_min_weight`` both use it) or "uniform" (every observation weighs 1;
-    Open3D's built-in integrator). Stereo weighting makes the map on real KITTI right to
-    0.2 m at 82 % of its points instead of 66 % (README, "Map accuracy")."""
+    Open3D's built-in integrator). Stereo weighting makes far more of the map on real KITTI
+    right to 0.2 m (docs/experiments/map-accuracy.md, "What fusion does for the map")."""
     sigma_disparity_px: float = 0.5
     """Disparity noise (px) assumed by the stereo weighting."""
     stereo_full_weight_sigma_voxels: float = 0.5
