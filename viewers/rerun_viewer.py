@@ -327,8 +327,9 @@ class RerunViewer(ViewerBase):
                 # Pinhole assumes (cv2's nearest takes the block's corner, k/2 px off).
                 out = image[k // 2 :: k, k // 2 :: k][: size[1], : size[0]]
             else:
-                # An integer factor given as fx/fy takes OpenCV's fast INTER_AREA path (about
-                # 10x faster than an explicit size such as 375 -> 188 rows, which is inexact).
+                # An integer factor given as fx/fy takes OpenCV's fast INTER_AREA path (far
+                # faster than an explicit size such as 375 -> 188 rows, which is inexact;
+                # docs/experiments/network-speed.md).
                 out = cv2.resize(image, None, fx=1.0 / k, fy=1.0 / k,
                                  interpolation=interpolation)
             if (out.shape[1], out.shape[0]) == size:
