@@ -351,8 +351,9 @@ class PipelineConfig:
     """While the pair's disparity offset is the pose source's running estimate
     (``depth.disparity_offset_px`` null), a frame's depth waits this many frames and is fused
     with the estimate reached by then (each checkpoint fuses what waits). The estimate needs
-    the motion after a frame: on KITTI 0009 it is 0 px at frame 0, 0.35 at 6 and 0.4-0.65
-    from frame 8 on, and the first frames' depth went into the map too far. 0: at once."""
+    the motion after a frame: on KITTI 0009 it starts at 0 px and settles only some frames
+    later, and the first frames' depth went into the map too far
+    (docs/experiments/map-accuracy.md). 0: at once."""
     eval_samples: int = 3
     """Frames kept for the disparity/error strip of the report."""
 

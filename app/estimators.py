@@ -92,7 +92,8 @@ def _adapting_estimator(net_cfg, depth_cfg):
     expected = TemporalStereoConfig.named(net_cfg.config) if net_cfg.config else None
     model = load_checkpoint(net_cfg.weights, expected_config=expected)
     # The labels are chosen by the spread confidence their threshold was set for: with the
-    # texture term too, the road's labels fall under it (KITTI 0009: D1 18.3 -> 20.0 %).
+    # texture term too, the road's labels fall under it and adaptation does worse
+    # (docs/experiments/online-adaptation.md).
     sgbm = (SgbmEstimator(dataclasses.replace(depth_cfg.sgbm, confidence_texture_grey=None))
             if depth_cfg.adapt.proxy > 0 else None)
     adapter = OnlineAdapter(model, depth_cfg.adapt, device, precision, sgbm=sgbm)

@@ -491,8 +491,9 @@ def _report(m: dict, plots: list[str]) -> str:
         lines += ["", f"over {d.get('frames', 0)} frames with ground truth", ""]
     off = m.get("disparity_offset_px")
     if off:
-        lines += [f"Every estimated disparity had the pair's disparity offset added (README, "
-                  f"*Depth*): {_f(off['last'], '+.3f')} px at the last frame, "
+        lines += [f"Every estimated disparity had the pair's disparity offset added "
+                  f"(docs/commands.md, *The pair's disparity offset*): "
+                  f"{_f(off['last'], '+.3f')} px at the last frame, "
                   f"{_f(off['mean'], '+.3f')} px on average.", ""]
     ad = m.get("adapt")
     if ad:

@@ -244,8 +244,9 @@ def build_lidar_reference(sequence, positions: list[int], run_world_from_cam: np
         if cfg.deskew and sweep is not None:
             vel = _velocity(seed, times, p, cam_from_lidar)
             if vel is not None:
-                # KITTI fires the cameras as the sensor faces forward, mid-sweep; the image
-                # time stamps run ~10 ms later and fit the images worse (README).
+                # KITTI fires the cameras as the sensor faces forward, mid-sweep, so the scan
+                # is deskewed to that instant; the images' own time stamps are logged later
+                # (docs/experiments/map-accuracy.md, "The LiDAR reference").
                 pts = deskew_scan(pts, sweep, 0.5 * (sweep[0] + sweep[1]), *vel)
                 deskewed = True
         scans.append(pts)
