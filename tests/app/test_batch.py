@@ -192,9 +192,9 @@ def test_bad_run_option_fails_before_any_drive(capsys, drives, tmp_path):
     assert code == 2 and "--depth" in err and not (tmp_path / "out").exists()
 
 
-def _ray_cli(*args: str) -> subprocess.CompletedProcess:
+def _ray_cli(*args: str, env: dict) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "ray.scripts.scripts", *args],
-                          capture_output=True, text=True, timeout=90)
+                          capture_output=True, text=True, timeout=90, env=env)
 
 
 def _stop_cluster(temp_dir: str) -> None:
@@ -234,20 +234,29 @@ def _free_port() -> int:
 
 @pytest.fixture
 def two_node_cluster():
+    """(address, environment) of a two-node cluster on this machine. Ray's token
+    authentication is on by default: the cluster gets a token of its own (never the user's
+    ~/.ray/auth_token, which a fresh machine does not have), the batch the same."""
     pytest.importorskip("ray")
+    import secrets
+
     temp_dir = tempfile.mkdtemp(prefix="tsray")  # short: Ray's socket paths must fit
+    token = Path(temp_dir) / "auth_token"
+    token.write_text(secrets.token_hex(32))
+    env = {k: v for k, v in os.environ.items() if k != "RAY_ADDRESS"}
+    env["RAY_AUTH_TOKEN_PATH"] = str(token)
     address = f"127.0.0.1:{_free_port()}"
     common = ["--node-ip-address", "127.0.0.1", "--num-cpus", "1", "--temp-dir", temp_dir,
               "--disable-usage-stats"]
     try:
         head = _ray_cli("start", "--head", "--port", address.split(":")[1],
                         "--include-dashboard", "false", "--resources", '{"head_node": 1}',
-                        *common)
+                        *common, env=env)
         assert head.returncode == 0, head.stderr
         second = _ray_cli("start", "--address", address, "--resources",
-                          '{"second_node": 1}', *common)
+                          '{"second_node": 1}', *common, env=env)
         assert second.returncode == 0, second.stderr
-        yield address
+        yield address, env
     finally:
         _stop_cluster(temp_dir)
         shutil.rmtree(temp_dir, ignore_errors=True)
@@ -255,10 +264,10 @@ def two_node_cluster():
 
 @pytest.mark.slow
 def test_batch_runs_across_a_two_node_cluster(two_node_cluster, drives, tmp_path):
+    address, env = two_node_cluster
     out = tmp_path / "out"
-    env = {k: v for k, v in os.environ.items() if k != "RAY_ADDRESS"}
     res = _batch(*(str(drives[f"street{i}"]) for i in range(4)), "--out", str(out),
-                 "--address", two_node_cluster, "--frames", "4", *RUN_FLAGS, env=env)
+                 "--address", address, "--frames", "4", *RUN_FLAGS, env=env)
     assert res.returncode == 0, res.stderr
     rows = _rows(out)
     assert all(r["status"] == "complete" for r in rows.values())
