@@ -71,14 +71,13 @@ def test_adapt_is_no_worse_than_the_weights_it_started_from(adapted_run):
     """On this held-out drive (seed 5: training draws seeds of 10,000 and above) the adapted
     network's depth is no worse than that of the weights it started from, run beside it on
     the same frames: where the right view sees the pixel, and on the mean error overall. Not
-    in occlusions, where the photometric loss has no signal (measured there: D1 8.8 -> 10.8 %).
+    in occlusions, where the photometric loss has no signal and the error may grow
+    (docs/experiments/online-adaptation.md has this drive's figures).
     """
     m = json.loads((adapted_run / "metrics.json").read_text())["adapt"]
     before, after = m["disparity_before"], m["disparity_after"]
     b, a = before["noc"], after["noc"]
     assert b["n_gt"] == a["n_gt"] > 0
-    # Measured NOC: EPE 0.446 -> 0.435 px, D1 with missing pixels as errors 0.88 -> 0.74 %,
-    # density 99.75 -> 99.87 %; ALL EPE 0.500 -> 0.495 px.
     assert a["epe"] <= b["epe"], (b, a)
     assert a["d1_missing_as_error"] <= b["d1_missing_as_error"], (b, a)
     assert a["density"] >= b["density"], (b, a)

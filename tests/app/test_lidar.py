@@ -219,8 +219,8 @@ def test_real_drive_map_and_trajectory_against_its_lidar(tmp_path, real_drive):
     ml = m["map_lidar"]
     assert ml["reference"]["scans"] == 11 and ml["reference"]["motion_compensated"]
     at = ml["at"]["0.2"]
-    # Measured 86.2 / 84.9 % and 0.072 m (README; 82 / 78 % and 0.076 m before the disparity
-    # offset, the fusion delay and SGBM's texture term); floors with a margin below that.
+    # Floors with a margin below the default map's figures (docs/accuracy-and-speed.md,
+    # "KITTI 0009, by pose source"), wide enough for a few points of run-to-run spread.
     assert at["precision"] >= 0.82, ml
     assert at["recall"] >= 0.81, ml
     assert ml["error_median_m"] <= 0.085, ml

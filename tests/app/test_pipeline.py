@@ -116,10 +116,9 @@ def test_synthetic_every_pose_source(tmp_path, pose):
         assert traj["endpoint_drift_m"] == pytest.approx(np.linalg.norm(gt[-1][:3, 3]), rel=1e-6)
     else:
         # Measured (6 frames, ~5 m, SGBM): vo ATE 0.012 m, drift 0.75 %; kiss 0.053 m, 2.04 %;
-        # vo+kiss 0.012 m, 0.75 % (VO's pose with ICP's gated correction). kiss gave 0.047 m,
-        # 0.95 % before SGBM matched its left border: that moves every disparity a little (the
-        # interior's EPE 0.504 -> 0.490 px) and five ICP steps follow such changes; over 40
-        # frames and on KITTI kiss stayed where it was (README, bench/kiss_kitti.py).
+        # vo+kiss 0.012 m, 0.75 % (VO's pose with ICP's gated correction). kiss's bounds are
+        # wider: over five ICP steps it follows small changes of the depth
+        # (docs/experiments/kiss-icp-on-stereo.md, "What each stereo setting bought").
         ate_max, drift_max = {"vo": (0.03, 1.5), "kiss": (0.1, 3.0), "vo+kiss": (0.03, 1.5)}[pose]
         assert traj["ate_rmse_m"] < ate_max, traj
         assert traj["endpoint_drift_pct"] < drift_max, traj
@@ -343,7 +342,7 @@ def test_disparity_offset_out_of_range_is_a_config_error(tmp_path, capsys):
 @pytest.mark.skipif(not DRIVE.is_dir(), reason=f"KITTI drive not found at {DRIVE}")
 def test_depth_waits_while_the_pose_source_says_its_offset_may_still_arrive(tmp_path,
                                                                            monkeypatch):
-    """KISS-ICP applies its offset estimate only once it is sure (frame 17 on 0009): until
+    """KISS-ICP applies its offset estimate only once it is sure (two views agree): until
     then every frame's depth waits, then the usual delay holds."""
     from tsmap.app.pipeline import MappingRun
     from tsmap.fusion.tsdf import TsdfMap

@@ -550,8 +550,9 @@ def test_vo_kiss_lets_kiss_carry_frames_vo_loses(street_run):
 def test_kiss_first_motion_on_very_noisy_depth(street_run, seed):
     """0.2 px of disparity noise (0.52 px on KITTI): every forward start of the first
     registration fits the road and the walls about as well as the start at rest, and the
-    rest start had the most inliers overall, so the camera stayed put and the drift was 77 %
-    (seed 0). Judged by the surfaces facing the camera, measured 2.9 / 2.6 / 4.5 %."""
+    rest start had the most inliers overall, so the camera stayed put
+    (docs/experiments/kiss-icp-on-stereo.md). Judged by the surfaces facing the camera,
+    measured 2.9 / 2.6 / 4.5 % drift, under the bound of 8 %."""
     depths = _noisy(street_run, 0.2, seed=seed)
     odo = KissIcpOdometry(KissIcpConfig(disparity_sigma_px=0.2))
     est = [odo.update(f, d).world_from_cam for f, d in zip(street_run.frames, depths,
@@ -564,11 +565,11 @@ def test_kiss_first_motion_on_very_noisy_depth(street_run, seed):
 
 @pytest.mark.slow
 def test_kiss_and_vo_kiss_on_kitti_sgbm():
-    """The real drive (51 frames, ~55 m, OXTS truth) on SGBM depth; see bench/kiss_kitti.py
-    for the comparison against the Velodyne chain. Measured against OXTS (whose first heading
-    is ~1 deg off, so VO shows 2.6 % here and 0.14 % against the Velodyne chain): KISS drift
-    2.07 % with the disparity offset it estimates (0.67 px; 3.9 % without it, the depth too
-    long); VO+KISS and VO 2.64 %."""
+    """The real drive (51 frames, ~55 m, OXTS truth) on SGBM depth; bench/kiss_kitti.py
+    compares the sources against the Velodyne chain. OXTS's first heading is off by about a
+    degree, so most of the drift measured against it here is the ground truth's: the bounds
+    hold kiss, with the disparity offset it estimates, well under what it drifts without one,
+    and vo+kiss to VO (docs/experiments/kiss-icp-on-stereo.md has the figures)."""
     if not KITTI_DRIVE.is_dir():
         pytest.skip(f"KITTI drive not found at {KITTI_DRIVE}")
     pytest.importorskip("cv2")

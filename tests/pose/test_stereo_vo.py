@@ -304,7 +304,8 @@ def test_second_call_for_the_same_frame_keeps_the_pose():
 @pytest.mark.slow
 def test_kitti_full_drive_matches_velodyne_icp():
     """Over the whole drive the VO must end where Velodyne ICP ends (an independent sensor;
-    the OXTS ground truth of this drive is ~1.5 m off both, see bench/vo_kitti.py)."""
+    the OXTS ground truth of this drive is far off both; docs/experiments/map-accuracy.md,
+    "The LiDAR reference")."""
     if not (KITTI_DRIVE / "velodyne_points" / "data").is_dir():
         pytest.skip(f"KITTI raw drive with Velodyne scans not found at {KITTI_DRIVE}")
     import importlib.util
