@@ -9,7 +9,8 @@ border filled);
 KITTI poses come from StereoVO on the drive, the synthetic ones are exact (the fusion is
 judged alone; moving objects are masked as the pipeline masks them). Each row fuses the
 same depth with one setting changed and prints, for KITTI, precision / recall / F-score at
-0.2 m and the median error against the Velodyne (tsmap's map_lidar definitions, README),
+0.2 m and the median error against the Velodyne (tsmap's map_lidar definitions,
+docs/accuracy-and-speed.md),
 and for each synthetic street the mesh accuracy (mean distance to the true surface) and
 completeness (true visible surface within 2 voxels), tsmap eval's map metrics.
 

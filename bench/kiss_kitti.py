@@ -25,8 +25,8 @@ poses.
 ``--disparity-offset PX`` gives ``kiss`` a known disparity offset (``vo+kiss`` takes VO's).
 
 ``--bias``: each ``kiss`` source's registration apart from its drift. Its map is built at
-reference poses (VO's on KITTI, whose heading stays within 0.07 deg of the Velodyne chain's;
-the exact ones on the streets) and every frame is registered from its reference pose, the
+reference poses (VO's on KITTI, whose heading follows the Velodyne chain's closely; the
+exact ones on the streets) and every frame is registered from its reference pose, the
 offset fixed at the source's ``disparity_offset_px`` (``--disparity-offset``). An unbiased
 registration stays there on average; the mean deviation per third of the sequence (yaw, +
 to the right; lateral, + right; forward) is what each frame adds to the drift. It takes a

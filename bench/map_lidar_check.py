@@ -8,8 +8,9 @@ evaluation code: calibration, scans and poses are read here with numpy, the swee
 motion compensated here, the ICP chain is seeded by the run's own poses (tsmap seeds it
 with OXTS: a different start for the same optimum), voxels and nearest neighbours come from
 Open3D (tsmap uses its own voxel grid and scipy), and the region is tested point by point
-against every scan. The definitions are the ones README.md states ("Map accuracy against
-the LiDAR"). Prints both results side by side and the largest difference in points.
+against every scan. The definitions are the ones docs/accuracy-and-speed.md states ("How the
+map is scored against the LiDAR"). Prints both results side by side and the largest
+difference in points.
 """
 
 from __future__ import annotations

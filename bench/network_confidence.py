@@ -9,7 +9,7 @@ swapped pair (the right view's disparity, at half and at full network size); all
 cached. Each row then fuses the same disparities, shifted by VO's running estimate of the
 pair's disparity offset, with the default fusion and a different per-pixel confidence, and
 prints precision / recall / F-score at 0.2 m and the median error against the Velodyne
-(tsmap's map_lidar definitions, README "Map accuracy"):
+(tsmap's map_lidar definitions, docs/accuracy-and-speed.md):
 
   top2            the final stage's top-2 split alone (the previous default)
   spread          x the 5 x 5 neighbourhood spread term, 0.5 px

@@ -21,10 +21,10 @@ moves the released code's own output by tens of pixels). Rows:
 * past -> H/16, next past memory: the resizes between stages and frames;
 * bookkeeping: the local map and past costs handed to frame t, from frame t-1's reference state
   (``fN state``) and on the realistic states (``realK``). The softmax splat is ill-conditioned
-  at a few pixels (the released float32 output is up to 0.14 px from a float64 evaluation
-  there), so these rows also give that error of the reference (``f32 error``, against our
-  own float64 evaluation): a float32 evaluation that sums in another order can differ from
-  the reference by as much at those pixels;
+  at a few pixels (the released float32 output is itself off a float64 evaluation there;
+  docs/experiments/authors-weights.md), so these rows also give that error of the reference
+  (``f32 error``, against our own float64 evaluation): a float32 evaluation that sums in
+  another order can differ from the reference by as much at those pixels;
 * ``f0 chained``: the single pair end to end (our backbone, coarse, fine, precise in a row).
 
 Every stage is fed our backbone's features except the coarse stage of frame 0, which reads
@@ -258,7 +258,7 @@ def stage_rows(model, frames: list[dict], bundle: Bundle, chained: bool = True) 
                      row(f"{tag} precise full", full, z["precise.full"]),
                      row(f"{tag} precise cost", -st.cost, z["precise.cost"], relative=True),
                      row(f"{tag} precise offset", st.offset, z["precise.offset"])]
-            # The memory handed on, from the reference top-2 (the README's recipe).
+            # The memory handed on, from the reference top-2 (the bundle README's recipe).
             score, idx = torch.topk(_t(z["precise.cost"]), 2, dim=1)
             cand = agg.precise.candidates(_t(z["fine.disp"]))
             vals = torch.gather(cand + _t(z["precise.offset"]), 1, idx)
