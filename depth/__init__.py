@@ -5,7 +5,7 @@ Exports are lazy (module ``__getattr__``) so ``import tsmap.depth`` does not imp
 
 from __future__ import annotations
 
-import importlib
+from tsmap.core.lazy import lazy_exports
 
 _EXPORTS = {
     "TemporalStereo": ".model",
@@ -17,18 +17,11 @@ _EXPORTS = {
     "save_checkpoint": ".checkpoint",
     "TemporalStereoEstimator": ".estimator",
     "EstimatorConfig": ".estimator",
+    "DepthEstimator": ".base",
+    "DepthEstimatorBase": ".base",
 }
 
 __all__ = sorted(_EXPORTS)
 
 
-def __getattr__(name: str):
-    if name in _EXPORTS:
-        value = getattr(importlib.import_module(_EXPORTS[name], __name__), name)
-        globals()[name] = value
-        return value
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
-def __dir__():
-    return sorted(set(globals()) | set(_EXPORTS))
+__getattr__, __dir__ = lazy_exports(__name__, globals(), _EXPORTS)

@@ -101,6 +101,17 @@ class _MatchingStage(nn.Module):
             past_score = like.new_zeros(b, self.topk, h, w)
         return self.past_conv(past_score.unsqueeze(1).to(like.dtype)), past_cand.to(like.dtype)
 
+    def _decide(self, left, vol, cand, past: tuple[torch.Tensor, torch.Tensor], scale: int):
+        """The past candidates appended and sorted in, then fusion, the heads, the top-k
+        disparity and its convex upsampling: (upsampled disparity, the stage's output)."""
+        vol, cand = _append_sorted(vol, cand, *past)
+        if self.fuse is not None:
+            vol = self.fuse(vol)
+        score, off = self.pred_heads(vol)
+        disp, _, _ = topk_disparity(score, cand, off, self.topk)
+        up = self.convex_upsample(left, disp)
+        return up, StageOutput(cost=-score, offset=off, candidates=cand, scale=scale)
+
 
 class CoarseStage(_MatchingStage):
     """Stage 1 at H/16: integer candidates 0..n-1 with the difference cost, k past
@@ -123,14 +134,7 @@ class CoarseStage(_MatchingStage):
         vol = self.init3d(difference_cost(left, right, self.n, self.levels, self.group))
         cand = torch.arange(self.n, device=left.device, dtype=torch.float32)
         cand = cand.view(1, self.n, 1, 1).expand(b, self.n, h, w)
-        pv, pc = self._past_volume(past_cand, past_score, cand)
-        vol, cand = _append_sorted(vol, cand, pv, pc)
-        if self.fuse is not None:
-            vol = self.fuse(vol)
-        score, off = self.pred_heads(vol)
-        disp, _, _ = topk_disparity(score, cand, off, self.topk)
-        up = self.convex_upsample(left, disp)
-        return up, StageOutput(cost=-score, offset=off, candidates=cand, scale=16)
+        return self._decide(left, vol, cand, self._past_volume(past_cand, past_score, cand), 16)
 
 
 class FineStage(_MatchingStage):
@@ -164,14 +168,8 @@ class FineStage(_MatchingStage):
         first = self.init3d[0].conv
         vol = first[1](concat_cost_conv(first[0], left, right, cand, self.levels, self.group))
         vol = self.init3d[1:](vol)
-        pv, pc = self._past_volume(past_cand, past_score, cand[:, :1])
-        vol, cand = _append_sorted(vol, cand, pv, pc)
-        if self.fuse is not None:
-            vol = self.fuse(vol)
-        score, off = self.pred_heads(vol)
-        disp, _, _ = topk_disparity(score, cand, off, self.topk)
-        up = self.convex_upsample(left, disp)
-        return up, StageOutput(cost=-score, offset=off, candidates=cand, scale=8)
+        past = self._past_volume(past_cand, past_score, cand[:, :1])
+        return self._decide(left, vol, cand, past, 8)
 
 
 class RGBUNet(nn.Module):

@@ -7,7 +7,7 @@ use, so kiss_icp, cv2 and scipy are only imported by the code that needs them.
 
 from __future__ import annotations
 
-import importlib
+from tsmap.core.lazy import lazy_exports
 
 _EXPORTS = {
     "PoseSource": "base",
@@ -42,14 +42,4 @@ _EXPORTS = {
 __all__ = sorted(_EXPORTS)
 
 
-def __getattr__(name: str):
-    module = _EXPORTS.get(name)
-    if module is None:
-        raise AttributeError(f"module 'tsmap.pose' has no attribute {name!r}")
-    value = getattr(importlib.import_module(f"{__name__}.{module}"), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(__all__))
+__getattr__, __dir__ = lazy_exports(__name__, globals(), _EXPORTS)

@@ -4,13 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from .config import KissIcpConfig
-from .registration import PointToPlane
-from .stereo import StereoNoise
+from .registration import RegisteringPart
 from .surfels import StereoSurfelMap, Surfels, shifted_grids
 
 
-class LocalMap:
+class LocalMap(RegisteringPart):
     """The frames committed so far, as surfel maps on ``grids`` shifted voxel grids.
 
     A voxel is used once it was seen in two frames (a car driving along leaves single-frame
@@ -19,13 +17,7 @@ class LocalMap:
     moving objects do not). Voxels farther than 1.2 times the range from the camera go.
     """
 
-    def __init__(self, config: KissIcpConfig, noise: StereoNoise, registration: PointToPlane,
-                 voxel_size_m: float, max_depth_m: float) -> None:
-        self.config = config
-        self.noise = noise
-        self.registration = registration
-        self.voxel_size_m = voxel_size_m
-        self.max_depth_m = max_depth_m
+    def __post_init__(self) -> None:
         self.clear()
 
     def clear(self) -> None:

@@ -20,8 +20,7 @@ import numpy as np
 from tsmap.core.geometry import make_pose, orthonormalize, rotation_from_axis_angle
 
 from .config import KissIcpConfig
-from .registration import PointToPlane, downsample
-from .stereo import StereoNoise
+from .registration import RegisteringPart, downsample
 from .surfels import Surfels, shifted_grids
 
 
@@ -91,16 +90,10 @@ class OffsetEstimate:
         self._continued = [float(offset_px)] * self.config.disparity_offset_min_views
 
 
-class PairFit:
+class PairFit(RegisteringPart):
     """The fit of a frame to the first view, its motion and the offset together."""
 
-    def __init__(self, config: KissIcpConfig, noise: StereoNoise, registration: PointToPlane,
-                 voxel_size_m: float, max_depth_m: float) -> None:
-        self.config = config
-        self.noise = noise
-        self.registration = registration
-        self.voxel_size_m = voxel_size_m
-        self.max_depth_m = max_depth_m
+    def __post_init__(self) -> None:
         self.view: FirstView | None = None
 
     def due(self, frames_committed: int) -> bool:

@@ -174,3 +174,19 @@ class PointToPlane:
                 or math.degrees(rotation_angle(deviation)) > c.max_deviation_deg):
             return "diverged"
         return ""
+
+
+@dataclass(eq=False)
+class RegisteringPart:
+    """What the parts that register against surfels (the local map, the pair fit) share:
+    the settings, and what the first frame's calibration fixed (the noise model, the
+    registration, the voxel size and the range)."""
+
+    config: KissIcpConfig
+    noise: StereoNoise
+    registration: PointToPlane
+    voxel_size_m: float
+    max_depth_m: float
+
+    def __post_init__(self) -> None:
+        """Each part sets up its own state here."""
