@@ -63,13 +63,12 @@ class SyntheticConfig:
         check_literals(self)
         if not _is_int(self.frames) or self.frames < 1:
             raise ConfigError.field("frames", self.frames, "an integer >= 1")
-        for name in ("height", "width"):
-            v = getattr(self, name)
+        for name, v in (("height", self.height), ("width", self.width)):
             if v is not None and (not _is_int(v) or v < MIN_SIZE):
                 raise ConfigError.field(name, v, f"an integer >= {MIN_SIZE} (or None for the "
                                         "scene default)")
-        for name in ("noise_std", "exposure_gain_right", "fps"):
-            v = getattr(self, name)
+        for name, v in (("noise_std", self.noise_std),
+                        ("exposure_gain_right", self.exposure_gain_right), ("fps", self.fps)):
             if isinstance(v, bool) or not isinstance(v, (int, float, np.number)):
                 raise ConfigError.field(name, v, "a number")
         if not (self.noise_std >= 0 and math.isfinite(self.noise_std)):
