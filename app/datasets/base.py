@@ -227,6 +227,31 @@ def list_images(folder: Path) -> list[Path]:
     )
 
 
+def existing_folder(path: str | Path, what: str) -> Path:
+    """``path`` as a Path; SourceError when it is not a folder (``what`` names the layout)."""
+    path = Path(path)
+    if not path.is_dir():
+        raise SourceError(f"{path}: {what} folder does not exist")
+    return path
+
+
+def list_stereo_images(left_dir: Path, right_dir: Path, expected: str,
+                       other_camera: tuple[str, str, Path] | None = None
+                       ) -> tuple[list[Path], list[Path]]:
+    """Image files of both eyes; SourceError naming ``left_dir`` when it holds none.
+
+    ``other_camera`` (its choice, its folder's name, its left folder) adds a hint to choose it
+    when that folder holds images: a drive downloaded with the other camera only.
+    """
+    left, right = list_images(left_dir), list_images(right_dir)
+    if not left:
+        hint = ""
+        if other_camera is not None and list_images(other_camera[2]):
+            hint = f"; {other_camera[1]}/ exists: choose camera {other_camera[0]}"
+        raise SourceError(f"{left_dir}: no images (expected {expected}){hint}")
+    return left, right
+
+
 def frame_number(path: Path) -> int | None:
     """The frame number in a file name (``0000000042.png``, ``000042_left.png``) or None."""
     import re

@@ -18,7 +18,8 @@ from .base import (
     ImagePairSequence,
     SequenceInfo,
     anchor_first,
-    list_images,
+    existing_folder,
+    list_stereo_images,
     read_poses_txt,
     read_rgb,
 )
@@ -67,13 +68,9 @@ class GenericSequence(ImagePairSequence):
 
     def __init__(self, path: str | Path, config: GenericConfig | None = None):
         self.config = config or GenericConfig()
-        self.path = Path(path)
-        if not self.path.is_dir():
-            raise SourceError(f"{self.path}: stereo folder does not exist")
-        self.left_files = list_images(self.path / "left")
-        self.right_files = list_images(self.path / "right")
-        if not self.left_files:
-            raise SourceError(f"{self.path / 'left'}: no images (png/jpg)")
+        self.path = existing_folder(path, "stereo")
+        self.left_files, self.right_files = list_stereo_images(
+            self.path / "left", self.path / "right", "png/jpg")
         if len(self.left_files) != len(self.right_files):
             raise SourceError(
                 f"{self.path}: {len(self.left_files)} left images in left/ but "

@@ -9,9 +9,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
-from tsmap.core import ConfigError, FrameError, SourceError, StereoFrame
+from tsmap.core import FrameError, SourceError, StereoFrame
+from tsmap.core.config import check_literals
 from tsmap.core.geometry import invert
 
 from .base import (
@@ -20,8 +22,9 @@ from .base import (
     anchor_first,
     calib_from_projections,
     calib_value,
+    existing_folder,
     image_size,
-    list_images,
+    list_stereo_images,
     pair_frame_numbers,
     read_calib_txt,
     read_poses_txt,
@@ -39,7 +42,7 @@ _CAMERAS = {
 class KittiOdometryConfig:
     """How to read a KITTI odometry sequence."""
 
-    camera: str = "auto"
+    camera: Literal["auto", "color", "gray"] = "auto"
     """``color`` (image_2/image_3), ``gray`` (image_0/image_1) or ``auto`` (colour if present)."""
     velodyne_disparity: bool = True
     """Project the Velodyne scans (when ``velodyne/`` exists) as sparse ground-truth disparity."""
@@ -47,6 +50,9 @@ class KittiOdometryConfig:
     """LiDAR points closer than this (rectified camera z) are dropped."""
     fps: float = 10.0
     """Frame rate used for timestamps when ``times.txt`` is absent."""
+
+    def __post_init__(self) -> None:
+        check_literals(self)
 
 
 class KittiOdometrySequence(ImagePairSequence):
@@ -56,27 +62,17 @@ class KittiOdometrySequence(ImagePairSequence):
 
     def __init__(self, path: str | Path, config: KittiOdometryConfig | None = None):
         self.config = config or KittiOdometryConfig()
-        self.path = Path(path)
-        if not self.path.is_dir():
-            raise SourceError(f"{self.path}: KITTI odometry sequence folder does not exist")
+        self.path = existing_folder(path, "KITTI odometry sequence")
         camera = self.config.camera
         if camera == "auto":
             camera = "color" if (self.path / "image_2").is_dir() else "gray"
-        if camera not in _CAMERAS:
-            raise ConfigError(
-                f"kitti_odometry camera {self.config.camera!r}: expected auto, color or gray"
-            )
         self.camera = camera
         left_name, right_name, p_left_key, p_right_key = _CAMERAS[camera]
 
-        self.left_files = list_images(self.path / left_name)
-        self.right_files = list_images(self.path / right_name)
-        if not self.left_files:
-            other = "image_0" if camera == "color" else "image_2"
-            hint = (f"; {other}/ exists: choose camera "
-                    f"{'gray' if camera == 'color' else 'color'}"
-                    if list_images(self.path / other) else "")
-            raise SourceError(f"{self.path / left_name}: no images (expected NNNNNN.png){hint}")
+        other = ("gray", "image_0") if camera == "color" else ("color", "image_2")
+        self.left_files, self.right_files = list_stereo_images(
+            self.path / left_name, self.path / right_name, "NNNNNN.png",
+            (*other, self.path / other[1]))
         self.frame_numbers: list[int] = pair_frame_numbers(
             self.left_files, self.right_files, self.path, left_name, right_name,
             Path(right_name), "NNNNNN.png")

@@ -12,9 +12,11 @@ import re
 from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 from tsmap.core import CalibrationError, FrameError, SourceError, StereoFrame
+from tsmap.core.config import check_literals
 from tsmap.core.geometry import invert, make_pose, orthonormalize, path_length
 
 from .base import (
@@ -23,8 +25,9 @@ from .base import (
     anchor_first,
     calib_from_projections,
     calib_value,
+    existing_folder,
     image_size,
-    list_images,
+    list_stereo_images,
     pair_frame_numbers,
     read_calib_txt,
     read_disparity_png,
@@ -53,7 +56,7 @@ _CAMERAS = {
 class KittiRawConfig:
     """How to read a KITTI raw drive."""
 
-    camera: str = "color"
+    camera: Literal["auto", "color", "gray"] = "color"
     """Which stereo pair: ``color`` (image_02/image_03), ``gray`` (image_00/image_01) or
     ``auto`` (colour when image_02/ exists, else grey)."""
     velodyne_disparity: bool = True
@@ -62,6 +65,9 @@ class KittiRawConfig:
     """LiDAR points closer than this (rectified camera z) are dropped."""
     fps: float = 10.0
     """Frame rate used for timestamps when ``timestamps.txt`` is absent (KITTI records 10 Hz)."""
+
+    def __post_init__(self) -> None:
+        check_literals(self)
 
 
 # ------------------------------------------------------------------------- shared pieces
@@ -192,19 +198,11 @@ class KittiRawSequence(ImagePairSequence):
 
     def __init__(self, path: str | Path, config: KittiRawConfig | None = None):
         self.config = config or KittiRawConfig()
-        self.path = Path(path)
-        if not self.path.is_dir():
-            raise SourceError(f"{self.path}: KITTI raw drive folder does not exist")
+        self.path = existing_folder(path, "KITTI raw drive")
         camera = self.config.camera
         if camera == "auto":
             camera = "gray" if not (self.path / "image_02").is_dir() and (
                 self.path / "image_00").is_dir() else "color"
-        if camera not in _CAMERAS:
-            from tsmap.core import ConfigError
-
-            raise ConfigError(
-                f"kitti_raw camera {self.config.camera!r}: expected auto, color or gray"
-            )
         self.camera = camera
         left_name, right_name, p_left_key, p_right_key, size_key = _CAMERAS[camera]
         self.calib_dir = self.path.parent
@@ -212,15 +210,10 @@ class KittiRawSequence(ImagePairSequence):
         # --- images: the frames are the images that exist, matched left/right by name.
         left_dir, right_dir = _image_folder(self.path, left_name), _image_folder(
             self.path, right_name)
-        self.left_files = list_images(left_dir)
-        self.right_files = list_images(right_dir)
-        if not self.left_files:
-            other = "image_00" if camera == "color" else "image_02"
-            hint = (f"; {other}/ exists: choose camera "
-                    f"{'gray' if camera == 'color' else 'color'}"
-                    if list_images(_image_folder(self.path, other)) else "")
-            raise SourceError(
-                f"{left_dir}: no images (expected {left_name}/data/NNNNNNNNNN.png){hint}")
+        other = ("gray", "image_00") if camera == "color" else ("color", "image_02")
+        self.left_files, self.right_files = list_stereo_images(
+            left_dir, right_dir, f"{left_name}/data/NNNNNNNNNN.png",
+            (*other, _image_folder(self.path, other[1])))
         self.frame_numbers: list[int] = pair_frame_numbers(
             self.left_files, self.right_files, self.path, left_name, right_name, right_dir,
             "NNNNNNNNNN.png")

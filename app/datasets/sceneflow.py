@@ -28,6 +28,7 @@ from .base import (
     NumberedFrameSequence,
     SequenceInfo,
     anchor_first,
+    existing_folder,
     frame_number,
     list_images,
     read_rgb,
@@ -184,9 +185,7 @@ class SceneFlowSequence(NumberedFrameSequence):
 
     def __init__(self, path: str | Path, config: SceneFlowConfig | None = None):
         self.config = config or SceneFlowConfig()
-        self.path = Path(path)
-        if not self.path.is_dir():
-            raise SourceError(f"{self.path}: SceneFlow sequence folder does not exist")
+        self.path = existing_folder(path, "SceneFlow sequence")
         if pass_dir_index(self.path) is None:
             raise SourceError(f"{self.path}: a SceneFlow sequence must lie below a "
                               f"{' or '.join(PASS_DIRS)} folder")

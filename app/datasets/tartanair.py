@@ -17,8 +17,9 @@ from .base import (
     NumberedFrameSequence,
     SequenceInfo,
     anchor_first,
+    existing_folder,
     frame_number,
-    list_images,
+    list_stereo_images,
     read_rgb,
 )
 
@@ -77,14 +78,10 @@ class TartanAirSequence(NumberedFrameSequence):
 
     def __init__(self, path: str | Path, config: TartanAirConfig | None = None):
         self.config = config or TartanAirConfig()
-        self.path = Path(path)
-        if not self.path.is_dir():
-            raise SourceError(f"{self.path}: TartanAir trajectory folder does not exist")
+        self.path = existing_folder(path, "TartanAir trajectory")
         left_dir, right_dir = self.path / "image_left", self.path / "image_right"
-        self.left_files = list_images(left_dir)
-        self.right_files = list_images(right_dir)
-        if not self.left_files:
-            raise SourceError(f"{left_dir}: no images (expected NNNNNN_left.png)")
+        self.left_files, self.right_files = list_stereo_images(
+            left_dir, right_dir, "NNNNNN_left.png")
         if len(self.left_files) != len(self.right_files):
             raise SourceError(
                 f"{self.path}: {len(self.left_files)} left images in image_left but "

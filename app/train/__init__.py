@@ -21,13 +21,13 @@ optimiser, BatchNorm statistics, the losses and every float32 layer of the netwo
 softmax logits, sampling positions; depth/blocks.py) stay float32. The model's weights are
 stored channels-last, the layout the fast CPU kernels want.
 
-Synthetic frames: rendering costs about 260 ms of CPU a frame, more than a small network's
-step, so each rendered frame is stored once in an on-disk cache (``cache_dir``, keyed by
-scene, seed, size and the other render settings) and read back whenever a window needs it
-again; augmentation is drawn anew on every read. Training draws from ``synthetic_scenes``
-scenes (seeds fixed by ``--seed``), so frames are reused across epochs. The cache stops
-growing at ``cache_max_gb`` or when the disk has less than ``CACHE_MIN_FREE_GB`` free (one
-message says which), and training goes on rendering what is not stored.
+Synthetic frames: rendering a frame costs more CPU than a small network's step, so each
+rendered frame is stored once in an on-disk cache (``cache_dir``, keyed by scene, seed, size
+and the other render settings) and read back whenever a window needs it again; augmentation is
+drawn anew on every read. Training draws from ``synthetic_scenes`` scenes (seeds fixed by
+``--seed``), so frames are reused across epochs. The cache stops growing at ``cache_max_gb``
+or when the disk has less than ``CACHE_MIN_FREE_GB`` free (one message says which), and
+training goes on rendering what is not stored.
 
 Outputs in the training folder: ``train_log.csv`` (a row per logged step), ``val_log.csv``,
 ``curve.png``, checkpoints ``step_NNNNNN.pt`` and ``last.pt`` (tsmap format, loadable with

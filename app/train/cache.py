@@ -1,8 +1,8 @@
 """The on-disk cache of rendered synthetic training frames.
 
-Rendering costs about 260 ms of CPU a frame, more than a small network's step, so each
-rendered frame is stored once and read back whenever a window needs it again (augmentation is
-drawn anew on every read).
+Rendering a frame costs more CPU than a small network's step, so each rendered frame is stored
+once and read back whenever a window needs it again (augmentation is drawn anew on every
+read).
 """
 
 from __future__ import annotations

@@ -60,9 +60,8 @@ class TrainConfig:
     warmup_steps: int = 0
     """Steps over which the learning rate ramps up linearly from lr / warmup_steps. RMSprop
     starts with an empty square average, so its first steps move every weight by ~10 lr
-    whatever its gradient: from trained weights (``init``) that undoes them (fine-tuning the
-    bundled weights at lr 3e-4 without a ramp: synthetic EPE 5.3 -> 9.2 px after 1500
-    steps)."""
+    whatever its gradient: from trained weights (``init``) that undoes them (docs/training.md
+    has the measurement)."""
     clip: float = 0.1
     """Gradient-norm clipping."""
     max_disp: float = 192.0
@@ -96,9 +95,10 @@ class TrainConfig:
 
     def __post_init__(self) -> None:
         check_literals(self)
-        for name in ("steps", "batch", "window"):
-            if getattr(self, name) <= 0:
-                raise ConfigError.field(name, getattr(self, name), "a positive integer")
+        for name, value in (("steps", self.steps), ("batch", self.batch),
+                            ("window", self.window)):
+            if value <= 0:
+                raise ConfigError.field(name, value, "a positive integer")
         if self.warmup_steps < 0:
             raise ConfigError.field("warmup_steps", self.warmup_steps, "an integer >= 0")
         if not 0.0 <= self.single_fraction <= 1.0:
@@ -114,9 +114,9 @@ class TrainConfig:
         if self.synthetic_scenes < 0:
             raise ConfigError.field("synthetic_scenes", self.synthetic_scenes,
                                     "an integer >= 0")
-        for name in ("val_every", "ckpt_every"):
-            if getattr(self, name) < 0:
-                raise ConfigError.field(name, getattr(self, name), "an integer >= 0")
+        for name, value in (("val_every", self.val_every), ("ckpt_every", self.ckpt_every)):
+            if value < 0:
+                raise ConfigError.field(name, value, "an integer >= 0")
         if self.log_every <= 0:
             raise ConfigError.field("log_every", self.log_every, "a positive integer")
         if self.cache_max_gb <= 0 and not self.cache_off:

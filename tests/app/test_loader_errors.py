@@ -138,7 +138,7 @@ def test_odometry_missing_folder_and_unknown_camera(tmp_path, fake):
     with one_line(SourceError, missing, "KITTI odometry sequence folder does not exist"):
         KittiOdometrySequence(missing)
     path = fake.make_kitti_odometry(tmp_path, n=2)
-    with one_line(ConfigError, "'infrared'", "expected auto, color or gray"):
+    with one_line(ConfigError, "camera='infrared'", "expected one of auto, color, gray"):
         KittiOdometrySequence(path, KittiOdometryConfig(camera="infrared"))
 
 
@@ -172,7 +172,7 @@ def test_generic_missing_folder_and_no_images(tmp_path):
         GenericSequence(missing)
     (missing / "left").mkdir(parents=True)
     (missing / "right").mkdir()
-    with one_line(SourceError, missing / "left", "no images (png/jpg)"):
+    with one_line(SourceError, missing / "left", "no images (expected png/jpg)"):
         GenericSequence(missing)
 
 
