@@ -357,16 +357,26 @@ class ImagePairSequence(SequenceBase):
     """What every file-backed loader shares: a list of left/right image files (same length,
     matched by name), the sequence protocol's length and iteration, and reading one pair.
 
-    Subclasses set ``path``, ``calib``, ``left_files`` and ``right_files``.
+    Subclasses set ``path``, ``calib``, ``left_files`` and ``right_files``, and ``_timestamps``
+    (N seconds) and ``_poses`` (N x 4 x 4 world_from_cam, first frame at identity, or None)
+    unless they override :meth:`timestamps` and :meth:`gt_poses`.
     """
 
     path: Path
     calib: StereoCalib
     left_files: list[Path]
     right_files: list[Path]
+    _timestamps: np.ndarray
+    _poses: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.left_files)
+
+    def timestamps(self) -> np.ndarray:
+        return self._timestamps.copy()
+
+    def gt_poses(self) -> np.ndarray | None:
+        return None if self._poses is None else self._poses.copy()
 
     def __iter__(self):
         return (self[i] for i in range(len(self)))
@@ -412,15 +422,11 @@ class NumberedFrameSequence(ImagePairSequence):
     them, sit in ``_poses`` (N x 4 x 4 world_from_cam, first frame at identity)."""
 
     frame_numbers: list[int]
-    _poses: np.ndarray | None
     config: Any
 
     def timestamps(self) -> np.ndarray:
         n = np.asarray(self.frame_numbers, dtype=np.float64)
         return (n - n[0]) / self.config.fps
-
-    def gt_poses(self) -> np.ndarray | None:
-        return None if self._poses is None else self._poses.copy()
 
     def _frame(self, index: int, left: np.ndarray, right: np.ndarray,
                disparity: np.ndarray | None) -> StereoFrame:

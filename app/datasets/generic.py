@@ -126,12 +126,6 @@ class GenericSequence(ImagePairSequence):
                               "expected one a frame")
         return anchor_first(poses[: len(self.left_files)])
 
-    def timestamps(self) -> np.ndarray:
-        return self._timestamps.copy()
-
-    def gt_poses(self) -> np.ndarray | None:
-        return None if self._poses is None else self._poses.copy()
-
     def __getitem__(self, index: int) -> StereoFrame:
         index, left, right = self._read_pair(index)
         return StereoFrame(

@@ -129,12 +129,6 @@ class KittiOdometrySequence(ImagePairSequence):
             )
         return anchor_first(world_from_cam0[self.frame_numbers] @ self.cam0_from_cam)
 
-    def timestamps(self) -> np.ndarray:
-        return self._timestamps.copy()
-
-    def gt_poses(self) -> np.ndarray | None:
-        return None if self._poses is None else self._poses.copy()
-
     def __getitem__(self, index: int) -> StereoFrame:
         index, left, right = self._read_pair(index)
         disp = None

@@ -305,9 +305,6 @@ class KittiRawSequence(ImagePairSequence):
 
     # -------------------------------------------------------------------------- protocol
 
-    def timestamps(self) -> np.ndarray:
-        return self._timestamps.copy()
-
     def gt_poses(self) -> np.ndarray | None:
         if not self._poses_loaded:
             self._poses = self._load_poses()
