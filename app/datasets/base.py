@@ -80,6 +80,8 @@ class StereoSequence(Protocol):
     def visible_surface_samples(self, frames=None, stride: int = 4,
                                 max_depth: float | None = None) -> np.ndarray | None: ...
 
+    def run_files(self) -> dict[str, str]: ...
+
 
 def check_range(n_frames: int, start: int, count: int | None, source: str) -> range:
     """The frame positions [start, start + count) after checking them against the sequence."""
@@ -117,15 +119,21 @@ def read_rgb(path: Path, what: str = "image") -> np.ndarray:
 
 def check_pair(left: np.ndarray, right: np.ndarray, calib: StereoCalib, name: str) -> None:
     """Left/right must have the same size, and that size must match the calibration."""
+    check_pair_size(left, right, (calib.width, calib.height), name)
+
+
+def check_pair_size(left: np.ndarray, right: np.ndarray, size: tuple[int, int],
+                    name: str) -> None:
+    """Left/right must have the same size, and that size must be ``size`` (width, height)."""
     if left.shape != right.shape:
         raise FrameError(
             f"{name}: left image is {left.shape[1]}x{left.shape[0]} but right is "
             f"{right.shape[1]}x{right.shape[0]}; a rectified pair must have one size"
         )
-    if (left.shape[1], left.shape[0]) != (calib.width, calib.height):
+    if (left.shape[1], left.shape[0]) != tuple(size):
         raise FrameError(
             f"{name}: image is {left.shape[1]}x{left.shape[0]} but the calibration expects "
-            f"{calib.width}x{calib.height}"
+            f"{size[0]}x{size[1]}"
         )
 
 
@@ -347,6 +355,11 @@ class SequenceBase:
         """Exact points on the static surfaces the left camera saw, where the source can
         render them (None: derive them from the ground-truth disparity)."""
         return None
+
+    def run_files(self) -> dict[str, str]:
+        """Files the source adds to a run folder, name -> text (none): what a run needs to
+        say about its input beyond the config, such as a rectification the loader made."""
+        return {}
 
 
 _READER = None

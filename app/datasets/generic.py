@@ -1,9 +1,11 @@
 """A plain stereo folder: ``left/``, ``right/`` (images sorted by name) and ``calib.yaml``.
 
-``calib.yaml``: fx, fy, cx, cy, baseline (metres) required; width, height (checked against the
-images) and fps (default 10, for timestamps when ``timestamps.txt`` is absent) optional.
-Optional ``poses.txt`` (KITTI format, world_from_cam of the left camera) and
-``timestamps.txt`` (one number of seconds a line).
+``calib.yaml``, rectified: fx, fy, cx, cy, baseline (metres) required; width, height (checked
+against the images) and fps (default 10, for timestamps when ``timestamps.txt`` is absent)
+optional. Unrectified: an OpenCV stereoCalibrate calibration, a pair of ROS camera_info files
+or a Kalibr camchain (:mod:`.rectify`); the loader then rectifies every frame, and fps is
+optional there too. Optional ``poses.txt`` (KITTI format, world_from_cam of the left camera,
+rectified) and ``timestamps.txt`` (one number of seconds a line).
 """
 
 from __future__ import annotations
@@ -18,10 +20,18 @@ from .base import (
     ImagePairSequence,
     SequenceInfo,
     anchor_first,
+    check_pair_size,
     existing_folder,
     list_stereo_images,
     read_poses_txt,
     read_rgb,
+)
+from .rectify import (
+    Rectification,
+    is_opencv_storage,
+    read_opencv_storage,
+    rectify,
+    rig_from_mapping,
 )
 
 
@@ -77,7 +87,21 @@ class GenericSequence(ImagePairSequence):
                 f"{len(self.right_files)} right images in right/; a stereo pair needs both"
             )
         self.calib_file = self.path / self.config.calib_file
-        data = read_calib_yaml(self.calib_file)
+        self.rectification: Rectification | None = None
+        """How raw frames are rectified (None: the folder holds rectified pairs)."""
+        if self.calib_file.is_file() and is_opencv_storage(self.calib_file):
+            self._open_unrectified(read_opencv_storage(self.calib_file))
+        else:
+            data = read_calib_yaml(self.calib_file)
+            rig = rig_from_mapping(data, self.calib_file)
+            if rig is None:
+                self._open_rectified(data)
+            else:
+                self._open_unrectified(rig)
+        self._timestamps = self._read_timestamps()
+        self._poses = self._read_poses()
+
+    def _open_rectified(self, data: dict) -> None:
         f = self.calib_file
         fx, fy = _number(data, "fx", f), _number(data, "fy", f)
         cx, cy = _number(data, "cx", f), _number(data, "cy", f)
@@ -99,8 +123,13 @@ class GenericSequence(ImagePairSequence):
                 )
         self.calib = StereoCalib(fx=fx, fy=fy, cx=cx, cy=cy, baseline_m=baseline, width=w,
                                  height=h)
-        self._timestamps = self._read_timestamps()
-        self._poses = self._read_poses()
+
+    def _open_unrectified(self, rig) -> None:
+        self.fps = rig.fps if rig.fps is not None else 10.0
+        first = read_rgb(self.left_files[0], "left image")
+        rig.check_image_size(first.shape[1], first.shape[0], self.left_files[0])
+        self.rectification = rectify(rig)
+        self.calib = self.rectification.calib
 
     def _read_timestamps(self) -> np.ndarray:
         f = self.path / "timestamps.txt"
@@ -126,6 +155,22 @@ class GenericSequence(ImagePairSequence):
                               "expected one a frame")
         return anchor_first(poses[: len(self.left_files)])
 
+    def _read_files(self, index: int) -> tuple[np.ndarray, np.ndarray]:
+        if self.rectification is None:
+            return super()._read_files(index)
+        lf = self.left_files[index]
+        left = read_rgb(lf, "left image")
+        right = read_rgb(self.right_files[index], "right image")
+        check_pair_size(left, right, self.rectification.rig.left.size,
+                        f"{self.path.name} frame {index} ({lf.name})")
+        return self.rectification.remap(left, right)
+
+    def run_files(self) -> dict[str, str]:
+        """``rectified_calib.yaml``: the rectified pair, where the folder's is unrectified."""
+        if self.rectification is None:
+            return {}
+        return {"rectified_calib.yaml": self.rectification.to_yaml()}
+
     def __getitem__(self, index: int) -> StereoFrame:
         index, left, right = self._read_pair(index)
         return StereoFrame(
@@ -140,5 +185,6 @@ class GenericSequence(ImagePairSequence):
             format=self.format, path=str(self.path), frames=len(self), width=self.calib.width,
             height=self.calib.height, calib=self.calib, gt_poses=self._poses is not None,
             gt_disparity_frames=[], duration_s=float(ts[-1] - ts[0]) if len(ts) else 0.0,
-            extras={},
+            extras={} if self.rectification is None else {
+                "rectified": self.rectification.describe()},
         )

@@ -1,0 +1,668 @@
+"""Rectification of an unrectified stereo rig from its calibration, done once with OpenCV.
+
+A generic folder's ``calib.yaml`` may hold, instead of a rectified pinhole pair, the
+calibration of the raw cameras in one of three forms (docs/data-formats.md):
+
+- ``opencv``: what ``cv2.stereoCalibrate`` gives (K1, D1, K2, D2, R, T and the image size),
+  in OpenCV FileStorage YAML (``%YAML:1.0``, ``!!opencv-matrix``) or as plain YAML lists;
+- ``ros``: a pair of ROS ``camera_info`` YAMLs (``left:`` and ``right:``, file names or the
+  mappings themselves), whose rectification and projection matrices already hold the
+  rectified pair, which is then used as it is;
+- ``kalibr``: a Kalibr camchain (``cam0`` left, ``cam1`` right, ``T_cn_cnm1`` cam1 from cam0),
+  pinhole cameras with ``radtan`` or ``equidistant`` distortion.
+
+R and T are right_from_left (x_right = R x_left + T, T in metres), the convention of
+``cv2.stereoCalibrate`` and of Kalibr's ``T_cn_cnm1``.
+
+The crop is OpenCV's ``alpha = 0`` (``balance = 0`` for equidistant cameras): the rectified
+view holds only pixels that both raw images saw. Black borders would hand SGBM and the network
+edges that are not in the scene (a border's step matches itself in the other eye) and give
+the texture confidence a gradient there. The rectified image keeps the raw height (or width)
+and takes the shape of the area both cameras see (alpha 1's valid-pixel rectangles), so alpha
+0 crops none of its sides at about the raw images' resolution at their centres; a barrel-
+distorted camera sees a wider area than its raw image's shape, which the raw size would cut
+(docs/experiments/rectification.md). Equidistant cameras keep the raw size. OpenCV fits
+alpha and balance to sample points of the raw border, so the view is then zoomed in by the
+least factor that leaves no pixel of either eye outside its raw image. A ROS camera_info
+pair's own projections are used as they are. The pixels are sampled through float maps with
+bilinear interpolation (``cv2.remap``), so no sampling position is rounded.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+from tsmap.core import CalibrationError, StereoCalib
+
+Model = Literal["radtan", "equidistant"]
+"""OpenCV's two camera models: the standard one (ROS plumb_bob and rational_polynomial,
+Kalibr radtan; 4, 5, 8, 12 or 14 coefficients) and ``cv2.fisheye`` (4 coefficients)."""
+
+FORMS = {"opencv": "OpenCV stereoCalibrate calibration", "ros": "ROS camera_info pair",
+         "kalibr": "Kalibr camchain"}
+"""The unrectified forms, by name, as tsmap describes them."""
+
+ALPHA = 0.0
+"""``cv2.stereoRectify``'s free scaling: 0 keeps only valid pixels (see the module docstring)."""
+FISHEYE_BALANCE = 0.0
+"""``cv2.fisheye.stereoRectify``'s counterpart of ALPHA: 0 is its largest focal length."""
+MAX_BASELINE_M = 5.0
+"""A longer baseline is taken for a T in other units (millimetres, pattern squares)."""
+MIN_INSIDE = 0.5
+"""A rectification whose view of either eye falls outside the raw image for more than half
+of its pixels means a wrong R, T or intrinsics: it is refused."""
+
+_STANDARD_COUNTS = (4, 5, 8, 12, 14)
+_MODEL_NAMES = {
+    # name in a file -> OpenCV's model
+    "plumb_bob": "radtan", "rational_polynomial": "radtan", "radtan": "radtan",
+    "pinhole": "radtan", "equidistant": "equidistant", "equi": "equidistant",
+    "fisheye": "equidistant",
+}
+
+
+@dataclass(frozen=True)
+class Camera:
+    """One raw camera: intrinsics, distortion and the image size it was calibrated at."""
+
+    K: np.ndarray
+    D: np.ndarray
+    model: Model
+    size: tuple[int, int]
+    """(width, height) in pixels."""
+    model_name: str = ""
+    """The distortion model as the file names it."""
+
+
+@dataclass(frozen=True)
+class StereoRig:
+    """An unrectified stereo calibration as read from a file (see the module docstring)."""
+
+    form: Literal["opencv", "ros", "kalibr"]
+    path: Path
+    """The calibration file (calib.yaml)."""
+    left: Camera
+    right: Camera
+    R: np.ndarray | None = None
+    """right_from_left rotation (None where the file gives the rectified pair instead)."""
+    T: np.ndarray | None = None
+    """right_from_left translation in metres."""
+    given: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None
+    """The rectified pair the file carries (R1, R2, P1, P2: ROS camera_info)."""
+    files: tuple[Path, ...] = ()
+    """Every file the calibration was read from."""
+    fps: float | None = None
+    """The frame rate the file gives, if any."""
+
+    def check_image_size(self, width: int, height: int, image: Path) -> None:
+        """CalibrationError when the calibration's image size is not the images' size."""
+        if self.left.size != (width, height):
+            cw, ch = self.left.size
+            raise CalibrationError(
+                f"{self.path}: the calibration's image size {cw}x{ch} does not match "
+                f"{image} ({width}x{height}); expected the size the cameras were calibrated at")
+
+
+@dataclass
+class Rectification:
+    """The rectified pair of a rig and the maps that take each raw image to it."""
+
+    rig: StereoRig
+    calib: StereoCalib
+    """The rectified pinhole pair every frame is remapped to."""
+    R1: np.ndarray
+    """rect_left_from_raw_left: the run's camera frame is the rectified left camera's."""
+    R2: np.ndarray
+    P1: np.ndarray
+    P2: np.ndarray
+    crop: str
+    """How the rectified view was chosen (``alpha 0``, ``balance 0``, the file's P)."""
+    inside: tuple[float, float]
+    """Share of each rectified eye's pixels that the raw image covers."""
+    maps: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] = field(repr=False)
+    """Left x, left y, right x, right y: where each rectified pixel samples its raw image."""
+
+    def remap(self, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The rectified pair of a raw pair (HxWx3 uint8 each, the raw size)."""
+        import cv2
+
+        lx, ly, rx, ry = self.maps
+        return (cv2.remap(left, lx, ly, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT),
+                cv2.remap(right, rx, ry, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT))
+
+    def describe(self) -> str:
+        """One line for ``tsmap info``: what was rectified and how."""
+        w, h = self.rig.left.size
+        return (f"{FORMS[self.rig.form]} in {self.rig.path.name} ({self.rig.left.model_name}),"
+                f" raw {w}x{h}, {self.crop}")
+
+    def to_yaml(self) -> str:
+        """The rectified calibration as written into a run folder: a rectified calib.yaml
+        in itself (fx .. height), with where it came from and the rectifying rotations."""
+        import yaml
+
+        c = self.calib
+        rig = self.rig
+        data = {
+            "fx": c.fx, "fy": c.fy, "cx": c.cx, "cy": c.cy, "baseline": c.baseline_m,
+            "width": c.width, "height": c.height,
+            "source": {
+                "form": rig.form, "description": FORMS[rig.form],
+                "files": [str(p) for p in rig.files],
+                "distortion_model": [rig.left.model_name, rig.right.model_name],
+                "crop": self.crop,
+                "inside_raw_image": [round(float(v), 6) for v in self.inside],
+            },
+            "left_rect_from_raw": self.R1.tolist(),
+            "right_rect_from_raw": self.R2.tolist(),
+            "P1": self.P1.tolist(),
+            "P2": self.P2.tolist(),
+        }
+        head = ("# The rectified pair tsmap remapped every frame to. The run's camera frame is\n"
+                "# the rectified left camera's: raw left = left_rect_from_raw^T rect left.\n")
+        return head + yaml.safe_dump(data, sort_keys=False, default_flow_style=None)
+
+
+# -------------------------------------------------------------------------- reading
+
+
+def is_opencv_storage(path: Path) -> bool:
+    """Whether ``path`` is OpenCV FileStorage YAML (its ``%YAML:1.0`` header or matrices)."""
+    try:
+        head = Path(path).read_text(errors="replace")[:4096]
+    except OSError:
+        return False
+    return head.lstrip().startswith("%YAML:") or "!!opencv-matrix" in head
+
+
+def read_opencv_storage(path: Path) -> StereoRig:
+    """The rig of an OpenCV FileStorage YAML file (``cv2.FileStorage``)."""
+    import cv2
+
+    try:
+        fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
+    except (cv2.error, SystemError) as err:
+        raise CalibrationError(f"{path}: not readable as OpenCV FileStorage YAML "
+                               f"({_cv_reason(err)})") from None
+    if not fs.isOpened():
+        raise CalibrationError(f"{path}: not readable as OpenCV FileStorage YAML")
+    data: dict[str, Any] = {}
+    try:
+        root = fs.root()
+        for key in root.keys():
+            data[key] = _fs_value(root.getNode(key), path, key)
+    finally:
+        fs.release()
+    return _opencv_rig(data, path)
+
+
+def rig_from_mapping(data: dict, path: Path) -> StereoRig | None:
+    """The rig of a plain-YAML calibration, or None when it is the rectified form (fx ..)."""
+    if "cam0" in data or "cam1" in data:
+        return _kalibr_rig(data, path)
+    if "left" in data or "right" in data:
+        return _ros_rig(data, path)
+    if any(k in data for k in ("K1", "M1", "K2", "M2", "D1", "D2", "R", "T")):
+        return _opencv_rig(data, path)
+    return None
+
+
+def _cv_reason(err: BaseException) -> str:
+    """The useful tail of an OpenCV error ('... in function ...: Missing , between ...')."""
+    err = err.__cause__ or err
+    text = " ".join(str(err).split())
+    return text.split(") ", 1)[-1][:200] if ") " in text else text[:200]
+
+
+def _fs_value(node, path: Path, key: str):
+    """A FileStorage node as a number, a string, an array or a list of them."""
+    import cv2
+
+    if node.isMap():
+        try:
+            mat = node.mat()
+        except cv2.error as err:
+            raise CalibrationError(f"{path}: key {key} is not a readable matrix "
+                                   f"({_cv_reason(err)})") from None
+        if mat is None:
+            raise CalibrationError(f"{path}: key {key} is a mapping, expected a matrix or "
+                                   "numbers")
+        return np.asarray(mat, dtype=np.float64)
+    if node.isSeq():
+        return [_fs_value(node.at(i), path, key) for i in range(node.size())]
+    if node.isInt() or node.isReal():
+        return float(node.real())
+    if node.isString():
+        return node.string()
+    return None
+
+
+def _numbers(value, count: int | tuple[int, ...], key: str, path: Path) -> np.ndarray:
+    """``value`` (a matrix, a nested list, a ROS ``{rows, cols, data}``) as a flat float64
+    array of ``count`` numbers."""
+    if isinstance(value, dict) and "data" in value:
+        value = value["data"]
+    try:
+        arr = np.asarray(value, dtype=np.float64).ravel()
+    except (TypeError, ValueError):
+        raise CalibrationError(f"{path}: key {key} is {_short(value)}, expected numbers") from None
+    counts = (count,) if isinstance(count, int) else count
+    if arr.size not in counts:
+        want = " or ".join(str(c) for c in counts)
+        raise CalibrationError(f"{path}: key {key} has {arr.size} numbers, expected {want}")
+    if not np.all(np.isfinite(arr)):
+        raise CalibrationError(f"{path}: key {key} holds a non-finite number")
+    return arr
+
+
+def _short(value) -> str:
+    text = repr(value)
+    return text if len(text) <= 40 else text[:37] + "..."
+
+
+def _intrinsics(K: np.ndarray, key: str, path: Path) -> np.ndarray:
+    K = K.reshape(3, 3)
+    if K[0, 0] <= 0 or K[1, 1] <= 0 or not np.allclose(K[2], (0.0, 0.0, 1.0)):
+        raise CalibrationError(f"{path}: key {key} is not a camera matrix (expected "
+                               "[[fx, 0, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0)")
+    return K
+
+
+def _distortion(D: np.ndarray, model: Model, key: str, path: Path) -> np.ndarray:
+    if model == "equidistant" and D.size != 4:
+        raise CalibrationError(f"{path}: key {key} has {D.size} coefficients, expected 4 for "
+                               "the equidistant (fisheye) model")
+    if model == "radtan" and D.size not in _STANDARD_COUNTS:
+        raise CalibrationError(f"{path}: key {key} has {D.size} coefficients, expected 4, 5, "
+                               "8, 12 or 14")
+    return D
+
+
+def _model(name, key: str, path: Path, allowed: tuple[str, ...]) -> Model:
+    text = str(name).strip().lower()
+    if text not in allowed:
+        raise CalibrationError(f"{path}: {key} {name!r} is not supported; expected one of "
+                               f"{', '.join(allowed)}")
+    return _MODEL_NAMES[text]  # type: ignore[return-value]
+
+
+def _rotation(R: np.ndarray, key: str, path: Path) -> np.ndarray:
+    import cv2
+
+    R = cv2.Rodrigues(R.reshape(3, 1))[0] if R.size == 3 else R.reshape(3, 3)
+    if not np.allclose(R.T @ R, np.eye(3), atol=1e-4) or np.linalg.det(R) < 0:
+        raise CalibrationError(f"{path}: key {key} is not a rotation (expected an orthonormal "
+                               "3x3 matrix with determinant +1, or a Rodrigues vector)")
+    return R
+
+
+def _missing(data: dict, groups: list[tuple[str, ...]], path: Path, what: str,
+             expected: str) -> None:
+    """CalibrationError listing every group of which ``data`` has no key."""
+    absent = [g[0] for g in groups if not any(data.get(k) is not None for k in g)]
+    if absent:
+        raise CalibrationError(f"{path}: {what} lacks {', '.join(absent)} (expected {expected})")
+
+
+def _first(data: dict, *keys: str):
+    return next(data[k] for k in keys if data.get(k) is not None)
+
+
+def _fps(data: dict, path: Path) -> float | None:
+    if data.get("fps") is None:
+        return None
+    fps = float(_numbers(data["fps"], 1, "fps", path)[0])
+    if fps <= 0:
+        raise CalibrationError(f"{path}: key fps is {fps}, expected > 0")
+    return fps
+
+
+def _size(w, h, key: str, path: Path) -> tuple[int, int]:
+    if w <= 0 or h <= 0 or w != int(w) or h != int(h):
+        raise CalibrationError(f"{path}: {key} is {w:g}x{h:g}, expected whole pixels > 0")
+    return int(w), int(h)
+
+
+def _opencv_rig(data: dict, path: Path) -> StereoRig:
+    expected = "K1, D1, K2, D2, R, T and image_width, image_height (or image_size)"
+    _missing(data, [("K1", "M1"), ("D1",), ("K2", "M2"), ("D2",), ("R",), ("T",)], path,
+             "the OpenCV stereo calibration", expected)
+    if data.get("image_size") is not None or data.get("imageSize") is not None:
+        key = "image_size" if data.get("image_size") is not None else "imageSize"
+        size = _size(*_numbers(data[key], 2, key, path), key, path)
+    elif data.get("image_width") is not None and data.get("image_height") is not None:
+        w = _numbers(data["image_width"], 1, "image_width", path)[0]
+        h = _numbers(data["image_height"], 1, "image_height", path)[0]
+        size = _size(w, h, "image_width x image_height", path)
+    else:
+        raise CalibrationError(f"{path}: the OpenCV stereo calibration lacks the image size "
+                               f"(expected {expected})")
+    name = str(data.get("distortion_model") or "radtan")
+    model = _model(name, "distortion_model", path,
+                   ("plumb_bob", "radtan", "rational_polynomial", "fisheye", "equidistant"))
+    cams = []
+    for k, d in (("K1", "D1"), ("K2", "D2")):
+        kkey = k if data.get(k) is not None else "M" + k[1]
+        K = _intrinsics(_numbers(data[kkey], 9, kkey, path), kkey, path)
+        D = _distortion(_numbers(data[d], (4, 5, 8, 12, 14), d, path), model, d, path)
+        cams.append(Camera(K=K, D=D, model=model, size=size, model_name=name))
+    R = _rotation(_numbers(data["R"], (3, 9), "R", path), "R", path)
+    T = _numbers(data["T"], 3, "T", path)
+    return StereoRig(form="opencv", path=path, left=cams[0], right=cams[1], R=R, T=T,
+                     files=(path,), fps=_fps(data, path))
+
+
+def _ros_rig(data: dict, path: Path) -> StereoRig:
+    import yaml
+
+    if data.get("left") is None or data.get("right") is None:
+        raise CalibrationError(f"{path}: a ROS camera_info pair needs both left: and right: "
+                               "(each a camera_info YAML file name or its mapping)")
+    cams, given, files = [], [], [path]
+    for side in ("left", "right"):
+        info, where = data[side], path
+        if isinstance(info, str):
+            where = (path.parent / info)
+            if not where.is_file():
+                raise CalibrationError(f"{path}: {side}: {info} does not exist (expected a "
+                                       "ROS camera_info YAML file beside it)")
+            try:
+                info = yaml.safe_load(where.read_text())
+            except yaml.YAMLError as err:
+                raise CalibrationError(f"{where}: not valid YAML "
+                                       f"({str(err).splitlines()[0]})") from None
+            files.append(where)
+        if not isinstance(info, dict):
+            raise CalibrationError(f"{where}: {side} camera_info is {type(info).__name__}, "
+                                   "expected a mapping (camera_matrix, distortion_model, ...)")
+        _missing(info, [("camera_matrix",), ("distortion_model",),
+                        ("distortion_coefficients",), ("rectification_matrix",),
+                        ("projection_matrix",), ("image_width",), ("image_height",)],
+                 where, f"the {side} camera_info",
+                 "camera_matrix, distortion_model, distortion_coefficients, "
+                 "rectification_matrix, projection_matrix, image_width, image_height; a "
+                 "stereo calibration's camera_info carries the rectified pair")
+        name = str(info["distortion_model"])
+        model = _model(name, "distortion_model", where,
+                       ("plumb_bob", "rational_polynomial", "equidistant"))
+        K = _intrinsics(_numbers(info["camera_matrix"], 9, "camera_matrix", where),
+                        "camera_matrix", where)
+        D = _distortion(_numbers(info["distortion_coefficients"], (4, 5, 8, 12, 14),
+                                 "distortion_coefficients", where), model,
+                        "distortion_coefficients", where)
+        size = _size(_numbers(info["image_width"], 1, "image_width", where)[0],
+                     _numbers(info["image_height"], 1, "image_height", where)[0],
+                     "image_width x image_height", where)
+        R = _rotation(_numbers(info["rectification_matrix"], 9, "rectification_matrix",
+                               where), "rectification_matrix", where)
+        P = _numbers(info["projection_matrix"], 12, "projection_matrix", where).reshape(3, 4)
+        cams.append(Camera(K=K, D=D, model=model, size=size, model_name=name))
+        given.append((R, P, where))
+    _same_size(cams, files[-1] if len(files) > 1 else path, "image_width x image_height")
+    (R1, P1, _), (R2, P2, right_file) = given
+    if abs(P2[0, 3]) < 1e-12:
+        raise CalibrationError(
+            f"{right_file}: projection_matrix has Tx = 0, so the pair has no baseline; expected "
+            "the right camera_info of a stereo calibration (P[0][3] = -fx * baseline)")
+    return StereoRig(form="ros", path=path, left=cams[0], right=cams[1],
+                     given=(R1, R2, P1, P2), files=tuple(files), fps=_fps(data, path))
+
+
+def _kalibr_rig(data: dict, path: Path) -> StereoRig:
+    expected = ("cam0 and cam1 with camera_model pinhole, intrinsics [fu, fv, pu, pv], "
+                "distortion_model, distortion_coeffs, resolution [w, h]; T_cn_cnm1 in cam1")
+    cams = []
+    for name in ("cam0", "cam1"):
+        cam = data.get(name)
+        if not isinstance(cam, dict):
+            raise CalibrationError(f"{path}: the Kalibr camchain lacks {name} (expected "
+                                   f"{expected})")
+        _missing(cam, [("camera_model",), ("intrinsics",), ("distortion_model",),
+                       ("distortion_coeffs",), ("resolution",)], path,
+                 f"the Kalibr camchain's {name}", expected)
+        if str(cam["camera_model"]).strip().lower() != "pinhole":
+            raise CalibrationError(f"{path}: {name} camera_model {cam['camera_model']!r} is "
+                                   "not supported; expected pinhole")
+        dist = str(cam["distortion_model"])
+        model = _model(dist, f"{name} distortion_model", path,
+                       ("radtan", "equidistant", "equi"))
+        fu, fv, pu, pv = _numbers(cam["intrinsics"], 4, f"{name} intrinsics", path)
+        K = _intrinsics(np.array([[fu, 0, pu], [0, fv, pv], [0, 0, 1]], dtype=np.float64),
+                        f"{name} intrinsics", path)
+        D = _distortion(_numbers(cam["distortion_coeffs"], 4, f"{name} distortion_coeffs",
+                                 path), model, f"{name} distortion_coeffs", path)
+        size = _size(*_numbers(cam["resolution"], 2, f"{name} resolution", path),
+                     f"{name} resolution", path)
+        cams.append(Camera(K=K, D=D, model=model, size=size, model_name=dist))
+    _same_size(cams, path, "resolution")
+    if data["cam1"].get("T_cn_cnm1") is None:
+        raise CalibrationError(f"{path}: the Kalibr camchain's cam1 lacks T_cn_cnm1 (expected "
+                               "the 4x4 transform of cam1 from cam0)")
+    T4 = _numbers(data["cam1"]["T_cn_cnm1"], 16, "cam1 T_cn_cnm1", path).reshape(4, 4)
+    R = _rotation(T4[:3, :3].copy(), "cam1 T_cn_cnm1", path)
+    return StereoRig(form="kalibr", path=path, left=cams[0], right=cams[1], R=R,
+                     T=T4[:3, 3].copy(), files=(path,), fps=_fps(data, path))
+
+
+def _same_size(cams: list[Camera], path: Path, key: str) -> None:
+    if cams[0].size != cams[1].size:
+        (lw, lh), (rw, rh) = cams[0].size, cams[1].size
+        raise CalibrationError(f"{path}: {key} of the left camera is {lw}x{lh} but the right's "
+                               f"{rw}x{rh}; expected one image size for both")
+    if cams[0].model != cams[1].model:
+        raise CalibrationError(f"{path}: the left camera's distortion model is "
+                               f"{cams[0].model_name} but the right's {cams[1].model_name}; "
+                               "expected one model for both")
+
+
+# ----------------------------------------------------------------------- rectifying
+
+
+def rectify(rig: StereoRig) -> Rectification:
+    """Rectify ``rig`` once: the rectified pair (OpenCV's stereoRectify, or the pair the file
+    gives) and the maps to it; CalibrationError when the rig cannot be rectified."""
+    import cv2
+
+    left, right = rig.left, rig.right
+    fisheye = left.model == "equidistant"
+    if rig.given is not None:
+        R1, R2, P1, P2 = (np.asarray(m, dtype=np.float64) for m in rig.given)
+        crop, size = "the camera_info's projection matrices", left.size
+    else:
+        R1, R2, P1, P2, crop, size = _stereo_rectify(rig, fisheye)
+        zoom = _least_zoom(rig, (R1, R2), P1, size)
+        if zoom > 1.0:
+            P1, P2 = P1.copy(), P2.copy()
+            for P in (P1, P2):
+                P[0, 0] *= zoom
+                P[1, 1] *= zoom
+            P2[0, 3] *= zoom  # fx * Tx
+            crop += f", zoomed x{zoom:.4f}"
+    calib = _rectified_calib(rig, P1, P2, size)
+    maps = []
+    for cam, Rk, Pk in ((left, R1, P1), (right, R2, P2)):
+        init = cv2.fisheye.initUndistortRectifyMap if fisheye else cv2.initUndistortRectifyMap
+        D = cam.D.reshape(-1, 1) if fisheye else cam.D
+        mx, my = init(cam.K, D, Rk, Pk[:, :3], size, cv2.CV_32FC1)
+        maps += [mx, my]
+    w, h = left.size
+    inside = tuple(
+        float(np.mean((mx >= 0) & (mx <= w - 1) & (my >= 0) & (my <= h - 1)))
+        for mx, my in (maps[:2], maps[2:]))
+    for eye, share in zip(("left", "right"), inside, strict=True):
+        if not share >= MIN_INSIDE:
+            raise CalibrationError(
+                f"{rig.path}: rectification failed: only {100 * share:.0f} % of the rectified "
+                f"{eye} image falls inside the raw image; expected a rig whose R, T and "
+                "intrinsics describe these cameras")
+    return Rectification(rig=rig, calib=calib, R1=R1, R2=R2, P1=P1, P2=P2, crop=crop,
+                         inside=inside, maps=tuple(maps))  # type: ignore[arg-type]
+
+
+def _stereo_rectify(rig: StereoRig, fisheye: bool):
+    """R1, R2, P1, P2, the crop's description and the rectified size (see the module
+    docstring)."""
+    import cv2
+
+    T = np.asarray(rig.T, dtype=np.float64).reshape(3, 1)
+    if not np.linalg.norm(T) > 1e-9:
+        raise CalibrationError(f"{rig.path}: rectification failed: T is zero, so the cameras "
+                               "sit at one place; expected the right camera's offset from the "
+                               "left (metres)")
+    left, right = rig.left, rig.right
+    raw = left.size
+    try:
+        if fisheye:
+            R1, R2, P1, P2, _ = cv2.fisheye.stereoRectify(
+                left.K, left.D.reshape(4, 1), right.K, right.D.reshape(4, 1), raw, rig.R, T,
+                flags=cv2.fisheye.CALIB_ZERO_DISPARITY, newImageSize=raw,
+                balance=FISHEYE_BALANCE, fov_scale=1.0)
+            crop, size = f"balance {FISHEYE_BALANCE:g}", raw
+        else:
+            def stereo_rectify(alpha: float, size: tuple[int, int]):
+                return cv2.stereoRectify(left.K, left.D, right.K, right.D, raw, rig.R, T,
+                                         flags=cv2.CALIB_ZERO_DISPARITY, alpha=alpha,
+                                         newImageSize=size)
+
+            # alpha 1 shows all of both raw images; its valid-pixel rectangles give the
+            # shape of what both cameras see.
+            *_, roi1, roi2 = stereo_rectify(1.0, raw)
+            x0, y0 = max(roi1[0], roi2[0]), max(roi1[1], roi2[1])
+            x1 = min(roi1[0] + roi1[2], roi2[0] + roi2[2])
+            y1 = min(roi1[1] + roi1[3], roi2[1] + roi2[3])
+            size = _shaped_like(raw, x1 - x0, y1 - y0)
+            R1, R2, P1, P2, *_ = stereo_rectify(ALPHA, size)
+            crop = f"alpha {ALPHA:g}"
+    except cv2.error as err:
+        raise CalibrationError(f"{rig.path}: rectification failed in OpenCV "
+                               f"({_cv_reason(err)})") from None
+    if not all(np.all(np.isfinite(m)) for m in (R1, R2, P1, P2)):
+        raise CalibrationError(f"{rig.path}: rectification failed: OpenCV's result is not "
+                               "finite; expected intrinsics, R and T of two cameras side by side")
+    R1, R2, P1, P2 = (np.asarray(m, dtype=np.float64) for m in (R1, R2, P1, P2))
+    return R1, R2, P1, P2, crop, size
+
+
+def _shaped_like(raw: tuple[int, int], valid_w: int, valid_h: int) -> tuple[int, int]:
+    """The raw size widened (or heightened) to the aspect of the area both cameras see, so
+    alpha 0 keeps its whole width and height (the raw size would crop the longer side)."""
+    w, h = raw
+    if valid_w <= 0 or valid_h <= 0:
+        return raw  # no common rectangle found: alpha 0 on the raw size, checked below
+    aspect = valid_w / valid_h
+    if aspect > w / h:
+        return int(round(h * aspect)), h
+    return w, int(round(w / aspect))
+
+
+def _outside(rig: StereoRig, rotations, K_rect: np.ndarray, size: tuple[int, int]) -> bool:
+    """Whether some border pixel of either rectified eye (of ``size``) samples outside its
+    raw image."""
+    import cv2
+
+    w, h = size
+    xs, ys = np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64)
+    border = np.concatenate([
+        np.stack([xs, np.zeros(w)], 1), np.stack([xs, np.full(w, h - 1.0)], 1),
+        np.stack([np.zeros(h), ys], 1), np.stack([np.full(h, w - 1.0), ys], 1)])
+    rays_rect = np.hstack([border, np.ones((len(border), 1))]) @ np.linalg.inv(K_rect).T
+    zero = np.zeros((3, 1))
+    for cam, R in zip((rig.left, rig.right), rotations, strict=True):
+        rays = rays_rect @ R  # raw_from_rect = R^T, applied to row vectors
+        if np.any(rays[:, 2] <= 0):
+            return True
+        pts = rays.reshape(-1, 1, 3)
+        if cam.model == "equidistant":
+            uv = cv2.fisheye.projectPoints(pts, zero, zero, cam.K, cam.D.reshape(4, 1))[0]
+        else:
+            uv = cv2.projectPoints(pts, zero, zero, cam.K, cam.D)[0]
+        uv = uv.reshape(-1, 2)
+        rw, rh = cam.size
+        if np.any((uv < 0) | (uv > (rw - 1, rh - 1))):
+            return True
+    return False
+
+
+def _least_zoom(rig: StereoRig, rotations, P1: np.ndarray, size: tuple[int, int]) -> float:
+    """The least magnification (>= 1, principal point kept) of the rectified view at which
+    no pixel of either eye lies outside its raw image. OpenCV fits ALPHA and FISHEYE_BALANCE
+    to sample points of the raw border (the sides' midpoints for fisheye), which can leave a
+    sliver of the corners outside."""
+    K = np.asarray(P1, dtype=np.float64)[:, :3]
+
+    def scaled(z: float) -> np.ndarray:
+        Kz = K.copy()
+        Kz[0, 0] *= z
+        Kz[1, 1] *= z
+        return Kz
+
+    if not _outside(rig, rotations, K, size):
+        return 1.0
+    lo, hi = 1.0, 1.25
+    while _outside(rig, rotations, scaled(hi), size):
+        lo, hi = hi, hi * 1.25
+        if hi > 16:
+            raise CalibrationError(f"{rig.path}: rectification failed: the rectified view "
+                                   "reaches outside the raw images at any zoom; expected "
+                                   "intrinsics, R and T of two cameras side by side")
+    for _ in range(30):  # to ~1e-9 of the zoom
+        mid = 0.5 * (lo + hi)
+        lo, hi = (lo, mid) if not _outside(rig, rotations, scaled(mid), size) else (mid, hi)
+    return hi
+
+
+def _rectified_calib(rig: StereoRig, P1: np.ndarray, P2: np.ndarray,
+                     size: tuple[int, int]) -> StereoCalib:
+    """The StereoCalib of a rectified pair's projections, after checking it is one."""
+    where = rig.files[-1] if rig.given is not None else rig.path
+    fx, fy, cx, cy = P1[0, 0], P1[1, 1], P1[0, 2], P1[1, 2]
+    if not (fx > 0 and fy > 0):
+        raise CalibrationError(f"{where}: rectification failed: the rectified fx, fy are "
+                               f"{fx:g}, {fy:g}; expected > 0")
+    # The files print a few digits: a tenth of a thousandth of a pixel is agreement.
+    if not np.allclose(P2[:, :3], P1[:, :3], rtol=1e-6, atol=1e-4) or np.any(
+            np.abs(P1[:, 3]) > 1e-4):
+        raise CalibrationError(
+            f"{where}: the rectified projections differ in fx, fy, cx or cy (or the left one "
+            "is offset); expected one camera matrix for both and P_left[:, 3] = 0")
+    if abs(P2[1, 3]) > abs(P2[0, 3]) or abs(P2[2, 3]) > 1e-9 * abs(P2[0, 3]):
+        raise CalibrationError(
+            f"{where}: the rectified cameras are one above the other (P_right[:, 3] = "
+            f"{P2[0, 3]:.4g}, {P2[1, 3]:.4g}, {P2[2, 3]:.4g}); expected left and right side by "
+            "side")
+    baseline = -P2[0, 3] / fx
+    if baseline <= 0:
+        raise CalibrationError(
+            f"{where}: the right camera sits {-baseline:.4f} m to the left of the left one; "
+            "expected it to the right (swap left/ and right/, or check the sign of T)")
+    if baseline > MAX_BASELINE_M:
+        raise CalibrationError(
+            f"{where}: the baseline comes out {baseline:.4g}; expected metres, at most "
+            f"{MAX_BASELINE_M:g} (is T in millimetres? divide it by 1000)")
+    return StereoCalib(fx=float(fx), fy=float(fy), cx=float(cx), cy=float(cy),
+                       baseline_m=float(baseline), width=int(size[0]), height=int(size[1]))
+
+
+def raw_view_maps(camera: Camera, R: np.ndarray, P: np.ndarray
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """The inverse of rectifying one camera: for each raw pixel, where it lies in the view
+    rectified by ``R`` (rect_from_raw) and ``P`` (its 3x3 or 3x4 projection), as float32 maps
+    for ``cv2.remap`` of a rectified image into the raw camera's view (test data, checks of a
+    calibration against images rectified elsewhere)."""
+    import cv2
+
+    w, h = camera.size
+    u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+    pts = np.stack([u.ravel(), v.ravel()], axis=1).reshape(-1, 1, 2)
+    K3 = np.asarray(P, dtype=np.float64)[:, :3]
+    criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12)
+    if camera.model == "equidistant":
+        out = cv2.fisheye.undistortPoints(pts, camera.K, camera.D.reshape(4, 1), R=R, P=K3,
+                                          criteria=criteria)
+    else:
+        out = cv2.undistortPointsIter(pts, camera.K, camera.D, R, K3, criteria)
+    out = out.reshape(h, w, 2).astype(np.float32)
+    return out[..., 0].copy(), out[..., 1].copy()
