@@ -25,6 +25,7 @@ RUN_FILES = (
     "config.yaml", "poses_kitti.txt", "poses_tum.txt", "cloud.ply", "mesh.ply", "tsdf.npz",
     "timings.csv", "metrics.json", "recording.rrd", "frames.csv", "report.md", CRASH_LOG,
     RESUME_STATE,
+    "rectified_calib.yaml",
 )
 
 

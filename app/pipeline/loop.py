@@ -99,6 +99,8 @@ def run_mapping(cfg: AppConfig, out: Path | None = None, overwrite: bool = False
     manifest.frames_planned = [int(p) for p in positions]
     prepare_run_dir(run_dir, overwrite, create=True)
     write_text(run_dir / "config.yaml", cfg.to_yaml())
+    for name, text in run.sequence.run_files().items():
+        write_text(run_dir / name, text)
     manifest.save(run_dir)
     if out is None:
         update_latest_link(run_dir)
