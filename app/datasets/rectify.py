@@ -36,6 +36,7 @@ from typing import Any, Literal
 
 import numpy as np
 from tsmap.core import CalibrationError, StereoCalib
+from tsmap.core.geometry import orthonormalize
 
 Model = Literal["radtan", "equidistant"]
 """OpenCV's two camera models: the standard one (ROS plumb_bob and rational_polynomial,
@@ -293,10 +294,12 @@ def _rotation(R: np.ndarray, key: str, path: Path) -> np.ndarray:
     import cv2
 
     R = cv2.Rodrigues(R.reshape(3, 1))[0] if R.size == 3 else R.reshape(3, 3)
-    if not np.allclose(R.T @ R, np.eye(3), atol=1e-4) or np.linalg.det(R) < 0:
+    # A rotation printed with 4 digits is orthonormal to ~1e-4; it is snapped to the nearest
+    # rotation, as KITTI's are.
+    if not np.allclose(R.T @ R, np.eye(3), atol=1e-3) or np.linalg.det(R) < 0:
         raise CalibrationError(f"{path}: key {key} is not a rotation (expected an orthonormal "
                                "3x3 matrix with determinant +1, or a Rodrigues vector)")
-    return R
+    return orthonormalize(R)
 
 
 def _missing(data: dict, groups: list[tuple[str, ...]], path: Path, what: str,
