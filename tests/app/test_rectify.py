@@ -429,7 +429,10 @@ def test_unreadable_opencv_storage(tmp_path):
 
 def test_cli_exit_code(tmp_path, capsys):
     folder = opencv_folder(tmp_path, T=np.zeros((3, 1)))
-    assert main(["info", str(folder)]) == 2
-    lines = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
-    assert len(lines) == 1 and lines[0].startswith("tsmap: error: ")
-    assert f"{folder / 'calib.yaml'}: rectification failed: T is zero" in lines[0]
+    out = tmp_path / "run"
+    for args in (["info", str(folder)], ["run", str(folder), "--out", str(out)]):
+        assert main(args) == 2, args
+        lines = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+        assert len(lines) == 1 and lines[0].startswith("tsmap: error: "), lines
+        assert f"{folder / 'calib.yaml'}: rectification failed: T is zero" in lines[0]
+    assert not out.exists()  # nothing half-written
