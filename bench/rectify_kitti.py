@@ -100,7 +100,8 @@ def write_unrectified(drive: Path, out: Path, positions: list[int] | None = None
     ``timestamps.txt``; returns ``out``."""
     import cv2
     from tsmap.app.datasets import KittiRawSequence
-    from tsmap.app.datasets.rectify import Camera, raw_view_maps
+    from tsmap.app.datasets.rectify import raw_view_maps
+    from tsmap.app.datasets.rig import Camera
 
     seq = KittiRawSequence(drive)
     rig = drive_rig(drive, scale)

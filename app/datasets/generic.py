@@ -26,13 +26,8 @@ from .base import (
     read_poses_txt,
     read_rgb,
 )
-from .rectify import (
-    Rectification,
-    is_opencv_storage,
-    read_opencv_storage,
-    rectify,
-    rig_from_mapping,
-)
+from .rectify import Rectification, rectify
+from .rig import is_opencv_storage, read_opencv_storage, rig_from_mapping
 
 
 @dataclass

@@ -14,7 +14,8 @@ import pytest
 import yaml
 from tsmap.app.cli import main
 from tsmap.app.datasets import GenericSequence
-from tsmap.app.datasets.rectify import Camera, raw_view_maps
+from tsmap.app.datasets.rectify import raw_view_maps
+from tsmap.app.datasets.rig import Camera
 from tsmap.core import CalibrationError
 
 ROOT = Path(__file__).resolve().parents[2]
