@@ -12,11 +12,13 @@ from pathlib import Path
 from tsmap.core import ConfigError, SourceError
 
 from .base import SequenceInfo, StereoSequence
+from .euroc import EurocConfig, EurocSequence, mav_folder
 from .generic import GenericConfig, GenericSequence
 from .kitti_odometry import KittiOdometryConfig, KittiOdometrySequence
 from .kitti_raw import DRIVE_NAME, KittiRawConfig, KittiRawSequence
 from .sceneflow import SceneFlowConfig, SceneFlowSequence, pass_dir_index
 from .tartanair import TartanAirConfig, TartanAirSequence
+from .video import VIDEO_SUFFIXES, VideoConfig, VideoSequence, is_video_folder
 
 LAYOUTS = {
     "kitti_raw": (KittiRawSequence, KittiRawConfig,
@@ -27,6 +29,9 @@ LAYOUTS = {
     "sceneflow": (SceneFlowSequence, SceneFlowConfig,
                   "left/ + right/ below frames_cleanpass/ or frames_finalpass/"),
     "generic": (GenericSequence, GenericConfig, "left/ + right/ + calib.yaml"),
+    "euroc": (EurocSequence, EurocConfig, "mav0/cam0/ + mav0/cam1/ with data.csv, sensor.yaml"),
+    "stereo_video": (VideoSequence, VideoConfig,
+                     "calib.yaml + video.mp4 (side by side) or left.mp4 + right.mp4"),
 }
 """Layout name -> (loader class, its config dataclass, what the folder must look like)."""
 
@@ -58,6 +63,10 @@ def detect_layout(path: Path) -> str | None:
         return "sceneflow"
     if has("left") and has("right"):
         return "generic"
+    if mav_folder(path) is not None:
+        return "euroc"
+    if is_video_folder(path):
+        return "stereo_video"
     return None
 
 
@@ -184,6 +193,9 @@ def open_sequence(source: str | Path, data_roots: list[Path] | None = None,
     path = Path(source).expanduser()
     if path.exists():
         if not path.is_dir():
+            if path.suffix.lower() in VIDEO_SUFFIXES:
+                raise SourceError(f"{path}: is a video file; expected the folder holding it "
+                                  "(named video, left or right) and its calib.yaml")
             raise SourceError(f"{path}: is a file; expected a dataset folder, a KITTI raw drive "
                               "name or 'synthetic'")
         layout = detect_layout(path)

@@ -30,7 +30,7 @@ Model = Literal["radtan", "equidistant"]
 Kalibr radtan; 4, 5, 8, 12 or 14 coefficients) and ``cv2.fisheye`` (4 coefficients)."""
 
 FORMS = {"opencv": "OpenCV stereoCalibrate calibration", "ros": "ROS camera_info pair",
-         "kalibr": "Kalibr camchain"}
+         "kalibr": "Kalibr camchain", "euroc": "EuRoC sensor.yaml pair"}
 """The unrectified forms, by name, as tsmap describes them."""
 
 _STANDARD_COUNTS = (4, 5, 8, 12, 14)
@@ -59,7 +59,7 @@ class Camera:
 class StereoRig:
     """An unrectified stereo calibration as read from a file (see the module docstring)."""
 
-    form: Literal["opencv", "ros", "kalibr"]
+    form: Literal["opencv", "ros", "kalibr", "euroc"]
     path: Path
     """The calibration file (calib.yaml)."""
     left: Camera

@@ -1,0 +1,216 @@
+"""A stereo video: a folder with ``calib.yaml`` and either one side-by-side file
+(``video.<ext>``: left half | right half) or two files (``left.<ext>`` and ``right.<ext>``).
+
+Any container and codec OpenCV's FFmpeg backend decodes (``.mp4``, ``.mkv``, ``.avi``,
+``.mov``, ``.webm``). ``calib.yaml`` is what a generic folder takes: the rectified form, or an
+unrectified one (OpenCV, ROS camera_info pair, Kalibr), which is then rectified every frame;
+for a side-by-side file it describes one half. Frame times come from the container
+(``CAP_PROP_POS_MSEC`` of each decoded frame). Opening the folder walks the file once with
+``grab()`` to count the frames and read their times (a container's frame count is an
+estimate). Frames are decoded in order; a jump (a resumed run starts mid-file) reopens the
+file and decodes forward to the frame, since a container seek lands on a key frame and
+OpenCV's frame-accurate seek is not exact for every codec.
+"""
+
+from __future__ import annotations
+
+import threading
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from tsmap.core import CalibrationError, FrameError, SourceError, StereoCalib, StereoFrame
+
+from .base import ImagePairSequence, SequenceInfo
+from .generic import _number, read_calib_yaml
+from .rectify import Rectification, rectify
+from .rig import is_opencv_storage, read_opencv_storage, rig_from_mapping
+
+VIDEO_SUFFIXES = (".mp4", ".mkv", ".avi", ".mov", ".webm", ".m4v")
+
+
+@dataclass
+class VideoConfig:
+    """How to read a stereo video folder."""
+
+    calib_file: str = "calib.yaml"
+    """Calibration file name inside the folder."""
+
+
+def video_files(folder: Path) -> tuple[Path | None, Path | None, Path | None]:
+    """(side-by-side file, left file, right file) of a folder, None where absent."""
+    def find(stem: str) -> Path | None:
+        hits = [folder / (stem + s) for s in VIDEO_SUFFIXES if (folder / (stem + s)).is_file()]
+        return hits[0] if hits else None
+
+    return find("video"), find("left"), find("right")
+
+
+def is_video_folder(folder: Path) -> bool:
+    """Whether ``folder`` holds a stereo video (a video file or a left/right pair)."""
+    sbs, left, right = video_files(Path(folder))
+    return sbs is not None or (left is not None and right is not None)
+
+
+class _Stream:
+    """One video file decoded in order, with a reopen-and-decode-forward for jumps."""
+
+    def __init__(self, path: Path):
+        self.path = path
+        self.cap = None
+        self.next = 0
+
+    def _open(self):
+        import cv2
+
+        if self.cap is not None:
+            self.cap.release()
+        self.cap = cv2.VideoCapture(str(self.path), cv2.CAP_FFMPEG)
+        if not self.cap.isOpened():
+            raise SourceError(f"{self.path}: cannot open the video (expected a file OpenCV's "
+                              "FFmpeg backend decodes: mp4, mkv, avi, mov, webm)")
+        self.next = 0
+
+    def scan(self) -> tuple[list[float], tuple[int, int]]:
+        """Every frame's time (ms from the container) and the frame size, from one walk."""
+        import cv2
+
+        self._open()
+        times = []
+        while self.cap.grab():
+            times.append(float(self.cap.get(cv2.CAP_PROP_POS_MSEC)))
+        size = (int(self.cap.get(cv2.CAP_PROP_FRAME_WIDTH)),
+                int(self.cap.get(cv2.CAP_PROP_FRAME_HEIGHT)))
+        self._open()
+        return times, size
+
+    def read(self, index: int) -> np.ndarray:
+        """Frame ``index`` as HxWx3 uint8 RGB."""
+        if self.cap is None or index < self.next:
+            self._open()
+        while self.next < index:
+            if not self.cap.grab():
+                raise FrameError(f"{self.path}: frame {self.next} cannot be decoded")
+            self.next += 1
+        ok, img = self.cap.read()
+        if not ok or img is None:
+            raise FrameError(f"{self.path}: frame {index} cannot be decoded (truncated file?)")
+        self.next += 1
+        if img.ndim == 2:
+            return np.repeat(img[:, :, None], 3, axis=2)
+        return np.ascontiguousarray(img[:, :, 2::-1])
+
+
+class VideoSequence(ImagePairSequence):
+    """A stereo video folder as a rectified stereo sequence (see the module docstring)."""
+
+    format = "stereo_video"
+
+    def __init__(self, path: str | Path, config: VideoConfig | None = None):
+        self.config = config or VideoConfig()
+        self.path = Path(path)
+        if not self.path.is_dir():
+            raise SourceError(f"{self.path}: stereo video folder does not exist")
+        sbs, left, right = video_files(self.path)
+        if sbs is None and (left is None or right is None):
+            raise SourceError(f"{self.path}: no stereo video (expected video.mp4 side by side, "
+                              "or left.mp4 and right.mp4; any of "
+                              f"{', '.join(VIDEO_SUFFIXES)})")
+        self.side_by_side = sbs is not None
+        self.files = [sbs] if sbs is not None else [left, right]
+        self._streams = [_Stream(f) for f in self.files]
+        self._lock = threading.Lock()  # the prefetch thread and the caller share the decoders
+        scans = [s.scan() for s in self._streams]
+        counts = [len(t) for t, _ in scans]
+        for f, n in zip(self.files, counts, strict=True):
+            if n == 0:
+                raise SourceError(f"{f}: the video has no frames (expected at least one)")
+        if len(counts) == 2 and counts[0] != counts[1]:
+            raise SourceError(f"{self.files[0]}: {counts[0]} frames but {self.files[1]} has "
+                              f"{counts[1]}; expected one right frame for each left frame")
+        times, (w, h) = scans[0]
+        if self.side_by_side:
+            if w % 2:
+                raise SourceError(f"{sbs}: the frame is {w} pixels wide, expected an even "
+                                  "width (left half | right half)")
+            w //= 2
+        elif scans[1][1] != scans[0][1]:
+            raise SourceError(f"{right}: frames are {scans[1][1][0]}x{scans[1][1][1]} but "
+                              f"{left}'s are {w}x{h}; expected one size")
+        self.raw_size = (w, h)
+        t = np.asarray(times, dtype=np.float64) * 1e-3
+        self._timestamps = t - t[0]
+        self.left_files = list(range(len(t)))  # positions: the base class counts them
+        self.right_files = list(range(len(t)))
+        self.calib_file = self.path / self.config.calib_file
+        self.rectification: Rectification | None = None
+        if self.calib_file.is_file() and is_opencv_storage(self.calib_file):
+            rig = read_opencv_storage(self.calib_file)
+        else:
+            data = read_calib_yaml(self.calib_file)
+            rig = rig_from_mapping(data, self.calib_file)
+        if rig is None:
+            self.calib = self._rectified_calib(data)
+        else:
+            rig.check_image_size(w, h, self.files[0])
+            self.rectification = rectify(rig)
+            self.calib = self.rectification.calib
+        self._poses = None
+
+    def _rectified_calib(self, data: dict) -> StereoCalib:
+        f = self.calib_file
+        fx, fy = _number(data, "fx", f), _number(data, "fy", f)
+        cx, cy = _number(data, "cx", f), _number(data, "cy", f)
+        baseline = _number(data, "baseline", f)
+        if fx <= 0 or fy <= 0 or baseline <= 0:
+            raise CalibrationError(f"{f}: fx, fy and baseline must be > 0 (got fx={fx}, "
+                                   f"fy={fy}, baseline={baseline})")
+        w, h = self.raw_size
+        cw = int(_number(data, "width", f, default=w))
+        ch = int(_number(data, "height", f, default=h))
+        if (cw, ch) != (w, h):
+            half = " (one half of the side-by-side frame)" if self.side_by_side else ""
+            raise CalibrationError(f"{f}: width x height {cw}x{ch} does not match "
+                                   f"{self.files[0]} ({w}x{h}{half})")
+        return StereoCalib(fx=fx, fy=fy, cx=cx, cy=cy, baseline_m=baseline, width=w, height=h)
+
+    def _read_files(self, index: int) -> tuple[np.ndarray, np.ndarray]:
+        with self._lock:
+            if self.side_by_side:
+                frame = self._streams[0].read(index)
+                w = self.raw_size[0]
+                left, right = frame[:, :w], frame[:, w:]
+            else:
+                left, right = (s.read(index) for s in self._streams)
+        if self.rectification is not None:
+            return self.rectification.remap(np.ascontiguousarray(left),
+                                            np.ascontiguousarray(right))
+        return np.ascontiguousarray(left), np.ascontiguousarray(right)
+
+    def run_files(self) -> dict[str, str]:
+        """``rectified_calib.yaml``: the rectified pair, where the calibration is unrectified."""
+        if self.rectification is None:
+            return {}
+        return {"rectified_calib.yaml": self.rectification.to_yaml()}
+
+    def __getitem__(self, index: int) -> StereoFrame:
+        index, left, right = self._read_pair(index)
+        return StereoFrame(index=index, timestamp_s=float(self._timestamps[index]), left=left,
+                           right=right, calib=self.calib, gt_world_from_cam=None)
+
+    def info(self) -> SequenceInfo:
+        ts = self._timestamps
+        duration = float(ts[-1] - ts[0]) if len(ts) else 0.0
+        w, h = self.raw_size
+        extras = {
+            "video": (f"side by side in {self.files[0].name}" if self.side_by_side else
+                      f"{self.files[0].name} + {self.files[1].name}") + f", raw {w}x{h}",
+            "rate": (f"{(len(ts) - 1) / duration:.3f} Hz from the container" if duration > 0
+                     else "one frame"),
+            "rectified": ("no: calib.yaml is the rectified pair" if self.rectification is None
+                          else self.rectification.describe()),
+        }
+        return SequenceInfo(
+            format=self.format, path=str(self.path), frames=len(self), width=self.calib.width,
+            height=self.calib.height, calib=self.calib, gt_poses=False, duration_s=duration,
+            extras=extras)
