@@ -44,6 +44,11 @@ def _debug_option():
     return typer.Option(False, "--debug", help="Show tracebacks of errors.")
 
 
+def _topic_option(side: str):
+    return typer.Option(None, f"--{side}-topic", help=f"A bag's {side} image topic (default: "
+                        "found by name, left/right, cam0/cam1, infra1/infra2).")
+
+
 @app.command()
 def run(
     source: str = typer.Argument("synthetic", help="Dataset folder, KITTI raw drive name, or "
@@ -84,6 +89,8 @@ def run(
     resume: Path | None = typer.Option(None, "--resume", help="Continue an interrupted run."),
     data_root: list[str] | None = typer.Option(None, "--data-root", help="Where to look up "
                                                   "drive names (repeatable; also TSMAP_DATA)."),
+    left_topic: str | None = _topic_option("left"),
+    right_topic: str | None = _topic_option("right"),
     debug: bool = _debug_option(),
 ) -> None:
     """Map a stereo sequence: poses, depth, TSDF fusion, exports, metrics."""
@@ -100,7 +107,7 @@ def run(
             weights=weights, mode=mode, viewer=viewer, viewer_url=viewer_url, voxel=voxel,
             max_depth=max_depth, save_disparity=save_disparity, device=device,
             config_file=config, data_roots=data_root, precision=precision, adapt=adapt,
-            overrides=settings,
+            overrides=settings, left_topic=left_topic, right_topic=right_topic,
         )
         summary = run_mapping(cfg, out=out, overwrite=overwrite)
     if summary.status != "complete":
@@ -209,13 +216,16 @@ _register_batch()
 def info(
     source: str = typer.Argument(..., help="Dataset folder, drive name or 'synthetic'."),
     data_root: list[str] | None = typer.Option(None, "--data-root"),
+    left_topic: str | None = _topic_option("left"),
+    right_topic: str | None = _topic_option("right"),
     debug: bool = _debug_option(),
 ) -> None:
     """Detected format, frame count, size, calibration, ground truth present."""
     _state["debug"] = debug
     from .datasets.detect import describe, open_sequence
 
-    seq = open_sequence(source, data_roots=[Path(p) for p in data_root or []])
+    topics = {k: v for k, v in (("left_topic", left_topic), ("right_topic", right_topic)) if v}
+    seq = open_sequence(source, data_roots=[Path(p) for p in data_root or []], **topics)
     typer.echo(describe(seq))
 
 

@@ -200,6 +200,7 @@ def load_yaml(path: Path) -> dict:
 # ----------------------------------------------------------------------- the composed tree
 # Room configs are imported at module level: this module is only imported by commands that
 # run the pipeline, never for --help.
+from tsmap.app.datasets.bag import BagConfig  # noqa: E402
 from tsmap.app.datasets.synthetic import SyntheticConfig  # noqa: E402
 from tsmap.app.lidar import LidarEvalConfig  # noqa: E402
 from tsmap.depth.adapt import AdaptConfig  # noqa: E402
@@ -246,6 +247,8 @@ class SourceConfig:
     """KITTI: 'color' (image_02/03), 'gray' (image_00/01) or 'auto' (colour when present)."""
     synthetic: SyntheticConfig = field(default_factory=_demo_synthetic)
     """The synthetic world used when path is 'synthetic'."""
+    bag: BagConfig = field(default_factory=BagConfig)
+    """Which topics, pairing and calibration a ROS bag or MCAP source uses."""
 
     def __post_init__(self) -> None:
         check_literals(self)
@@ -416,7 +419,9 @@ def build_run_config(*, source: str, frames: int | None, start: int, pose: str, 
                      voxel: float | None, max_depth: float | None, save_disparity: bool,
                      device: str, config_file: Path | None,
                      data_roots: list[str] | None, precision: str = "auto",
-                     adapt: bool = False, overrides: list[str] | None = None) -> AppConfig:
+                     adapt: bool = False, overrides: list[str] | None = None,
+                     left_topic: str | None = None,
+                     right_topic: str | None = None) -> AppConfig:
     """AppConfig from defaults, then the YAML file, then the flags, then ``--set``'s
     ``section.key=value`` items (each later one wins)."""
     cfg = AppConfig.from_yaml_file(config_file) if config_file is not None else AppConfig()
@@ -446,6 +451,10 @@ def build_run_config(*, source: str, frames: int | None, start: int, pose: str, 
         cfg.source.frames = frames
     if data_roots:
         cfg.source.data_roots = list(data_roots)
+    if left_topic or right_topic:
+        cfg.source.bag = dataclasses.replace(
+            cfg.source.bag, left_topic=left_topic or cfg.source.bag.left_topic,
+            right_topic=right_topic or cfg.source.bag.right_topic)
     cfg.pose.source = pose
     if depth != "auto" or config_file is None:
         cfg.depth.method = depth

@@ -15,6 +15,9 @@ def open_source(cfg):
     if cfg.source.path == "synthetic":
         options["config"] = cfg.source.synthetic
     else:
+        import dataclasses
+
         options["camera"] = cfg.source.camera
+        options.update(dataclasses.asdict(cfg.source.bag))  # read by a bag source only
     roots = [Path(p) for p in cfg.source.data_roots]
     return open_sequence(cfg.source.path, data_roots=roots, **options)

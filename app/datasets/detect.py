@@ -11,6 +11,7 @@ from pathlib import Path
 
 from tsmap.core import ConfigError, SourceError
 
+from .bag import BagConfig, BagSequence
 from .base import SequenceInfo, StereoSequence
 from .euroc import EurocConfig, EurocSequence, mav_folder
 from .generic import GenericConfig, GenericSequence
@@ -29,6 +30,8 @@ LAYOUTS = {
     "sceneflow": (SceneFlowSequence, SceneFlowConfig,
                   "left/ + right/ below frames_cleanpass/ or frames_finalpass/"),
     "generic": (GenericSequence, GenericConfig, "left/ + right/ + calib.yaml"),
+    "bag": (BagSequence, BagConfig, "a ROS 1 .bag, a ROS 2 bag folder with metadata.yaml, "
+            "or an .mcap file"),
     "euroc": (EurocSequence, EurocConfig, "mav0/cam0/ + mav0/cam1/ with data.csv, sensor.yaml"),
     "stereo_video": (VideoSequence, VideoConfig,
                      "calib.yaml + video.mp4 (side by side) or left.mp4 + right.mp4"),
@@ -47,6 +50,8 @@ def detect_layout(path: Path) -> str | None:
     if not path.is_dir():
         return None
     has = lambda name: (path / name).is_dir()  # noqa: E731 - a one-line local helper
+    if (path / "metadata.yaml").is_file():
+        return "bag"  # a ROS 2 bag folder
     if DRIVE_NAME.match(path.name) or (
         (has("image_02") or has("image_00")) and (path.parent / "calib_cam_to_cam.txt").is_file()
     ):
@@ -193,11 +198,15 @@ def open_sequence(source: str | Path, data_roots: list[Path] | None = None,
     path = Path(source).expanduser()
     if path.exists():
         if not path.is_dir():
+            from .bag_reader import bag_path
+
+            if bag_path(path) is not None:
+                return _open_layout("bag", path, options)
             if path.suffix.lower() in VIDEO_SUFFIXES:
                 raise SourceError(f"{path}: is a video file; expected the folder holding it "
                                   "(named video, left or right) and its calib.yaml")
-            raise SourceError(f"{path}: is a file; expected a dataset folder, a KITTI raw drive "
-                              "name or 'synthetic'")
+            raise SourceError(f"{path}: is a file; expected a dataset folder, a ROS 1 .bag, an "
+                              ".mcap file, a KITTI raw drive name or 'synthetic'")
         layout = detect_layout(path)
         if layout is None:
             drives = _drives_inside(path)
