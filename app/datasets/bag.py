@@ -233,8 +233,8 @@ def pair_stamps(left: np.ndarray, right: np.ndarray, tolerance_ns: int
 
 
 def dropped_frames(stamps_ns: np.ndarray) -> int:
-    """Frames missing from a stream of stamps: each gap over 1.5 periods (the median) counts
-    its missing periods."""
+    """Frames missing from a stream of stamps (a camera's frames the bag never got): each gap
+    over 1.5 periods (the median gap) counts its missing periods."""
     if len(stamps_ns) < 3:
         return 0
     gaps = np.diff(stamps_ns.astype(np.float64))
@@ -299,7 +299,11 @@ class BagSequence(ImagePairSequence):
         self._stamps_ns = stamps
         self._timestamps = (stamps - stamps[0]) / 1e9
         self.unpaired = (len(left) - len(pairs), len(right) - len(pairs))
-        self.dropped = dropped_frames(stamps)
+        left_stamps = np.array([e[0] for e in left], dtype=np.int64)
+        self.dropped = dropped_frames(left_stamps)
+        gaps = np.diff(left_stamps)
+        self.rate_hz = 1e9 / float(np.median(gaps)) if len(gaps) and np.median(gaps) > 0 \
+            else None
         self.pair_offset_ms = float(max(abs(a[0] - b[0]) for a, b in
                                         zip(self._left, self._right, strict=True)) / 1e6)
 
@@ -411,12 +415,12 @@ class BagSequence(ImagePairSequence):
         the run folder's ``bag_source.yaml``)."""
         others = [t.name for t in self.reader.topics.values() if t.msgtype in IMAGE_TYPES
                   and t.name not in (self.left_topic, self.right_topic)]
-        duration = float(self._timestamps[-1]) if len(self) else 0.0
         enc = {t: self.reader.topics[t].msgtype.rsplit("/", 1)[-1]
                for t in (self.left_topic, self.right_topic)}
         return {
             "bag": self.reader.container,
-            "rate": f"{(len(self) - 1) / duration:.2f} Hz" if duration > 0 else "one frame",
+            "rate": (f"{self.rate_hz:.2f} Hz (the left stream's median period)"
+                     if self.rate_hz else "one frame"),
             "raw size": f"{self._raw_size[0]}x{self._raw_size[1]}",
             "left topic": f"{self.left_topic} ({enc[self.left_topic]})",
             "right topic": f"{self.right_topic} ({enc[self.right_topic]})",
@@ -424,7 +428,7 @@ class BagSequence(ImagePairSequence):
             "pairing": (f"within {self.config.pair_tolerance_s * 1e3:g} ms of header stamps, "
                         f"largest offset {self.pair_offset_ms:.3f} ms"),
             "unpaired": f"{self.unpaired[0]} left, {self.unpaired[1]} right",
-            "dropped": f"{self.dropped} frames missing in the paired stream",
+            "dropped": f"{self.dropped} frames missing from the left stream",
             "calibration": self.calib_source,
             "rectified": ("no (the pair is rectified)" if self.rectification is None
                           else self.rectification.describe()),

@@ -1,0 +1,352 @@
+"""ROS 1 bags, ROS 2 bags (sqlite3, mcap) and MCAP files as a stereo source.
+
+A short synthetic drive is written as a folder and as each bag (rosbags' writers), and the
+bag must give the folder's frames, timestamps and poses."""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import re
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+pytest.importorskip("rosbags")
+
+from rosbags.typesys import Stores, get_typestore  # noqa: E402
+from tsmap.app.cli import main  # noqa: E402
+from tsmap.app.datasets import open_sequence  # noqa: E402
+from tsmap.app.datasets.bag import (  # noqa: E402
+    BagConfig,
+    BagSequence,
+    _choose_pair,
+    decode_image,
+    pair_stamps,
+)
+from tsmap.app.datasets.bag_reader import BagReader  # noqa: E402
+from tsmap.app.datasets.synthetic import SyntheticConfig, make_synthetic  # noqa: E402
+from tsmap.core import CalibrationError, FrameError, SourceError  # noqa: E402
+
+FRAMES, H, W = 6, 128, 384
+T0 = 1_700_000_000_000_000_000
+"""First header stamp (ns): a wall-clock epoch, as a recorded drive has."""
+PERIOD = 100_000_000
+"""10 fps."""
+SMALL = ["--voxel", "0.2", "--depth", "sgbm", "--pose", "vo", "--viewer", "none"]
+
+
+@pytest.fixture(scope="module")
+def drive():
+    return make_synthetic(SyntheticConfig(frames=FRAMES, height=H, width=W, seed=3))
+
+
+def _msg(ts, msgtype: str, **fields):
+    """A message of ``msgtype`` from fields named in ROS 2's lower case (ROS 1 spells
+    CameraInfo's K, D, R, P in capitals)."""
+    cls = ts.types[msgtype]
+    names = {f.name.lower(): f.name for f in dataclasses.fields(cls)}
+    return cls(**{names[k]: v for k, v in fields.items() if k in names})
+
+
+def _header(ts, stamp_ns: int, frame: str):
+    time = ts.types["builtin_interfaces/msg/Time"](sec=stamp_ns // 10**9,
+                                                   nanosec=stamp_ns % 10**9)
+    return _msg(ts, "std_msgs/msg/Header", seq=0, stamp=time, frame_id=frame)
+
+
+def image_msg(ts, rgb: np.ndarray, stamp: int, encoding: str = "rgb8"):
+    if encoding == "png":
+        import cv2
+
+        ok, buf = cv2.imencode(".png", rgb[:, :, ::-1])
+        assert ok
+        return "sensor_msgs/msg/CompressedImage", _msg(
+            ts, "sensor_msgs/msg/CompressedImage", header=_header(ts, stamp, "cam"),
+            format="png", data=buf.ravel())
+    if encoding == "mono8":
+        data = rgb[:, :, 1].copy()
+    elif encoding == "bgr8":
+        data = rgb[:, :, ::-1].copy()
+    elif encoding == "mono16":
+        data = (rgb[:, :, 1].astype("<u2") * 257).view(np.uint8)
+    else:
+        data = rgb
+    h, w = rgb.shape[:2]
+    step = data.reshape(h, -1).shape[1]
+    return "sensor_msgs/msg/Image", _msg(
+        ts, "sensor_msgs/msg/Image", header=_header(ts, stamp, "cam"), height=h, width=w,
+        encoding=encoding, is_bigendian=0, step=step, data=np.ascontiguousarray(data).ravel())
+
+
+def camera_info_msg(ts, calib, right: bool, stamp: int):
+    K = [calib.fx, 0, calib.cx, 0, calib.fy, calib.cy, 0, 0, 1]
+    P = [calib.fx, 0, calib.cx, -calib.fx * calib.baseline_m if right else 0.0,
+         0, calib.fy, calib.cy, 0, 0, 0, 1, 0]
+    roi = _msg(ts, "sensor_msgs/msg/RegionOfInterest", x_offset=0, y_offset=0, height=0,
+               width=0, do_rectify=False)
+    return _msg(ts, "sensor_msgs/msg/CameraInfo", header=_header(ts, stamp, "cam"),
+                height=calib.height, width=calib.width, distortion_model="plumb_bob",
+                d=np.zeros(5), k=np.array(K, float), r=np.eye(3).ravel(),
+                p=np.array(P, float), binning_x=0, binning_y=0, roi=roi)
+
+
+def write_bag(path: Path, kind: str, seq, encoding: str = "rgb8", camera_info: bool = True,
+              topics=("/stereo/left/image_raw", "/stereo/right/image_raw"), frames=None,
+              right_offset_ns: int = 0, extra=(), drop_right=()) -> Path:
+    """``seq``'s frames as a bag of ``kind`` (ros1, sqlite3, mcap; mcapfile: the bare .mcap
+    file of an mcap bag). ``extra`` adds (topic, msgtype, message) once."""
+    ros1 = kind == "ros1"
+    ts = get_typestore(Stores.ROS1_NOETIC if ros1 else Stores.ROS2_HUMBLE)
+    if ros1:
+        from rosbags.rosbag1 import Writer
+
+        writer = Writer(path)
+    else:
+        from rosbags.rosbag2 import StoragePlugin, Writer
+
+        plugin = StoragePlugin.SQLITE3 if kind == "sqlite3" else StoragePlugin.MCAP
+        writer = Writer(path if kind != "mcapfile" else path.with_suffix(""), version=9,
+                        storage_plugin=plugin)
+    serialize = ts.serialize_ros1 if ros1 else ts.serialize_cdr
+    conns = {}
+
+    def write(topic, msgtype, msg, t):
+        if topic not in conns:
+            conns[topic] = writer.add_connection(topic, msgtype, typestore=ts)
+        writer.write(conns[topic], t, serialize(msg, msgtype))
+
+    with writer:
+        for topic, msgtype, msg in extra:
+            write(topic, msgtype, msg, T0 - 1)
+        if camera_info:
+            for topic, right in ((topics[0], False), (topics[1], True)):
+                ns = topic.rsplit("/", 1)[0]
+                write(f"{ns}/camera_info", "sensor_msgs/msg/CameraInfo",
+                      camera_info_msg(ts, seq.calib, right, T0), T0)
+        for i in range(len(seq)) if frames is None else frames:
+            f = seq[i]
+            stamp = T0 + i * PERIOD
+            for topic, img, offset in ((topics[0], f.left, 0),
+                                       (topics[1], f.right, right_offset_ns)):
+                if topic == topics[1] and i in drop_right:
+                    continue
+                msgtype, msg = image_msg(ts, img, stamp + offset, encoding)
+                # receive time a little after the stamp, as a recorder sees it
+                write(topic, msgtype, msg, stamp + offset + 3_000_000)
+    if kind == "mcapfile":
+        folder = path.with_suffix("")
+        shutil.move(next(folder.glob("*.mcap")), path)
+        shutil.rmtree(folder)
+    return path
+
+
+def write_folder(path: Path, seq) -> Path:
+    import cv2
+
+    for side in ("left", "right"):
+        (path / side).mkdir(parents=True)
+    for i in range(len(seq)):
+        f = seq[i]
+        cv2.imwrite(str(path / "left" / f"{i:06d}.png"), f.left[:, :, ::-1])
+        cv2.imwrite(str(path / "right" / f"{i:06d}.png"), f.right[:, :, ::-1])
+    c = seq.calib
+    (path / "calib.yaml").write_text(yaml.safe_dump(
+        {"fx": c.fx, "fy": c.fy, "cx": c.cx, "cy": c.cy, "baseline": c.baseline_m}))
+    stamps = [(T0 + i * PERIOD - T0) / 1e9 for i in range(len(seq))]
+    (path / "timestamps.txt").write_text("".join(f"{t!r}\n" for t in stamps))
+    return path
+
+
+def bag_name(tmp_path: Path, kind: str) -> Path:
+    return tmp_path / {"ros1": "drive.bag", "sqlite3": "drive_sqlite", "mcap": "drive_mcap",
+                       "mcapfile": "drive.mcap"}[kind]
+
+
+@contextlib.contextmanager
+def one_line(error: type[Exception], names, *expected: str):
+    with pytest.raises(error) as info:
+        yield
+    msg = str(info.value)
+    assert "\n" not in msg, msg
+    assert str(names) in msg, msg
+    for text in expected:
+        assert text in msg, msg
+
+
+def run_poses(tmp_path: Path, source: Path, name: str, *extra: str) -> tuple[np.ndarray, list]:
+    out = tmp_path / name
+    assert main(["run", str(source), "--frames", "4", "--out", str(out), *SMALL, *extra]) == 0
+    stamps = [line.split(",")[2] for line in (out / "frames.csv").read_text().splitlines()[1:]]
+    return np.loadtxt(out / "poses_kitti.txt"), stamps
+
+
+@pytest.fixture(scope="module")
+def folder_run(tmp_path_factory, drive):
+    tmp = tmp_path_factory.mktemp("folder")
+    return run_poses(tmp, write_folder(tmp / "drive", drive), "run")
+
+
+@pytest.mark.parametrize("kind,encoding", [("ros1", "rgb8"), ("sqlite3", "rgb8"),
+                                           ("mcap", "png"), ("mcapfile", "rgb8")])
+def test_same_poses_as_the_folder(tmp_path, drive, folder_run, kind, encoding):
+    """Raw and png images are lossless and the camera_info pair is the folder's rectified
+    pair (identity R, no distortion: the remap samples every pixel at itself), so the run
+    sees the folder's very frames, stamps and calibration: the poses are equal, not close."""
+    bag = write_bag(bag_name(tmp_path, kind), kind, drive, encoding=encoding)
+    seq = open_sequence(bag)
+    assert seq.format == "bag" and len(seq) == FRAMES
+    assert seq.calib == drive.calib
+    poses, stamps = run_poses(tmp_path, bag, "run")
+    assert np.array_equal(poses, folder_run[0])
+    assert stamps == folder_run[1]
+    facts = yaml.safe_load((tmp_path / "run" / "bag_source.yaml").read_text())
+    assert facts["unpaired_left"] == 0 and facts["dropped_frames"] == 0
+    assert facts["left topic"].startswith("/stereo/left/image_raw")
+    assert (tmp_path / "run" / "rectified_calib.yaml").is_file()
+
+
+@pytest.mark.parametrize("encoding", ["bgr8", "mono8", "mono16", "png"])
+def test_encodings(tmp_path, drive, encoding):
+    bag = write_bag(tmp_path / "e.bag", "ros1", drive, encoding=encoding, frames=range(2))
+    seq = BagSequence(bag)
+    f, want = seq[1], drive[1]
+    if encoding in ("bgr8", "png"):
+        assert np.array_equal(f.left, want.left) and np.array_equal(f.right, want.right)
+    else:
+        # grey: the green channel in all three (mono16 holds it x257, read back /257)
+        assert np.array_equal(f.left, np.repeat(want.left[:, :, 1:2], 3, axis=2))
+
+
+def test_random_access_and_prefetch(tmp_path, drive):
+    """Frames come back in any order and from the read-ahead thread (sqlite3 connections
+    belong to their thread: each thread opens its own reader)."""
+    seq = BagSequence(write_bag(tmp_path / "b", "sqlite3", drive))
+    last = seq[FRAMES - 1]
+    assert np.array_equal(seq[1].left, drive[1].left)
+    seq.prefetch(3)
+    assert np.array_equal(seq[3].right, drive[3].right)
+    assert np.array_equal(seq[FRAMES - 1].left, last.left)
+    assert seq.timestamps().tolist() == [i * PERIOD / 1e9 for i in range(FRAMES)]
+
+
+def test_info_counts_unpaired_and_dropped(tmp_path, drive, capsys):
+    ts = get_typestore(Stores.ROS1_NOETIC)
+    _, depth = image_msg(ts, drive[0].left, T0, "mono8")
+    bag = write_bag(tmp_path / "d.bag", "ros1", drive, frames=[0, 1, 2, 4, 5],
+                    drop_right=(1,), right_offset_ns=2_000_000,
+                    extra=[("/stereo/left/image_rect", "sensor_msgs/msg/Image", depth)])
+    assert main(["info", str(bag), "--left-topic", "/stereo/left/image_raw"]) == 0
+    text = capsys.readouterr().out
+    for line in (r"format +bag", r"frames +4", r"bag +ROS 1 bag", r"rate +10\.00 Hz",
+                 r"size +384x128", r"unpaired +1 left, 0 right",
+                 r"dropped +1 frames missing from the left stream",
+                 r"other image topics +/stereo/left/image_rect",
+                 r"pairing +within 5 ms of header stamps, largest offset 2\.000 ms",
+                 r"calibration +camera_info topics /stereo/left/camera_info, "
+                 r"/stereo/right/camera_info", r"rectified +ROS camera_info pair in d\.bag"):
+        assert re.search(r"(^|\n)" + line, text), (line, text)
+
+
+@pytest.mark.parametrize("topics", [("/cam0/image_raw", "/cam1/image_raw"),
+                                    ("/camera/infra1/image_rect_raw",
+                                     "/camera/infra2/image_rect_raw"),
+                                    ("/a/image", "/b/image")])
+def test_topic_pairs_found_by_name(tmp_path, drive, topics):
+    bag = write_bag(tmp_path / "t.bag", "ros1", drive, topics=topics, frames=range(2))
+    seq = BagSequence(bag)
+    assert (seq.left_topic, seq.right_topic) == topics
+
+
+def test_calib_yaml_beside_the_bag_wins(tmp_path, drive):
+    bag = write_bag(tmp_path / "c.bag", "ros1", drive, frames=range(2))
+    c = drive.calib
+    (tmp_path / "calib.yaml").write_text(yaml.safe_dump(
+        {"fx": c.fx * 2, "fy": c.fy, "cx": c.cx, "cy": c.cy, "baseline": 0.3}))
+    seq = BagSequence(bag)
+    assert seq.calib.fx == c.fx * 2 and seq.calib.baseline_m == 0.3
+    assert seq.rectification is None and str(tmp_path / "calib.yaml") in seq.calib_source
+
+
+def test_stamp_pairing():
+    left = np.array([0, 100, 200, 300]) * 10**6
+    right = np.array([1, 98, 150, 204, 400]) * 10**6
+    assert pair_stamps(left, right, 5 * 10**6) == [(0, 0), (1, 1), (2, 3)]
+    # A right stamp between two left ones goes to the nearer.
+    assert pair_stamps(np.array([0, 6]), np.array([4]), 5) == [(1, 0)]
+
+
+def test_decode_rejects_unknown_encoding(drive):
+    ts = get_typestore(Stores.ROS2_HUMBLE)
+    _, msg = image_msg(ts, drive[0].left, T0)
+    msg = dataclasses.replace(msg, encoding="yuv422")
+    with one_line(FrameError, "here", "image encoding 'yuv422' is not supported", "rgb8"):
+        decode_image(msg, "sensor_msgs/msg/Image", "here")
+
+
+# ------------------------------------------------------------------------ bad input
+
+
+def _bad_bags(tmp_path: Path, drive):
+    ts = get_typestore(Stores.ROS1_NOETIC)
+    _, yuv = image_msg(ts, drive[0].left, T0)
+    yuv = dataclasses.replace(yuv, encoding="yuv422")
+    return {
+        "one camera": (lambda p: write_bag(p, "ros1", drive, frames=(), camera_info=False,
+                                           extra=[("/mono/image", "sensor_msgs/msg/Image",
+                                                   yuv)]), [],
+                       SourceError, ["no stereo pair of image topics", "/mono/image (Image, 1)"]),
+        "named topic": (lambda p: write_bag(p, "ros1", drive, frames=range(2)),
+                        ["--left-topic", "/nope"], SourceError,
+                        ["--left-topic /nope is not in the bag", "/stereo/left/image_raw"]),
+        "never pair": (lambda p: write_bag(p, "ros1", drive, frames=range(2),
+                                           right_offset_ns=40_000_000), [], SourceError,
+                       ["within 5 ms of its header stamp", "expected one clock"]),
+        "encoding": (lambda p: write_bag(p, "ros1", drive, frames=range(2), extra=[
+            ("/x/left/image", "sensor_msgs/msg/Image", yuv),
+            ("/x/right/image", "sensor_msgs/msg/Image", yuv)]),
+            ["--left-topic", "/x/left/image", "--right-topic", "/x/right/image"], FrameError,
+            ["/x/left/image frame 0: image encoding 'yuv422' is not supported"]),
+        "no calibration": (lambda p: write_bag(p, "ros1", drive, frames=range(2),
+                                               camera_info=False), [], CalibrationError,
+                           ["no calibration: no calib.yaml beside it",
+                            "CameraInfo topics: none"]),
+    }
+
+
+@pytest.mark.parametrize("case", ["one camera", "named topic", "never pair", "encoding",
+                                  "no calibration"])
+def test_bad_input(tmp_path, drive, capsys, case):
+    write, flags, error, expected = _bad_bags(tmp_path, drive)[case]
+    bag = write(tmp_path / "bad.bag")
+    topics = dict(zip(flags[::2], flags[1::2], strict=True))
+    with one_line(error, bag, *expected):
+        BagSequence(bag, BagConfig(left_topic=topics.get("--left-topic", ""),
+                                   right_topic=topics.get("--right-topic", "")))
+    out = tmp_path / "run"
+    for args in (["info", str(bag), *flags], ["run", str(bag), "--out", str(out), *flags]):
+        capsys.readouterr()
+        assert main(args) == 2, args
+        lines = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
+        assert len(lines) == 1 and lines[0].startswith("tsmap: error: "), lines
+        assert expected[0] in lines[0]
+    assert not out.exists()  # nothing half-written
+
+
+def test_several_pairs_need_a_choice(tmp_path, drive):
+    ts = get_typestore(Stores.ROS1_NOETIC)
+    _, img = image_msg(ts, drive[0].left, T0)
+    bag = write_bag(tmp_path / "s.bag", "ros1", drive, frames=range(1), extra=[
+        ("/stereo/left/image_rect", "sensor_msgs/msg/Image", img),
+        ("/stereo/right/image_rect", "sensor_msgs/msg/Image", img)])
+    with one_line(SourceError, bag, "several stereo pairs",
+                  "/stereo/left/image_raw + /stereo/right/image_raw",
+                  "/stereo/left/image_rect + /stereo/right/image_rect",
+                  "--left-topic and --right-topic"):
+        _choose_pair(BagReader(bag), BagConfig())
+    # naming one side settles it
+    assert _choose_pair(BagReader(bag), BagConfig(left_topic="/stereo/left/image_rect")) == (
+        "/stereo/left/image_rect", "/stereo/right/image_rect")
