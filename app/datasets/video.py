@@ -5,11 +5,12 @@ Any container and codec OpenCV's FFmpeg backend decodes (``.mp4``, ``.mkv``, ``.
 ``.mov``, ``.webm``). ``calib.yaml`` is what a generic folder takes: the rectified form, or an
 unrectified one (OpenCV, ROS camera_info pair, Kalibr), which is then rectified every frame;
 for a side-by-side file it describes one half. Frame times come from the container
-(``CAP_PROP_POS_MSEC`` of each decoded frame). Opening the folder walks the file once with
-``grab()`` to count the frames and read their times (a container's frame count is an
-estimate). Frames are decoded in order; a jump (a resumed run starts mid-file) reopens the
-file and decodes forward to the frame, since a container seek lands on a key frame and
-OpenCV's frame-accurate seek is not exact for every codec.
+(``CAP_PROP_POS_MSEC`` of each frame). Opening the folder walks the file's packets once,
+without decoding them, to count the frames and read their times (a container's frame count
+is an estimate). Frames are decoded in order; a jump (a resumed run starts mid-file) seeks
+(``CAP_PROP_POS_FRAMES``: the key frame before, then decoding forward) and checks that the
+frame it lands on has the frame's time; where it has not (not every codec seeks exactly),
+the file is reopened and decoded forward from its start.
 """
 
 from __future__ import annotations
@@ -59,6 +60,9 @@ class _Stream:
         self.path = path
         self.cap = None
         self.next = 0
+        self.times: list[float] = []
+        """Each frame's time (ms), once scanned: a seek is checked against it."""
+        self.seeks = self.fallbacks = 0
 
     def _open(self):
         import cv2
@@ -71,31 +75,63 @@ class _Stream:
                               "FFmpeg backend decodes: mp4, mkv, avi, mov, webm)")
         self.next = 0
 
+    def _seek(self, index: int) -> np.ndarray | None:
+        """Frame ``index`` through the container's seek, or None (the stream reopened at its
+        start) when the frame it lands on is not the one at that time: OpenCV's seek decodes
+        forward from the key frame before, which is exact for most files but not all."""
+        import cv2
+
+        if not self.cap.set(cv2.CAP_PROP_POS_FRAMES, index):
+            self._open()
+            return None
+        ok, img = self.cap.read()
+        # Times of one file agree to the container's tick; a frame apart is >= 1 ms.
+        if ok and img is not None and abs(self.cap.get(cv2.CAP_PROP_POS_MSEC)
+                                          - self.times[index]) < 0.5:
+            self.next = index + 1
+            self.seeks += 1
+            return img
+        self.fallbacks += 1
+        self._open()
+        return None
+
     def scan(self) -> tuple[list[float], tuple[int, int]]:
         """Every frame's time (ms from the container) and the frame size, from one walk."""
         import cv2
 
         self._open()
+        size = (int(self.cap.get(cv2.CAP_PROP_FRAME_WIDTH)),
+                int(self.cap.get(cv2.CAP_PROP_FRAME_HEIGHT)))
+        # Raw mode (CAP_PROP_FORMAT -1) reads the packets without decoding them: the same
+        # count and times at a fraction of a millisecond a frame (FFV1 decodes in ~70 ms).
+        self.cap.set(cv2.CAP_PROP_FORMAT, -1)
         times = []
         while self.cap.grab():
             times.append(float(self.cap.get(cv2.CAP_PROP_POS_MSEC)))
-        size = (int(self.cap.get(cv2.CAP_PROP_FRAME_WIDTH)),
-                int(self.cap.get(cv2.CAP_PROP_FRAME_HEIGHT)))
         self._open()
-        return times, size
+        # Packets come in decoding order; frames are shown in time order (B-frames).
+        self.times = sorted(times)
+        return self.times, size
 
     def read(self, index: int) -> np.ndarray:
         """Frame ``index`` as HxWx3 uint8 RGB."""
-        if self.cap is None or index < self.next:
+        img = None
+        if self.cap is None:
             self._open()
-        while self.next < index:
-            if not self.cap.grab():
-                raise FrameError(f"{self.path}: frame {self.next} cannot be decoded")
+        if index != self.next and self.times:
+            img = self._seek(index)
+        if img is None:
+            if index < self.next:
+                self._open()
+            while self.next < index:
+                if not self.cap.grab():
+                    raise FrameError(f"{self.path}: frame {self.next} cannot be decoded")
+                self.next += 1
+            ok, img = self.cap.read()
+            if not ok or img is None:
+                raise FrameError(f"{self.path}: frame {index} cannot be decoded (truncated "
+                                 "file?)")
             self.next += 1
-        ok, img = self.cap.read()
-        if not ok or img is None:
-            raise FrameError(f"{self.path}: frame {index} cannot be decoded (truncated file?)")
-        self.next += 1
         if img.ndim == 2:
             return np.repeat(img[:, :, None], 3, axis=2)
         return np.ascontiguousarray(img[:, :, 2::-1])

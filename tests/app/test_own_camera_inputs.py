@@ -213,10 +213,20 @@ def test_video_reads_the_frames_losslessly(drive, kind):
     seq = open_sequence(drive[kind])
     assert isinstance(seq, VideoSequence) and len(seq) == FRAMES
     assert np.allclose(seq.timestamps(), np.arange(FRAMES) * 0.1, atol=1e-9)
-    for i in (0, 3, 1, 5):  # a jump back reopens the file and decodes forward
+    order = (0, 3, 1, 5, 4)  # jumps forward and back: a resumed run starts mid-file
+    for i in order:
         f = seq[i]
         assert np.array_equal(f.left, drive["frames"][i].left), i  # FFV1 is lossless
         assert np.array_equal(f.right, drive["frames"][i].right), i
+    assert all(s.seeks == 4 and s.fallbacks == 0 for s in seq._streams)
+    # A seek that lands on a frame of another time is not taken: the file is decoded
+    # forward from its start instead.
+    again = open_sequence(drive[kind])
+    for s in again._streams:
+        s.times = [t + 10.0 for t in s.times]
+    for i in order:
+        assert np.array_equal(again[i].left, drive["frames"][i].left), i
+    assert all(s.seeks == 0 and s.fallbacks == 4 for s in again._streams)
 
 
 def test_video_gives_the_folder_poses(drive, tmp_path):
