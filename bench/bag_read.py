@@ -7,7 +7,9 @@ rgb8, ROS 1 png CompressedImage, ROS 1 jpeg, ROS 2 sqlite3 rgb8, ROS 2 mcap rgb8
 MCAP file rgb8), each with camera_info topics, and prints per source: the time to open it
 (the index: one pass over the image topics' messages, the first pair decoded, the
 rectification maps) and the median time to read one pair (``seq[i]``: the messages read by
-their receive time, deserialized, decoded, remapped), over every frame in a shuffled order.
+their receive time, deserialized, decoded, remapped where the camera_info pair is not already
+rectified: the "distorted" bag's is) and, for a bag, the same without the remap, over every
+frame in a shuffled order.
 """
 
 from __future__ import annotations
@@ -65,7 +67,7 @@ def image_msg(ts, rgb: np.ndarray, stamp: int, encoding: str = "rgb8"):
         encoding=encoding, is_bigendian=0, step=step, data=np.ascontiguousarray(data).ravel())
 
 
-def camera_info_msg(ts, calib, right: bool, stamp: int):
+def camera_info_msg(ts, calib, right: bool, stamp: int, d=None):
     K = [calib.fx, 0, calib.cx, 0, calib.fy, calib.cy, 0, 0, 1]
     P = [calib.fx, 0, calib.cx, -calib.fx * calib.baseline_m if right else 0.0,
          0, calib.fy, calib.cy, 0, 0, 0, 1, 0]
@@ -73,13 +75,14 @@ def camera_info_msg(ts, calib, right: bool, stamp: int):
                width=0, do_rectify=False)
     return _msg(ts, "sensor_msgs/msg/CameraInfo", header=_header(ts, stamp, "cam"),
                 height=calib.height, width=calib.width, distortion_model="plumb_bob",
-                d=np.zeros(5), k=np.array(K, float), r=np.eye(3).ravel(),
+                d=np.zeros(5) if d is None else np.asarray(d, float), k=np.array(K, float),
+                r=np.eye(3).ravel(),
                 p=np.array(P, float), binning_x=0, binning_y=0, roi=roi)
 
 
 def write_bag(path: Path, kind: str, seq, encoding: str = "rgb8", camera_info: bool = True,
               topics=("/stereo/left/image_raw", "/stereo/right/image_raw"), frames=None,
-              right_offset_ns: int = 0, extra=(), drop_right=()) -> Path:
+              right_offset_ns: int = 0, extra=(), drop_right=(), distortion=None) -> Path:
     """``seq``'s frames as a bag of ``kind`` (ros1, sqlite3, mcap; mcapfile: the bare .mcap
     file of an mcap bag). ``extra`` adds (topic, msgtype, message) once."""
     from rosbags.typesys import Stores, get_typestore
@@ -111,7 +114,7 @@ def write_bag(path: Path, kind: str, seq, encoding: str = "rgb8", camera_info: b
             for topic, right in ((topics[0], False), (topics[1], True)):
                 ns = topic.rsplit("/", 1)[0]
                 write(f"{ns}/camera_info", "sensor_msgs/msg/CameraInfo",
-                      camera_info_msg(ts, seq.calib, right, T0), T0)
+                      camera_info_msg(ts, seq.calib, right, T0, distortion), T0)
         for i in range(len(seq)) if frames is None else frames:
             f = seq[i]
             stamp = T0 + i * PERIOD
@@ -165,26 +168,35 @@ def main(argv: list[str] | None = None) -> int:
     sources = [("folder (PNG)", write_folder(args.out / "folder", cached))]
     for name, kind, enc, file in (
             ("ROS 1 rgb8", "ros1", "rgb8", "rgb8.bag"), ("ROS 1 png", "ros1", "png", "png.bag"),
+            ("ROS 1 rgb8 distorted", "ros1", "rgb8", "distorted.bag"),
             ("ROS 1 jpeg", "ros1", "jpeg", "jpeg.bag"),
             ("ROS 2 sqlite3 rgb8", "sqlite3", "rgb8", "sqlite3"),
             ("ROS 2 mcap rgb8", "mcap", "rgb8", "mcap"),
             ("MCAP file rgb8", "mcapfile", "rgb8", "file.mcap")):
-        sources.append((name, write_bag(args.out / file, kind, cached, encoding=enc)))
+        # "distorted": camera_info with radial distortion, so every pair is remapped
+        d = [-0.3, 0.1, 0.0, 0.0, 0.0] if "distorted" in name else None
+        sources.append((name, write_bag(args.out / file, kind, cached, encoding=enc,
+                                        distortion=d)))
     rng = np.random.default_rng(0)
     print(f"{w}x{h}, {args.frames} frames; median ms per pair over the frames, shuffled")
-    print(f"{'source':<20} {'MB':>7} {'open ms':>8} {'read ms':>8}")
+    print(f"{'source':<20} {'MB':>7} {'open ms':>8} {'read ms':>8} {'no remap':>9}")
     for name, path in sources:
         size = sum(p.stat().st_size for p in ([path] if path.is_file() else path.rglob("*"))
                    if p.is_file()) / 1e6
         t0 = time.perf_counter()
         s = open_sequence(path)
         opened = (time.perf_counter() - t0) * 1e3
-        times = []
+        times, raw = [], []
         for i in rng.permutation(len(s)):
             t0 = time.perf_counter()
             s[int(i)]
             times.append((time.perf_counter() - t0) * 1e3)
-        print(f"{name:<20} {size:>7.1f} {opened:>8.1f} {np.median(times):>8.2f}")
+            if hasattr(s, "_read_raw"):  # a bag: the messages read and decoded, not remapped
+                t0 = time.perf_counter()
+                s._read_raw(int(i))
+                raw.append((time.perf_counter() - t0) * 1e3)
+        no_remap = f"{np.median(raw):>9.2f}" if raw else f"{'-':>9}"
+        print(f"{name:<20} {size:>7.1f} {opened:>8.1f} {np.median(times):>8.2f} {no_remap}")
     return 0
 
 

@@ -320,6 +320,9 @@ class BagSequence(ImagePairSequence):
 
         choice = self.config.calibration
         self.rectification = None
+        self._identity = False
+        """Whether the rectification maps every pixel to itself (camera_info of a rectified
+        pair: no distortion, R = I, P = K), so the remap is skipped."""
         self.camera_info_topics: tuple[str, str] | None = None
         if choice not in ("auto", "camera_info"):
             file = Path(choice).expanduser()
@@ -353,8 +356,19 @@ class BagSequence(ImagePairSequence):
         rig.check_image_size(*self._raw_size, Path(self.left_topic))
         self.camera_info_topics = topics  # type: ignore[assignment]
         self.calib_source = f"camera_info topics {topics[0]}, {topics[1]}"
+        if all(_is_rectified_topic(t) for t in (self.left_topic, self.right_topic)):
+            # A driver's image_rect topics are already remapped to the camera_info's P (whose
+            # K and D describe the raw camera): rectifying them again would distort them.
+            from .base import calib_from_projections
+
+            self.calib = calib_from_projections(
+                rig.given[2], rig.given[3], self.path,
+                (f"{topics[0]} P", f"{topics[1]} P"), *self._raw_size)
+            self.calib_source += " (their P: the topics are rectified)"
+            return
         self.rectification = rectify(rig)
         self.calib = self.rectification.calib
+        self._identity = _identity_maps(rig)
 
     def _calibrate_from_file(self, file: Path) -> None:
         from .generic import _number, read_calib_yaml
@@ -400,7 +414,7 @@ class BagSequence(ImagePairSequence):
     def _read_files(self, index: int) -> tuple[np.ndarray, np.ndarray]:
         left, right = self._read_raw(index)
         check_pair_size(left, right, self._raw_size, f"{self.path.name} frame {index}")
-        if self.rectification is None:
+        if self.rectification is None or self._identity:
             return left, right
         return self.rectification.remap(left, right)
 
@@ -453,6 +467,20 @@ class BagSequence(ImagePairSequence):
         if self.rectification is not None:
             out["rectified_calib.yaml"] = self.rectification.to_yaml()
         return out
+
+
+def _is_rectified_topic(topic: str) -> bool:
+    """Whether a topic carries rectified images by the ROS convention (``image_rect``,
+    ``image_rect_color``, ``image_rect_raw``, and their ``/compressed``)."""
+    parts = [p for p in topic.split("/") if p and p != "compressed"]
+    return bool(parts) and parts[-1].startswith("image_rect")
+
+
+def _identity_maps(rig) -> bool:
+    R1, R2, P1, P2 = rig.given
+    return all(not np.any(c.D) for c in (rig.left, rig.right)) and all(
+        np.array_equal(R, np.eye(3)) for R in (R1, R2)) and np.array_equal(
+        P1[:, :3], rig.left.K) and np.array_equal(P2[:, :3], rig.right.K)
 
 
 def _span(entries: list[tuple[int, int, int]]) -> str:

@@ -93,6 +93,7 @@ def test_same_poses_as_the_folder(tmp_path, drive, folder_run, kind, encoding):
     assert facts["unpaired_left"] == 0 and facts["dropped_frames"] == 0
     assert facts["left topic"].startswith("/stereo/left/image_raw")
     assert (tmp_path / "run" / "rectified_calib.yaml").is_file()
+    assert seq._identity  # no distortion, R = I, P = K: the remap is skipped
 
 
 @pytest.mark.parametrize("encoding", ["bgr8", "mono8", "mono16", "png"])
@@ -145,6 +146,22 @@ def test_topic_pairs_found_by_name(tmp_path, drive, topics):
     bag = write_bag(tmp_path / "t.bag", "ros1", drive, topics=topics, frames=range(2))
     seq = BagSequence(bag)
     assert (seq.left_topic, seq.right_topic) == topics
+
+
+def test_rectified_topics_take_the_camera_info_projections(tmp_path, drive):
+    """image_rect topics are already rectified: their camera_info's K and D (the raw camera's)
+    are not applied again, P gives the pair."""
+    topics = ("/s/left/image_rect", "/s/right/image_rect")
+    bag = write_bag(tmp_path / "r.bag", "ros1", drive, topics=topics, frames=range(2),
+                    distortion=[-0.3, 0.1, 0.0, 0.0, 0.0])
+    seq = BagSequence(bag)
+    assert seq.rectification is None and seq.calib == drive.calib
+    assert np.array_equal(seq[1].left, drive[1].left)
+    raw = write_bag(tmp_path / "raw.bag", "ros1", drive, frames=range(2),
+                    distortion=[-0.3, 0.1, 0.0, 0.0, 0.0])
+    moved = BagSequence(raw)  # the same camera_info on raw topics: undistorted
+    assert moved.rectification is not None and not moved._identity
+    assert not np.array_equal(moved[1].left, drive[1].left)
 
 
 def test_calib_yaml_beside_the_bag_wins(tmp_path, drive):
