@@ -64,4 +64,5 @@ nav:
       - Long drives: experiments/long-drives.md
       - Network and pipeline speed: experiments/network-speed.md
       - The authors' weights: experiments/authors-weights.md
+      - ROS bags and MCAP files: experiments/ros-bags.md
       - Batches on Ray: experiments/batch.md

@@ -39,17 +39,20 @@ ENCODINGS = ("rgb8", "bgr8", "rgba8", "bgra8", "mono8", "8UC1", "8UC3", "mono16"
 class BagConfig:
     """How to read a stereo pair from a bag."""
 
+    # --- user settings
     left_topic: str = ""
-    """Left image topic ('' = found by name, see the module docstring)."""
+    """Left image topic ('' = found by name: left/right, cam0/cam1, infra1/infra2)."""
     right_topic: str = ""
     """Right image topic ('' = found by name)."""
+    calibration: str = "auto"
+    """'auto' (calib.yaml beside the bag, else the camera_info topics), 'camera_info', or a
+    calibration file's path."""
+
+    # --- advanced
     pair_tolerance_s: float = 0.005
     """Largest left/right header stamp difference of one pair (s). Hardware-triggered pairs
     carry one stamp; software-synced drivers stamp the two eyes a few ms apart. 5 ms is under
     a sixth of the frame period up to 30 fps, so a frame never pairs with its neighbour."""
-    calibration: str = "auto"
-    """'auto' (calib.yaml beside the bag, else the camera_info topics), 'camera_info', or a
-    calibration file's path."""
 
     def __post_init__(self) -> None:
         from tsmap.core import ConfigError
@@ -104,7 +107,8 @@ def decode_image(msg, msgtype: str, where: str) -> np.ndarray:
         return np.repeat(img, 3, axis=2)
     if enc in ("bgr8", "bgra8", "8UC3"):
         return np.ascontiguousarray(img[:, :, 2::-1])
-    return np.ascontiguousarray(img[:, :, :3])
+    # rgb8 is the message's own buffer (read-only): the frame gets its own copy
+    return np.array(img[:, :, :3], order="C")
 
 
 # ------------------------------------------------------------------------ topics
