@@ -229,6 +229,29 @@ def test_video_reads_the_frames_losslessly(drive, kind):
     assert all(s.seeks == 0 and s.fallbacks == 4 for s in again._streams)
 
 
+def test_unrectified_video_rectifies_as_the_generic_folder(drive, tmp_path):
+    from tsmap.app.datasets import GenericSequence
+
+    c = drive["calib"]
+    K = [[c.fx, 0.0, c.cx], [0.0, c.fy, c.cy], [0.0, 0.0, 1.0]]
+    calib = yaml.safe_dump({"K1": K, "D1": [0.01, -0.002, 0.0, 0.0, 0.0], "K2": K,
+                            "D2": [0.01, -0.002, 0.0, 0.0, 0.0],
+                            "R": np.eye(3).tolist(), "T": [-c.baseline_m, 0.0, 0.0],
+                            "image_width": c.width, "image_height": c.height})
+    folders = {}
+    for kind in ("generic", "video"):
+        folders[kind] = tmp_path / kind
+        shutil.copytree(drive[kind], folders[kind])
+        (folders[kind] / "calib.yaml").write_text(calib)
+    folder, video = GenericSequence(folders["generic"]), open_sequence(folders["video"])
+    assert video.rectification is not None and video.calib == folder.calib
+    for i in (0, 4):
+        # FFV1 and PNG hold the same pixels; the one rectification remaps both alike.
+        assert np.array_equal(video[i].left, folder[i].left), i
+        assert np.array_equal(video[i].right, folder[i].right), i
+    assert "rectified_calib.yaml" in video.run_files()
+
+
 def test_video_gives_the_folder_poses(drive, tmp_path):
     ref = run_poses(drive["generic"], tmp_path / "generic")
     got = run_poses(drive["video"], tmp_path / "video")
