@@ -253,3 +253,36 @@ def test_several_pairs_need_a_choice(tmp_path, drive):
     # naming one side settles it
     assert _choose_pair(BagReader(bag), BagConfig(left_topic="/stereo/left/image_rect")) == (
         "/stereo/left/image_rect", "/stereo/right/image_rect")
+
+
+def test_an_interrupted_bag_run_resumes_to_the_uninterrupted_one(tmp_path, drive, monkeypatch,
+                                                                 capsys):
+    """The resume opens the bag again from config.yaml (the named topics with it: this bag has
+    two pairs) and reads its frames from the index: VO's poses are the uninterrupted run's."""
+    from tsmap.fusion.tsdf import TsdfMap
+
+    ts = get_typestore(Stores.ROS1_NOETIC)
+    _, img = image_msg(ts, drive[0].left, T0)
+    bag = write_bag(tmp_path / "r.bag", "ros1", drive, extra=[
+        ("/stereo/left/image_rect", "sensor_msgs/msg/Image", img),
+        ("/stereo/right/image_rect", "sensor_msgs/msg/Image", img)])
+    args = [*SMALL, "--left-topic", "/stereo/left/image_raw", "--right-topic",
+            "/stereo/right/image_raw", "--set", "pipeline.checkpoint_every=2"]
+    whole, cut = tmp_path / "whole", tmp_path / "cut"
+    assert main(["run", str(bag), "--out", str(whole), *args]) == 0
+    real = TsdfMap.integrate
+
+    def integrate(self, *a, **kw):
+        if self.num_integrated == 3:
+            raise RuntimeError("injected fusion failure")
+        return real(self, *a, **kw)
+
+    monkeypatch.setattr(TsdfMap, "integrate", integrate)
+    assert main(["run", str(bag), "--out", str(cut), *args]) == 1
+    monkeypatch.undo()
+    capsys.readouterr()
+    assert main(["run", "--resume", str(cut)]) == 0
+    config = yaml.safe_load((cut / "config.yaml").read_text())
+    assert config["source"]["bag"]["left_topic"] == "/stereo/left/image_raw"
+    assert (cut / "poses_kitti.txt").read_text() == (whole / "poses_kitti.txt").read_text()
+    assert len((cut / "poses_kitti.txt").read_text().splitlines()) == FRAMES
