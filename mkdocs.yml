@@ -65,4 +65,6 @@ nav:
       - Network and pipeline speed: experiments/network-speed.md
       - The authors' weights: experiments/authors-weights.md
       - ROS bags and MCAP files: experiments/ros-bags.md
+      - EuRoC MAV folders and stereo videos: experiments/own-camera-inputs.md
       - Batches on Ray: experiments/batch.md
+      - Resume paths: experiments/resume-paths.md
