@@ -13,8 +13,9 @@ scaled to 1242x376, bench/rectify_kitti.py), which rectifies every frame.
 Prints, per video, the ms to open the folder (the one walk that counts the frames and reads
 their times) per frame, the median and fastest ms per pair decoded in order (decode and
 split; decode, split and rectify), the ms of a jump (a resumed run's first frame: from
-frame 0 to the last frame, by a checked seek or decoding forward from the start), the file size per pair, and whether the frames read back
-equal the pixels written; and the same pairs as two PNGs (the generic folder) for reference.
+frame 0 to the last frame, by a checked seek or decoding forward from the start, and how many
+of each), the file size per pair, and whether the frames read back equal the pixels written;
+and the same pairs as two PNGs (the generic folder) for reference.
 """
 
 from __future__ import annotations

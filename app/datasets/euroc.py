@@ -29,8 +29,12 @@ from pathlib import Path
 
 import numpy as np
 from tsmap.core import CalibrationError, SourceError, StereoFrame
-from tsmap.core.geometry import invert, orthonormalize, quaternion_from_rotation, \
-    rotation_from_quaternion
+from tsmap.core.geometry import (
+    invert,
+    orthonormalize,
+    quaternion_from_rotation,
+    rotation_from_quaternion,
+)
 
 from .base import ImagePairSequence, SequenceInfo, anchor_first, check_pair_size, read_rgb
 from .rectify import rectify
