@@ -44,7 +44,8 @@ def _list_file_entries(path: Path) -> list[tuple[str, str]]:
 
 
 def collect_drives(items: list[str]) -> list[Drive]:
-    """The drives of SOURCES: folders, drive names, 'synthetic', or list files naming them.
+    """The drives of SOURCES: folders, bag files, drive names, 'synthetic', or list files
+    naming them.
 
     Raises a TsmapError (one line, exit 2) for no sources or a source that is neither an
     existing folder, a list file, a KITTI raw drive name nor 'synthetic' (one that a list
@@ -55,9 +56,11 @@ def collect_drives(items: list[str]) -> list[Drive]:
     if not items:
         raise ConfigError("no sources given: name dataset folders, drive names or list files")
     sources: list[tuple[str, str | None]] = []
+    from tsmap.app.datasets.bag_reader import bag_path
+
     for item in items:
         path = Path(item).expanduser()
-        if path.is_file():
+        if path.is_file() and bag_path(path) is None:
             sources += _list_file_entries(path)
         else:
             sources.append((item, None))
@@ -68,6 +71,8 @@ def collect_drives(items: list[str]) -> list[Drive]:
         at = f"{where}: " if where else ""
         if path.is_dir():
             source, name = str(path.resolve()), path.resolve().name
+        elif path.is_file() and bag_path(path) is not None:  # a ROS 1 bag or an MCAP file
+            source, name = str(path.resolve()), path.stem
         elif text == "synthetic" or _looks_like_drive_name(text):
             source, name = text, text
         elif path.is_file():

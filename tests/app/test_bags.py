@@ -286,3 +286,15 @@ def test_an_interrupted_bag_run_resumes_to_the_uninterrupted_one(tmp_path, drive
     assert config["source"]["bag"]["left_topic"] == "/stereo/left/image_raw"
     assert (cut / "poses_kitti.txt").read_text() == (whole / "poses_kitti.txt").read_text()
     assert len((cut / "poses_kitti.txt").read_text().splitlines()) == FRAMES
+
+
+def test_batch_takes_bag_files_as_drives(tmp_path, drive):
+    """A .bag or .mcap among batch SOURCES (or in a list file) is a drive, not a list file."""
+    from tsmap.app.batch.sources import collect_drives
+
+    bag = write_bag(tmp_path / "one.bag", "ros1", drive, frames=range(1))
+    mcap = write_bag(tmp_path / "two.mcap", "mcapfile", drive, frames=range(1))
+    listing = tmp_path / "list.txt"
+    listing.write_text(f"{mcap}\n")
+    drives = collect_drives([str(bag), str(listing)])
+    assert [(d.name, d.source) for d in drives] == [("one", str(bag)), ("two", str(mcap))]
