@@ -71,8 +71,9 @@ class _Stream:
             self.cap.release()
         self.cap = cv2.VideoCapture(str(self.path), cv2.CAP_FFMPEG)
         if not self.cap.isOpened():
-            raise SourceError(f"{self.path}: cannot open the video (expected a file OpenCV's "
-                              "FFmpeg backend decodes: mp4, mkv, avi, mov, webm)")
+            raise SourceError(f"{self.path}: cannot open the video (unreadable, or no video "
+                              "frames in it; expected a file OpenCV's FFmpeg backend decodes: "
+                              "mp4, mkv, avi, mov, webm)")
         self.next = 0
 
     def _seek(self, index: int) -> np.ndarray | None:

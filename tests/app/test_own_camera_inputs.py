@@ -292,15 +292,14 @@ def test_bad_videos(drive, tmp_path):
     empty.mkdir()
     import cv2
 
-    writer = cv2.VideoWriter(str(empty / "video.mkv"), cv2.VideoWriter_fourcc(*"FFV1"), 10.0,
+    # An .avi with no frames opens (an .mkv or .mp4 without frames does not: "cannot open").
+    writer = cv2.VideoWriter(str(empty / "video.avi"), cv2.VideoWriter_fourcc(*"FFV1"), 10.0,
                              (2 * W, H))
     writer.release()
     shutil.copy(drive["video"] / "calib.yaml", empty / "calib.yaml")
-    with pytest.raises(SourceError) as info:
+    with one_line(SourceError, empty / "video.avi", "the video has no frames (expected at "
+                  "least one)"):
         VideoSequence(empty)
-    msg = str(info.value)
-    assert "\n" not in msg and str(empty / "video.mkv") in msg, msg
-    assert "cannot open the video" in msg or "has no frames" in msg, msg
 
     short = tmp_path / "short"
     shutil.copytree(drive["pair"], short)
