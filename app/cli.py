@@ -185,8 +185,8 @@ def _register_batch() -> None:
     own = [
         inspect.Parameter("sources", inspect.Parameter.POSITIONAL_OR_KEYWORD,
                           annotation=list[str] | None, default=typer.Argument(
-                              None, help="Dataset folders, KITTI raw drive names, or text "
-                              "files listing them (one a line).", show_default=False)),
+                              None, help="Dataset folders, bag files, KITTI raw drive names, "
+                              "or list files (one source a line).", show_default=False)),
         option("out", Path, ..., "--out",
                "Batch folder: one run folder per drive, batch.csv, batch.md."),
         option("workers", int | None, None, "--workers", "Concurrent drives (default: what "
