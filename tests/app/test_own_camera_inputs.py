@@ -354,3 +354,34 @@ def test_cli_exit_code_and_no_run_folder(drive, tmp_path, capsys):
             assert len(lines) == 1 and lines[0].startswith("tsmap: error: "), lines
             assert str(named) in lines[0], lines
         assert not out.exists()  # nothing half-written
+
+
+def test_resumed_video_run_seeks_and_matches(drive, tmp_path, monkeypatch, capsys):
+    """A run of a video that stops mid-file resumes with one jump (a checked seek) and ends
+    with the poses of the run that did not stop."""
+    from tsmap.app.datasets import video
+    from tsmap.fusion.tsdf import TsdfMap
+
+    whole = run_poses(drive["video"], tmp_path / "whole")
+    real, jumps = TsdfMap.integrate, []
+
+    def integrate(self, *args, **kwargs):
+        if self.num_integrated == 3:
+            raise RuntimeError("injected fusion failure")
+        return real(self, *args, **kwargs)
+
+    out = tmp_path / "run"
+    monkeypatch.setattr(TsdfMap, "integrate", integrate)
+    assert main(["run", str(drive["video"]), "--out", str(out), *RUN]) == 1
+    monkeypatch.undo()
+    seek = video._Stream._seek
+
+    def counted(self, index):
+        jumps.append(index)
+        return seek(self, index)
+
+    monkeypatch.setattr(video._Stream, "_seek", counted)
+    capsys.readouterr()
+    assert main(["run", "--resume", str(out)]) == 0
+    assert jumps == [3]  # the first frame not fused; in order from there
+    assert np.array_equal(read_poses_txt(out / "poses_kitti.txt"), whole)
