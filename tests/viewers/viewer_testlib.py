@@ -1,10 +1,12 @@
-"""Helpers of the viewer tests: synthetic frames built by hand, and an .rrd reader."""
+"""Helpers of the viewer tests: synthetic frames built by hand, an .rrd reader, and a headless
+Chromium for the browser tests."""
 
 from __future__ import annotations
 
 import contextlib
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -110,3 +112,58 @@ def _end(proc: subprocess.Popen) -> None:
     for stream in (proc.stdout, proc.stderr):
         with contextlib.suppress(OSError):
             stream.close()
+
+
+CHROMIUM = "/usr/bin/chromium"
+CHROMEDRIVER = "/usr/bin/chromedriver"
+CHROMIUM_FLAGS = (
+    "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+    "--disable-background-networking", "--disable-component-update", "--disable-sync",
+    # No GPU here: WebGL2 on Chromium's software renderer (SwiftShader).
+    "--use-angle=swiftshader", "--use-gl=angle", "--enable-unsafe-swiftshader",
+    "--window-size=1400,900")
+
+
+def require_chromium() -> None:
+    """Skip the calling test when Chromium, its driver or selenium is not installed."""
+    import pytest
+
+    for binary in (CHROMIUM, CHROMEDRIVER):
+        if not os.access(binary, os.X_OK):
+            pytest.skip(f"{binary} is missing (apt-get install chromium chromium-driver)")
+    pytest.importorskip("selenium", reason="selenium is not installed")
+
+
+@contextlib.contextmanager
+def headless_chromium(profile: Path, renderer_timeout_s: float = 60.0):
+    """A selenium driver of a headless Chromium with a fresh profile in ``profile``; the
+    browser and its driver are always ended on exit. ``renderer_timeout_s`` bounds a page
+    load and every command the page's renderer answers (a screenshot among them)."""
+    from selenium import webdriver
+    from selenium.webdriver.chrome.service import Service
+
+    options = webdriver.ChromeOptions()
+    options.binary_location = CHROMIUM
+    for flag in (*CHROMIUM_FLAGS, f"--user-data-dir={profile}"):
+        options.add_argument(flag)
+    service = Service(executable_path=CHROMEDRIVER)
+    driver = None
+    try:
+        driver = webdriver.Chrome(service=service, options=options)
+        driver.set_page_load_timeout(renderer_timeout_s)
+        yield driver
+    finally:
+        if driver is not None:
+            driver.quit()
+        if service.process is not None and service.process.poll() is None:
+            service.process.kill()
+        shutil.rmtree(profile, ignore_errors=True)
+
+
+def screenshot_dir() -> Path:
+    """Where the browser tests leave their last screenshot (``TSMAP_SCREENSHOT_DIR``)."""
+    import tempfile
+
+    out = Path(os.environ.get("TSMAP_SCREENSHOT_DIR", tempfile.gettempdir()))
+    out.mkdir(parents=True, exist_ok=True)
+    return out
