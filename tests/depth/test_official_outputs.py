@@ -42,6 +42,11 @@ OFFSET_TOL = 1e-4
 FRAC = 1e-3
 """At most this share of a disparity's pixels may exceed TOL (each of them explained by a
 top-2 near-tie, see :func:`_unexplained`)."""
+WORST_PX = {0: (2e-3, 5e-3), 1: (2e-3, 5e-3), 2: (5.0, 10.0)}
+"""Frame -> the largest error any pixel of a stage may have, whatever FRAC lets through:
+(its disparity, its upsampled output), in px of their resolutions. Frame 2 holds the
+README's top-2 flips (up to 7.7 px at H/8); docs/experiments/authors-weights.md has the
+figures behind each cap."""
 STAGES = ("coarse", "fine", "precise")
 
 pytestmark = pytest.mark.skipif(
@@ -266,12 +271,16 @@ def test_stage_outputs(checks, t, stage):
     # more than that swap can move it.
     assert c.unexplained == 0, r["disp"]
     assert r["disp"].frac_over <= FRAC, r["disp"]
+    # Frames 0-1 measured <= 3.4e-4 px here, 9e-4 on the bundle's CPU; frame 2 see WORST_PX.
+    assert r["disp"].max <= WORST_PX[t][0], r["disp"]
     # The upsampling is a convex combination of neighbours, values times the factor: no
-    # pixel moves by more than the factor times the worst one below it and the stage's
-    # tolerance (the weights' own rounding; measured up to 1.6e-3 H/4 px in the fine stage of
-    # frame 0 with oneDNN's SSE4.1 kernels, 2.8e-4 H/8 px below it).
+    # pixel moves by more than the factor times the worst one below it and an allowance for
+    # the weights' own rounding. That rounding, per unit of the factor, measured 1.03 TOL in
+    # the coarse stage of frame 0 here (AVX-512: 2.6e-3 H/8 px over 2.6e-4 H/16 px) and
+    # 0.52 TOL in the fine stage with oneDNN's SSE4.1 kernels: allowed 2 TOL.
     assert r["out"].frac_over <= FRAC, r["out"]
-    assert r["out"].max <= c.factor * (r["disp"].max + TOL), r["out"]
+    assert r["out"].max <= c.factor * (r["disp"].max + 2 * TOL), r["out"]
+    assert r["out"].max <= WORST_PX[t][1], r["out"]  # frames 0-1 measured <= 2.6e-3 px here
 
 
 def test_final_single_pair_disparity(checks, bundle):
@@ -284,6 +293,7 @@ def test_final_single_pair_disparity(checks, bundle):
     err = (c.output - returned).abs()
     assert float((err > TOL).float().mean()) <= FRAC
     assert float(err.max()) <= c.factor * (c.rows["disp"].max + TOL), float(err.max())
+    assert float(err.max()) <= WORST_PX[0][1], float(err.max())  # measured 5.9e-4 px here
 
 
 @pytest.mark.parametrize("t", [0, 1, 2])
@@ -333,6 +343,9 @@ def test_bookkeeping_state(bookkeeping, which):
         tol = COST_TOL if r.unit == "rel" else TOL
         assert r.frac_over <= FRAC, r
         assert r.max <= max(tol, r.float32_error), r
+        # Not the 0.004-24 px float32 error: measured 0 on every row here (bit for bit), at
+        # most 0.014 px on an AVX2 CPU against the bundle's first version; x2.
+        assert r.max <= (COST_TOL if r.unit == "rel" else 0.03), r
 
 
 def test_forward_wires_the_reference_state_into_the_stages(par, bundle, model, backbone):

@@ -201,6 +201,7 @@ def test_bf16_close_to_fp32_and_keeps_float32_where_it_matters(make_pair):
     diff = (out.disparity - ref).abs().flatten()
     assert float(diff.mean()) < 0.15
     assert float(torch.quantile(diff, 0.99)) < 2.0
+    assert float(diff.max()) < 2.7  # measured 1.34 px (AVX512-BF16), 1.33 before; x2
 
 
 def test_bf16_close_to_fp32_with_the_bundled_weights(make_pair):
@@ -220,6 +221,7 @@ def test_bf16_close_to_fp32_with_the_bundled_weights(make_pair):
     diff = (out - ref).abs().flatten()
     assert float(diff.mean()) < 0.03
     assert float(torch.quantile(diff, 0.99)) < 0.25
+    assert float(diff.max()) < 0.42  # measured 0.13 px (AVX512-BF16), 0.14 before; x3
 
 
 def test_resolve_precision():
