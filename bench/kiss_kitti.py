@@ -3,7 +3,7 @@
 Usage: python bench/kiss_kitti.py [DRIVE_DIR] [--frames N] [--sources LIST] [--synthetic N]
                                   [--synthetic-frames N] [--disparity-offset PX]
                                   [--spread FIELD=V1,V2,...] [--draws N]
-                                  [--draw-pixels P] [--bias] [--json PATH]
+                                  [--draw-pixels P] [--bias] [--rooms SEEDS] [--json PATH]
 
 SGBM depth (tsmap.depth.sgbm defaults) is computed once per sequence; then every pose source
 in ``--sources`` (default ``vo,kiss,vo+kiss``; ``kiss[FIELD=VALUE;...]`` sets KissIcpConfig
@@ -22,6 +22,8 @@ the endpoint error split into the chain's own axes: along its start-to-end direc
 lateral (level, to the left of it) and up. ``--synthetic N``: the first N held-out streets
 of the trainer (tsmap.app.train.held_out_synthetic, full KITTI size), against their exact
 poses.
+``--rooms SEEDS`` (comma-separated): also the handheld rooms of those seeds (the synthetic
+world's ``handheld`` scene, ``--synthetic-frames`` frames), against their exact poses.
 ``--disparity-offset PX`` gives ``kiss`` a known disparity offset (``vo+kiss`` takes VO's).
 
 ``--bias``: each ``kiss`` source's registration apart from its drift. Its map is built at
@@ -395,6 +397,37 @@ def synthetic(args, specs) -> list[dict]:
     return out
 
 
+def rooms(args, specs) -> list[dict]:
+    from tsmap.app.datasets.synthetic import SyntheticConfig, make_synthetic
+    from tsmap.depth.sgbm import SgbmEstimator
+    from tsmap.pose import ate, endpoint_drift
+
+    sgbm = SgbmEstimator()
+    out = []
+    for seed in args.rooms:
+        seq = make_synthetic(SyntheticConfig(scene="handheld", frames=args.synthetic_frames,
+                                             seed=seed))
+        frames = [seq[i] for i in range(len(seq))]
+        depths = [sgbm(f) for f in frames]
+        gt = np.asarray(seq.gt_poses())
+        results = run_interleaved(specs, frames, depths, args.disparity_offset)
+        scores = {s: (endpoint_drift(r[0], gt)["percent"], ate(r[0], gt)["rmse"])
+                  for s, r in results.items()}
+        length = endpoint_drift(gt, gt)["path_length_m"]
+        rows = report(f"handheld room (seed {seed}): {len(frames)} frames, {length:.2f} m; "
+                      "against the exact poses", results, scores)
+        out.append({"sequence": f"room {seed}", "path_m": length, "rows": rows})
+    return out
+
+
+def _seeds(text: str) -> list[int]:
+    try:
+        return [int(s) for s in text.split(",") if s.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected comma-separated integer seeds, "
+                                         "e.g. 90000000,90000001") from None
+
+
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("drive", nargs="?", default=str(DEFAULT_DRIVE))
@@ -416,6 +449,8 @@ def main(argv=None) -> dict:
                     help="run every sequence N times, all but the first on frames with "
                          "--draw-pixels pixels an image moved by one grey level")
     ap.add_argument("--draw-pixels", type=int, default=8)
+    ap.add_argument("--rooms", type=_seeds, default=[],
+                    help="also run the handheld rooms of these seeds (comma-separated)")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
     if args.draws < 1 or args.draw_pixels < 1:
@@ -429,6 +464,8 @@ def main(argv=None) -> dict:
         results["kitti"] = kitti(args, specs)
     if args.synthetic:
         results["synthetic"] = synthetic(args, specs)
+    if args.rooms:
+        results["rooms"] = rooms(args, specs)
     print(f"load average at the end {os.getloadavg()[0]:.1f}")
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=2, allow_nan=False))

@@ -12,7 +12,9 @@ applied: on these exactly rectified streets the estimate settles near the thresh
 applied (``pose.kiss.disparity_offset_min_px``).
 
 In the room (fx b = 38 px m, disparities of ~10 px at 4 m) SGBM's 0.3 px of noise is 3 % of
-the depth and ICP on it does not hold a pose; the bound only catches a worse failure.
+the depth and ICP on it does not hold a pose, so kiss has no drift bound there: the test
+asserts that it fails by far (the docs tell users to take vo or vo+kiss in such scenes), and
+that vo+kiss, which weighs ICP against VO, stays at VO's drift.
 """
 
 from __future__ import annotations
@@ -33,8 +35,11 @@ BOUNDS = {
     "street 90000000": {"vo": 0.32, "kiss": 1.43},
     "street 90000001": {"vo": 0.74, "kiss": 1.33},
     "street 90000002": {"vo": 0.29, "kiss": 1.69},
-    "room 90000000": {"vo": 1.86, "kiss": 250.0},
+    "room 90000000": {"vo": 1.86},
 }
+# kiss's drift over vo's at least, where KISS-ICP does not hold the pose: measured 131x in
+# room 90000000 (rooms 90000001 / 90000002: 9x / 106x; docs/experiments/kiss-icp-on-stereo.md).
+KISS_FAILS = {"room 90000000": 5.0}
 # vo+kiss against VO on the same sequence: at most +0.05 points is the aim, and the measured
 # excess stays well inside it on every draw; the margin adds room for SGBM's last bits.
 VO_KISS_MARGIN = {"street 90000000": 0.08, "street 90000001": 0.08, "street 90000002": 0.08,
@@ -79,7 +84,11 @@ def drifts() -> dict:
 @pytest.mark.parametrize("sequence", SEQUENCES)
 def test_every_pose_source_on_held_out_sequences(drifts, sequence):
     d = drifts[sequence]
-    for spec in ("vo", "kiss"):
-        bound = BOUNDS[sequence][spec]
+    for spec, bound in BOUNDS[sequence].items():
         assert d[spec] < bound, (sequence, spec, d)
+    if sequence in KISS_FAILS:
+        # Should kiss ever hold such a scene, this fails: give it a bound and fix the docs.
+        assert d["kiss"] > KISS_FAILS[sequence] * d["vo"], (sequence, d)
+    else:
+        assert "kiss" in BOUNDS[sequence]
     assert d["vo+kiss"] <= d["vo"] + VO_KISS_MARGIN[sequence], (sequence, d)
