@@ -218,7 +218,7 @@ def _free_port() -> int:
 @pytest.mark.parametrize("from_env", [False, True])
 def test_an_address_that_cannot_be_joined_is_one_line(capsys, monkeypatch, tmp_path,
                                                       from_env):
-    pytest.importorskip("ray")
+    ray = pytest.importorskip("ray")
     address = f"127.0.0.1:{_free_port()}"  # nothing listens there
     (tmp_path / "drive").mkdir()
     args = ["batch", str(tmp_path / "drive"), "--out", str(tmp_path / "out")]
@@ -227,9 +227,16 @@ def test_an_address_that_cannot_be_joined_is_one_line(capsys, monkeypatch, tmp_p
     else:
         monkeypatch.delenv("RAY_ADDRESS", raising=False)
         args += ["--address", address]
-    t0 = time.perf_counter()
+    # Refused before Ray is asked to connect: its ray.init would retry for minutes.
+    asked = []
+
+    def init(*_, **kwargs):
+        asked.append(kwargs)
+        raise ConnectionError("ray.init reached")
+
+    monkeypatch.setattr(ray, "init", init)
     line = _one_line_error(capsys, main(args))
-    assert time.perf_counter() - t0 < 20  # not Ray's minutes of retries
+    assert asked == []
     named = "RAY_ADDRESS" if from_env else "--address"
     assert f"{named} {address}: cannot join the Ray cluster" in line
     assert not (tmp_path / "out").exists()
