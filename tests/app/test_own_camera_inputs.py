@@ -385,3 +385,70 @@ def test_resumed_video_run_seeks_and_matches(drive, tmp_path, monkeypatch, capsy
     assert main(["run", "--resume", str(out)]) == 0
     assert jumps == [3]  # the first frame not fused; in order from there
     assert np.array_equal(read_poses_txt(out / "poses_kitti.txt"), whole)
+
+
+# EuRoC MH_01's own calibration: each camera's sensor.yaml, and the Kalibr camchain of the
+# same rig (docs/data-formats.md), whose T_cn_cnm1 is cam1 from cam0.
+EUROC_T_BS = {
+    "cam0": [0.0148655429818, -0.999880929698, 0.00414029679422, -0.0216401454975,
+             0.999557249008, 0.0149672133247, 0.025715529948, -0.064676986768,
+             -0.0257744366974, 0.00375618835797, 0.999660727178, 0.00981073058949,
+             0.0, 0.0, 0.0, 1.0],
+    "cam1": [0.0125552670891, -0.999755099723, 0.0182237714554, -0.0198435579556,
+             0.999598781151, 0.0130119051815, 0.0251588363115, 0.0453689425024,
+             -0.0253898008918, 0.0179005838253, 0.999517347078, 0.00786212447038,
+             0.0, 0.0, 0.0, 1.0]}
+EUROC_CAMS = {"cam0": ([458.654, 457.296, 367.215, 248.375],
+                       [-0.28340811, 0.07395907, 0.00019359, 1.76187114e-05]),
+              "cam1": ([457.587, 456.134, 379.999, 255.238],
+                       [-0.28368365, 0.07451284, -0.00010473, -3.55590700e-05])}
+KALIBR_T_CN_CNM1 = [
+    [0.9999972564779, 0.002312067192424, 0.000376008102415, -0.110073808127187],
+    [-0.002317135723281, 0.999898048506644, 0.014089835846648, 0.000399121547014],
+    [-0.000343393120525, -0.014090668452714, 0.999900662637729, -0.000853702503357],
+    [0.0, 0.0, 0.0, 1.0]]
+
+
+def test_euroc_rig_is_its_kalibr_camchain(tmp_path):
+    """MH_01's two sensor.yaml give the rig of its Kalibr camchain: a generic folder of the
+    same images with that camchain rectifies to the same pair, pixel for pixel."""
+    import cv2
+    from tsmap.app.datasets import GenericSequence
+
+    rng = np.random.default_rng(3)
+    images = [rng.integers(0, 255, (480, 752), dtype=np.uint8) for _ in range(2)]
+    stamps = [T0_NS, T0_NS + 50_000_000]
+    chain = {}
+    for name, (intr, dist) in EUROC_CAMS.items():
+        cam = tmp_path / "euroc" / "mav0" / name
+        (cam / "data").mkdir(parents=True)
+        for t, img in zip(stamps, images, strict=True):
+            cv2.imwrite(str(cam / "data" / f"{t}.png"), img)
+        (cam / "data.csv").write_text("#timestamp [ns],filename\n" + "".join(
+            f"{t},{t}.png\n" for t in stamps))
+        (cam / "sensor.yaml").write_text(yaml.safe_dump({
+            "T_BS": {"cols": 4, "rows": 4, "data": EUROC_T_BS[name]}, "rate_hz": 20,
+            "resolution": [752, 480], "camera_model": "pinhole", "intrinsics": intr,
+            "distortion_model": "radial-tangential", "distortion_coefficients": dist}))
+        chain[name] = {"camera_model": "pinhole", "intrinsics": intr,
+                       "distortion_model": "radtan", "distortion_coeffs": dist,
+                       "resolution": [752, 480]}
+        side = tmp_path / "generic" / ("left" if name == "cam0" else "right")
+        side.mkdir(parents=True)
+        for i, img in enumerate(images):
+            cv2.imwrite(str(side / f"{i:06d}.png"), img)
+    chain["cam1"]["T_cn_cnm1"] = KALIBR_T_CN_CNM1
+    (tmp_path / "generic" / "calib.yaml").write_text(yaml.safe_dump(chain))
+    euroc, generic = EurocSequence(tmp_path / "euroc"), GenericSequence(tmp_path / "generic")
+    rig = euroc.rectification.rig
+    # inv(T_BS_cam1) T_BS_cam0 against the camchain's 15 printed digits: 1.9e-14 apart.
+    assert np.abs(rig.R - np.array(KALIBR_T_CN_CNM1)[:3, :3]).max() < 1e-9
+    assert np.abs(rig.T - np.array(KALIBR_T_CN_CNM1)[:3, 3]).max() < 1e-9
+    assert euroc.calib.baseline_m == pytest.approx(generic.calib.baseline_m, rel=1e-9)
+    for key in ("fx", "fy", "cx", "cy", "width", "height"):
+        assert getattr(euroc.calib, key) == pytest.approx(getattr(generic.calib, key),
+                                                          rel=1e-9), key
+    assert np.allclose(euroc.timestamps(), [0.0, 0.05], atol=1e-12)
+    for i in range(2):
+        assert np.array_equal(euroc[i].left, generic[i].left), i
+        assert np.array_equal(euroc[i].right, generic[i].right), i
