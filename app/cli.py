@@ -357,7 +357,13 @@ def main(argv: list[str] | None = None) -> int:
         return exc.exit_code
     except typer.Exit as exc:
         return exc.exit_code
-    except typer.Abort:
+    except typer.Abort as exc:
+        if isinstance(exc.__cause__, EOFError):
+            # click turns an EOFError raised anywhere in a command into Abort: a read that
+            # ran out of data (an empty or truncated file) is an error, not a Ctrl-C.
+            if _state["debug"]:
+                raise exc.__cause__ from None
+            return _internal_error(exc.__cause__)
         typer.echo("tsmap: interrupted", err=True)
         return 130
     except typer.TyperException as exc:

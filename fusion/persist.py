@@ -14,6 +14,8 @@ from __future__ import annotations
 import json
 import math
 import os
+import zipfile
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -151,7 +153,9 @@ def read_map(path, attrs: tuple[str, ...]) -> StoredMap:
     try:
         with np.load(path, allow_pickle=False) as z:
             data = {k: z[k] for k in z.files}
-    except (OSError, ValueError) as err:
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error) as err:
+        # An empty file runs out of data (EOFError), a truncated one fails its zip index or
+        # a member's inflate.
         raise TsmapError(f"{path}: not a readable .npz TSDF file ({err})") from err
     if "config_json" not in data or "block_coords" not in data:
         raise TsmapError(f"{path}: missing config_json/block_coords; expected a tsdf.npz "

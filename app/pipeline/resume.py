@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import io
 import logging
+import zipfile
 
 import numpy as np
 
@@ -55,24 +56,86 @@ def write(run: MappingRun, complete: bool) -> None:
     write_bytes(path, buf.getvalue())
 
 
+def _loop_state(arrays: dict[str, np.ndarray], done: int) -> str | None:
+    """What keeps the saved loop state from continuing a run ``done`` frames in (None:
+    nothing): the arrays :func:`remember` writes, in the shapes it writes them."""
+    for key in ("frames_done", "world_from_source", "prev_world_from_cam", "fusion_keyframe"):
+        if key not in arrays:
+            return f"no {key!r} array"
+    saved = arrays["frames_done"]
+    if saved.shape != () or saved.dtype.kind not in "iu":
+        return f"frames_done is {saved!r}, not a count"
+    if int(saved) != done:
+        # A run killed between the files of a checkpoint: the state is of the one before.
+        return f"saved after {int(saved)} frames, the run's files after {done}"
+    if arrays["world_from_source"].shape != (4, 4):
+        return f"world_from_source of shape {arrays['world_from_source'].shape}, not (4, 4)"
+    for key in ("prev_world_from_cam", "fusion_keyframe"):
+        if arrays[key].shape not in ((4, 4), (0, 4)):
+            return f"{key} of shape {arrays[key].shape}, not (4, 4) or (0, 4)"
+    return None
+
+
+def _what(exc: BaseException) -> str:
+    """``Type: first line of the message`` of an exception, for a one-line report."""
+    text = str(exc).splitlines()[0] if str(exc) else ""
+    return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
+
+
+def _read(path) -> dict[str, np.ndarray]:
+    """Every array of the file; raises ValueError saying why it cannot be read."""
+    arrays = None
+    try:
+        with open(path, "rb") as fh:
+            if zipfile.is_zipfile(fh):
+                fh.seek(0)
+                with np.load(fh, allow_pickle=False) as z:
+                    arrays = {k: z[k] for k in z.files}
+    except Exception as exc:  # a damaged archive fails in zipfile, zlib or numpy's reader
+        raise ValueError(_what(exc)) from None
+    if arrays is None:
+        raise ValueError("not a complete .npz archive")
+    return arrays
+
+
 def restore(run: MappingRun, done: int) -> bool:
     """Restore the saved loop and pose-source state; False when there is none to restore
-    (a source that keeps no state, a run saved before the file existed, or a mismatch)."""
+    (a source that keeps no state, or a run saved before the file existed). A file that
+    cannot be used (damaged, not this source's, or of an earlier checkpoint than the other
+    files) is said in one line and the pose source re-starts on the last saved frame
+    instead: the saved poses, tables and map are all a resume needs, the state only makes
+    it exact."""
     path = run.run_dir / RESUME_STATE
     if done == 0 or not path.is_file():
         return False
     try:
-        with np.load(path, allow_pickle=False) as z:
-            arrays = {k: z[k] for k in z.files}
-    except (OSError, ValueError) as exc:
-        log.warning("%s unreadable (%s); the pose source re-starts instead", path, exc)
+        arrays = _read(path)
+    except ValueError as exc:
+        _unusable(run, path, str(exc))
         return False
     pose_arrays = {k[len("pose."):]: v for k, v in arrays.items() if k.startswith("pose.")}
-    if int(arrays.get("frames_done", -1)) != done or not pose_arrays:
+    if not pose_arrays:
+        return False  # the source keeps no state: it re-starts in any case
+    wrong = _loop_state(arrays, done)
+    if wrong is not None:
+        _unusable(run, path, wrong)
         return False
-    run.pose.restore(pose_arrays)
-    run.world_from_source = np.array(arrays["world_from_source"])
+    try:
+        run.pose.restore(pose_arrays)
+    except Exception as exc:  # arrays of another source or version: they do not fit
+        run.pose.reset()  # a half-restored source would carry some of them on
+        _unusable(run, path, f"the pose source's state does not fit ({_what(exc)})")
+        return False
+    run.world_from_source = np.array(arrays["world_from_source"], dtype=np.float64)
     prev = arrays["prev_world_from_cam"]
-    run.prev_world_from_cam = prev.copy() if prev.size else None
+    run.prev_world_from_cam = np.array(prev, dtype=np.float64) if prev.size else None
     run.keyframes.restore(arrays["fusion_keyframe"])
     return True
+
+
+def _unusable(run: MappingRun, path, why: str) -> None:
+    """One line: the file, what is wrong with it, and what the resume does instead."""
+    line = (f"warning: {path}: resume state unusable ({why}); the pose source re-starts on "
+            "the last saved frame instead")
+    log.info(line)
+    run.console.print(line, style="yellow", markup=False, highlight=False, soft_wrap=True)
