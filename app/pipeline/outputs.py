@@ -96,14 +96,52 @@ def restore_saved(run: MappingRun) -> int:
     from .records import read_records
 
     d = run.run_dir
-    done = run.manifest.frames_done
-    if done == 0:
+    manifest = run.manifest
+    if manifest.frames_done == 0:
         return 0
-    run.records.extend(read_records(d))
     run.tsdf = TsdfMap.load(d / "tsdf.npz", parts_dir=d / PARTS_DIRNAME)
+    kept = manifest.frames_done - len(manifest.skipped)
+    records = read_records(d, at_least=kept)
+    run.records.extend(_checkpoint_records(run, records, kept))
     if run.adapter is not None:
         _restore_adaptation(run)
-    return done
+    return manifest.frames_done
+
+
+def _checkpoint_records(run: MappingRun, records: list, kept: int) -> list:
+    """The records of the checkpoint the saved map holds.
+
+    A checkpoint writes the poses and tables, then the map, then run.json. A run killed
+    (SIGKILL, the OOM killer, a power cut) in the middle of one leaves the tables ahead of
+    run.json: frames the map does not hold yet (killed before the map) are dropped, and
+    where the map holds them too (killed before run.json) the run continues after them.
+    Each checkpoint fuses every recorded frame's depth, so the map holds the frames whose
+    ``fused`` flag is set.
+    """
+    from tsmap.core import OutputError
+
+    held = run.tsdf.num_integrated
+    fused = lambda rs: sum(r.fused for r in rs)  # noqa: E731
+    if fused(records[:kept]) == held:
+        return records[:kept]
+    manifest = run.manifest
+    if len(records) <= kept or fused(records) != held:
+        raise OutputError(f"{run.run_dir}: tsdf.npz holds {held} frames, frames.csv "
+                          f"{fused(records[:kept])} fused frames of the {kept} run.json says "
+                          "are saved; the files are of different runs, cannot resume")
+    planned = manifest.frames_planned
+    done = planned.index(records[-1].position) + 1
+    recorded = {r.position for r in records}
+    skipped = {s["index"] for s in manifest.skipped}
+    # Frames of the unsaved checkpoint that were skipped: their reasons went with run.json.
+    manifest.skipped += [{"index": int(p), "reason": "could not be read (before the run was "
+                          "killed; the reason was not saved)"}
+                         for p in planned[:done] if p not in recorded and p not in skipped]
+    run.console.print(f"warning: {run.run_dir}: the run was stopped after saving the map of "
+                      f"frame {records[-1].position}, before run.json; continuing after it",
+                      style="yellow", markup=False, highlight=False, soft_wrap=True)
+    manifest.frames_done = done
+    return records
 
 
 def _restore_adaptation(run: MappingRun) -> None:

@@ -99,8 +99,14 @@ def _metrics_by_index(path: Path) -> dict[int, dict]:
     return {m.pop("index"): m for m in json.loads(path.read_text())}
 
 
-def read_records(run_dir: Path) -> list[FrameRecord]:
-    """The records a partial run saved (poses_kitti.txt, frames.csv, timings.csv, metrics)."""
+def read_records(run_dir: Path, at_least: int | None = None) -> list[FrameRecord]:
+    """The records a partial run saved (poses_kitti.txt, frames.csv, timings.csv, metrics).
+
+    ``at_least``: the frames the manifest says are saved. A run killed in the middle of a
+    checkpoint has written some files of it and not others (poses_kitti.txt comes first,
+    frames.csv after it, run.json last): the frames both hold are returned, provided there
+    are that many. Without it the two files must agree.
+    """
     from tsmap.pose.trajectory import read_kitti
 
     d = Path(run_dir)
@@ -109,9 +115,14 @@ def read_records(run_dir: Path) -> list[FrameRecord]:
     trows = {int(t["frame"]): t for t in csv.DictReader((d / "timings.csv").open())}
     metrics = _metrics_by_index(d / "disparity_metrics.json")
     before = _metrics_by_index(d / "disparity_metrics_before.json")
-    if len(rows) != len(poses):
+    if at_least is None and len(rows) != len(poses):
         raise OutputError(f"{d}: frames.csv and poses_kitti.txt disagree "
                           f"({len(rows)} vs {len(poses)} frames); cannot resume")
+    if at_least is not None and min(len(rows), len(poses)) < at_least:
+        raise OutputError(f"{d}: frames.csv and poses_kitti.txt hold {len(rows)} and "
+                          f"{len(poses)} frames, run.json says {at_least} are saved; "
+                          "cannot resume")
+    rows, poses = rows[:len(poses)], poses[:len(rows)]
     records = []
     for row, T in zip(rows, poses, strict=True):
         idx = int(row["frame"])
