@@ -73,6 +73,11 @@ class PoseSource(Protocol):
         """A re-started source of a resumed run continues with the offset the run reached."""
         ...
 
+    def continue_with_motion(self, cur_from_prev: np.ndarray) -> None:
+        """A re-started source of a resumed run, after its first frame, continues with the
+        motion between the run's last two saved frames instead of starting at rest."""
+        ...
+
     def snapshot(self) -> dict[str, np.ndarray]:
         """The source's state as arrays for the run's resume file ({}: nothing to restore)."""
         ...
@@ -113,6 +118,9 @@ class PoseSourceBase(ABC):
 
     def continue_with_offset(self, offset_px: float) -> None:  # noqa: B027 (a default)
         """Nothing to continue: the source makes no offset estimate of its own."""
+
+    def continue_with_motion(self, cur_from_prev: np.ndarray) -> None:  # noqa: B027
+        """Nothing to continue: the source finds the motion from the images alone."""
 
     def snapshot(self) -> dict[str, np.ndarray]:
         return {}

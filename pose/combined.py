@@ -128,6 +128,10 @@ class VoKissOdometry(PoseSourceBase):
     def prior(self, index: int) -> np.ndarray:
         return self._prior.predict()
 
+    def continue_with_offset(self, offset_px: float) -> None:
+        """The offset is VO's: a re-started source continues from the one the run reached."""
+        self.vo.continue_with_offset(offset_px)
+
     def frame_label(self, estimate: PoseEstimate) -> str:
         """Which of the two carried the last frame: vo, fused, kiss or prior."""
         return str(self.frame_info.get("winner", estimate.source))

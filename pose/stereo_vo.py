@@ -83,6 +83,13 @@ class StereoVO(PoseSourceBase):
         first bundle adjustment that may estimate it)."""
         return self._offset
 
+    def continue_with_offset(self, offset_px: float) -> None:
+        """A re-started source of a resumed run (or ``vo+kiss``'s) starts from the offset the
+        run had estimated, not from the configured one, and goes on estimating it."""
+        if self.config.estimate_disparity_offset:
+            self._offset = float(offset_px)
+            self.stats["disparity_offset_px"] = self._offset
+
     def prior(self, index: int) -> np.ndarray:
         """cur_from_prev for frame ``index``: the last estimated motion (identity at start)."""
         if self.state is None:

@@ -9,7 +9,7 @@ import time
 from pathlib import Path
 
 from tsmap.core import OutputError, TsmapError
-from tsmap.core.geometry import invert
+from tsmap.core.geometry import invert, relative_pose
 
 from ..config import AppConfig, from_dict, load_yaml
 from ..io import write_text
@@ -142,7 +142,7 @@ def _warm_up(run: MappingRun, done: int, exact: bool) -> None:
     seamlessly. A restored source returns its saved pose for that frame."""
     last = run.records[-1]
     if not exact and last.disparity_offset_px and run.cfg.depth.disparity_offset_px is None:
-        # A re-started KISS-ICP would map its first frames without the offset it had.
+        # A re-started source (KISS-ICP, VO) would start from the configured offset.
         run.pose.continue_with_offset(last.disparity_offset_px)
     if run.adapter is not None:
         run.adapter.paused = True  # that frame was adapted on already
@@ -153,6 +153,14 @@ def _warm_up(run: MappingRun, done: int, exact: bool) -> None:
         if warm is not None:
             run.world_from_source = last.world_from_cam @ invert(warm.world_from_cam)
         run.prev_world_from_cam = last.world_from_cam
+        planned = run.manifest.frames_planned
+        before = run.records[-2] if len(run.records) >= 2 else None
+        if (before is not None and done >= 2 and last.position == planned[done - 1]
+                and before.position == planned[done - 2]):
+            # The step between the last two planned frames (none skipped): relative, so the
+            # same in the run's world and in the re-started source's.
+            run.pose.continue_with_motion(relative_pose(last.world_from_cam,
+                                                        before.world_from_cam))
 
 
 def _write_crash_log(run: MappingRun, error: BaseException, position: int | None,
@@ -269,6 +277,7 @@ def _loop(run: MappingRun, start_at: int) -> RunSummary:
         error = exc
     manifest.status = "complete" if status == "complete" else "partial"
     manifest.finished = now_iso()
+    serve_s = _serve_after_s(run) if status == "complete" else 0.0
     files: list[str] = []
     save_error: BaseException | None = None
     try:
@@ -280,7 +289,8 @@ def _loop(run: MappingRun, start_at: int) -> RunSummary:
         save_error = exc
     finally:
         try:
-            run.viewer.close()
+            # A served run stays up after the summary, for a browser opened late.
+            run.viewer.finish() if serve_s > 0 else run.viewer.close()
         except Exception as exc:
             save_error = save_error or exc
     if (run.run_dir / "recording.rrd").is_file():
@@ -295,6 +305,8 @@ def _loop(run: MappingRun, start_at: int) -> RunSummary:
         except Exception as exc:  # a bug in the metrics: the complete map stays complete
             eval_error = exc
     manifest.save(run.run_dir)
+    if serve_s > 0 and (error is not None or save_error is not None or eval_error is not None):
+        run.viewer.close()  # the run failed after all: nothing to keep serving
     if eval_error is not None:
         crash_log = _write_crash_log(run, eval_error, None, None)
         raise RunFailed(run.run_dir, None, manifest.frames_done, crash_log, eval_error,
@@ -314,4 +326,33 @@ def _loop(run: MappingRun, start_at: int) -> RunSummary:
     summary = RunSummary(run_dir=run.run_dir, status=status, frames=len(run.records),
                          files=files, metrics=metrics)
     print_summary(run, summary, time.perf_counter() - t_start, console)
+    if serve_s > 0:
+        _keep_serving(run, serve_s)
     return summary
+
+
+def _serve_after_s(run: MappingRun) -> float:
+    """How long the run's viewer keeps serving after the run: serve mode only."""
+    if run.cfg.viewer.kind != "serve" or not getattr(run.viewer, "web_url", None):
+        return 0.0  # not serving (or fell back to save)
+    from tsmap.viewers.rerun_viewer import serve_after_run_s
+
+    return serve_after_run_s(run.viewer.config)
+
+
+def _keep_serving(run: MappingRun, seconds: float) -> None:
+    """Serve the finished run (its folder is complete, its summary printed) for ``seconds``
+    or until Ctrl-C, which ends it as a normal exit: the run was complete."""
+    import math
+    import sys
+
+    from tsmap.viewers.rerun_viewer import wait_for_interrupt
+
+    until = "until Ctrl-C" if math.isinf(seconds) else f"for {seconds:g} s or until Ctrl-C"
+    # One unwrapped line (the console wraps at its width), for people and scripts alike.
+    print(f"tsmap: the viewer keeps serving {run.viewer.web_url} {until}", file=sys.stderr,
+          flush=True)
+    try:
+        wait_for_interrupt(seconds)
+    finally:
+        run.viewer.close()

@@ -51,6 +51,7 @@ class KissIcpOdometry(PoseSourceBase):
         self.pair_fit: PairFit | None = None
         self.last_pose = np.eye(4)
         self.last_delta = np.eye(4)  # prev_from_cur of the last frame (KISS-ICP convention)
+        self._motion_given = False  # continue_with_motion: the second frame needs no bootstrap
         self.last_registration: Registration | None = None
         self.stats = new_stats()
         self.stats.update(points=0, diverged=0, too_few_points=0, too_few_inliers=0,
@@ -131,6 +132,14 @@ class KissIcpOdometry(PoseSourceBase):
         self.disparity_offset_px = self._points_offset = float(offset_px)
         self._first.offset = float(offset_px)
         self._offset.continue_with(offset_px)
+
+    def continue_with_motion(self, cur_from_prev: np.ndarray) -> None:
+        """Register the next frame from the run's last motion. A re-started source holds one
+        frame; with no motion known it would try the forward starts of
+        ``bootstrap_forward_m``, and along a street one of them can fit the road and the
+        walls better than the true step (the track is then lost at the resume point)."""
+        self.last_delta = invert(np.asarray(cur_from_prev, dtype=np.float64))
+        self._motion_given = True
 
     def take_revised_poses(self) -> dict[int, np.ndarray]:
         """{frame index: world_from_cam} of earlier frames registered again since the last
@@ -221,7 +230,8 @@ class KissIcpOdometry(PoseSourceBase):
         # 4. Register against the map; the second frame, with no velocity known yet, tries
         #    forward starts (a street cloud slides along the road: started at rest, ICP
         #    stays at rest).
-        bootstrap = frames == 1 and initial_guess is None and bool(c.bootstrap_forward_m)
+        bootstrap = (frames == 1 and initial_guess is None and not self._motion_given
+                     and bool(c.bootstrap_forward_m))
         reg = self.align(pts, guess, bootstrap=bootstrap)
         # 5. Too few points or inliers, or a jump from the guess: the guess, marked invalid.
         if not self.check(reg, guess):
