@@ -63,6 +63,11 @@ class Viewer(Protocol):
         """Flush everything and release files, connections and servers. Idempotent."""
         ...
 
+    def finish(self) -> None:
+        """Flush everything and take no more data, but keep serving what was logged (serve
+        mode: a browser opened later still gets the run); close() then releases it."""
+        ...
+
     web_url: str | None
     """Serve mode: the web viewer's URL, for the user to open; None elsewhere."""
 
@@ -84,6 +89,9 @@ class ViewerBase:
 
     def close(self) -> None:
         return None
+
+    def finish(self) -> None:
+        self.close()
 
 
 class NullViewer(ViewerBase):
@@ -127,6 +135,10 @@ class RerunConfig:
     """Serve mode: the HTTP port of the web viewer on 127.0.0.1; 0 picks a free port."""
     map_every: int = 10
     """The pipeline logs the fused cloud every this many frames (0 = only at the end)."""
+    serve_after_s: float | None = None
+    """Serve mode: how long the viewer keeps serving after a complete run, in seconds (Ctrl-C
+    ends it sooner; .inf: until Ctrl-C; 0: it stops with the run). None: until Ctrl-C when
+    stdin and stdout are terminals, else 0 (scripts and CI never wait)."""
 
     # --- advanced
     grpc_port: int = 9876
@@ -169,6 +181,8 @@ class RerunConfig:
             port = int(getattr(self, name))
             if not 0 <= port <= 65535:
                 raise ConfigError.field(name, port, "a port 0-65535")
+        if self.serve_after_s is not None and not float(self.serve_after_s) >= 0:
+            raise ConfigError.field("serve_after_s", self.serve_after_s, ">= 0, .inf or null")
         if self.map_every < 0:
             raise ConfigError.field("map_every", self.map_every, ">= 0")
         if self.max_map_points < 1:
