@@ -181,6 +181,10 @@ def _stereo_rectify(rig: StereoRig, fisheye: bool):
     return R1, R2, P1, P2, crop, size
 
 
+_ROI_INSET_PX = 2
+"""How far (px, both sides together) OpenCV's valid-pixel rectangles fall inside the image."""
+
+
 def _shaped_like(raw: tuple[int, int], valid_w: int, valid_h: int) -> tuple[int, int]:
     """The raw size widened (or heightened) to the aspect of the area both cameras see, so
     alpha 0 keeps its whole width and height (the raw size would crop the longer side)."""
@@ -188,9 +192,13 @@ def _shaped_like(raw: tuple[int, int], valid_w: int, valid_h: int) -> tuple[int,
     if valid_w <= 0 or valid_h <= 0:
         return raw  # no common rectangle found: alpha 0 on the raw size, checked below
     aspect = valid_w / valid_h
+    # OpenCV's valid rectangles stop about a pixel inside each border even without
+    # distortion: a shape within that of the raw one is the raw shape.
     if aspect > w / h:
-        return int(round(h * aspect)), h
-    return w, int(round(w / aspect))
+        wide = int(round(h * aspect))
+        return (wide, h) if wide > w + _ROI_INSET_PX else raw
+    tall = int(round(w / aspect))
+    return (w, tall) if tall > h + _ROI_INSET_PX else raw
 
 
 def _outside(rig: StereoRig, rotations, K_rect: np.ndarray, size: tuple[int, int]) -> bool:

@@ -151,11 +151,9 @@ def test_euroc_reads_the_drive_back(drive):
     seq = open_sequence(drive["euroc"])
     assert isinstance(seq, EurocSequence) and len(seq) == FRAMES
     c, ref = seq.calib, drive["calib"]
-    # Two identical pinhole cameras side by side rectify to themselves but for OpenCV's
-    # valid-pixel rectangles, which stop a pixel short of each raw border: the rectified view
-    # comes out one column wider and zoomed by 1.0031 (measured: fx 160.503 for 160).
-    assert abs(c.width - ref.width) <= 1 and c.height == ref.height
-    assert c.fx == pytest.approx(ref.fx, rel=0.005) and c.fy == pytest.approx(c.fx, rel=1e-12)
+    # Two identical pinhole cameras side by side rectify to themselves.
+    assert (c.width, c.height) == (ref.width, ref.height)
+    assert c.fx == pytest.approx(ref.fx, rel=1e-9) and c.fy == pytest.approx(c.fx, rel=1e-12)
     assert abs(c.cx - ref.cx) < 0.5 and abs(c.cy - ref.cy) < 0.5
     assert c.baseline_m == pytest.approx(ref.baseline_m, rel=1e-12)
     assert np.allclose(seq.rectification.R1, np.eye(3), atol=1e-12)
@@ -173,10 +171,9 @@ def test_euroc_gives_the_folder_poses(drive, tmp_path):
     ref = run_poses(drive["generic"], tmp_path / "generic")
     got = run_poses(drive["euroc"], tmp_path / "euroc")
     assert got.shape == ref.shape == (FRAMES, 4, 4)
-    # The EuRoC pair is the folder's resampled by the rectification's 1.0031 zoom (see
-    # test_euroc_reads_the_drive_back), so VO sees other pixels: measured 1.45 mm / 1.45e-3
-    # at most over the 6 frames (0.1 m of path); bound 2x that.
-    assert np.abs(got - ref).max() < 3e-3, np.abs(got - ref).max()
+    # The EuRoC pair rectifies to the folder's own pinhole pair, up to OpenCV's rounding of
+    # the maps (measured 2.6e-6 at most over the 6 frames); bound 4x that.
+    assert np.abs(got - ref).max() < 1e-5, np.abs(got - ref).max()
     assert (tmp_path / "euroc" / "rectified_calib.yaml").is_file()
     assert main(["eval", str(tmp_path / "euroc")]) == 0  # ATE against the moved GT
 
@@ -262,8 +259,7 @@ def test_video_gives_the_folder_poses(drive, tmp_path):
 def test_info_of_each_layout(drive, capsys):
     assert main(["info", str(drive["euroc"])]) == 0
     text = capsys.readouterr().out
-    # The rectified size: one column wider (see test_euroc_reads_the_drive_back).
-    for pattern in (r"format +euroc\n", rf"frames +{FRAMES}\n", rf"size +{W + 1}x{H}\n",
+    for pattern in (r"format +euroc\n", rf"frames +{FRAMES}\n", rf"size +{W}x{H}\n",
                     r"rate +10\.000 Hz from data\.csv\n",
                     r"rectified +EuRoC sensor\.yaml pair in sensor\.yaml \(radial-tangential\)"
                     rf", raw {W}x{H}, alpha 0", r"GT poses +yes\n"):
