@@ -213,6 +213,38 @@ _register_batch()
 
 
 @app.command()
+def view(
+    run_dir: Path = typer.Argument(..., help="A tsmap run folder with a recording "
+                                   "(recording.rrd, from --viewer save)."),
+    spawn: bool = typer.Option(False, "--spawn/--serve", help="Open the desktop viewer, or "
+                               "serve the web viewer on 127.0.0.1 until Ctrl-C (default)."),
+    web_port: int = typer.Option(9090, "--web-port", help="Serve: the web viewer's HTTP port "
+                                 "(0 picks a free one)."),
+    grpc_port: int = typer.Option(9876, "--grpc-port", help="Serve: the gRPC port the page "
+                                  "reads the recording from (0 picks a free one)."),
+    debug: bool = _debug_option(),
+) -> None:
+    """Watch a saved run: its recording in the web viewer (served) or the desktop viewer."""
+    _state["debug"] = debug
+    from . import view as viewing
+
+    if spawn:
+        proc = viewing.spawn(run_dir)
+        typer.echo(f"opened {run_dir / viewing.RECORDING} in the Rerun desktop viewer "
+                   f"(pid {proc.pid})")
+        return
+    for name, port in (("--web-port", web_port), ("--grpc-port", grpc_port)):
+        if not 0 <= port <= 65535:
+            raise typer.BadParameter(f"{port} is not a port 0-65535", param_hint=name)
+
+    def say(url: str) -> None:
+        typer.echo(f"Rerun web viewer: open {url}")
+        typer.echo(f"tsmap: serving {run_dir / viewing.RECORDING} until Ctrl-C", err=True)
+
+    viewing.serve(run_dir, web_port=web_port, grpc_port=grpc_port, say=say)
+
+
+@app.command()
 def info(
     source: str = typer.Argument(..., help="Dataset folder, drive name or 'synthetic'."),
     data_root: list[str] | None = typer.Option(None, "--data-root"),

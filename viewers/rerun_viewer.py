@@ -14,6 +14,7 @@ import os
 import sys
 import time
 import uuid
+import warnings
 from pathlib import Path
 from typing import Any
 from urllib.parse import quote
@@ -618,7 +619,11 @@ def serve_recording(path: Path, grpc_port: int = 0, web_port: int = 0) -> tuple[
         if not port_is_free(port):
             raise ViewerError(f"port {port} for the Rerun {name} is already in use")
     try:
-        reader = RrdReader(str(path))
+        with warnings.catch_warnings():
+            # A file without its footer (a run killed while recording) is read by a full
+            # scan; its warning would say nothing the user can act on.
+            warnings.simplefilter("ignore")
+            reader = RrdReader(str(path))
         if not reader.recordings():
             raise ViewerError(f"{path}: the .rrd file holds no recording")
         rec = rr.RecordingStream(APPLICATION_ID, recording_id=uuid.uuid4())
