@@ -16,11 +16,12 @@ FRAMES = 6
 
 
 def _config(tmp_path: Path, extra: str = "") -> Path:
-    # The network at the frames' own size (128 x 384) keeps the test quick.
+    # The network at the frames' own size (128 x 384) keeps the test quick; fp32 on every CPU
+    # (auto would pick bf16 on some), so the figures it judges are the same everywhere.
     cfg = tmp_path / "adapt.yaml"
     cfg.write_text("source:\n  synthetic:\n"
                    f"    frames: {FRAMES}\n    height: 128\n    width: 384\n    seed: 5\n"
-                   "depth:\n  network:\n    network_size: null\n"
+                   "depth:\n  network:\n    network_size: null\n    precision: fp32\n"
                    "  adapt:\n    every: 2\n    warmup: 2\n" + extra)
     return cfg
 
