@@ -34,7 +34,7 @@ def find_recording(run_dir: Path) -> Path:
 def serve(run_dir: Path, web_port: int, grpc_port: int, say, seconds: float = math.inf) -> None:
     """Serve the run's recording with the web viewer until Ctrl-C (or ``seconds``);
     ``say(url)`` is told the address to open once it is up."""
-    from tsmap.viewers.rerun_viewer import serve_recording, wait_for_interrupt
+    from tsmap.viewers.serve import serve_recording, wait_for_interrupt
 
     rec, url = serve_recording(find_recording(run_dir), grpc_port=grpc_port,
                                web_port=web_port)

@@ -335,7 +335,7 @@ def _serve_after_s(run: MappingRun) -> float:
     """How long the run's viewer keeps serving after the run: serve mode only."""
     if run.cfg.viewer.kind != "serve" or not getattr(run.viewer, "web_url", None):
         return 0.0  # not serving (or fell back to save)
-    from tsmap.viewers.rerun_viewer import serve_after_run_s
+    from tsmap.viewers.serve import serve_after_run_s
 
     return serve_after_run_s(run.viewer.config)
 
@@ -346,7 +346,7 @@ def _keep_serving(run: MappingRun, seconds: float) -> None:
     import math
     import sys
 
-    from tsmap.viewers.rerun_viewer import wait_for_interrupt
+    from tsmap.viewers.serve import wait_for_interrupt
 
     until = "until Ctrl-C" if math.isinf(seconds) else f"for {seconds:g} s or until Ctrl-C"
     # One unwrapped line (the console wraps at its width), for people and scripts alike.

@@ -12,7 +12,7 @@ import time
 import pytest
 from tsmap.core import ConfigError
 from tsmap.viewers.base import RerunConfig
-from tsmap.viewers.rerun_viewer import serve_after_run_s, wait_for_interrupt
+from tsmap.viewers.serve import serve_after_run_s, wait_for_interrupt
 
 
 class _Stream:
