@@ -11,8 +11,11 @@ import numpy as np
 from tsmap.core import ConfigError
 from tsmap.core.config import check_literals
 
-Scene = Literal["street", "handheld"]
+Scene = Literal["street", "handheld", "block", "orbit"]
 """A scene name: one world of :mod:`.worlds` each."""
+
+Revisit = Literal["same", "other_lane", "reverse"]
+"""How the block scene's later laps come back (see :attr:`SyntheticConfig.revisit`)."""
 
 SCENES: tuple[str, ...] = typing.get_args(Scene)
 """Scene names :class:`SyntheticConfig` accepts."""
@@ -37,9 +40,19 @@ class SyntheticConfig:
 
     # --- user settings
     scene: Scene = "street"
-    """``street`` (car on a road, KITTI geometry) or ``handheld`` (6-DoF motion in a room)."""
+    """``street`` (car on a road, KITTI geometry), ``handheld`` (6-DoF motion in a room),
+    ``block`` (``laps`` laps round a city block, KITTI geometry) or ``orbit`` (``laps``
+    circles in the handheld room); block and orbit end back at their start."""
     frames: int = 60
-    """Number of stereo pairs."""
+    """Number of stereo pairs (street, handheld; block and orbit: set by ``laps``)."""
+    laps: int = 1
+    """block, orbit: times round the loop; the sequence ends where it started (one frame per
+    0.8-1.25 m of a 415 m lap on the block, 120 frames a circle in the orbit, at 10 Hz)."""
+    revisit: Revisit = "same"
+    """block: how laps after the first come back: ``same`` (same lane and direction, each lap
+    ends at the start pose), ``other_lane`` (the last 40 m of lap 1 cross 3.5 m left to the
+    other lane, the later laps stay there) or ``reverse`` (a slow U-turn at the start, then
+    the later laps the other way round)."""
     seed: int = 0
     """Seed of the world layout, the motion and the sensor noise (same seed -> same bytes)."""
     height: int | None = None
@@ -76,6 +89,8 @@ class SyntheticConfig:
         if not (self.exposure_gain_right > 0 and math.isfinite(self.exposure_gain_right)):
             raise ConfigError.field("exposure_gain_right", self.exposure_gain_right,
                                     "a finite value > 0")
+        if not _is_int(self.laps) or self.laps < 1:
+            raise ConfigError.field("laps", self.laps, "an integer >= 1")
         if not _is_int(self.threads) or self.threads < 1:
             raise ConfigError.field("threads", self.threads, "an integer >= 1")
         if not (self.fps > 0 and math.isfinite(self.fps)):

@@ -107,3 +107,34 @@ class HandheldWorld(World):
         T[:3, :3] = R
         T[:3, 3] = pos
         return T
+
+
+ORBIT_FRAMES_S = 12.0
+"""Seconds per circle of the orbit (120 frames at 10 Hz)."""
+
+
+class OrbitWorld(HandheldWorld):
+    """The handheld room, the camera carried ``laps`` times round a 1 m circle about the
+    room's free middle at 1.45 m, looking outward (30 degrees ahead of the radius) with a
+    gentle pitch, roll and height change repeating every circle, so each circle ends on a
+    frame at the start pose. The sequence's length is set by the laps (``frames`` unused)."""
+
+    def _build(self, dynamic: bool) -> None:
+        super()._build(dynamic)
+        self.lap_frames = max(1, round(ORBIT_FRAMES_S * self.fps))
+        self.frames = self.laps * self.lap_frames + 1
+        self.duration = (self.frames - 1) / self.fps
+
+    def w_from_cam(self, t: float) -> np.ndarray:
+        a = 2.0 * math.pi * t * self.fps / self.lap_frames
+        p = self.hand
+        pos = np.array([math.cos(a), -0.8 + math.sin(a), 1.45 + 0.1 * math.sin(2 * a + p[3])])
+        # outward radius (cos a, sin a) turned 30 degrees ahead, as a yaw of the +y view
+        look = a + math.radians(30.0)
+        yaw = math.atan2(-math.cos(look), math.sin(look))
+        pitch = 0.1 * math.sin(3 * a + p[5]) - 0.05
+        roll = 0.08 * math.sin(2 * a + p[6])
+        T = np.eye(4)
+        T[:3, :3] = rot_z(yaw) @ CAM_AXES @ rot_x(pitch) @ rot_z(roll)
+        T[:3, 3] = pos
+        return T

@@ -53,9 +53,14 @@ class SyntheticScene:
         road = None
         if d.get("road") is not None:
             r = dict(d["road"])
-            for k in ("amps", "lengths", "phases"):
-                r[k] = tuple(r[k])
-            road = Road(**r)
+            if "corner" in r:  # the block's closed road
+                from .block import BlockRoad
+
+                road = BlockRoad(**r)
+            else:
+                for k in ("amps", "lengths", "phases"):
+                    r[k] = tuple(r[k])
+                road = Road(**r)
         return SyntheticScene(d["name"], Primitives.from_dict(d["statics"]),
                               Materials.from_dict(d["materials"]),
                               np.asarray(d["seq_from_w"], np.float64), road,

@@ -44,10 +44,11 @@ class SyntheticSequence(SequenceBase):
         w = base.width if config.width is None else int(config.width)
         h = base.height if config.height is None else int(config.height)
         self.calib = base if (w, h) == (base.width, base.height) else base.resized(w, h)
-        self._world = world(config.seed, int(config.frames), config.fps, config.dynamic)
+        self._world = world(config.seed, int(config.frames), config.fps, config.dynamic,
+                            laps=int(config.laps), revisit=config.revisit)
         wl = self._world
-        self._w_from_cam = np.stack([wl.w_from_cam(i / config.fps)
-                                     for i in range(int(config.frames))])
+        self._n = int(wl.frames)  # block and orbit: set by their laps
+        self._w_from_cam = np.stack([wl.w_from_cam(i / config.fps) for i in range(self._n)])
         seq_from_w = invert(self._w_from_cam[0])
         self._poses = seq_from_w @ self._w_from_cam
         self._poses[0] = np.eye(4)
@@ -62,7 +63,7 @@ class SyntheticSequence(SequenceBase):
 
     # ------------------------------------------------------------- protocol
     def __len__(self) -> int:
-        return int(self.config.frames)
+        return self._n
 
     def _check(self, index: int) -> int:
         n = len(self)
@@ -95,7 +96,9 @@ class SyntheticSequence(SequenceBase):
                             gt_poses=True, gt_disparity_frames=list(range(len(self))),
                             duration_s=(len(self) - 1) / c.fps,
                             extras={"scene": c.scene, "seed": c.seed, "dynamic": c.dynamic,
-                                    "primitives": len(self.scene.statics)})
+                                    "primitives": len(self.scene.statics),
+                                    **({"laps": c.laps, "revisit": c.revisit}
+                                       if c.scene in ("block", "orbit") else {})})
 
     def gt_poses(self) -> np.ndarray:
         """N x 4 x 4 world_from_cam of the left camera, frame 0 = identity."""

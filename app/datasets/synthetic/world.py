@@ -38,7 +38,9 @@ class World(abc.ABC):
     A subclass sets the class attributes ``calib`` and ``max_depth``; its :meth:`_build`
     adds primitives to ``self.b``, materials to ``self.mt`` and moving objects to
     ``self.dyn``, and sets ``self.light`` and ``self.extent`` (and ``self.road`` when the
-    ground follows one). Everything random is drawn from ``self.rng`` or from streams seeded
+    ground follows one). A scene that comes back to its start (block, orbit) sets
+    ``self.frames`` from ``self.laps`` (and ``self.revisit``). Everything random is drawn from
+    ``self.rng`` or from streams seeded
     by ``self.seed``, so the same seed builds the same world.
     """
 
@@ -47,8 +49,10 @@ class World(abc.ABC):
     max_depth: float
     """Default range (m) of the map truth (``visible_surface_samples``)."""
 
-    def __init__(self, seed: int, frames: int, fps: float, dynamic: bool):
+    def __init__(self, seed: int, frames: int, fps: float, dynamic: bool, laps: int = 1,
+                 revisit: str = "same"):
         self.seed = seed
+        self.laps, self.revisit = laps, revisit
         self.rng = np.random.default_rng([seed, 1])
         self.frames, self.fps = frames, fps
         self.duration = max(frames - 1, 0) / fps
@@ -59,7 +63,7 @@ class World(abc.ABC):
         self.light: Light
         self.extent: tuple[float, float, float, float]
         """(xmin, xmax, ymin, ymax) in W of the area the camera can see well (mesh ground)."""
-        self._build(dynamic)
+        self._build(dynamic)  # a scene whose length is set by its laps resets self.frames
         self.statics = self.b.build()
         self.materials = self.mt.build()
 

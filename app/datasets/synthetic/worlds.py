@@ -8,11 +8,13 @@ from __future__ import annotations
 
 from tsmap.core import ConfigError, StereoCalib
 
-from .handheld import HandheldWorld
+from .block import BlockWorld
+from .handheld import HandheldWorld, OrbitWorld
 from .street import StreetWorld
 from .world import World
 
-WORLDS: dict[str, type[World]] = {"street": StreetWorld, "handheld": HandheldWorld}
+WORLDS: dict[str, type[World]] = {"street": StreetWorld, "handheld": HandheldWorld,
+                                  "block": BlockWorld, "orbit": OrbitWorld}
 """The world class of each scene name."""
 
 
@@ -25,5 +27,6 @@ def world_class(scene: str) -> type[World]:
 
 
 def default_calib(scene: str) -> StereoCalib:
-    """The scene's native calibration (street: KITTI colour pair; handheld: 90 deg VGA)."""
+    """The scene's native calibration (street, block: KITTI colour pair; handheld,
+    orbit: 90 deg VGA)."""
     return world_class(scene).calib
