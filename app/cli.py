@@ -264,8 +264,12 @@ def info(
 @app.command()
 def synth(
     out: Path = typer.Argument(..., help="Folder to write (KITTI raw layout)."),
-    frames: int = typer.Option(30, "--frames", help="Number of frames."),
-    scene: str = typer.Option("street", "--scene", help="street | handheld"),
+    frames: int | None = typer.Option(None, "--frames", help="Number of frames (default 30; "
+                                      "block and orbit: set by --laps)."),
+    scene: str = typer.Option("street", "--scene", help="street | handheld | block | orbit"),
+    laps: int = typer.Option(1, "--laps", help="block, orbit: times round the loop."),
+    revisit: str = typer.Option("same", "--revisit", help="block: same | other_lane | "
+                                "reverse (how the laps after the first come back)."),
     size: str | None = typer.Option(None, "--size", help="HxW, e.g. 375x1242 (scene "
                                        "default when omitted)."),
     seed: int = typer.Option(0, "--seed"),
@@ -275,8 +279,10 @@ def synth(
     _state["debug"] = debug
     from .synth import synth_command
 
-    drive = synth_command(out=out, frames=frames, scene=scene, size=size, seed=seed)
-    typer.echo(f"wrote {frames} frames to {drive}")
+    drive = synth_command(out=out, frames=frames, scene=scene, size=size, seed=seed, laps=laps,
+                          revisit=revisit)
+    n = len(list((drive / "image_02" / "data").glob("*.png")))
+    typer.echo(f"wrote {n} frames to {drive}")
 
 
 @app.command("eval")

@@ -7,7 +7,8 @@ from pathlib import Path
 
 from tsmap.core import ConfigError, OutputError
 
-SCENES = ("street", "handheld")
+LOOPS = ("block", "orbit")
+"""Scenes whose length is set by their laps, not by --frames."""
 
 
 def parse_size(size: str) -> tuple[int, int]:
@@ -18,10 +19,24 @@ def parse_size(size: str) -> tuple[int, int]:
     return int(m.group(1)), int(m.group(2))
 
 
-def synth_command(out: Path, frames: int, scene: str, size: str | None, seed: int) -> Path:
-    """Render and write the sequence; returns the drive folder."""
+def synth_command(out: Path, frames: int | None, scene: str, size: str | None, seed: int,
+                  laps: int = 1, revisit: str = "same") -> Path:
+    """Render and write the sequence; returns the drive folder. ``frames`` None: 30 (street,
+    handheld); block and orbit take their length from ``laps`` and refuse ``frames``."""
+    from .datasets.synthetic import SCENES
+
     if scene not in SCENES:
         raise ConfigError(f"--scene {scene!r}: expected one of {', '.join(SCENES)}")
+    if scene in LOOPS:
+        if frames is not None:
+            raise ConfigError(f"--frames {frames}: the {scene} scene's length is set by --laps")
+        frames = 1  # unused by the loop scenes
+    elif laps != 1 or revisit != "same":
+        raise ConfigError(f"--laps/--revisit: only the {' and '.join(LOOPS)} scenes take them, "
+                          f"not {scene!r}")
+    frames = 30 if frames is None else frames
+    if laps <= 0:
+        raise ConfigError(f"--laps {laps}: must be a positive number of laps")
     if frames <= 0:
         raise ConfigError(f"--frames {frames}: must be a positive number of frames")
     height = width = None
@@ -34,5 +49,5 @@ def synth_command(out: Path, frames: int, scene: str, size: str | None, seed: in
     from .datasets.synthetic import SyntheticConfig, make_synthetic
 
     seq = make_synthetic(SyntheticConfig(scene=scene, frames=frames, height=height, width=width,
-                                         seed=seed))
+                                         seed=seed, laps=laps, revisit=revisit))
     return write_kitti_raw(seq, out)
