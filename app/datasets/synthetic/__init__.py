@@ -11,6 +11,12 @@ Scenes:
   (7.2 x 9.2 x 2.8 m: brick, tiled, textured and plain walls, plank floor, plain ceiling)
   with furniture; a floating box and a bouncing ball move independently. 640x480, fx = fy =
   320 (90 degree field of view), baseline 0.12 m.
+- ``block``: ``laps`` laps round a city block (four streets with rounded corners, a 415 m
+  centre line, the street's objects and geometry, no moving objects); each lap ends exactly
+  at the start pose, and ``revisit`` makes the later laps come back in the same lane, the
+  other lane or the other way round.
+- ``orbit``: the handheld room, the camera carried ``laps`` times round a 1 m circle,
+  looking outward; each circle ends at the start pose.
 
 A scene is a set of analytic primitives (ground plane, boxes, capped cylinders, spheres, an
 inside-out box for rooms and an inside-out capped cylinder as a far backdrop). Frames are
@@ -39,7 +45,8 @@ and a mask of the independently moving objects. The map truth (``surface_distanc
 Modules: :mod:`.config` (what to generate), :mod:`.primitives` (the analytic shapes),
 :mod:`.textures` (materials and solid textures), :mod:`.road`, :mod:`.intersect` and
 :mod:`.raycast` (what each pixel sees), :mod:`.shading` (its colour), :mod:`.world` with one
-module per scene (:mod:`.street`, :mod:`.handheld`) and their table :mod:`.worlds`,
+module per scene (:mod:`.street`, :mod:`.handheld` with the orbit,
+:mod:`.block`) and their table :mod:`.worlds`,
 :mod:`.scene` (the static map truth) and :mod:`.sequence` (frames and ground truth).
 """
 

@@ -46,8 +46,8 @@ class SyntheticConfig:
     frames: int = 60
     """Number of stereo pairs (street, handheld; block and orbit: set by ``laps``)."""
     laps: int = 1
-    """block, orbit: times round the loop; the sequence ends where it started (one frame per
-    0.8-1.25 m of a 415 m lap on the block, 120 frames a circle in the orbit, at 10 Hz)."""
+    """block, orbit: times round the loop; the sequence ends where it started (the block: a
+    415 m lap at 8-10 m/s; the orbit: 12 s a circle)."""
     revisit: Revisit = "same"
     """block: how laps after the first come back: ``same`` (same lane and direction, each lap
     ends at the start pose), ``other_lane`` (the last 40 m of lap 1 cross 3.5 m left to the
