@@ -188,3 +188,19 @@ def silhouettes(disparity: np.ndarray) -> np.ndarray:
     out[:, 1:] |= jump[:, :-1]
     out[:, :-1] |= jump[:, 1:]
     return out
+
+
+def test_synth_command_writes_a_loop_and_refuses_frames(tmp_path):
+    from tsmap.app.synth import synth_command
+    from tsmap.core import ConfigError
+
+    drive = synth_command(out=tmp_path / "orbit", frames=None, scene="orbit", size="96x128",
+                          seed=0)
+    assert len(list((drive / "image_02" / "data").glob("*.png"))) == 121  # 120 a circle + 1
+    poses = np.loadtxt(drive / "gt" / "poses_kitti.txt").reshape(-1, 3, 4)
+    np.testing.assert_allclose(poses[-1], poses[0], atol=1e-6)
+    with pytest.raises(ConfigError, match="--frames 5: the block scene's length is set by"):
+        synth_command(out=tmp_path / "b", frames=5, scene="block", size=None, seed=0)
+    with pytest.raises(ConfigError, match="--laps/--revisit: only the block and orbit"):
+        synth_command(out=tmp_path / "s", frames=None, scene="street", size=None, seed=0,
+                      laps=2)
