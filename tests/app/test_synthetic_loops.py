@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from tsmap.app.datasets.synthetic import SyntheticScene, make_synthetic
 from tsmap.app.datasets.synthetic.block import BlockRoad
+from tsmap.app.datasets.synthetic.textures import ASPHALT, GRASS, SIDEWALK
 from tsmap.core.geometry import rotation_angle
 
 # sha256 prefixes of (left, right, disparity, pose) of frames 0 and 7, taken from the renderer
@@ -113,6 +114,13 @@ def test_block_ground_truth_is_exact(block2):
     np.testing.assert_array_equal(back.surface_distance(pts[:500]),
                                   block2.scene.surface_distance(pts[:500]))
     assert back.road == block2.scene.road
+    # the mesh lies on the surfaces, and its ground is coloured by the block's road: asphalt
+    # under the drive (1.65 m below the camera), sidewalk and grass beside it
+    V, T, C = block2.scene.mesh()
+    assert T.max() < len(V) and block2.scene.surface_distance(V).max() < 1e-6
+    ground = np.abs(V[:, 1] - 1.65) < 0.05
+    regions = {tuple(int(v) for v in c) for c in (ASPHALT, SIDEWALK, GRASS)}
+    assert regions <= {tuple(int(v) for v in c) for c in C[ground]}
 
 
 def test_block_right_eye_matches_left_by_gt_disparity(block2):

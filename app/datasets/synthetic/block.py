@@ -62,6 +62,12 @@ class BlockRoad:
         out -= np.float32(self.corner)
         return out
 
+    def along(self, x, y):
+        """A coordinate running along the road, for the dashes of its centre line: x on the
+        east-west streets, y on the north-south ones (the corners take the nearer)."""
+        ew = np.abs(np.asarray(y)) - self.hy > np.abs(np.asarray(x)) - self.hx
+        return np.where(ew, x, y)
+
     def straights(self):
         """The four straights as (start point on the centre line, unit tangent, unit outward
         normal, length), in driving order from the start (middle of the south street)."""

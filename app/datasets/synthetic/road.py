@@ -71,6 +71,10 @@ class Road:
         ci += g * (inv[i + 1] - ci)
         return (x - cx) * ci
 
+    def along(self, x, y):
+        """A coordinate running along the road, for the dashes of its centre line: y."""
+        return y
+
     def arc_table(self, y0: float, y1: float, step: float = 0.1):
         ys = np.arange(y0, y1 + step, step)
         ds = np.sqrt(1.0 + self.dxdy(ys) ** 2) * step

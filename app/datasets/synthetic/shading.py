@@ -327,7 +327,7 @@ def _pattern(pk, base, a, b, X, Y, Z, fp, scene):
                          | (np.abs(alat - road.lane_edge) < 0.075 + 2 * fp))[0]
         if len(sel):
             la, f = lat[sel], fp[sel]
-            dash = periodic_band(Y[sel] - 4.5, 9.0, 3.0, f)
+            dash = periodic_band(road.along(X[sel], Y[sel]) - 4.5, 9.0, 3.0, f)
             mark = np.maximum(smooth_band(la, 0.075, f) * dash,
                               smooth_band(np.abs(la) - road.lane_edge, 0.075, f))
             for ch in range(3):
