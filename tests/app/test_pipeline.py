@@ -349,7 +349,7 @@ def test_depth_waits_while_the_pose_source_says_its_offset_may_still_arrive(tmp_
     from tsmap.pose.kiss import KissIcpOdometry
 
     monkeypatch.setattr(KissIcpOdometry, "offset_pending",
-                        property(lambda self: self._committed < 4))
+                        property(lambda self: self.local_map.frames < 4))
     waiting, real = [], MappingRun.step
 
     def step(self, *args, **kwargs):
@@ -380,7 +380,7 @@ def test_poses_the_pose_source_revises_reach_the_trajectory_and_the_map(tmp_path
     calls = []
 
     def take(self):
-        calls.append(self._committed)
+        calls.append(self.local_map.frames)
         return dict(new) if len(calls) == 4 else {}  # on frame 3: frames 0-2 revised
 
     fused, integrate = [], TsdfMap.integrate
