@@ -8,7 +8,7 @@ import hashlib
 import numpy as np
 import pytest
 from tsmap.app.datasets.synthetic import SyntheticScene, make_synthetic
-from tsmap.app.datasets.synthetic.block import BlockRoad
+from tsmap.app.datasets.synthetic.road import BlockRoad
 from tsmap.app.datasets.synthetic.textures import ASPHALT, GRASS, SIDEWALK
 from tsmap.core.geometry import rotation_angle
 

@@ -1,7 +1,9 @@
-"""The street's road: a gently curving centre line in the world W, lanes, kerb and sidewalk."""
+"""The synthetic worlds' roads: the street's gently curving centre line and the block's closed
+loop round a rectangle, each with lanes, kerb and sidewalk in the world W."""
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -90,3 +92,72 @@ class Road:
         pos = np.stack([x + lat * np.cos(psi), y - lat * np.sin(psi), np.zeros_like(x)], -1)
         return pos, psi
 
+
+@dataclass
+class BlockRoad:
+    """A closed road whose centre line runs at ``corner`` metres from the rectangle
+    [-hx, hx] x [-hy, hy] of W (four straights joined by quarter circles of radius ``corner``);
+    driven counter-clockwise, so that the right (positive lateral) side is the outside."""
+
+    hx: float = 50.0
+    hy: float = 35.0
+    corner: float = 12.0
+    lane_edge: float = 3.5
+    """|lateral| of the solid edge lines."""
+    kerb: float = 5.0
+    """|lateral| where the asphalt (with its parking strip) ends and the sidewalk begins."""
+    sidewalk: float = 8.0
+    """|lateral| where the sidewalk ends and grass begins."""
+
+    @property
+    def perimeter(self) -> float:
+        return 4.0 * (self.hx + self.hy) + 2.0 * math.pi * self.corner
+
+    def lateral(self, x, y):
+        """Signed distance (m) from the centre line, positive outside the block (exact)."""
+        qx = np.abs(np.asarray(x, np.float64)) - self.hx
+        qy = np.abs(np.asarray(y, np.float64)) - self.hy
+        out = np.hypot(np.maximum(qx, 0.0), np.maximum(qy, 0.0))
+        return out + np.minimum(np.maximum(qx, qy), 0.0) - self.corner
+
+    def lateral_fast(self, x, y):
+        """:meth:`lateral` in float32 (the shading's form; elementwise, so order-free)."""
+        qx = np.abs(np.asarray(x, np.float32)) - np.float32(self.hx)
+        qy = np.abs(np.asarray(y, np.float32)) - np.float32(self.hy)
+        out = np.hypot(np.maximum(qx, np.float32(0)), np.maximum(qy, np.float32(0)))
+        out += np.minimum(np.maximum(qx, qy), np.float32(0))
+        out -= np.float32(self.corner)
+        return out
+
+    def along(self, x, y):
+        """A coordinate running along the road, for the dashes of its centre line: x on the
+        east-west streets, y on the north-south ones (the corners take the nearer)."""
+        ew = np.abs(np.asarray(y)) - self.hy > np.abs(np.asarray(x)) - self.hx
+        return np.where(ew, x, y)
+
+    def straights(self):
+        """The four straights as (start point on the centre line, unit tangent, unit outward
+        normal, length), in driving order from the start (middle of the south street)."""
+        hx, hy, r = self.hx, self.hy, self.corner
+        return [(np.array([-hx, -hy - r]), np.array([1.0, 0.0]), np.array([0.0, -1.0]), 2 * hx),
+                (np.array([hx + r, -hy]), np.array([0.0, 1.0]), np.array([1.0, 0.0]), 2 * hy),
+                (np.array([hx, hy + r]), np.array([-1.0, 0.0]), np.array([0.0, 1.0]), 2 * hx),
+                (np.array([-hx - r, hy]), np.array([0.0, -1.0]), np.array([-1.0, 0.0]), 2 * hy)]
+
+    def frame_at(self, s: float):
+        """Centre-line point, unit tangent (driving direction), outward normal and curvature
+        of the centre line at arc length ``s`` (mod the perimeter) from the start."""
+        hx, hy, r = self.hx, self.hy, self.corner
+        s = (float(s) % self.perimeter + hx) % self.perimeter  # from the south street's west end
+        for k, (p0, t, n, length) in enumerate(self.straights()):
+            if s <= length:
+                return p0 + s * t, t, n, 0.0
+            s -= length
+            arc = 0.5 * math.pi * r
+            if s <= arc or k == 3:
+                phi = math.atan2(n[1], n[0]) + min(s, arc) / r
+                nn = np.array([math.cos(phi), math.sin(phi)])
+                c = np.array([(hx, -hy), (hx, hy), (-hx, hy), (-hx, -hy)][k], np.float64)
+                return c + r * nn, np.array([-nn[1], nn[0]]), nn, 1.0 / r
+            s -= arc
+        raise AssertionError("unreachable")

@@ -17,7 +17,7 @@ from .primitives import (
     chunk_distance,
     primitive_mesh,
 )
-from .road import Road
+from .road import BlockRoad, Road
 from .textures import Materials, ground_colors
 
 
@@ -54,8 +54,6 @@ class SyntheticScene:
         if d.get("road") is not None:
             r = dict(d["road"])
             if "corner" in r:  # the block's closed road
-                from .block import BlockRoad
-
                 road = BlockRoad(**r)
             else:
                 for k in ("amps", "lengths", "phases"):
