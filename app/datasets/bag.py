@@ -16,7 +16,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from tsmap.core import CalibrationError, FrameError, SourceError, StereoCalib, StereoFrame
+from tsmap.core import CalibrationError, FrameError, SourceError, StereoCalib
 
 from .bag_reader import (
     CAMERA_INFO,
@@ -421,11 +421,6 @@ class BagSequence(ImagePairSequence):
         if self.rectification is None or self._identity:
             return left, right
         return self.rectification.remap(left, right)
-
-    def __getitem__(self, index: int) -> StereoFrame:
-        index, left, right = self._read_pair(index)
-        return StereoFrame(index=index, timestamp_s=float(self._timestamps[index]), left=left,
-                           right=right, calib=self.calib, gt_world_from_cam=None)
 
     # -------------------------------------------------------------- description
     def facts(self) -> dict:

@@ -391,6 +391,14 @@ class ImagePairSequence(SequenceBase):
     def gt_poses(self) -> np.ndarray | None:
         return None if self._poses is None else self._poses.copy()
 
+    def __getitem__(self, index: int) -> StereoFrame:
+        index, left, right = self._read_pair(index)
+        return StereoFrame(
+            index=index, timestamp_s=float(self._timestamps[index]), left=left, right=right,
+            calib=self.calib,
+            gt_world_from_cam=None if self._poses is None else self._poses[index].copy(),
+        )
+
     def __iter__(self):
         return (self[i] for i in range(len(self)))
 

@@ -28,7 +28,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from tsmap.core import CalibrationError, SourceError, StereoFrame
+from tsmap.core import CalibrationError, SourceError
 from tsmap.core.geometry import (
     invert,
     orthonormalize,
@@ -288,14 +288,6 @@ class EurocSequence(ImagePairSequence):
     def run_files(self) -> dict[str, str]:
         """``rectified_calib.yaml``: the rectified pair every frame was remapped to."""
         return {"rectified_calib.yaml": self.rectification.to_yaml()}
-
-    def __getitem__(self, index: int) -> StereoFrame:
-        index, left, right = self._read_pair(index)
-        return StereoFrame(
-            index=index, timestamp_s=float(self._timestamps[index]), left=left, right=right,
-            calib=self.calib,
-            gt_world_from_cam=None if self._poses is None else self._poses[index].copy(),
-        )
 
     def info(self) -> SequenceInfo:
         ts = self._timestamps

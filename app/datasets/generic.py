@@ -14,7 +14,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from tsmap.core import CalibrationError, SourceError, StereoCalib, StereoFrame
+from tsmap.core import CalibrationError, SourceError, StereoCalib
 
 from .base import (
     ImagePairSequence,
@@ -66,6 +66,26 @@ def _number(data: dict, key: str, path: Path, default: float | None = None) -> f
         raise CalibrationError(f"{path}: key {key} is {data[key]!r}, expected a number") from None
 
 
+def pinhole_calib(data: dict, path: Path, width: int, height: int, image: Path,
+                  note: str = "") -> StereoCalib:
+    """The rectified pair a calib.yaml's fx, fy, cx, cy and baseline give at the images'
+    size; CalibrationError naming ``path`` when one is missing or off, or when its optional
+    width x height is not that of ``image`` (``note`` says more of the image's size)."""
+    fx, fy = _number(data, "fx", path), _number(data, "fy", path)
+    cx, cy = _number(data, "cx", path), _number(data, "cy", path)
+    baseline = _number(data, "baseline", path)
+    if fx <= 0 or fy <= 0 or baseline <= 0:
+        raise CalibrationError(f"{path}: fx, fy and baseline must be > 0 (got fx={fx}, "
+                               f"fy={fy}, baseline={baseline})")
+    cw = int(_number(data, "width", path, default=width))
+    ch = int(_number(data, "height", path, default=height))
+    if (cw, ch) != (width, height):
+        raise CalibrationError(f"{path}: width x height {cw}x{ch} does not match {image} "
+                               f"({width}x{height}{note})")
+    return StereoCalib(fx=fx, fy=fy, cx=cx, cy=cy, baseline_m=baseline, width=width,
+                       height=height)
+
+
 class GenericSequence(ImagePairSequence):
     """A ``left/`` + ``right/`` + ``calib.yaml`` folder as a rectified stereo sequence."""
 
@@ -98,26 +118,11 @@ class GenericSequence(ImagePairSequence):
 
     def _open_rectified(self, data: dict) -> None:
         f = self.calib_file
-        fx, fy = _number(data, "fx", f), _number(data, "fy", f)
-        cx, cy = _number(data, "cx", f), _number(data, "cy", f)
-        baseline = _number(data, "baseline", f)
-        if fx <= 0 or fy <= 0 or baseline <= 0:
-            raise CalibrationError(f"{f}: fx, fy and baseline must be > 0 (got fx={fx}, "
-                                   f"fy={fy}, baseline={baseline})")
         self.fps = _number(data, "fps", f, default=10.0)
         if self.fps <= 0:
             raise CalibrationError(f"{f}: key fps is {self.fps}, expected > 0")
         first = read_rgb(self.left_files[0], "left image")
-        w, h = first.shape[1], first.shape[0]
-        if "width" in data or "height" in data:
-            cw = int(_number(data, "width", f, default=w))
-            ch = int(_number(data, "height", f, default=h))
-            if (cw, ch) != (w, h):
-                raise CalibrationError(
-                    f"{f}: width x height {cw}x{ch} does not match {self.left_files[0]} ({w}x{h})"
-                )
-        self.calib = StereoCalib(fx=fx, fy=fy, cx=cx, cy=cy, baseline_m=baseline, width=w,
-                                 height=h)
+        self.calib = pinhole_calib(data, f, first.shape[1], first.shape[0], self.left_files[0])
 
     def _open_unrectified(self, rig) -> None:
         self.fps = rig.fps if rig.fps is not None else 10.0
@@ -165,14 +170,6 @@ class GenericSequence(ImagePairSequence):
         if self.rectification is None:
             return {}
         return {"rectified_calib.yaml": self.rectification.to_yaml()}
-
-    def __getitem__(self, index: int) -> StereoFrame:
-        index, left, right = self._read_pair(index)
-        return StereoFrame(
-            index=index, timestamp_s=float(self._timestamps[index]), left=left, right=right,
-            calib=self.calib,
-            gt_world_from_cam=None if self._poses is None else self._poses[index].copy(),
-        )
 
     def info(self) -> SequenceInfo:
         ts = self._timestamps

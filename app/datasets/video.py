@@ -20,10 +20,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from tsmap.core import CalibrationError, FrameError, SourceError, StereoCalib, StereoFrame
+from tsmap.core import FrameError, SourceError
 
 from .base import ImagePairSequence, SequenceInfo
-from .generic import _number, read_calib_yaml
+from .generic import pinhole_calib, read_calib_yaml
 from .rectify import Rectification, rectify
 from .rig import is_opencv_storage, read_opencv_storage, rig_from_mapping
 
@@ -187,29 +187,13 @@ class VideoSequence(ImagePairSequence):
             data = read_calib_yaml(self.calib_file)
             rig = rig_from_mapping(data, self.calib_file)
         if rig is None:
-            self.calib = self._rectified_calib(data)
+            half = " (one half of the side-by-side frame)" if self.side_by_side else ""
+            self.calib = pinhole_calib(data, self.calib_file, *self.raw_size, self.files[0], half)
         else:
             rig.check_image_size(w, h, self.files[0])
             self.rectification = rectify(rig)
             self.calib = self.rectification.calib
         self._poses = None
-
-    def _rectified_calib(self, data: dict) -> StereoCalib:
-        f = self.calib_file
-        fx, fy = _number(data, "fx", f), _number(data, "fy", f)
-        cx, cy = _number(data, "cx", f), _number(data, "cy", f)
-        baseline = _number(data, "baseline", f)
-        if fx <= 0 or fy <= 0 or baseline <= 0:
-            raise CalibrationError(f"{f}: fx, fy and baseline must be > 0 (got fx={fx}, "
-                                   f"fy={fy}, baseline={baseline})")
-        w, h = self.raw_size
-        cw = int(_number(data, "width", f, default=w))
-        ch = int(_number(data, "height", f, default=h))
-        if (cw, ch) != (w, h):
-            half = " (one half of the side-by-side frame)" if self.side_by_side else ""
-            raise CalibrationError(f"{f}: width x height {cw}x{ch} does not match "
-                                   f"{self.files[0]} ({w}x{h}{half})")
-        return StereoCalib(fx=fx, fy=fy, cx=cx, cy=cy, baseline_m=baseline, width=w, height=h)
 
     def _read_files(self, index: int) -> tuple[np.ndarray, np.ndarray]:
         with self._lock:
@@ -229,11 +213,6 @@ class VideoSequence(ImagePairSequence):
         if self.rectification is None:
             return {}
         return {"rectified_calib.yaml": self.rectification.to_yaml()}
-
-    def __getitem__(self, index: int) -> StereoFrame:
-        index, left, right = self._read_pair(index)
-        return StereoFrame(index=index, timestamp_s=float(self._timestamps[index]), left=left,
-                           right=right, calib=self.calib, gt_world_from_cam=None)
 
     def info(self) -> SequenceInfo:
         ts = self._timestamps

@@ -12,8 +12,7 @@ from tsmap.core import StereoCalib
 from .primitives import INNER_CYL, PLANE, rot_x, rot_z
 from .road import BlockRoad
 from .shading import Light
-from .street import StreetWorld
-from .textures import ASPHALT, PAT_BRICKS, PAT_GROUND, PAT_NONE, PAT_SKY, PAT_WINDOWS
+from .street import StreetWorld, street_materials
 from .world import CAM_AXES, World
 
 LANE = 3.5
@@ -60,21 +59,7 @@ class BlockWorld(World):
         self.cam_height = 1.65
         self.wobble = rng.uniform(0, 2 * np.pi, 4)
 
-        ground = mt.add("ground", ASPHALT.tolist(), 0.22, 1.0, PAT_GROUND)
-        back = mt.add("backdrop", [88, 108, 84], 0.35, 0.04, PAT_SKY)
-        facades = [mt.add("facade_windows_a", [176, 150, 122], 0.2, 1.0, PAT_WINDOWS),
-                   mt.add("facade_windows_b", [150, 160, 170], 0.18, 1.4, PAT_WINDOWS),
-                   mt.add("facade_bricks", [150, 76, 56], 0.18, 1.0, PAT_BRICKS),
-                   mt.add("facade_plain", [212, 206, 190], 0.04, 0.6, PAT_NONE),
-                   mt.add("facade_concrete", [140, 138, 132], 0.35, 1.8, PAT_NONE)]
-        roof = mt.add("roof", [96, 84, 80], 0.3, 1.0)
-        metal = mt.add("pole", [120, 124, 130], 0.15, 3.0)
-        bark = mt.add("bark", [96, 70, 48], 0.35, 4.0)
-        leaves = mt.add("leaves", [64, 110, 48], 0.5, 2.5)
-        car_cols = [mt.add(f"car_{i}", c, 0.12, 2.0) for i, c in enumerate(
-            ([170, 30, 30], [30, 60, 150], [200, 200, 205], [40, 40, 45], [210, 170, 40],
-             [60, 120, 90]))]
-        glass = mt.add("car_glass", [40, 50, 60], 0.1, 2.0)
+        ground, back, facades, roof, metal, bark, leaves, car_cols, glass = street_materials(mt)
 
         b.add(PLANE, (0, 0, 0), (0, 0, 0), ground)
         # the backdrop's floor lies below the ground plane, hidden by it

@@ -18,6 +18,28 @@ _STREET_BLOCK = 500.0
 """The street world is generated in whole blocks of this many metres of road."""
 
 
+def street_materials(mt) -> tuple:
+    """The materials of a street lined with buildings, added to ``mt`` in a fixed order (the
+    material ids are in the rendered bytes): ground, backdrop, facades, roof, pole, bark,
+    leaves, car colours and car glass."""
+    ground = mt.add("ground", ASPHALT.tolist(), 0.22, 1.0, PAT_GROUND)
+    back = mt.add("backdrop", [88, 108, 84], 0.35, 0.04, PAT_SKY)
+    facades = [mt.add("facade_windows_a", [176, 150, 122], 0.2, 1.0, PAT_WINDOWS),
+               mt.add("facade_windows_b", [150, 160, 170], 0.18, 1.4, PAT_WINDOWS),
+               mt.add("facade_bricks", [150, 76, 56], 0.18, 1.0, PAT_BRICKS),
+               mt.add("facade_plain", [212, 206, 190], 0.04, 0.6, PAT_NONE),
+               mt.add("facade_concrete", [140, 138, 132], 0.35, 1.8, PAT_NONE)]
+    roof = mt.add("roof", [96, 84, 80], 0.3, 1.0)
+    metal = mt.add("pole", [120, 124, 130], 0.15, 3.0)
+    bark = mt.add("bark", [96, 70, 48], 0.35, 4.0)
+    leaves = mt.add("leaves", [64, 110, 48], 0.5, 2.5)
+    car_cols = [mt.add(f"car_{i}", c, 0.12, 2.0) for i, c in enumerate(
+        ([170, 30, 30], [30, 60, 150], [200, 200, 205], [40, 40, 45], [210, 170, 40],
+         [60, 120, 90]))]
+    glass = mt.add("car_glass", [40, 50, 60], 0.1, 2.0)
+    return ground, back, facades, roof, metal, bark, leaves, car_cols, glass
+
+
 class StreetWorld(World):
     """A drive at 8-12 m/s in the right lane, camera 1.65 m above the ground looking along the
     road with a slight pitch, roll and bounce; KITTI colour-pair geometry."""
@@ -47,21 +69,7 @@ class StreetWorld(World):
         self.cam_height = 1.65
         self.wobble = rng.uniform(0, 2 * np.pi, 4)
 
-        ground = mt.add("ground", ASPHALT.tolist(), 0.22, 1.0, PAT_GROUND)
-        back = mt.add("backdrop", [88, 108, 84], 0.35, 0.04, PAT_SKY)
-        facades = [mt.add("facade_windows_a", [176, 150, 122], 0.2, 1.0, PAT_WINDOWS),
-                   mt.add("facade_windows_b", [150, 160, 170], 0.18, 1.4, PAT_WINDOWS),
-                   mt.add("facade_bricks", [150, 76, 56], 0.18, 1.0, PAT_BRICKS),
-                   mt.add("facade_plain", [212, 206, 190], 0.04, 0.6, PAT_NONE),
-                   mt.add("facade_concrete", [140, 138, 132], 0.35, 1.8, PAT_NONE)]
-        roof = mt.add("roof", [96, 84, 80], 0.3, 1.0)
-        metal = mt.add("pole", [120, 124, 130], 0.15, 3.0)
-        bark = mt.add("bark", [96, 70, 48], 0.35, 4.0)
-        leaves = mt.add("leaves", [64, 110, 48], 0.5, 2.5)
-        car_cols = [mt.add(f"car_{i}", c, 0.12, 2.0) for i, c in enumerate(
-            ([170, 30, 30], [30, 60, 150], [200, 200, 205], [40, 40, 45], [210, 170, 40],
-             [60, 120, 90]))]
-        glass = mt.add("car_glass", [40, 50, 60], 0.1, 2.0)
+        ground, back, facades, roof, metal, bark, leaves, car_cols, glass = street_materials(mt)
         deco = [mt.add("deco_a", [200, 120, 60], 0.45, 2.0), mt.add("deco_b", [90, 150, 190],
                                                                     0.45, 2.0)]
         column = mt.add("column", [220, 190, 120], 0.3, 1.0, PAT_BRICKS)
