@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 
 import numpy as np
 from tsmap.core import (
@@ -16,6 +16,9 @@ from tsmap.core import (
     StereoFrame,
 )
 from tsmap.core.geometry import invert, orthonormalize
+
+if TYPE_CHECKING:
+    from .rectify import Rectification
 
 
 @dataclass
@@ -381,6 +384,8 @@ class ImagePairSequence(SequenceBase):
     right_files: list[Path]
     _timestamps: np.ndarray
     _poses: np.ndarray | None = None
+    rectification: Rectification | None = None
+    """How each raw pair is remapped (a loader of an unrectified rig sets it), or None."""
 
     def __len__(self) -> int:
         return len(self.left_files)
@@ -417,8 +422,19 @@ class ImagePairSequence(SequenceBase):
         lf = self.left_files[index]
         left = read_rgb(lf, "left image")
         right = read_rgb(self.right_files[index], "right image")
-        check_pair(left, right, self.calib, f"{self.path.name} frame {index} ({lf.name})")
-        return left, right
+        name = f"{self.path.name} frame {index} ({lf.name})"
+        if self.rectification is None:
+            check_pair(left, right, self.calib, name)
+            return left, right
+        check_pair_size(left, right, self.rectification.rig.left.size, name)
+        return self.rectification.remap(left, right)
+
+    def run_files(self) -> dict[str, str]:
+        """``rectified_calib.yaml`` where the loader rectifies: the pair every frame was
+        remapped to."""
+        if self.rectification is None:
+            return {}
+        return {"rectified_calib.yaml": self.rectification.to_yaml()}
 
     def prefetch(self, index: int) -> None:
         """Start reading pair ``index`` in a background thread, for the next

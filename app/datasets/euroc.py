@@ -36,7 +36,7 @@ from tsmap.core.geometry import (
     rotation_from_quaternion,
 )
 
-from .base import ImagePairSequence, SequenceInfo, anchor_first, check_pair_size, read_rgb
+from .base import ImagePairSequence, SequenceInfo, anchor_first, read_rgb
 from .rectify import rectify
 from .rig import Camera, StereoRig, _distortion, _intrinsics, _numbers, _rotation, _size
 
@@ -276,18 +276,6 @@ class EurocSequence(ImagePairSequence):
         self.left_files, self.right_files = left, right
         self.stamps_ns = stamps_ns
         self._timestamps = (stamps_ns - stamps_ns[0]).astype(np.float64) * 1e-9
-
-    def _read_files(self, index: int) -> tuple[np.ndarray, np.ndarray]:
-        lf = self.left_files[index]
-        left = read_rgb(lf, "left image")
-        right = read_rgb(self.right_files[index], "right image")
-        check_pair_size(left, right, self.rectification.rig.left.size,
-                        f"{self.mav.name} frame {index} ({lf.name})")
-        return self.rectification.remap(left, right)
-
-    def run_files(self) -> dict[str, str]:
-        """``rectified_calib.yaml``: the rectified pair every frame was remapped to."""
-        return {"rectified_calib.yaml": self.rectification.to_yaml()}
 
     def info(self) -> SequenceInfo:
         ts = self._timestamps

@@ -20,7 +20,6 @@ from .base import (
     ImagePairSequence,
     SequenceInfo,
     anchor_first,
-    check_pair_size,
     existing_folder,
     list_stereo_images,
     read_poses_txt,
@@ -154,22 +153,6 @@ class GenericSequence(ImagePairSequence):
             raise SourceError(f"{f}: {len(poses)} poses for {len(self.left_files)} frames; "
                               "expected one a frame")
         return anchor_first(poses[: len(self.left_files)])
-
-    def _read_files(self, index: int) -> tuple[np.ndarray, np.ndarray]:
-        if self.rectification is None:
-            return super()._read_files(index)
-        lf = self.left_files[index]
-        left = read_rgb(lf, "left image")
-        right = read_rgb(self.right_files[index], "right image")
-        check_pair_size(left, right, self.rectification.rig.left.size,
-                        f"{self.path.name} frame {index} ({lf.name})")
-        return self.rectification.remap(left, right)
-
-    def run_files(self) -> dict[str, str]:
-        """``rectified_calib.yaml``: the rectified pair, where the folder's is unrectified."""
-        if self.rectification is None:
-            return {}
-        return {"rectified_calib.yaml": self.rectification.to_yaml()}
 
     def info(self) -> SequenceInfo:
         ts = self._timestamps

@@ -333,7 +333,7 @@ def _loop(run: MappingRun, start_at: int) -> RunSummary:
 
 def _serve_after_s(run: MappingRun) -> float:
     """How long the run's viewer keeps serving after the run: serve mode only."""
-    if run.cfg.viewer.kind != "serve" or not getattr(run.viewer, "web_url", None):
+    if run.cfg.viewer.kind != "serve" or not run.viewer.web_url:
         return 0.0  # not serving (or fell back to save)
     from tsmap.viewers.serve import serve_after_run_s
 
