@@ -20,12 +20,11 @@ import pytest
 from test_browser_run import (
     MIN_MAP_PIXELS,
     MIN_PATH_PIXELS,
-    RENDERER_TIMEOUT_S,
     _child_setup,
-    _counts,
     _end,
+    page_content,
 )
-from viewer_testlib import headless_chromium, require_chromium, screenshot_dir
+from viewer_testlib import require_chromium, screenshot_dir
 
 pytestmark = [pytest.mark.browser, pytest.mark.slow]
 
@@ -70,30 +69,6 @@ def _wait_for(pattern: re.Pattern, path: Path, proc: subprocess.Popen, timeout_s
                          f"{path.read_text(errors='replace')[-2000:]}")
 
 
-def _page_content(url: str, profile: Path, shot_path: Path, proc: subprocess.Popen
-                  ) -> tuple[float, int, int, int]:
-    """Open ``url`` and take screenshots until the map and the path are on screen (or the
-    time is up); the last one is left at ``shot_path``. (seconds, est, gt, grey)."""
-    from selenium.common.exceptions import TimeoutException
-
-    with headless_chromium(profile, RENDERER_TIMEOUT_S) as driver:
-        t0 = time.monotonic()
-        driver.get(url)
-        est = gt = grey = 0
-        png = b""
-        while time.monotonic() - t0 < TIMEOUT_S and proc.poll() is None:
-            try:
-                png = driver.get_screenshot_as_png()
-            except TimeoutException:  # the page is busy taking in the stream: ask again
-                continue
-            est, gt, grey = _counts(png)
-            if est + gt >= MIN_PATH_PIXELS and grey >= MIN_MAP_PIXELS:
-                break
-            time.sleep(2.0)
-        shot_path.write_bytes(png)
-        return time.monotonic() - t0, est, gt, grey
-
-
 def _assert_shown(elapsed: float, est: int, gt: int, grey: int, shot_path: Path) -> None:
     seen = f"{est} estimated-path, {gt} ground-truth-path, {grey} map pixels"
     print(f"time to content {elapsed:.1f} s: {seen}; {shot_path}")
@@ -122,7 +97,7 @@ def test_browser_opened_after_the_run_still_shows_it(tmp_path):
         assert (run_dir / "cloud.ply").is_file()
         assert "run folder" in out_path.read_text() + err_path.read_text()
         print(f"run ended after {time.monotonic() - t_start:.1f} s")
-        content = _page_content(url, tmp_path / "profile", shot_path, proc)
+        content = page_content(url, tmp_path / "profile", shot_path, proc, TIMEOUT_S)
         _assert_shown(*content, shot_path)
         assert proc.poll() is None, "the viewer stopped serving while the page loaded"
         proc.send_signal(signal.SIGINT)  # the run was complete: Ctrl-C is a normal exit
@@ -149,7 +124,7 @@ def test_view_serves_a_saved_run(tmp_path):
     proc, out_path, err_path = _start(cmd, tmp_path, "view")
     try:
         url = _wait_for(_VIEW_URL, out_path, proc, 60.0)
-        content = _page_content(url, tmp_path / "profile", shot_path, proc)
+        content = page_content(url, tmp_path / "profile", shot_path, proc, TIMEOUT_S)
         _assert_shown(*content, shot_path)
         proc.send_signal(signal.SIGINT)
         assert proc.wait(timeout=60) == 0, err_path.read_text()[-2000:]

@@ -96,9 +96,33 @@ def _end(proc: subprocess.Popen) -> None:
         proc.wait(timeout=30)
 
 
+def page_content(url: str, profile: Path, shot_path: Path, proc: subprocess.Popen,
+                 timeout_s: float) -> tuple[float, int, int, int]:
+    """Open ``url`` and take screenshots until the map and the path are on screen, ``proc``
+    ends or ``timeout_s`` is up; the last one is left at ``shot_path``. (seconds, est, gt,
+    grey)."""
+    from selenium.common.exceptions import TimeoutException
+
+    with headless_chromium(profile, RENDERER_TIMEOUT_S) as driver:
+        t0 = time.monotonic()
+        driver.get(url)
+        est = gt = grey = 0
+        png = b""
+        while time.monotonic() - t0 < timeout_s and proc.poll() is None:
+            try:
+                png = driver.get_screenshot_as_png()
+            except TimeoutException:  # the page is busy taking in the stream: ask again
+                continue
+            est, gt, grey = _counts(png)
+            if est + gt >= MIN_PATH_PIXELS and grey >= MIN_MAP_PIXELS:
+                break
+            time.sleep(2.0)
+        shot_path.write_bytes(png)
+        return time.monotonic() - t0, est, gt, grey
+
+
 def test_serve_run_shows_map_and_trajectory_live(tmp_path):
     require_chromium()
-    from selenium.common.exceptions import TimeoutException
     from tsmap.viewers.rerun_viewer import free_port
 
     shot_path = screenshot_dir() / "tsmap_serve_screenshot.png"
@@ -124,23 +148,9 @@ def test_serve_run_shows_map_and_trajectory_live(tmp_path):
     try:
         url = _wait_for_url(proc, stderr_path, STARTUP_TIMEOUT_S)
         assert f"127.0.0.1:{web_port}/" in url and f"%3A{grpc_port}%2Fproxy" in url, url
-        with headless_chromium(tmp_path / "profile", RENDERER_TIMEOUT_S) as driver:
-            t0 = time.monotonic()
-            driver.get(url)
-            est = gt = grey = 0
-            png = b""
-            while time.monotonic() - t0 < TIMEOUT_S and proc.poll() is None:
-                try:
-                    png = driver.get_screenshot_as_png()
-                except TimeoutException:  # the page is busy taking in the stream: ask again
-                    continue
-                est, gt, grey = _counts(png)
-                if est + gt >= MIN_PATH_PIXELS and grey >= MIN_MAP_PIXELS:
-                    break
-                time.sleep(2.0)
-            elapsed = time.monotonic() - t0
-            running = proc.poll() is None
-            shot_path.write_bytes(png)
+        elapsed, est, gt, grey = page_content(url, tmp_path / "profile", shot_path, proc,
+                                              TIMEOUT_S)
+        running = proc.poll() is None
         seen = f"{est} estimated-path, {gt} ground-truth-path, {grey} map pixels"
         print(f"time to content {elapsed:.1f} s: {seen}, run "
               f"{'still mapping' if running else 'ended'}; {shot_path}")
