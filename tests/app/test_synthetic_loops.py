@@ -7,6 +7,7 @@ import hashlib
 
 import numpy as np
 import pytest
+from test_synthetic import silhouettes, warp_right
 from tsmap.app.datasets.synthetic import SyntheticScene, make_synthetic
 from tsmap.app.datasets.synthetic.road import BlockRoad
 from tsmap.app.datasets.synthetic.textures import ASPHALT, GRASS, SIDEWALK
@@ -172,30 +173,6 @@ def test_orbit_comes_back():
     pts = one.visible_surface_samples(frames=[0, n // 3], stride=6)
     d = one.scene.surface_distance(pts)
     assert np.percentile(d, 99) < 2e-5 and d.max() < 1e-4  # float32 depth, micrometres
-
-
-def warp_right(right: np.ndarray, disparity: np.ndarray, shift: float = 0.0):
-    """Right image sampled at (u - d - shift, v), bilinear; and where that lies inside."""
-    h, w = disparity.shape
-    u = np.arange(w)[None, :] - disparity - shift
-    i0 = np.floor(u).astype(np.int64)
-    f = (u - i0)[..., None]
-    ok = (i0 >= 0) & (i0 < w - 1)
-    i0 = np.clip(i0, 0, w - 2)
-    rows = np.arange(h)[:, None]
-    return right[rows, i0] * (1 - f) + right[rows, i0 + 1] * f, ok
-
-
-def silhouettes(disparity: np.ndarray) -> np.ndarray:
-    """Pixels next to a horizontal disparity jump (> 0.25 px), widened by one pixel."""
-    jump = np.zeros(disparity.shape, bool)
-    j = np.abs(np.diff(disparity, axis=1)) > 0.25
-    jump[:, 1:] |= j
-    jump[:, :-1] |= j
-    out = jump.copy()
-    out[:, 1:] |= jump[:, :-1]
-    out[:, :-1] |= jump[:, 1:]
-    return out
 
 
 def test_synth_command_writes_a_loop_and_refuses_frames(tmp_path):
