@@ -197,8 +197,8 @@ def _camera_info_topic(reader: BagReader, image_topic: str) -> str | None:
 def _camera_info_mapping(msg) -> dict:
     """A CameraInfo message as the mapping of a camera_info YAML (ROS 1 K D R P, ROS 2 k d r p)."""
     def field(name: str):
-        return np.asarray(getattr(msg, name, None) if hasattr(msg, name)
-                          else getattr(msg, name.upper()), dtype=np.float64)
+        return np.asarray(getattr(msg, name if hasattr(msg, name) else name.upper()),
+                          dtype=np.float64)
 
     model = str(msg.distortion_model) or "plumb_bob"
     D = field("d")

@@ -60,6 +60,12 @@ def _container(path: Path) -> str:
     return "ROS 1 bag" if path.suffix.lower() == ".bag" else "MCAP file"
 
 
+class _PerThread(threading.local):
+    """Each thread's own reader (a sqlite3 connection serves only the thread that opened it)."""
+
+    reader = None
+
+
 @dataclass
 class Topic:
     name: str
@@ -91,7 +97,7 @@ class BagReader:
         self.path = Path(path)
         self.container = _container(self.path)
         self.ros1 = self.container == "ROS 1 bag"
-        self._local = threading.local()
+        self._local = _PerThread()
         self._opened: list = []
         self._lock = threading.Lock()
         reader = self._reader()
@@ -127,7 +133,7 @@ class BagReader:
                               f"expected {BAG_EXPECTED}") from None
 
     def _reader(self):
-        reader = getattr(self._local, "reader", None)
+        reader = self._local.reader
         if reader is None:
             reader = self._local.reader = self._open()
             with self._lock:
@@ -153,7 +159,7 @@ class BagReader:
                 reader.close()
             except Exception:  # noqa: S110 - closing a reader that failed is not an error here
                 pass
-        self._local = threading.local()
+        self._local = _PerThread()
 
     # ------------------------------------------------------------------ reading
     def _conns(self, reader, topics) -> list:
