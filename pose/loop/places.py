@@ -1,0 +1,567 @@
+"""Place recognition on keyframes: ORB descriptors, a bag of binary words built on the fly,
+and geometric verification (PnP-RANSAC of an earlier keyframe's 3D points in the current
+image, then agreement across consecutive keyframes) before a loop is accepted.
+
+A keyframe keeps its ORB keypoints and descriptors, the camera-frame 3D point of each
+keypoint (from the frame's depth; NaN without one) and its odometry pose. The index is a bag
+of binary words: the vocabulary is trained (k-majority on Hamming space) on the first
+keyframes' descriptors, every keyframe becomes a tf-idf vector of its words, and the earlier
+keyframes outside the recent window are ranked by cosine score. The best few are verified,
+and a loop is accepted only once ``consecutive`` query keyframes in a row each verified a
+match whose implied relative poses agree with the odometry between them (cycle
+consistency). Measurements: docs/experiments/loop-closure.md, "Place recognition".
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from tsmap.core.config import check_literals
+from tsmap.core.errors import ConfigError
+from tsmap.core.geometry import invert, rotation_angle
+
+
+@dataclass
+class PlaceConfig:
+    """Place recognition and geometric verification of loop candidates."""
+
+    # --- user settings
+    features: int = 1000
+    """ORB keypoints per keyframe (left grey image)."""
+    recent_keyframes: int = 30
+    """Candidates only among keyframes at least this many keyframes before the query (45 m
+    at a keyframe every 1.5 m, 300 degrees at one every 10 degrees)."""
+    min_path_m: float = 5.0
+    """... and at least this far back along the odometry path (m)."""
+    min_inliers: int = 40
+    """Fewest PnP inliers of a verified match."""
+    consecutive: int = 3
+    """Query keyframes in a row that must each verify a consistent match before a loop is
+    accepted (1: every verified match is a loop)."""
+
+    # --- advanced
+    min_path_ratio: float = 3.0
+    """A candidate is a revisit only when the odometry path back to it is at least this many
+    times the straight-line distance between the two odometry positions: a keyframe further
+    down the same street is seen again by driving on, which is odometry, not a loop (0: off).
+    A lap with a drift of d % of its length has a ratio of 100 / d."""
+    candidates: int = 4
+    """Best-scored keyframes verified per query."""
+    vocabulary_words: int = 1024
+    """Words of the binary vocabulary."""
+    vocabulary_keyframes: int = 20
+    """The vocabulary is trained on the descriptors of this many first keyframes (no
+    retrieval before)."""
+    vocabulary_iterations: int = 8
+    """k-majority iterations of the vocabulary training."""
+    ratio: float = 0.8
+    """Lowe's ratio test of descriptor matching (best / second-best Hamming distance)."""
+    max_depth_m: float = 30.0
+    """Keypoints farther than this get no 3D point (stereo depth noise grows with its
+    square)."""
+    pnp_reprojection_px: float = 3.0
+    """PnP-RANSAC inlier threshold (px)."""
+    pnp_iterations: int = 300
+    """PnP-RANSAC iterations."""
+    min_inlier_ratio: float = 0.3
+    """Fewest PnP inliers as a share of the descriptor matches with a 3D point (repetitive
+    texture makes many matches that no single pose explains)."""
+    consistency_m: float = 0.5
+    """Largest translation (m) of the cycle query(i-1) -> match(i-1) -> match(i) -> query(i)
+    -> query(i-1) (loop, odometry, loop, odometry) between consecutive verified matches."""
+    consistency_deg: float = 3.0
+    """Largest rotation (degrees) of that cycle."""
+    match_gap: int = 5
+    """Consecutive queries' matches at most this many keyframes apart."""
+    min_loop_gap: int = 5
+    """After an accepted loop, the next one only this many keyframes later (each accepted
+    loop costs a graph optimisation; the chain keeps growing meanwhile)."""
+    seed: int = 0
+    """Seed of the vocabulary's initial words (runs are repeatable)."""
+
+    def __post_init__(self) -> None:
+        check_literals(self)
+        ints = {"features": 50, "recent_keyframes": 1, "min_inliers": 6, "consecutive": 1,
+                "candidates": 1, "vocabulary_words": 2, "vocabulary_keyframes": 1,
+                "vocabulary_iterations": 1, "pnp_iterations": 1, "match_gap": 0,
+                "min_loop_gap": 0, "seed": 0}
+        for name, low in ints.items():
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < low:
+                raise ConfigError.field(name, value, f"an integer >= {low}")
+        nonneg = ("min_path_m", "min_path_ratio")
+        positive = ("max_depth_m", "pnp_reprojection_px", "consistency_m", "consistency_deg")
+        for name in nonneg + positive:
+            value = getattr(self, name)
+            ok = isinstance(value, int | float) and not isinstance(value, bool) and (
+                value >= 0 if name in nonneg else value > 0) and np.isfinite(value)
+            if not ok:
+                raise ConfigError.field(name, value, "a number >= 0" if name in nonneg
+                                        else "a number > 0")
+        for name in ("ratio", "min_inlier_ratio"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int | float) or not (
+                    0 < value <= 1):
+                raise ConfigError.field(name, value, "a number in (0, 1]")
+
+
+@dataclass
+class PlaceKeyframe:
+    """What is kept of a keyframe (about 53 bytes a keypoint)."""
+
+    id: int
+    frame_index: int
+    keypoints: np.ndarray  # (N, 2) float32 px
+    descriptors: np.ndarray  # (N, 32) uint8 ORB
+    points_cam: np.ndarray  # (N, 3) float32, the keyframe's camera; NaN without depth
+    world_from_cam: np.ndarray  # 4x4 float64 odometry pose
+    path_m: float = 0.0
+    """Odometry path length from the first keyframe (set when the keyframe is added)."""
+    words: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int32))
+    """(N,) vocabulary word of each descriptor (empty before the vocabulary exists)."""
+
+
+@dataclass
+class LoopMatch:
+    """A verified match of a query keyframe to an earlier one."""
+
+    query_id: int
+    match_id: int
+    query_frame: int
+    match_frame: int
+    match_from_query: np.ndarray  # 4x4: pose of the query camera in the match's camera
+    inliers: int
+    information: np.ndarray | None = None  # 6x6, or None (the graph's default)
+    matches: int = 0
+    """Descriptor matches with a 3D point that PnP-RANSAC started from."""
+    score: float = 0.0
+    """Retrieval score (cosine of the tf-idf word vectors)."""
+    chain: int = 1
+    """Consecutive query keyframes, this one included, with mutually consistent matches."""
+
+
+@dataclass
+class LoopDecision:
+    """The outcome of one query: the accepted loop (or None) and every rejected candidate."""
+
+    accepted: LoopMatch | None
+    rejected: list[dict]
+    """{"query_frame", "match_frame", "test", "inliers"}; test is one of matches (too few
+    descriptor matches with depth), pnp (RANSAC found no pose), inliers (below the floor or
+    the inlier share), consistency (verified, but disagrees with the previous query's
+    matches), consecutive (verified and consistent, the chain still short), duplicate (a
+    complete chain, but another match of the same query was taken), spacing (a complete
+    chain too soon after the last accepted loop)."""
+    verified: list[LoopMatch] = field(default_factory=list)
+    """Every match of this query that passed PnP and the inlier floor."""
+
+
+REJECTION_TESTS = ("matches", "pnp", "inliers", "consistency", "consecutive", "duplicate",
+                   "spacing")
+_STAGES = ("describe", "retrieval", "verification")
+
+
+class _Vocabulary:
+    """A flat binary vocabulary: words (K, 32) uint8 and their idf weights."""
+
+    def __init__(self, words: np.ndarray, idf: np.ndarray) -> None:
+        import cv2
+
+        self.words = np.ascontiguousarray(words, np.uint8)
+        self.idf = np.asarray(idf, np.float32)
+        self._bf = cv2.BFMatcher(cv2.NORM_HAMMING)
+
+    def quantize(self, descriptors: np.ndarray) -> np.ndarray:
+        if len(descriptors) == 0:
+            return np.zeros(0, np.int32)
+        return np.array([m.trainIdx for m in self._bf.match(descriptors, self.words)],
+                        np.int32)
+
+    def vector(self, words: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Sorted word ids and L2-normalised tf-idf weights of a keyframe's words."""
+        ids, counts = np.unique(words, return_counts=True)
+        w = counts.astype(np.float32) * self.idf[ids]
+        n = float(np.linalg.norm(w))
+        return ids.astype(np.int32), (w / n if n > 0 else w).astype(np.float32)
+
+    @classmethod
+    def train(cls, per_keyframe: list[np.ndarray], k: int, iterations: int,
+              seed: int) -> _Vocabulary:
+        """k-majority clustering of the descriptors (each word the bitwise majority of its
+        members), idf from the keyframes that contain each word."""
+        import cv2
+
+        X = np.ascontiguousarray(np.concatenate(per_keyframe), np.uint8)
+        k = min(k, len(X))
+        rng = np.random.default_rng(seed)
+        C = X[rng.choice(len(X), size=k, replace=False)].copy()
+        bits = np.unpackbits(X, axis=1)
+        bf = cv2.BFMatcher(cv2.NORM_HAMMING)
+        for _ in range(iterations):
+            label = np.array([m.trainIdx for m in bf.match(X, C)], np.int64)
+            order = np.argsort(label, kind="stable")
+            ids, starts, counts = np.unique(label[order], return_index=True, return_counts=True)
+            sums = np.add.reduceat(bits[order].astype(np.int32), starts, axis=0)
+            # ties go to 0; a word that lost every member keeps its bits
+            C[ids] = np.packbits((2 * sums > counts[:, None]).astype(np.uint8), axis=1)
+        voc = cls(C, np.ones(k, np.float32))
+        df = np.zeros(k, np.float64)
+        for d in per_keyframe:
+            df[np.unique(voc.quantize(d))] += 1
+        voc.idf = np.log(len(per_keyframe) / np.maximum(df, 1.0)).astype(np.float32) + 1e-3
+        return voc
+
+
+class PlaceRecognizer:
+    """Keyframes described, searched for earlier visits and verified (see the module)."""
+
+    def __init__(self, config: PlaceConfig, K: np.ndarray, baseline_m: float) -> None:
+        import cv2
+
+        self.config = config
+        self.K = np.asarray(K, np.float64).reshape(3, 3)
+        self.baseline_m = float(baseline_m)
+        self._orb = cv2.ORB_create(nfeatures=int(config.features))
+        self._bf = cv2.BFMatcher(cv2.NORM_HAMMING)
+        self.keyframes: list[PlaceKeyframe] = []
+        self._vocabulary: _Vocabulary | None = None
+        self._rows: list[tuple[np.ndarray, np.ndarray]] = []  # tf-idf vector per keyframe
+        self._matrix = None  # CSR of the first rows (rebuilt when a query needs more)
+        self._previous: list[LoopMatch] = []  # the last query's verified matches
+        self._previous_query = -2
+        self._last_accepted = -(10 ** 9)
+        self.stats: dict = self._empty_stats()
+
+    @staticmethod
+    def _empty_stats() -> dict:
+        return {"queries": 0, "candidates": 0, "verified": 0, "accepted": 0,
+                "rejected": {t: 0 for t in REJECTION_TESTS},
+                "ms": {s: 0.0 for s in _STAGES}, "calls": {s: 0 for s in _STAGES}}
+
+    def _timed(self, stage: str, t0: float) -> None:
+        self.stats["ms"][stage] += (time.perf_counter() - t0) * 1e3
+        self.stats["calls"][stage] += 1
+
+    def mean_ms(self) -> dict[str, float]:
+        """Mean milliseconds per call of describe, retrieval and verification (per query:
+        all its candidates)."""
+        return {s: self.stats["ms"][s] / max(self.stats["calls"][s], 1) for s in _STAGES}
+
+    # ------------------------------------------------------------------ describe
+
+    def describe(self, kf_id: int, frame_index: int, gray: np.ndarray, depth_m: np.ndarray,
+                 world_from_cam: np.ndarray) -> PlaceKeyframe:
+        """ORB keypoints and descriptors of the left grey image, each keypoint's 3D point
+        from ``depth_m`` (0 = none) at its pixel."""
+        t0 = time.perf_counter()
+        gray = np.asarray(gray)
+        if gray.ndim != 2 or gray.dtype != np.uint8:
+            raise ValueError(f"gray: expected an HxW uint8 image, got {gray.dtype} "
+                             f"{gray.shape}")
+        depth = np.asarray(depth_m, np.float32)
+        if depth.shape != gray.shape:
+            raise ValueError(f"depth_m: expected the image's shape {gray.shape}, got "
+                             f"{depth.shape}")
+        kps, desc = self._orb.detectAndCompute(gray, None)
+        if desc is None or not kps:
+            uv = np.zeros((0, 2), np.float32)
+            desc = np.zeros((0, 32), np.uint8)
+        else:
+            uv = np.array([kp.pt for kp in kps], np.float32)
+        h, w = gray.shape
+        col = np.clip(np.rint(uv[:, 0]).astype(np.intp), 0, w - 1)
+        row = np.clip(np.rint(uv[:, 1]).astype(np.intp), 0, h - 1)
+        z = depth[row, col] if len(uv) else np.zeros(0, np.float32)
+        ok = np.isfinite(z) & (z > 0) & (z <= self.config.max_depth_m)
+        pts = np.full((len(uv), 3), np.nan, np.float32)
+        K = self.K
+        pts[ok, 0] = (uv[ok, 0] - K[0, 2]) / K[0, 0] * z[ok]
+        pts[ok, 1] = (uv[ok, 1] - K[1, 2]) / K[1, 1] * z[ok]
+        pts[ok, 2] = z[ok]
+        kf = PlaceKeyframe(int(kf_id), int(frame_index), uv, np.ascontiguousarray(desc),
+                           pts, np.asarray(world_from_cam, np.float64).copy())
+        if self._vocabulary is not None:
+            kf.words = self._vocabulary.quantize(kf.descriptors)
+        self._timed("describe", t0)
+        return kf
+
+    # ------------------------------------------------------------------ index
+
+    def _add(self, kf: PlaceKeyframe) -> None:
+        if self.keyframes:
+            last = self.keyframes[-1]
+            kf.path_m = last.path_m + float(np.linalg.norm(kf.world_from_cam[:3, 3]
+                                                           - last.world_from_cam[:3, 3]))
+        else:
+            kf.path_m = 0.0
+        self.keyframes.append(kf)
+        if self._vocabulary is not None:
+            if len(kf.words) != len(kf.descriptors):
+                kf.words = self._vocabulary.quantize(kf.descriptors)
+            self._rows.append(self._vocabulary.vector(kf.words))
+        elif len(self.keyframes) >= self.config.vocabulary_keyframes:
+            self._build_vocabulary()
+
+    def _build_vocabulary(self) -> None:
+        c = self.config
+        descs = [k.descriptors for k in self.keyframes if len(k.descriptors)]
+        if sum(len(d) for d in descs) < 2:
+            return
+        self._vocabulary = _Vocabulary.train(descs, c.vocabulary_words,
+                                             c.vocabulary_iterations, c.seed)
+        self._rows = []
+        for k in self.keyframes:
+            k.words = self._vocabulary.quantize(k.descriptors)
+            self._rows.append(self._vocabulary.vector(k.words))
+        self._matrix = None
+
+    def _eligible(self, kf: PlaceKeyframe) -> np.ndarray:
+        """Ids of the earlier keyframes a query may match: outside the recent window by
+        count and path, and a revisit by the path-to-distance ratio."""
+        c = self.config
+        last = kf.id - c.recent_keyframes
+        n = min(len(self.keyframes), last + 1)
+        if n <= 0:
+            return np.zeros(0, np.int64)
+        ids = np.arange(n)
+        path = np.array([self.keyframes[i].path_m for i in ids])
+        kf_path = (self.keyframes[-1].path_m + float(np.linalg.norm(
+            kf.world_from_cam[:3, 3] - self.keyframes[-1].world_from_cam[:3, 3]))
+            if self.keyframes else 0.0)
+        back = kf_path - path
+        ok = back >= c.min_path_m
+        if c.min_path_ratio > 0:
+            pos = np.array([self.keyframes[i].world_from_cam[:3, 3] for i in ids])
+            dist = np.linalg.norm(pos - kf.world_from_cam[:3, 3], axis=1)
+            ok &= back >= c.min_path_ratio * dist
+        return ids[ok]
+
+    def _scores(self, kf: PlaceKeyframe, ids: np.ndarray) -> np.ndarray:
+        from scipy import sparse
+
+        need = int(ids.max()) + 1
+        if self._matrix is None or self._matrix.shape[0] < need:
+            k = len(self._vocabulary.words)
+            n = len(self._rows)
+            indptr = np.zeros(n + 1, np.int64)
+            indptr[1:] = np.cumsum([len(r[0]) for r in self._rows])
+            cols = np.concatenate([r[0] for r in self._rows])
+            vals = np.concatenate([r[1] for r in self._rows])
+            self._matrix = sparse.csr_matrix((vals, cols, indptr), shape=(n, k))
+        qi, qw = self._vocabulary.vector(kf.words)
+        q = sparse.csr_matrix((qw, qi, [0, len(qi)]), shape=(1, len(self._vocabulary.words)))
+        return np.asarray((self._matrix[ids] @ q.T).todense()).ravel()
+
+    def retrieve(self, kf: PlaceKeyframe) -> list[tuple[int, float]]:
+        """The best-scored eligible earlier keyframes: [(id, score)], best first."""
+        if self._vocabulary is None or not len(kf.descriptors):
+            return []
+        if len(kf.words) != len(kf.descriptors):
+            kf.words = self._vocabulary.quantize(kf.descriptors)
+        ids = self._eligible(kf)
+        if not len(ids):
+            return []
+        s = self._scores(kf, ids)
+        top = np.argsort(-s, kind="stable")[: self.config.candidates]
+        return [(int(ids[i]), float(s[i])) for i in top if s[i] > 0]
+
+    # ------------------------------------------------------------------ verify
+
+    def verify(self, query: PlaceKeyframe, match: PlaceKeyframe) -> LoopMatch | dict:
+        """PnP-RANSAC of ``match``'s 3D points against ``query``'s keypoints: a LoopMatch, or
+        the rejection {"query_frame", "match_frame", "test", "inliers"}."""
+        import cv2
+
+        c = self.config
+
+        def reject(test: str, inliers: int) -> dict:
+            return {"query_frame": query.frame_index, "match_frame": match.frame_index,
+                    "test": test, "inliers": int(inliers)}
+
+        has3d = np.isfinite(match.points_cam[:, 0])
+        if has3d.sum() < c.min_inliers or len(query.descriptors) < 2:
+            return reject("matches", 0)
+        train_idx = np.flatnonzero(has3d)
+        knn = self._bf.knnMatch(query.descriptors, match.descriptors[train_idx], k=2)
+        qi, mi = [], []
+        for pair in knn:
+            if len(pair) == 2 and pair[0].distance < c.ratio * pair[1].distance:
+                qi.append(pair[0].queryIdx)
+                mi.append(train_idx[pair[0].trainIdx])
+        # one query keypoint per match keypoint: the first (best-ranked) claim wins
+        mi_arr = np.asarray(mi, np.int64)
+        _, first = np.unique(mi_arr, return_index=True)
+        qi_arr = np.asarray(qi, np.int64)[np.sort(first)]
+        mi_arr = mi_arr[np.sort(first)]
+        n = len(qi_arr)
+        if n < c.min_inliers:
+            return reject("matches", 0)
+        obj = match.points_cam[mi_arr].astype(np.float64)
+        img = query.keypoints[qi_arr].astype(np.float64)
+        ok, rvec, tvec, inl = cv2.solvePnPRansac(
+            obj, img, self.K, None, iterationsCount=int(c.pnp_iterations),
+            reprojectionError=float(c.pnp_reprojection_px), confidence=0.999,
+            flags=cv2.SOLVEPNP_EPNP)
+        if not ok or inl is None or len(inl) < 6:
+            return reject("pnp", 0 if inl is None else len(inl))
+        inl = inl.ravel()
+        rvec, tvec = cv2.solvePnPRefineLM(obj[inl], img[inl], self.K, None, rvec, tvec)
+        # inliers again at the refined pose
+        proj, _ = cv2.projectPoints(obj, rvec, tvec, self.K, None)
+        err = np.linalg.norm(proj.reshape(-1, 2) - img, axis=1)
+        R, _ = cv2.Rodrigues(rvec)
+        depth_q = (obj @ R.T + tvec.reshape(1, 3))[:, 2]
+        inliers = int(np.count_nonzero((err < c.pnp_reprojection_px) & (depth_q > 0)))
+        if inliers < c.min_inliers or inliers < c.min_inlier_ratio * n:
+            return reject("inliers", inliers)
+        query_from_match = np.eye(4)
+        query_from_match[:3, :3] = R
+        query_from_match[:3, 3] = tvec.ravel()
+        return LoopMatch(query.id, match.id, query.frame_index, match.frame_index,
+                         invert(query_from_match), inliers, None, matches=n)
+
+    def _cycle_error(self, a: LoopMatch, b: LoopMatch, query: PlaceKeyframe
+                     ) -> tuple[float, float]:
+        """Translation (m) and rotation (deg) of the cycle qa -> ma -> mb -> qb -> qa, where
+        ``a`` is a match of the previous query and ``b`` one of ``query``."""
+        kfs = self.keyframes
+        ma_from_mb = invert(kfs[a.match_id].world_from_cam) @ kfs[b.match_id].world_from_cam
+        qa_from_qb_odom = invert(kfs[a.query_id].world_from_cam) @ query.world_from_cam
+        qa_from_qb_loop = invert(a.match_from_query) @ ma_from_mb @ b.match_from_query
+        e = invert(qa_from_qb_odom) @ qa_from_qb_loop
+        return float(np.linalg.norm(e[:3, 3])), float(np.degrees(rotation_angle(e)))
+
+    # ------------------------------------------------------------------ detect
+
+    def detect(self, kf: PlaceKeyframe) -> LoopDecision:
+        """Query earlier keyframes for ``kf``, verify the best, apply the consecutive rule,
+        then add ``kf`` to the index. Keyframe ids must count up from 0 without gaps."""
+        if kf.id != len(self.keyframes):
+            raise ValueError(f"keyframe id {kf.id}: expected {len(self.keyframes)} (ids count "
+                             "up from 0 in the order keyframes are detected)")
+        c = self.config
+        self.stats["queries"] += 1
+        t0 = time.perf_counter()
+        cands = self.retrieve(kf)
+        self._timed("retrieval", t0)
+        rejected: list[dict] = []
+        verified: list[LoopMatch] = []
+        if cands:
+            t0 = time.perf_counter()
+            for mid, score in cands:
+                r = self.verify(kf, self.keyframes[mid])
+                if isinstance(r, dict):
+                    rejected.append(r)
+                else:
+                    r.score = score
+                    verified.append(r)
+            self._timed("verification", t0)
+        self.stats["candidates"] += len(cands)
+        self.stats["verified"] += len(verified)
+        # chain: a match consistent with one of the previous query's extends its chain
+        prev = self._previous if self._previous_query == kf.id - 1 else []
+        kept: list[LoopMatch] = []
+        for m in verified:
+            best = 0
+            for p in prev:
+                if abs(m.match_id - p.match_id) > c.match_gap:
+                    continue
+                dt, dr = self._cycle_error(p, m, kf)
+                if dt <= c.consistency_m and dr <= c.consistency_deg:
+                    best = max(best, p.chain)
+            m.chain = best + 1
+            if prev and best == 0:
+                rejected.append({"query_frame": kf.frame_index, "match_frame": m.match_frame,
+                                 "test": "consistency", "inliers": m.inliers})
+            kept.append(m)
+        accepted = None
+        top = max(kept, key=lambda m: (m.chain, m.inliers)) if kept else None
+        for m in kept:
+            test = None
+            if prev and m.chain == 1:
+                continue  # recorded above as consistency
+            if m.chain < c.consecutive:
+                test = "consecutive"
+            elif m is not top:
+                test = "duplicate"
+            elif kf.id - self._last_accepted < c.min_loop_gap:
+                test = "spacing"
+            else:
+                accepted = m
+            if test is not None:
+                rejected.append({"query_frame": kf.frame_index, "match_frame": m.match_frame,
+                                 "test": test, "inliers": m.inliers})
+        if accepted is not None:
+            self._last_accepted = kf.id
+            self.stats["accepted"] += 1
+        for r in rejected:
+            self.stats["rejected"][r["test"]] += 1
+        self._previous, self._previous_query = kept, kf.id
+        self._add(kf)
+        return LoopDecision(accepted, rejected, verified)
+
+    # ------------------------------------------------------------------ resume
+
+    def snapshot(self) -> dict[str, np.ndarray]:
+        """Every keyframe, the vocabulary and the chain state as arrays (for --resume)."""
+        kfs = self.keyframes
+        counts = np.array([len(k.descriptors) for k in kfs], np.int64)
+
+        def cat(arrs, shape, dt):
+            return np.concatenate(arrs).astype(dt) if arrs else np.zeros(shape, dt)
+
+        prev = self._previous
+        out = {
+            "kf_ids": np.array([k.id for k in kfs], np.int64),
+            "kf_frames": np.array([k.frame_index for k in kfs], np.int64),
+            "kf_counts": counts,
+            "kf_poses": np.array([k.world_from_cam for k in kfs], np.float64).reshape(-1, 4, 4),
+            "kf_path": np.array([k.path_m for k in kfs], np.float64),
+            "keypoints": cat([k.keypoints for k in kfs], (0, 2), np.float32),
+            "descriptors": cat([k.descriptors for k in kfs], (0, 32), np.uint8),
+            "points_cam": cat([k.points_cam for k in kfs], (0, 3), np.float32),
+            "vocabulary": (self._vocabulary.words if self._vocabulary is not None
+                           else np.zeros((0, 32), np.uint8)),
+            "idf": (self._vocabulary.idf if self._vocabulary is not None
+                    else np.zeros(0, np.float32)),
+            "prev_ints": np.array([[m.query_id, m.match_id, m.query_frame, m.match_frame,
+                                    m.inliers, m.matches, m.chain] for m in prev],
+                                  np.int64).reshape(-1, 7),
+            "prev_poses": np.array([m.match_from_query for m in prev],
+                                   np.float64).reshape(-1, 4, 4),
+            "prev_scores": np.array([m.score for m in prev], np.float64),
+            "state": np.array([self._previous_query, self._last_accepted], np.int64),
+            "stats": np.array(json.dumps(self.stats)),
+        }
+        return out
+
+    def restore(self, arrays: dict[str, np.ndarray]) -> None:
+        """Continue from a :meth:`snapshot` (of a recognizer with the same config)."""
+        a = {k: np.asarray(v) for k, v in arrays.items()}
+        ends = np.cumsum(a["kf_counts"])
+        starts = ends - a["kf_counts"]
+        voc = a["vocabulary"]
+        self._vocabulary = (_Vocabulary(voc, a["idf"]) if len(voc) else None)
+        self.keyframes, self._rows, self._matrix = [], [], None
+        for i in range(len(a["kf_ids"])):
+            s, e = int(starts[i]), int(ends[i])
+            kf = PlaceKeyframe(int(a["kf_ids"][i]), int(a["kf_frames"][i]),
+                               a["keypoints"][s:e].astype(np.float32).copy(),
+                               np.ascontiguousarray(a["descriptors"][s:e], np.uint8),
+                               a["points_cam"][s:e].astype(np.float32).copy(),
+                               a["kf_poses"][i].astype(np.float64).copy(),
+                               float(a["kf_path"][i]))
+            if self._vocabulary is not None:
+                kf.words = self._vocabulary.quantize(kf.descriptors)
+                self._rows.append(self._vocabulary.vector(kf.words))
+            self.keyframes.append(kf)
+        self._previous = [
+            LoopMatch(int(r[0]), int(r[1]), int(r[2]), int(r[3]), a["prev_poses"][j].copy(),
+                      int(r[4]), None, matches=int(r[5]), score=float(a["prev_scores"][j]),
+                      chain=int(r[6]))
+            for j, r in enumerate(a["prev_ints"])]
+        self._previous_query, self._last_accepted = (int(v) for v in a["state"])
+        self.stats = json.loads(str(a["stats"]))
