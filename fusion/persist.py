@@ -1,10 +1,12 @@
 """The map on disk: tsdf.npz, and the part files a streaming map writes its rolled-out surface to.
 
 tsdf.npz (format 2) holds the config, the grid's blocks and attributes, the rolling radius,
-the seam table, the rolled-out surface's counts and the pieces not yet in a part file, and
-the part folder relative to itself. A part file ``part_NNNNNN.npz`` holds rolled-out pieces
-in the same ``kept_*`` layout; tsdf.npz records how many parts belong to its state. Format 1
-(pieces kept unwelded, welded at extraction) is read and upgraded to format 2.
+the seam table, the rolled-out surface's counts and the pieces not yet in a part file, the
+part folder relative to itself and, for a map that keeps its frames, the frame store's
+folder (relative too), frame order and poses (framestore.py). A part file
+``part_NNNNNN.npz`` holds rolled-out pieces in the same ``kept_*`` layout; tsdf.npz records
+how many parts belong to its state. Format 1 (pieces kept unwelded, welded at extraction) is
+read and upgraded to format 2.
 
 Every file is written atomically (tsmap.core.io).
 """
@@ -122,13 +124,20 @@ class StoredMap:
     """The part folder the map streams to (None: it kept its surface in memory)."""
     surface: dict[str, np.ndarray]
     """The rolled-out surface and seam arrays."""
+    frames_dir: Path | None = None
+    """The frame store's folder (None: the map kept no frames)."""
+    frames: dict[str, np.ndarray] | None = None
+    """The frame store's ``frames_*`` arrays."""
 
 
 def write_map(path, config: dict, keys: np.ndarray, values: dict[str, np.ndarray],
               num_integrated: int, rolling_radius: float | None,
-              surface: dict[str, np.ndarray], parts_dir: Path | None) -> None:
+              surface: dict[str, np.ndarray], parts_dir: Path | None,
+              frames_dir: Path | None = None,
+              frames: dict[str, np.ndarray] | None = None) -> None:
     """Write a map's state as tsdf.npz (format 2), atomically; ``surface``: the rolled-out
-    surface's and seam's arrays."""
+    surface's and seam's arrays; ``frames``: the frame store's arrays, kept in
+    ``frames_dir``."""
     path = Path(path)
     arrays: dict[str, np.ndarray] = {
         "format_version": np.array(FORMAT_VERSION),
@@ -141,6 +150,9 @@ def write_map(path, config: dict, keys: np.ndarray, values: dict[str, np.ndarray
     if parts_dir is not None:
         arrays["surface_dir"] = np.array(os.path.relpath(parts_dir, path.parent))
     arrays.update(surface)
+    if frames_dir is not None:
+        arrays["frames_dir"] = np.array(os.path.relpath(frames_dir, path.parent))
+        arrays.update(frames or {})
     write_npz(path, arrays)
 
 
@@ -178,6 +190,8 @@ def read_map(path, attrs: tuple[str, ...]) -> StoredMap:
         rolling_radius=radius if math.isfinite(radius) else None,
         parts_dir=path.parent / str(data["surface_dir"]) if "surface_dir" in data else None,
         surface=data if version >= 2 else _upgrade_version1(data),
+        frames_dir=path.parent / str(data["frames_dir"]) if "frames_dir" in data else None,
+        frames={k: v for k, v in data.items() if k.startswith("frames_") and k != "frames_dir"},
     )
 
 

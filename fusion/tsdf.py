@@ -2,33 +2,42 @@
 
 A TsdfMap holds the grid (grid.py), the weighted integrator it feeds (integrator.py) and,
 in rolling mode, the surface it has rolled out of the grid (rolling.py); tsdf.npz and its
-part files are read and written by persist.py. Open3D is imported inside the functions that
-need it, so importing this module stays cheap.
+part files are read and written by persist.py. With a frame store (framestore.py) it keeps
+each integration's inputs and can fuse itself again at corrected poses (reintegrate).
+Open3D is imported inside the functions that need it, so importing this module stays cheap.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
+import re
+import shutil
+import time
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Literal
 
 import numpy as np
-from tsmap.core import ConfigError, FrameError, StereoCalib
+from tsmap.core import ConfigError, FrameError, StereoCalib, TsmapError
 from tsmap.core.config import check_literals
 from tsmap.core.device import DeviceName
 from tsmap.core.geometry import invert
 
 from . import persist
 from .export import write_map_ply
+from .framestore import FRAMES_DIRNAME, ColorCodec, FrameStore
 from .grid import ATTRS, BlockGrid, o3d, open3d_device
 from .integrator import integrate_weighted
 from .persist import PARTS_DIRNAME
 from .rolling import RolledSurface
 from .types import Mesh, PointCloud, concat_clouds, concat_meshes, empty_cloud, empty_mesh
 
-__all__ = ["PARTS_DIRNAME", "Mesh", "PointCloud", "TsdfConfig", "TsdfMap"]
+__all__ = ["FRAMES_DIRNAME", "PARTS_DIRNAME", "Mesh", "PointCloud", "TsdfConfig", "TsdfMap"]
+
+# A rebuilt streaming map writes its parts to a new folder beside the old one, named
+# ``<parts folder>.r<N>``; tsdf.npz names the folder its state lives in.
+_GENERATION = re.compile(r"(?P<base>.+)\.r(?P<gen>\d+)")
 
 
 @dataclass
@@ -119,10 +128,15 @@ class TsdfConfig:
 class TsdfMap:
     """A truncated signed distance map fused from depth images and camera poses."""
 
-    def __init__(self, config: TsdfConfig | None = None, parts_dir: Path | None = None):
+    def __init__(self, config: TsdfConfig | None = None, parts_dir: Path | None = None,
+                 frames_dir: Path | None = None, frames_color: ColorCodec = "jpeg"):
         """``parts_dir``: in rolling mode, stream the rolled-out surface to part files there
         (created on first use) instead of keeping it in memory; export then reads it back
-        piece by piece, so memory stays bounded for a drive of any length."""
+        piece by piece, so memory stays bounded for a drive of any length.
+
+        ``frames_dir``: keep each integration's inputs there (framestore.py; colour as
+        ``frames_color``), so that reintegrate() can fuse the map again at new poses; every
+        integrate() then names its frame index. The map itself is the same with or without."""
         self.config = config if config is not None else TsdfConfig()
         cfg = self.config
         self._grid = BlockGrid(cfg.voxel_size, cfg.block_resolution, cfg.initial_block_count,
@@ -134,6 +148,11 @@ class TsdfMap:
         # with blocks still in the grid).
         self._surface = RolledSurface(None if parts_dir is None else Path(parts_dir))
         self._radius: float | None = None
+        self._frames = None if frames_dir is None else FrameStore(Path(frames_dir),
+                                                                  frames_color)
+        # The part folder the last save() or load() named in a tsdf.npz: a rebuild keeps it
+        # until the next save names the new one.
+        self._saved_parts_dir: Path | None = None
 
     # ---------------------------------------------------------------- properties
 
@@ -168,18 +187,23 @@ class TsdfMap:
         """Where the rolled-out surface streams to (None: kept in memory)."""
         return self._surface.folder
 
+    @property
+    def frames(self) -> FrameStore | None:
+        """The store of the integrations' inputs (None: the map keeps none)."""
+        return self._frames
+
     # ---------------------------------------------------------------- integration
 
     def integrate(self, depth_m: np.ndarray, color: np.ndarray, calib: StereoCalib,
-                  world_from_cam: np.ndarray, weight: np.ndarray | None = None) -> None:
+                  world_from_cam: np.ndarray, weight: np.ndarray | None = None,
+                  frame_index: int | None = None) -> None:
         """Fuse one depth image seen from ``world_from_cam``.
 
         depth_m: HxW metres, 0 (or non-finite) where invalid; apply any validity mask first.
         color: HxWx3 uint8 RGB of the same size. weight: optional HxW per-pixel confidence
-        (>= 0, 0 = skip) that scales the observation's weight.
+        (>= 0, 0 = skip) that scales the observation's weight. frame_index: the frame's
+        index, required when the map keeps its frames (the key of its stored inputs).
         """
-        o3 = o3d()
-        o3c = o3.core
         cfg = self.config
         depth = np.asarray(depth_m)
         H, W = int(calib.height), int(calib.width)
@@ -200,6 +224,23 @@ class TsdfMap:
                 raise FrameError(f"weight of shape {weight.shape}: expected {(H, W)}")
             ok &= np.isfinite(weight) & (weight > 0)
         depth[~ok] = 0.0
+        if self._frames is not None:
+            if frame_index is None:
+                raise FrameError(f"integrate: the map keeps its frames in {self._frames.folder}"
+                                 "; expected the frame's frame_index")
+            self._frames.write(frame_index, depth, color, calib, T, weight, cfg.depth_min,
+                               cfg.depth_max)
+        self._fuse(depth, ok, color, calib, T, weight)
+        if self._frames is not None:
+            self._frames.commit()
+
+    def _fuse(self, depth: np.ndarray, ok: np.ndarray, color: np.ndarray, calib: StereoCalib,
+              T: np.ndarray, weight: np.ndarray | None) -> None:
+        """integrate() past its checks: ``depth`` is 0 outside ``ok``."""
+        o3 = o3d()
+        o3c = o3.core
+        cfg = self.config
+        H, W = depth.shape
         # Open3D's "extrinsic" is cam_from_world; this is the one place it is formed.
         cam_from_world = invert(T)
         K = o3c.Tensor(calib.K, o3c.float64)
@@ -283,6 +324,62 @@ class TsdfMap:
             self._surface.roll(self._grid, world_from_cam[:3, 3], self._radius,
                                self._threshold())
 
+    # ---------------------------------------------------------------- re-integration
+
+    def reintegrate(self, poses: dict[int, np.ndarray]) -> dict:
+        """Fuse the map again from its frame store, each frame at its pose in ``poses`` (by
+        frame index; frames not in it keep their current pose, indices the store lacks are
+        ignored), in the order they were first fused.
+
+        The new map is built beside the old one: a rolling map rolls out as the first pass
+        did (bounded memory), a streaming one into a new part folder; it replaces the old
+        map only once complete, so a failure on the way leaves the old map as it was.
+        Returns {"ms", "frames" (re-integrated), "moved" (frames whose pose changed)}.
+        """
+        t0 = time.perf_counter()
+        store = self._frames
+        if store is None:
+            raise TsmapError("reintegrate: this map keeps no frames (expected a TsdfMap "
+                             "made with frames_dir)")
+        if len(store) != self._num_integrated:
+            raise TsmapError(f"reintegrate: the frame store ({store.folder}) holds "
+                             f"{len(store)} of the map's {self._num_integrated} frames; a "
+                             "map can be fused again only from all of its frames")
+        new_poses = {}
+        for i, p in poses.items():
+            if int(i) in store:
+                p = np.asarray(p, dtype=np.float64)
+                if p.shape != (4, 4) or not np.all(np.isfinite(p)):
+                    raise FrameError(f"reintegrate: pose of frame {i}: expected a finite 4x4 "
+                                     "transform")
+                new_poses[int(i)] = p
+        moved = sum(not np.array_equal(p, store.pose(i)) for i, p in new_poses.items())
+        old_folder = self._surface.folder
+        folder = old_folder
+        if old_folder is not None and self.config.rolling_radius_m is not None:
+            folder = _next_generation(old_folder)
+            if folder.exists():
+                shutil.rmtree(folder)
+        fresh = TsdfMap(self.config, parts_dir=folder)
+        fresh._tensor_update = self._tensor_update
+        try:
+            for index in store.order:
+                f = store.read(index)
+                fresh.integrate(f.depth_m, f.color, f.calib, new_poses.get(index,
+                                                                          f.world_from_cam),
+                                weight=f.weight)
+        except BaseException:
+            if folder != old_folder and folder.exists():
+                shutil.rmtree(folder)
+            raise
+        self._grid, self._surface = fresh._grid, fresh._surface
+        self._radius, self._num_integrated = fresh._radius, fresh._num_integrated
+        store.set_poses(new_poses)
+        if folder != old_folder and old_folder != self._saved_parts_dir and old_folder.exists():
+            shutil.rmtree(old_folder)  # no tsdf.npz names it
+        return {"ms": (time.perf_counter() - t0) * 1e3, "frames": len(store.order),
+                "moved": int(moved)}
+
     # ---------------------------------------------------------------- extraction
 
     def _live_cloud(self) -> PointCloud:
@@ -338,17 +435,34 @@ class TsdfMap:
         .npz records how many parts belong to this state."""
         self._surface.flush()
         keys, buf = self._grid.keys()
+        store = self._frames
+        if store is not None:
+            store.sync()
         persist.write_map(path, asdict(self.config), keys,
                           {name: self._grid.values(name, buf) for name in ATTRS},
                           self._num_integrated, self._radius, self._surface.arrays(),
-                          self._surface.folder)
+                          self._surface.folder, None if store is None else store.folder,
+                          None if store is None else store.arrays())
+        folder = self._surface.folder
+        if folder is not None and store is not None:
+            # The folders of earlier states (before a rebuild) and of rebuilds a crash cut
+            # short: no tsdf.npz names them now.
+            for old in _generations(folder):
+                if old != folder:
+                    shutil.rmtree(old)
+            self._saved_parts_dir = folder
 
     @classmethod
-    def load(cls, path, device: str | None = None, parts_dir: Path | None = None) -> TsdfMap:
+    def load(cls, path, device: str | None = None, parts_dir: Path | None = None,
+             frames_dir: Path | None = None, frames_color: ColorCodec = "jpeg") -> TsdfMap:
         """Read a map written by save(); ``device`` overrides the stored config's device.
 
         A streaming map keeps streaming to its stored part folder (relative to ``path``);
-        ``parts_dir`` makes a map saved without one stream from now on.
+        ``parts_dir`` makes a map saved without one stream from now on. Likewise a map that
+        keeps its frames keeps its stored frame store (the frames the checkpoint lists; the
+        files of later ones go at the next integration), and ``frames_dir`` makes one saved
+        without a store keep the frames fused from now on (``frames_color``: their colour
+        codec).
         """
         stored = persist.read_map(path, ATTRS)
         known = {f.name for f in fields(TsdfConfig)}
@@ -364,4 +478,33 @@ class TsdfMap:
         tsdf._num_integrated = stored.num_integrated
         tsdf._radius = stored.rolling_radius
         tsdf._surface.load_arrays(stored.surface)
+        tsdf._saved_parts_dir = folder
+        if stored.frames_dir is not None:
+            tsdf._frames = FrameStore.from_arrays(stored.frames_dir, stored.frames)
+        elif frames_dir is not None:
+            tsdf._frames = FrameStore(Path(frames_dir), frames_color)
         return tsdf
+
+
+def _next_generation(folder: Path) -> Path:
+    """The part folder a rebuild of the map streaming to ``folder`` writes to."""
+    m = _GENERATION.fullmatch(folder.name)
+    base = m.group("base") if m else folder.name
+    taken = [int(g.group("gen")) for p in _generations(folder)
+             if (g := _GENERATION.fullmatch(p.name))]
+    return folder.with_name(f"{base}.r{max([0, *taken]) + 1}")
+
+
+def _generations(folder: Path) -> list[Path]:
+    """The existing part folders of ``folder``'s family: ``<base>`` and ``<base>.r<N>``."""
+    m = _GENERATION.fullmatch(folder.name)
+    base = m.group("base") if m else folder.name
+    parent = folder.parent
+    if not parent.is_dir():
+        return []
+    out = []
+    for p in parent.iterdir():
+        g = _GENERATION.fullmatch(p.name)
+        if p.is_dir() and (p.name == base or (g is not None and g.group("base") == base)):
+            out.append(p)
+    return out
