@@ -79,6 +79,10 @@ class PlaceConfig:
     min_loop_gap: int = 5
     """After an accepted loop, the next one only this many keyframes later (each accepted
     loop costs a graph optimisation; the chain keeps growing meanwhile)."""
+    information_sigma_px: float = 3.0
+    """Pixel noise of a loop's inliers for its information matrix (larger than the ~1 px of
+    the residuals: it also stands for the depth noise of the match's 3D points and for the
+    inliers not being independent)."""
     seed: int = 0
     """Seed of the vocabulary's initial words (runs are repeatable)."""
 
@@ -93,7 +97,8 @@ class PlaceConfig:
             if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < low:
                 raise ConfigError.field(name, value, f"an integer >= {low}")
         nonneg = ("min_path_m", "min_path_ratio")
-        positive = ("max_depth_m", "pnp_reprojection_px", "consistency_m", "consistency_deg")
+        positive = ("max_depth_m", "pnp_reprojection_px", "consistency_m", "consistency_deg",
+                    "information_sigma_px")
         for name in nonneg + positive:
             value = getattr(self, name)
             ok = isinstance(value, int | float) and not isinstance(value, bool) and (
@@ -119,7 +124,7 @@ class PlaceKeyframe:
     points_cam: np.ndarray  # (N, 3) float32, the keyframe's camera; NaN without depth
     world_from_cam: np.ndarray  # 4x4 float64 odometry pose
     path_m: float = 0.0
-    """Odometry path length from the first keyframe (set when the keyframe is added)."""
+    """Odometry path length from the first keyframe (set by :meth:`PlaceRecognizer.detect`)."""
     words: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int32))
     """(N,) vocabulary word of each descriptor (empty before the vocabulary exists)."""
 
@@ -134,7 +139,9 @@ class LoopMatch:
     match_frame: int
     match_from_query: np.ndarray  # 4x4: pose of the query camera in the match's camera
     inliers: int
-    information: np.ndarray | None = None  # 6x6, or None (the graph's default)
+    information: np.ndarray | None = None
+    """6 x 6 over [rotation vector, translation] of a perturbation on the right of
+    match_from_query (tsmap.pose.loop.graph's convention), from the PnP inliers."""
     matches: int = 0
     """Descriptor matches with a 3D point that PnP-RANSAC started from."""
     score: float = 0.0
@@ -290,13 +297,16 @@ class PlaceRecognizer:
 
     # ------------------------------------------------------------------ index
 
+    def _path_to(self, kf: PlaceKeyframe) -> float:
+        """Odometry path length from the first keyframe to ``kf`` (the next one)."""
+        if not self.keyframes:
+            return 0.0
+        last = self.keyframes[-1]
+        return last.path_m + float(np.linalg.norm(kf.world_from_cam[:3, 3]
+                                                  - last.world_from_cam[:3, 3]))
+
     def _add(self, kf: PlaceKeyframe) -> None:
-        if self.keyframes:
-            last = self.keyframes[-1]
-            kf.path_m = last.path_m + float(np.linalg.norm(kf.world_from_cam[:3, 3]
-                                                           - last.world_from_cam[:3, 3]))
-        else:
-            kf.path_m = 0.0
+        kf.path_m = self._path_to(kf)
         self.keyframes.append(kf)
         if self._vocabulary is not None:
             if len(kf.words) != len(kf.descriptors):
@@ -328,10 +338,7 @@ class PlaceRecognizer:
             return np.zeros(0, np.int64)
         ids = np.arange(n)
         path = np.array([self.keyframes[i].path_m for i in ids])
-        kf_path = (self.keyframes[-1].path_m + float(np.linalg.norm(
-            kf.world_from_cam[:3, 3] - self.keyframes[-1].world_from_cam[:3, 3]))
-            if self.keyframes else 0.0)
-        back = kf_path - path
+        back = kf.path_m - path
         ok = back >= c.min_path_m
         if c.min_path_ratio > 0:
             pos = np.array([self.keyframes[i].world_from_cam[:3, 3] for i in ids])
@@ -414,14 +421,41 @@ class PlaceRecognizer:
         err = np.linalg.norm(proj.reshape(-1, 2) - img, axis=1)
         R, _ = cv2.Rodrigues(rvec)
         depth_q = (obj @ R.T + tvec.reshape(1, 3))[:, 2]
-        inliers = int(np.count_nonzero((err < c.pnp_reprojection_px) & (depth_q > 0)))
+        good = (err < c.pnp_reprojection_px) & (depth_q > 0)
+        inliers = int(np.count_nonzero(good))
         if inliers < c.min_inliers or inliers < c.min_inlier_ratio * n:
             return reject("inliers", inliers)
         query_from_match = np.eye(4)
         query_from_match[:3, :3] = R
         query_from_match[:3, 3] = tvec.ravel()
+        points_q = obj[good] @ R.T + tvec.reshape(1, 3)
         return LoopMatch(query.id, match.id, query.frame_index, match.frame_index,
-                         invert(query_from_match), inliers, None, matches=n)
+                         invert(query_from_match), inliers,
+                         self._information(points_q), matches=n)
+
+    def _information(self, points_q: np.ndarray) -> np.ndarray:
+        """6 x 6 information of ``match_from_query`` over ``[rotation vector, translation]``
+        of a perturbation on its right (in the query camera: the pose graph's convention),
+        from the reprojection Jacobian of the inliers (query-camera points) with
+        ``information_sigma_px`` of noise per pixel coordinate."""
+        K = self.K
+        X, Y, Z = points_q[:, 0], points_q[:, 1], points_q[:, 2]
+        n = len(points_q)
+        # d(pixel)/d(point in the query camera)
+        dpi = np.zeros((n, 2, 3))
+        dpi[:, 0, 0] = K[0, 0] / Z
+        dpi[:, 0, 2] = -K[0, 0] * X / Z ** 2
+        dpi[:, 1, 1] = K[1, 1] / Z
+        dpi[:, 1, 2] = -K[1, 1] * Y / Z ** 2
+        # match_from_query @ Exp(d) moves a query-camera point p to Exp(-d) p ~ p + p x w - v
+        dp = np.zeros((n, 3, 6))
+        dp[:, 0, 1], dp[:, 0, 2] = -Z, Y
+        dp[:, 1, 0], dp[:, 1, 2] = Z, -X
+        dp[:, 2, 0], dp[:, 2, 1] = -Y, X
+        dp[:, :, 3:] = -np.eye(3)
+        J = (dpi @ dp).reshape(-1, 6)
+        info = J.T @ J / self.config.information_sigma_px ** 2
+        return 0.5 * (info + info.T)
 
     def _cycle_error(self, a: LoopMatch, b: LoopMatch, query: PlaceKeyframe
                      ) -> tuple[float, float]:
@@ -444,6 +478,7 @@ class PlaceRecognizer:
                              "up from 0 in the order keyframes are detected)")
         c = self.config
         self.stats["queries"] += 1
+        kf.path_m = self._path_to(kf)
         t0 = time.perf_counter()
         cands = self.retrieve(kf)
         self._timed("retrieval", t0)

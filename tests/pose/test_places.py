@@ -95,6 +95,38 @@ def test_verification_recovers_the_relative_pose(block, match, query_offset, bou
     truth = invert(frames.poses[match]) @ frames.poses[lap + query_offset]
     dt, dr = pose_error(r.match_from_query, truth)
     assert dt < bound_m and dr < bound_deg, (dt, dr)
+    info = r.information
+    assert info.shape == (6, 6) and np.allclose(info, info.T)
+    assert np.linalg.eigvalsh(info).min() > 0
+
+
+def test_information_is_the_reprojection_jacobian_in_the_graph_convention():
+    """J^T J / sigma^2 with J the derivative of the inliers' pixels under match_from_query @
+    Exp(d), d = [rotation vector, translation] (the pose graph's right perturbation), against
+    central differences."""
+    from scipy.spatial.transform import Rotation
+
+    K = np.array([[360.0, 0.0, 300.0], [0.0, 360.0, 90.0], [0.0, 0.0, 1.0]])
+    pr = PlaceRecognizer(PlaceConfig(information_sigma_px=2.0), K, 0.5)
+    M = make_pose(Rotation.from_rotvec([0.05, 0.3, -0.02]).as_matrix(), [1.0, 0.2, 3.0])
+    X_match = np.random.default_rng(1).uniform([-5, -2, 4], [5, 2, 20], (6, 3))
+
+    def pixels(match_from_query):
+        q = invert(match_from_query)
+        p = X_match @ q[:3, :3].T + q[:3, 3]
+        return ((p @ K.T)[:, :2] / p[:, 2:]).ravel()
+
+    def right(d):
+        T = make_pose(Rotation.from_rotvec(d[:3]).as_matrix(), d[3:])
+        return M @ T
+
+    h = 1e-6
+    J = np.stack([(pixels(right(h * e)) - pixels(right(-h * e))) / (2 * h)
+                  for e in np.eye(6)], axis=1)
+    q = invert(M)
+    info = pr._information(X_match @ q[:3, :3].T + q[:3, 3])
+    np.testing.assert_allclose(info, J.T @ J / 2.0 ** 2, rtol=1e-6,
+                               atol=1e-6 * np.abs(info).max())
 
 
 def test_a_place_that_is_not_a_revisit_is_rejected(street, block):
