@@ -4,6 +4,10 @@ Stereo depth leaves small islands of surface in mid-air (a mismatch seen in a fr
 a speckle at a depth edge). They are the map's connected components of few triangles; the
 cloud's points are the same zero crossings of the TSDF, so a cloud point is kept when it
 lies on a kept component (within half a voxel of one of its vertices).
+
+A map too long to hold is labelled piece by piece (PieceComponents): a rolled-out piece's
+triangles reach back only to the vertices its seam welded, so the vertices any later piece
+can still name are a window of the most recent numbers, and only that window is held.
 """
 
 from __future__ import annotations
@@ -13,7 +17,7 @@ from tsmap.core.geometry import voxel_keys
 
 from .types import Mesh, PointCloud
 
-__all__ = ["remove_floaters", "small_components", "on_kept_voxels"]
+__all__ = ["PieceComponents", "on_kept_voxels", "remove_floaters", "small_components"]
 
 
 def small_components(triangles: np.ndarray, n_vertices: int,
@@ -75,3 +79,96 @@ def on_kept_voxels(points: np.ndarray, kept_keys: np.ndarray, voxel_size: float)
     k = voxel_keys(points, voxel_size)
     i = np.minimum(np.searchsorted(kept_keys, k), len(kept_keys) - 1)
     return kept_keys[i] == k
+
+
+class PieceComponents:
+    """Connected components (triangles sharing a vertex) of a mesh that arrives in pieces,
+    holding one window of vertices at a time.
+
+    Piece ``j`` adds ``n_vertices[j]`` vertices numbered on from the pieces before it, and
+    triangles of global vertex numbers no smaller than ``low[j]``; ``low`` (one per piece,
+    non-decreasing) is the smallest number that piece or any later one uses. Vertices below
+    it can take no further triangle, so they leave the window. Each piece's triangles get a
+    label (add()); a label stays valid when its component later merges with another, and
+    resolve() gives every label its whole component's triangle count. Beyond the window only
+    two integers per label are held (labels: the components each piece touched).
+    """
+
+    def __init__(self, low: np.ndarray):
+        self.low = np.asarray(low, np.int64)
+        self._piece = 0
+        self._base = 0
+        self._window = np.zeros(0, np.int64)
+        """The current root label of each vertex from _base on (-1: on no triangle yet)."""
+        self._parent = np.zeros(1024, np.int64)
+        self._count = np.zeros(1024, np.int64)
+        self._labels = 0
+        self.widest = 0
+        """The most vertices the window has held."""
+
+    def _grow(self, n: int) -> None:
+        if self._labels + n > len(self._parent):
+            size = max(2 * len(self._parent), self._labels + n)
+            self._parent = np.resize(self._parent, size)
+            self._count = np.resize(self._count, size)
+
+    def add(self, triangles: np.ndarray, n_vertices: int) -> np.ndarray:
+        """The label of each triangle of the next piece (Mx3 global vertex numbers)."""
+        from scipy.sparse import coo_matrix
+        from scipy.sparse.csgraph import connected_components
+
+        end = self._base + len(self._window) + int(n_vertices)
+        base = min(int(self.low[self._piece]), end)
+        self._piece += 1
+        self._window = np.concatenate([self._window, np.full(int(n_vertices), -1, np.int64)])
+        self._window = self._window[base - self._base:]
+        self._base = base
+        self.widest = max(self.widest, len(self._window))
+        tris = np.asarray(triangles, np.int64).reshape(-1, 3) - base
+        if not len(tris):
+            return np.zeros(0, np.int64)
+        if tris.min() < 0 or tris.max() >= len(self._window):
+            raise ValueError("a piece's triangles name vertices outside its window")
+        w = len(self._window)
+        labelled = np.flatnonzero(self._window >= 0)
+        roots, which = np.unique(self._window[labelled], return_inverse=True)
+        # One node per window vertex and one per component met before: a vertex joins its
+        # old component's node, a triangle its three vertices.
+        rows = np.concatenate([tris[:, 0], tris[:, 1], labelled])
+        cols = np.concatenate([tris[:, 1], tris[:, 2], w + which.reshape(-1)])
+        n = w + len(roots)
+        graph = coo_matrix((np.ones(len(rows), np.int8), (rows, cols)), shape=(n, n))
+        _, comp = connected_components(graph, directed=False)
+        tri_comp = comp[tris[:, 0]]
+        touched, tri_comp = np.unique(tri_comp, return_inverse=True)
+        tri_comp = tri_comp.reshape(-1)
+        label_of = np.full(int(comp.max()) + 1, -1, np.int64)
+        label_of[touched] = self._labels + np.arange(len(touched))
+        counts = np.bincount(tri_comp, minlength=len(touched)).astype(np.int64)
+        root_label = label_of[comp[w:]]
+        met = root_label >= 0  # every old component here has a triangle of this piece
+        np.add.at(counts, root_label[met] - self._labels, self._count[roots[met]])
+        self._grow(len(touched))
+        new = slice(self._labels, self._labels + len(touched))
+        self._parent[new] = np.arange(new.start, new.stop)
+        self._count[new] = counts
+        self._parent[roots[met]] = root_label[met]
+        self._labels += len(touched)
+        vert_label = label_of[comp[:w]]
+        self._window = np.where(vert_label >= 0, vert_label, self._window)
+        return self._labels - len(touched) + tri_comp
+
+    def resolve(self, min_triangles: int) -> tuple[np.ndarray, int]:
+        """(whether each label's component has at least ``min_triangles`` triangles, the
+        number of components with fewer)."""
+        parent = self._parent[:self._labels].copy()
+        # A merged label points at a later one: jump until every label names its root.
+        while True:
+            nxt = parent[parent]
+            if np.array_equal(nxt, parent):
+                break
+            parent = nxt
+        size = self._count[:self._labels][parent]
+        is_root = parent == np.arange(self._labels)
+        removed = int(np.count_nonzero(is_root & (size < min_triangles)))
+        return size >= min_triangles, removed

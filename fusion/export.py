@@ -8,6 +8,7 @@ next to the target and is renamed onto it, so an interrupted run never leaves ha
 
 from __future__ import annotations
 
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -15,7 +16,7 @@ from tsmap.core import OutputError, TsmapError
 from tsmap.core.geometry import voxel_keys
 from tsmap.core.io import atomic_write
 
-from .cleanup import on_kept_voxels, small_components
+from .cleanup import PieceComponents, on_kept_voxels
 from .types import MapPieces, Mesh, PointCloud, to_uint8
 
 __all__ = ["read_ply", "write_map_ply", "write_pcd", "write_ply", "write_ply_stream"]
@@ -127,66 +128,154 @@ def write_ply_stream(path, n_vertices: int, vertices, normals: bool, n_faces: in
     return path
 
 
+# The cloud's clean-up tests each point's voxel against the set of voxels of the kept mesh
+# vertices; that set is split by a hash of the key into buckets of at most this many keys
+# (16 MiB), each built from a file and held alone.
+_KEYS_PER_BUCKET = 1 << 21
+
+
 def write_map_ply(pieces: MapPieces, cloud_path, mesh_path, voxel_size: float,
                   min_component_triangles: int = 0) -> dict:
     """Write a map's cloud and mesh as PLY, one piece in memory at a time. With
     ``min_component_triangles`` > 1 the mesh's pieces of fewer triangles go, and the cloud
-    points outside the voxels of the kept vertices with them; only the triangle indices of
-    the whole map (and a mask per vertex and point) are held at once. Returns the written
-    sizes and what was removed."""
-    nv, nt = pieces.n_vertices, pieces.n_triangles
-    clean = min_component_triangles > 1
-    if clean:
-        tris = np.concatenate([m.triangles.astype(np.int32 if nv < 2 ** 31 else np.int64)
-                               for m in pieces.meshes(False)])
-        keep_tri, keep_vert, removed = small_components(tris, nv, min_component_triangles)
-        del tris
-        new_id = np.cumsum(keep_vert) - 1
-    else:
-        keep_tri, keep_vert, removed = np.ones(nt, bool), np.ones(nv, bool), 0
-    vs = float(voxel_size)
-    kept_keys = []
+    points outside the voxels of the kept vertices with them: the same files
+    remove_floaters and write_ply give for the whole map, written from the pieces with the
+    bookkeeping in temporary files beside ``mesh_path`` (a keep flag per vertex and point,
+    a label per triangle, the kept voxels). Returns the written sizes and what was removed."""
+    if min_component_triangles > 1:
+        folder = Path(mesh_path).parent
+        folder.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryDirectory(prefix=".export-", dir=folder) as tmp:
+            return _write_cleaned(pieces, cloud_path, mesh_path, float(voxel_size),
+                                  int(min_component_triangles), Path(tmp))
+    write_ply_stream(mesh_path, pieces.n_vertices,
+                     lambda: ((m.vertices, m.colors, m.normals) for m in pieces.meshes(True)),
+                     normals=pieces.vertex_normals, n_faces=pieces.n_triangles,
+                     faces=lambda: (m.triangles for m in pieces.meshes(False)))
+    write_ply_stream(cloud_path, pieces.n_points,
+                     lambda: ((c.points, c.colors, c.normals) for c in pieces.clouds()),
+                     normals=pieces.point_normals)
+    return {"cloud_points": pieces.n_points, "mesh_vertices": pieces.n_vertices,
+            "mesh_triangles": pieces.n_triangles,
+            "min_component_triangles": int(min_component_triangles),
+            "components_removed": 0, "triangles_removed": 0, "points_removed": 0}
+
+
+def _read_flags(path: Path, start: int, count: int) -> np.ndarray:
+    return np.fromfile(path, dtype=np.bool_, count=count, offset=start)
+
+
+def _bucket(keys: np.ndarray, buckets: int) -> np.ndarray:
+    # Fibonacci hashing: neighbouring voxels spread over the buckets.
+    mixed = keys.astype(np.uint64) * np.uint64(0x9E3779B97F4A7C15)
+    return ((mixed >> np.uint64(40)) % np.uint64(buckets)).astype(np.int64)
+
+
+def _write_cleaned(pieces: MapPieces, cloud_path, mesh_path, vs: float, min_tri: int,
+                   tmp: Path) -> dict:
+    # Each piece's vertex count and smallest vertex number; ``low[j]``, the smallest any
+    # piece from j on names, bounds the window of vertices still open to later triangles.
+    spans = []
+    for m in pieces.meshes(True):
+        lo = int(m.triangles.min()) if m.num_triangles else np.iinfo(np.int64).max
+        spans.append((m.num_vertices, m.num_triangles, lo))
+    n_vertices = np.array([s[0] for s in spans], np.int64)
+    starts = np.concatenate([[0], np.cumsum(n_vertices)])
+    low = np.minimum.accumulate(np.array([s[2] for s in spans] + [int(starts[-1])],
+                                         np.int64)[::-1])[::-1]
+
+    # Labels of every triangle, piece by piece, then each label's keep flag.
+    components = PieceComponents(low[:-1])
+    label_files = []
+    for j, m in enumerate(pieces.meshes(False)):
+        label_files.append(tmp / f"labels_{j:06d}.npy")
+        np.save(label_files[-1], components.add(m.triangles, n_vertices[j]))
+    keep_label, removed = components.resolve(min_tri)
+    del components
+
+    # A vertex is kept when a kept triangle uses it; its flag is final once no later piece
+    # can name it, and goes to the flag file in vertex order.
+    flag_path = tmp / "vertex_keep.bin"
+    n_tri = 0
+    with open(flag_path, "wb") as fh:
+        base, window = 0, np.zeros(0, bool)
+        for j, m in enumerate(pieces.meshes(False)):
+            window = np.concatenate([window, np.zeros(int(n_vertices[j]), bool)])
+            keep = keep_label[np.load(label_files[j])]
+            n_tri += int(keep.sum())
+            window[m.triangles[keep].reshape(-1) - base] = True
+            nxt = min(int(low[j + 1]), int(starts[j + 1]))
+            fh.write(window[:nxt - base].tobytes())
+            window, base = window[nxt - base:], nxt
+        fh.write(window.tobytes())
+    n_vert = int(sum(int(_read_flags(flag_path, int(a), int(b - a)).sum())
+                     for a, b in zip(starts[:-1], starts[1:], strict=True)))
+
+    buckets = max(1, -(-n_vert // _KEYS_PER_BUCKET))
+    key_files = [tmp / f"keys_{b:04d}.bin" for b in range(buckets)]
+    for f in key_files:
+        f.touch()
 
     def vertices():
-        start = 0
-        for m in pieces.meshes(True):
-            k = keep_vert[start:start + m.num_vertices]
-            start += m.num_vertices
-            if clean:
-                kept_keys.append(np.unique(voxel_keys(m.vertices[k], vs)))
+        for j, m in enumerate(pieces.meshes(True)):
+            k = _read_flags(flag_path, int(starts[j]), int(n_vertices[j]))
+            keys = np.unique(voxel_keys(m.vertices[k], vs))
+            which = _bucket(keys, buckets)
+            for b in np.unique(which):
+                with open(key_files[b], "ab") as fh:
+                    fh.write(keys[which == b].tobytes())
             yield (m.vertices[k], m.colors[k], None if m.normals is None else m.normals[k])
 
     def faces():
-        start = 0
-        for m in pieces.meshes(False):
-            k = keep_tri[start:start + m.num_triangles]
-            start += m.num_triangles
-            yield new_id[m.triangles[k]] if clean else m.triangles
+        kept_before, at = 0, 0  # kept vertices numbered below ``at``
+        for j, m in enumerate(pieces.meshes(False)):
+            keep = keep_label[np.load(label_files[j])]
+            if not keep.any():
+                continue
+            tris = m.triangles[keep]
+            first = int(low[j])  # no smaller than any number this piece or a later one names
+            kept_before += int(_read_flags(flag_path, at, first - at).sum())
+            at = first
+            flags = _read_flags(flag_path, first, int(tris.max()) + 1 - first)
+            new_id = kept_before + np.cumsum(flags) - 1
+            yield new_id[tris - first]
 
-    n_vert, n_tri = int(keep_vert.sum()), int(keep_tri.sum())
-    write_ply_stream(mesh_path, n_vert, vertices, normals=pieces.vertex_normals, n_faces=n_tri,
-                     faces=faces)
+    write_ply_stream(mesh_path, n_vert, vertices, normals=pieces.vertex_normals,
+                     n_faces=n_tri, faces=faces)
 
-    if clean:
-        keys = np.unique(np.concatenate(kept_keys)) if kept_keys else np.zeros(0, np.int64)
-        del kept_keys
-        # The PLY header states the number of points: the masks first, kept for the write.
-        masks = [on_kept_voxels(c.points, keys, vs) for c in pieces.clouds()]
-        n_points = int(sum(int(m.sum()) for m in masks))
-    else:
-        n_points = pieces.n_points
+    # The cloud's keep flags, one bucket of kept voxels at a time (the PLY header states
+    # the number of points, so they are all decided before the write).
+    point_path = tmp / "point_keep.bin"
+    point_path.write_bytes(b"")
+    n_points = 0
+    for b in range(buckets):
+        kept = np.unique(np.fromfile(key_files[b], dtype=np.int64))
+        key_files[b].unlink()
+        with open(point_path, "r+b") as fh:
+            for c in pieces.clouds():
+                keys = voxel_keys(c.points, vs)
+                mine = _bucket(keys, buckets) == b
+                at = fh.tell()
+                flags = (np.zeros(len(c), bool) if b == 0
+                         else np.frombuffer(fh.read(len(c)), dtype=np.bool_).copy())
+                flags[mine] = on_kept_voxels(c.points[mine], kept, vs)
+                fh.seek(at)
+                fh.write(flags.tobytes())
+                if b == buckets - 1:
+                    n_points += int(np.count_nonzero(flags))
 
     def points():
-        for i, c in enumerate(pieces.clouds()):
-            if clean:
-                c = c.select(masks[i])
+        at = 0
+        for c in pieces.clouds():
+            flags = _read_flags(point_path, at, len(c))
+            at += len(c)
+            c = c.select(flags)
             yield c.points, c.colors, c.normals
 
     write_ply_stream(cloud_path, n_points, points, normals=pieces.point_normals)
     return {"cloud_points": n_points, "mesh_vertices": n_vert, "mesh_triangles": n_tri,
-            "min_component_triangles": int(min_component_triangles),
-            "components_removed": removed,
-            "triangles_removed": int(nt - n_tri),
+            "min_component_triangles": int(min_tri), "components_removed": removed,
+            "triangles_removed": int(pieces.n_triangles - n_tri),
             "points_removed": int(pieces.n_points - n_points)}
 
 

@@ -9,9 +9,10 @@ import numpy as np
 import pytest
 from fusion_testlib import checker_color, corridor_world
 from tsmap.core.geometry import make_pose
-from tsmap.fusion import TsdfConfig, TsdfMap, rolling
+from tsmap.fusion import TsdfConfig, TsdfMap, export, rolling
 from tsmap.fusion.cleanup import remove_floaters
-from tsmap.fusion.export import read_ply
+from tsmap.fusion.export import read_ply, write_ply
+from tsmap.fusion.types import concat_clouds, concat_meshes
 
 CFG = dict(voxel_size=0.2, depth_max=8.0, initial_block_count=64)
 POSES = [make_pose(None, [0.0, 0.0, 1.0 * i]) for i in range(60)]
@@ -131,6 +132,36 @@ def test_streamed_clean_up_drops_what_the_map_in_memory_drops(tmp_path, monkeypa
     c_file, m_file = read_ply(tmp_path / "cloud.ply"), read_ply(tmp_path / "mesh.ply")
     np.testing.assert_array_equal(_points(c_file), _points(cloud))
     np.testing.assert_allclose(_canonical(m_file), _canonical(mesh), atol=1e-5)
+
+@pytest.mark.parametrize("keys_per_bucket", [1 << 21, 200])
+def test_streamed_export_writes_the_files_of_the_map_in_memory(tmp_path, monkeypatch,
+                                                                small_calib_module,
+                                                                keys_per_bucket):
+    """The export, holding a window of the map at a time, writes byte for byte the files of
+    the whole map in memory (remove_floaters, then write_ply), also with the kept voxels in
+    several buckets."""
+    monkeypatch.setattr(rolling, "_PART_BYTES", 64 << 10)
+    monkeypatch.setattr(export, "_KEYS_PER_BUCKET", keys_per_bucket)
+    rolled = _fuse(TsdfMap(TsdfConfig(rolling_radius_m=0.0, **CFG),
+                           parts_dir=tmp_path / "map_parts"),
+                   small_calib_module, POSES, _SpeckledCorridor())
+    assert rolled._surface.parts >= 3
+    # The grid's own extraction numbers its vertices in a thread-dependent order: both
+    # exports take the same extraction.
+    pieces = rolled._surface.with_live(rolled._live_mesh(), rolled._live_cloud())
+    whole = concat_meshes([m for m in pieces.meshes(True) if m.num_vertices])
+    mesh, cloud, expected = remove_floaters(whole, concat_clouds(list(pieces.clouds())), 50,
+                                            CFG["voxel_size"])
+    write_ply(tmp_path / "mesh_memory.ply", mesh)
+    write_ply(tmp_path / "cloud_memory.ply", cloud)
+    stats = export.write_map_ply(pieces, tmp_path / "cloud.ply", tmp_path / "mesh.ply",
+                                 CFG["voxel_size"], 50)
+    assert stats["components_removed"] == expected["components_removed"] > 0
+    assert stats["points_removed"] == expected["points_removed"] > 0
+    assert (tmp_path / "mesh.ply").read_bytes() == (tmp_path / "mesh_memory.ply").read_bytes()
+    assert (tmp_path / "cloud.ply").read_bytes() == (tmp_path / "cloud_memory.ply").read_bytes()
+    assert not list(tmp_path.glob(".export-*"))  # the bookkeeping files are gone
+
 
 def test_a_radius_inside_the_view_splits_the_map(small_calib_module, full_map):
     """The check above can fail: a radius below the reach drops blocks still being fused."""
