@@ -156,12 +156,13 @@ class LoopDecision:
 
     accepted: LoopMatch | None
     rejected: list[dict]
-    """{"query_frame", "match_frame", "test", "inliers"}; test is one of matches (too few
-    descriptor matches with depth), pnp (RANSAC found no pose), inliers (below the floor or
-    the inlier share), consistency (verified, but disagrees with the previous query's
-    matches), consecutive (verified and consistent, the chain still short), duplicate (a
-    complete chain, but another match of the same query was taken), spacing (a complete
-    chain too soon after the last accepted loop)."""
+    """{"query_frame", "match_frame", "test", "inliers", "matches"}: matches counts the
+    ratio-test descriptor matches with a 3D point. test is one of matches (fewer of those
+    than min_inliers), pnp (RANSAC found no pose), inliers (below the floor or the inlier
+    share), consistency (verified, but disagrees with the previous query's matches),
+    consecutive (verified and consistent, the chain still short), duplicate (a complete
+    chain, but another match of the same query was taken), spacing (a complete chain too
+    soon after the last accepted loop)."""
     verified: list[LoopMatch] = field(default_factory=list)
     """Every match of this query that passed PnP and the inlier floor."""
 
@@ -246,16 +247,25 @@ class PlaceRecognizer:
     def _empty_stats() -> dict:
         return {"queries": 0, "candidates": 0, "verified": 0, "accepted": 0,
                 "rejected": {t: 0 for t in REJECTION_TESTS},
-                "ms": {s: 0.0 for s in _STAGES}, "calls": {s: 0 for s in _STAGES}}
+                "ms": {s: 0.0 for s in _STAGES}, "cpu_ms": {s: 0.0 for s in _STAGES},
+                "calls": {s: 0 for s in _STAGES}}
 
-    def _timed(self, stage: str, t0: float) -> None:
-        self.stats["ms"][stage] += (time.perf_counter() - t0) * 1e3
+    @staticmethod
+    def _clock() -> tuple[float, float]:
+        return time.perf_counter(), time.process_time()
+
+    def _timed(self, stage: str, t0: tuple[float, float]) -> None:
+        wall, cpu = self._clock()
+        self.stats["ms"][stage] += (wall - t0[0]) * 1e3
+        self.stats["cpu_ms"][stage] += (cpu - t0[1]) * 1e3
         self.stats["calls"][stage] += 1
 
-    def mean_ms(self) -> dict[str, float]:
-        """Mean milliseconds per call of describe, retrieval and verification (per query:
-        all its candidates)."""
-        return {s: self.stats["ms"][s] / max(self.stats["calls"][s], 1) for s in _STAGES}
+    def mean_ms(self, cpu: bool = False) -> dict[str, float]:
+        """Mean milliseconds per call of describe, retrieval and verification (a query's
+        verification: all its candidates); ``cpu``: process CPU time instead of wall time
+        (on a shared machine the wall time includes waiting for a core)."""
+        key = "cpu_ms" if cpu else "ms"
+        return {s: self.stats[key][s] / max(self.stats["calls"][s], 1) for s in _STAGES}
 
     # ------------------------------------------------------------------ describe
 
@@ -263,7 +273,7 @@ class PlaceRecognizer:
                  world_from_cam: np.ndarray) -> PlaceKeyframe:
         """ORB keypoints and descriptors of the left grey image, each keypoint's 3D point
         from ``depth_m`` (0 = none) at its pixel."""
-        t0 = time.perf_counter()
+        t0 = self._clock()
         gray = np.asarray(gray)
         if gray.ndim != 2 or gray.dtype != np.uint8:
             raise ValueError(f"gray: expected an HxW uint8 image, got {gray.dtype} "
@@ -384,13 +394,13 @@ class PlaceRecognizer:
 
         c = self.config
 
-        def reject(test: str, inliers: int) -> dict:
+        def reject(test: str, inliers: int, matches: int) -> dict:
             return {"query_frame": query.frame_index, "match_frame": match.frame_index,
-                    "test": test, "inliers": int(inliers)}
+                    "test": test, "inliers": int(inliers), "matches": int(matches)}
 
         has3d = np.isfinite(match.points_cam[:, 0])
         if has3d.sum() < c.min_inliers or len(query.descriptors) < 2:
-            return reject("matches", 0)
+            return reject("matches", 0, 0)
         train_idx = np.flatnonzero(has3d)
         knn = self._bf.knnMatch(query.descriptors, match.descriptors[train_idx], k=2)
         qi, mi = [], []
@@ -405,7 +415,7 @@ class PlaceRecognizer:
         mi_arr = mi_arr[np.sort(first)]
         n = len(qi_arr)
         if n < c.min_inliers:
-            return reject("matches", 0)
+            return reject("matches", 0, n)
         obj = match.points_cam[mi_arr].astype(np.float64)
         img = query.keypoints[qi_arr].astype(np.float64)
         ok, rvec, tvec, inl = cv2.solvePnPRansac(
@@ -413,7 +423,7 @@ class PlaceRecognizer:
             reprojectionError=float(c.pnp_reprojection_px), confidence=0.999,
             flags=cv2.SOLVEPNP_EPNP)
         if not ok or inl is None or len(inl) < 6:
-            return reject("pnp", 0 if inl is None else len(inl))
+            return reject("pnp", 0 if inl is None else len(inl), n)
         inl = inl.ravel()
         rvec, tvec = cv2.solvePnPRefineLM(obj[inl], img[inl], self.K, None, rvec, tvec)
         # inliers again at the refined pose
@@ -424,7 +434,7 @@ class PlaceRecognizer:
         good = (err < c.pnp_reprojection_px) & (depth_q > 0)
         inliers = int(np.count_nonzero(good))
         if inliers < c.min_inliers or inliers < c.min_inlier_ratio * n:
-            return reject("inliers", inliers)
+            return reject("inliers", inliers, n)
         query_from_match = np.eye(4)
         query_from_match[:3, :3] = R
         query_from_match[:3, 3] = tvec.ravel()
@@ -479,13 +489,13 @@ class PlaceRecognizer:
         c = self.config
         self.stats["queries"] += 1
         kf.path_m = self._path_to(kf)
-        t0 = time.perf_counter()
+        t0 = self._clock()
         cands = self.retrieve(kf)
         self._timed("retrieval", t0)
         rejected: list[dict] = []
         verified: list[LoopMatch] = []
         if cands:
-            t0 = time.perf_counter()
+            t0 = self._clock()
             for mid, score in cands:
                 r = self.verify(kf, self.keyframes[mid])
                 if isinstance(r, dict):
@@ -510,7 +520,8 @@ class PlaceRecognizer:
             m.chain = best + 1
             if prev and best == 0:
                 rejected.append({"query_frame": kf.frame_index, "match_frame": m.match_frame,
-                                 "test": "consistency", "inliers": m.inliers})
+                                 "test": "consistency", "inliers": m.inliers,
+                                 "matches": m.matches})
             kept.append(m)
         accepted = None
         top = max(kept, key=lambda m: (m.chain, m.inliers)) if kept else None
@@ -528,7 +539,7 @@ class PlaceRecognizer:
                 accepted = m
             if test is not None:
                 rejected.append({"query_frame": kf.frame_index, "match_frame": m.match_frame,
-                                 "test": test, "inliers": m.inliers})
+                                 "test": test, "inliers": m.inliers, "matches": m.matches})
         if accepted is not None:
             self._last_accepted = kf.id
             self.stats["accepted"] += 1
