@@ -1,0 +1,269 @@
+"""The pose graph (pose/loop/graph.py) on the 2-lap block, without running the pipeline.
+
+Usage: python bench/loop_graph.py [DRIVE] [--fit] [--solver gtsam|open3d] [--seeds N]
+                                  [--false N] [--odometry POSES_KITTI] [--every K] [--json PATH]
+
+The trajectory is the drive's ground truth (KITTI raw layout, 2 laps of the synthetic block,
+frame 425 at the start pose again). Keyframes every 1.5 m or 10 degrees of odometry, as the
+closer takes them. Odometry: the true motion of each frame composed with noise drawn from the
+odometry model (`odometry_information`'s random walk, its constants from --sim-* or the
+GraphConfig defaults), seeded; or, with --odometry, a real run's poses_kitti.txt. Loop edges:
+every --every-th keyframe of the second lap against the first lap's keyframe nearest it (the
+true relative pose with 2 cm / 0.1 deg noise); --false N adds wrong loops (an aliased place
+claimed to be the same place). The graph is optimised at each loop, as the closer does.
+
+--fit prints what the odometry model's noise does to one lap (no graph): endpoint gap, ATE,
+KITTI t_rel / r_rel, mean and spread over --seeds, to fit the model's constants to the VO.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+DEFAULT_DRIVE = Path("/work/data/block2/2011_01_01/2011_01_01_drive_0001_sync")
+LAP_FRAMES = 425  # frames per lap of the block at seed 0 (frame 425 is the start pose again)
+
+
+def load_gt(drive: Path) -> np.ndarray:
+    from tsmap.app.datasets.kitti_raw import KittiRawSequence
+
+    return KittiRawSequence(drive).gt_poses()
+
+
+def exp6(xi: np.ndarray) -> np.ndarray:
+    """4x4 transform of a [rotation vector, translation] 6-vector (the graph's error form)."""
+    from tsmap.core.geometry import make_pose, rotation_from_axis_angle
+
+    return make_pose(rotation_from_axis_angle(xi[:3]), xi[3:])
+
+
+def simulate_odometry(gt: np.ndarray, cfg, seed: int) -> np.ndarray:
+    """Each frame's true motion with noise from the odometry model of ``cfg``."""
+    from tsmap.core.geometry import relative_pose
+    from tsmap.pose.loop.graph import odometry_information
+
+    rng = np.random.default_rng(seed)
+    odo = [gt[0].copy()]
+    for k in range(1, len(gt)):
+        rel = relative_pose(gt[k - 1], gt[k])
+        sigma = 1.0 / np.sqrt(np.diag(odometry_information(rel, cfg)))
+        odo.append(odo[-1] @ rel @ exp6(rng.normal(0.0, sigma)))
+    return np.stack(odo)
+
+
+def keyframes(odo: np.ndarray, translation_m: float = 1.5, rotation_deg: float = 10.0
+              ) -> np.ndarray:
+    from tsmap.pose.keyframes import KeyframeSelector
+
+    sel = KeyframeSelector(translation_m, rotation_deg)
+    return np.array([k for k in range(len(odo)) if sel.is_keyframe(odo[k])])
+
+
+def true_loops(gt: np.ndarray, kf: np.ndarray, every: int) -> list[tuple[int, int]]:
+    """(match keyframe, query keyframe): each --every-th second-lap keyframe with the first-lap
+    keyframe nearest it (within 2 m)."""
+    first = np.flatnonzero(kf < LAP_FRAMES)
+    second = np.flatnonzero(kf >= LAP_FRAMES)
+    out = []
+    for n, q in enumerate(second):
+        if n % every:
+            continue
+        d = np.linalg.norm(gt[kf[first], :3, 3] - gt[kf[q], :3, 3], axis=1)
+        m = int(first[np.argmin(d)])
+        if d.min() < 2.0:
+            out.append((m, int(q)))
+    return out
+
+
+def false_loops(gt: np.ndarray, kf: np.ndarray, count: int, kind: str = "far"
+                ) -> list[tuple[int, int]]:
+    """Aliased places, at positions fixed on the lap so every run sees the same ones.
+    ``far``: a keyframe matched to one 30-60 m of path before it (the first in the first lap,
+    before any true loop can contradict it); ``near``: a second-lap keyframe matched to the
+    first-lap keyframe 4-6 m before its true place (a repeated facade), which the odometry
+    alone cannot tell from a true loop."""
+    cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(gt[:, :3, 3], axis=0),
+                                                          axis=1))])
+    lap = cum[LAP_FRAMES]
+    # (query at this share of the path, match this many metres of path before it)
+    if kind == "far":
+        plan = [(0.70, 40.0), (1.30, 30.0), (1.75, 60.0)][:count]
+    else:
+        plan = [(1.02, lap + 5.0), (1.40, lap + 4.0), (1.80, lap + 6.0)][:count]
+    out = []
+    s_kf = cum[kf]
+    for share, back in plan:
+        q = int(np.argmin(np.abs(s_kf - share * lap)))
+        m = int(np.argmin(np.abs(s_kf - (s_kf[q] - back))))
+        out.append((m, q))
+    return out
+
+
+def run_graph(gt, odo, kf, loops, wrong, cfg, seed, optimize_at=None):
+    """Feed the keyframes in order, add each loop at its query keyframe and optimise, as the
+    closer does. Returns the final keyframe poses and per-optimisation records."""
+    from tsmap.core.geometry import relative_pose
+    from tsmap.pose.loop.graph import PoseGraph, loop_information, odometry_information
+
+    rng = np.random.default_rng(seed + 1000)
+    g = PoseGraph(cfg)
+    by_query: dict[int, list] = {}
+    for m, q in loops:
+        noise = np.concatenate([rng.normal(0, np.radians(0.1), 3), rng.normal(0, 0.02, 3)])
+        by_query.setdefault(q, []).append((m, relative_pose(gt[kf[m]], gt[kf[q]])
+                                           @ exp6(noise), False))
+    for m, q in wrong:
+        # The aliased place is claimed to be the same place, 1 m ahead.
+        claim = exp6(np.array([0, 0, 0, 0.0, 0.0, 1.0]))
+        by_query.setdefault(q, []).append((m, claim, True))
+    info = loop_information(dataclasses.replace(cfg, loop_translation_sigma_m=0.02,
+                                                loop_rotation_sigma_deg=0.1))
+    records = []
+    n_loops = 0
+    for n, f in enumerate(kf):
+        g.add_node(n, odo[f])
+        if n:
+            rel = relative_pose(odo[kf[n - 1]], odo[f])
+            g.add_odometry(n - 1, n, rel, odometry_information(rel, cfg))
+        if n not in by_query:
+            continue
+        for m, claim, _ in by_query[n]:
+            g.add_loop(m, n, claim, info)
+            n_loops += 1
+        if optimize_at is not None and n not in optimize_at:
+            continue
+        res = g.optimize()
+        records.append({"nodes": n + 1, "loops": n_loops, "ms": res.ms,
+                        "kept": len(res.loops_kept), "rejected": len(res.loops_rejected),
+                        "solves": res.solves})
+    if not records or optimize_at is not None:
+        res = g.optimize()
+    wrong_set = {(m, q) for m, q in wrong}
+    order = [(m, q) for q in sorted(by_query) for m, _, _ in by_query[q]]
+    gate_true = [g_ for e, g_ in zip(order, res.loop_gate, strict=True) if e not in wrong_set]
+    gate_false = [g_ for e, g_ in zip(order, res.loop_gate, strict=True) if e in wrong_set]
+    kept_wrong = [e for e in res.loops_kept if e in wrong_set]
+    rejected_true = [e for e in res.loops_rejected if e not in wrong_set]
+    est = g.poses()
+    poses = np.stack([est[k] for k in range(len(kf))])
+    return poses, records, {"wrong_kept": len(kept_wrong), "true_rejected": len(rejected_true),
+                            "loops": len(res.loops_kept) + len(res.loops_rejected),
+                            "gate_true_max": max(gate_true, default=None),
+                            "gate_true_first": gate_true[0] if gate_true else None,
+                            "gate_false_min": min(gate_false, default=None)}
+
+
+def trajectory_figures(est: np.ndarray, gt: np.ndarray) -> dict:
+    from tsmap.pose.metrics import ate
+
+    return {"ate_m": ate(est, gt)["rmse"],
+            "gap_m": float(np.linalg.norm(est[-1, :3, 3] - est[0, :3, 3])),
+            "gap_true_m": float(np.linalg.norm(gt[-1, :3, 3] - gt[0, :3, 3]))}
+
+
+def fit(gt: np.ndarray, cfg, seeds: int) -> None:
+    from tsmap.pose.metrics import ate, endpoint_drift, kitti_segment_errors
+
+    lap = gt[:LAP_FRAMES + 1]
+    rows = []
+    for seed in range(seeds):
+        odo = simulate_odometry(lap, cfg, seed)
+        k = kitti_segment_errors(odo, lap)
+        rows.append((endpoint_drift(odo, lap)["endpoint_m"], ate(odo, lap)["rmse"],
+                     k["translation_pct"], k["rotation_deg_per_100m"]))
+    a = np.array(rows)
+    for name, col in zip(("gap m", "ATE m", "t_rel %", "r_rel deg/100m"), a.T, strict=True):
+        print(f"{name:>15}: mean {col.mean():.3f}  median {np.median(col):.3f}  "
+              f"p10-p90 {np.percentile(col, 10):.3f}-{np.percentile(col, 90):.3f}")
+
+
+def main() -> None:
+    from tsmap.core.geometry import relative_pose  # noqa: F401  (import check before timing)
+    from tsmap.pose.loop.graph import GraphConfig, correct_frames
+    from tsmap.pose.trajectory import read_kitti
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("drive", nargs="?", type=Path, default=DEFAULT_DRIVE)
+    ap.add_argument("--fit", action="store_true")
+    ap.add_argument("--solver", default="gtsam")
+    ap.add_argument("--kernel", default=None)
+    ap.add_argument("--seeds", type=int, default=5)
+    ap.add_argument("--false", type=int, default=0, dest="n_false")
+    ap.add_argument("--false-kind", choices=("far", "near"), default="far")
+    ap.add_argument("--every", type=int, default=5)
+    ap.add_argument("--optimize-loops", type=str, default=None,
+                    help="optimise only at these loop numbers (comma-separated, 1-based) and "
+                         "at the end")
+    ap.add_argument("--odometry", type=Path, default=None)
+    ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                    help="a GraphConfig field (of the graph and of the simulated noise)")
+    ap.add_argument("--sim", action="append", default=[], metavar="FIELD=VALUE",
+                    help="a GraphConfig odometry field for the simulated noise only")
+    ap.add_argument("--json", type=Path, default=None)
+    args = ap.parse_args()
+
+    def parse(pairs):
+        return {k: (int(v) if v.isdigit() else float(v) if v[0].isdigit() or v[0] == "." else v)
+                for k, v in (p.split("=", 1) for p in pairs)}
+
+    over = parse(args.set)
+    over["solver"] = args.solver
+    if args.kernel:
+        over["loop_kernel"] = args.kernel
+    cfg = GraphConfig(**over)
+    if cfg.solver == "gtsam":
+        import gtsam  # noqa: F401  (imported before the first optimisation is timed)
+    sim_cfg = dataclasses.replace(cfg, **parse(args.sim))
+    gt = load_gt(args.drive)
+    if args.fit:
+        fit(gt, sim_cfg, args.seeds)
+        return
+    out = []
+    seeds = [0] if args.odometry else range(args.seeds)
+    for seed in seeds:
+        odo = read_kitti(args.odometry) if args.odometry else simulate_odometry(gt, sim_cfg, seed)
+        if len(odo) != len(gt):
+            raise SystemExit(f"{args.odometry}: {len(odo)} poses, the drive has {len(gt)}")
+        odo = gt[0] @ np.linalg.inv(odo[0]) @ odo
+        kf = keyframes(odo)
+        loops = true_loops(gt, kf, args.every)
+        wrong = false_loops(gt, kf, args.n_false, args.false_kind)
+        at = None
+        if args.optimize_loops:
+            order = sorted({q for _, q in loops + wrong})
+            at = {order[int(i) - 1] for i in args.optimize_loops.split(",")}
+        t0 = time.perf_counter()
+        kf_poses, records, verdict = run_graph(gt, odo, kf, loops, wrong, cfg, seed, at)
+        wall = time.perf_counter() - t0
+        row = {"seed": seed, "keyframes": len(kf), "true_loops": len(loops),
+               "false_loops": len(wrong), **verdict, "wall_s": wall,
+               "odometry": trajectory_figures(odo, gt),
+               "keyframes_after": trajectory_figures(kf_poses, gt[kf]),
+               "records": records}
+        for mode in ("anchor", "interpolate"):
+            row[mode] = trajectory_figures(correct_frames(odo, kf, kf_poses, mode), gt)
+        out.append(row)
+        ms = [r["ms"] for r in records]
+        big = [r["ms"] for r in records if 300 <= r["nodes"] <= 600]
+        print(f"seed {seed}: {len(kf)} kf, loops {len(loops)}+{len(wrong)} false "
+              f"(false kept {verdict['wrong_kept']}, true rejected {verdict['true_rejected']}); "
+              f"ATE {row['odometry']['ate_m']:.3f} -> anchor {row['anchor']['ate_m']:.4f} / "
+              f"interp {row['interpolate']['ate_m']:.4f} m; gap "
+              f"{row['odometry']['gap_m']:.3f} -> {row['anchor']['gap_m']:.3f} m; "
+              f"{len(ms)} optimisations, ms median {np.median(ms):.1f} max {max(ms):.1f}"
+              + (f", at 300-600 nodes median {np.median(big):.1f}" if big else "")
+              + f"; gate true first {verdict['gate_true_first']:.1f} max "
+              f"{verdict['gate_true_max']:.1f}"
+              + (f", false min {verdict['gate_false_min']:.0f}" if wrong else ""))
+    if args.json:
+        args.json.write_text(json.dumps(out, indent=1))
+
+
+if __name__ == "__main__":
+    main()
