@@ -1,7 +1,9 @@
 """The pose graph (pose/loop/graph.py) on the 2-lap block, without running the pipeline.
 
-Usage: python bench/loop_graph.py [DRIVE] [--fit] [--solver gtsam|open3d] [--seeds N]
-                                  [--false N] [--odometry POSES_KITTI] [--every K] [--json PATH]
+Usage: python bench/loop_graph.py [DRIVE] [--fit | --timing] [--solver gtsam|open3d]
+                                  [--kernel K] [--seeds N] [--false N] [--false-kind far|near]
+                                  [--odometry POSES_KITTI] [--every K] [--optimize-loops I,J,..]
+                                  [--json PATH]
 
 The trajectory is the drive's ground truth (KITTI raw layout, 2 laps of the synthetic block,
 frame 425 at the start pose again). Keyframes every 1.5 m or 10 degrees of odometry, as the
@@ -66,13 +68,13 @@ def keyframes(odo: np.ndarray, translation_m: float = 1.5, rotation_deg: float =
 
 
 def true_loops(gt: np.ndarray, kf: np.ndarray, every: int) -> list[tuple[int, int]]:
-    """(match keyframe, query keyframe): each --every-th second-lap keyframe with the first-lap
-    keyframe nearest it (within 2 m)."""
+    """(match keyframe, query keyframe): each --every-th second-lap keyframe, and the last (back
+    at the start), with the first-lap keyframe nearest it (within 2 m)."""
     first = np.flatnonzero(kf < LAP_FRAMES)
     second = np.flatnonzero(kf >= LAP_FRAMES)
     out = []
     for n, q in enumerate(second):
-        if n % every:
+        if n % every and n != len(second) - 1:
             continue
         d = np.linalg.norm(gt[kf[first], :3, 3] - gt[kf[q], :3, 3], axis=1)
         m = int(first[np.argmin(d)])
@@ -167,6 +169,43 @@ def trajectory_figures(est: np.ndarray, gt: np.ndarray) -> dict:
             "gap_true_m": float(np.linalg.norm(gt[-1, :3, 3] - gt[0, :3, 3]))}
 
 
+def timing(gt: np.ndarray, cfg, sizes=(300, 450, 600), repeat: int = 3) -> list[dict]:
+    """ms of one optimisation at N keyframes (spread evenly over the 2 laps, seed 0 noise,
+    true loops as in the runs): with every loop new (from the odometry), and with one loop
+    new after the others were optimised (what the closer does at each loop). The minimum
+    over ``repeat`` runs, which filters out the other processes of a shared machine."""
+    from tsmap.core.geometry import relative_pose
+    from tsmap.pose.loop.graph import PoseGraph, loop_information, odometry_information
+
+    odo = simulate_odometry(gt, cfg, 0)
+    info = loop_information(dataclasses.replace(cfg, loop_translation_sigma_m=0.02,
+                                                loop_rotation_sigma_deg=0.1))
+    out = []
+    for n in sizes:
+        kf = np.unique(np.round(np.linspace(0, len(gt) - 1, n)).astype(int))
+        loops = true_loops(gt, kf, 5)
+        cold, warm = [], []
+        for _ in range(repeat):
+            g = PoseGraph(cfg)
+            for k, f in enumerate(kf):
+                g.add_node(k, odo[f])
+                if k:
+                    rel = relative_pose(odo[kf[k - 1]], odo[f])
+                    g.add_odometry(k - 1, k, rel, odometry_information(rel, cfg))
+            for m, q in loops[:-1]:
+                g.add_loop(m, q, relative_pose(gt[kf[m]], gt[kf[q]]), info)
+            cold.append(g.optimize().ms)
+            m, q = loops[-1]
+            g.add_loop(m, q, relative_pose(gt[kf[m]], gt[kf[q]]), info)
+            warm.append(g.optimize().ms)
+        row = {"nodes": len(kf), "loops": len(loops), "all_new_ms": min(cold),
+               "one_new_ms": min(warm)}
+        print(f"{cfg.solver} {cfg.loop_kernel}: {row['nodes']} nodes, {row['loops']} loops: "
+              f"all loops new {row['all_new_ms']:.0f} ms, one new {row['one_new_ms']:.0f} ms")
+        out.append(row)
+    return out
+
+
 def fit(gt: np.ndarray, cfg, seeds: int) -> None:
     from tsmap.pose.metrics import ate, endpoint_drift, kitti_segment_errors
 
@@ -191,11 +230,16 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("drive", nargs="?", type=Path, default=DEFAULT_DRIVE)
     ap.add_argument("--fit", action="store_true")
+    ap.add_argument("--timing", action="store_true",
+                    help="ms of one optimisation at 300, 450 and 600 keyframes")
+    ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--solver", default="gtsam")
     ap.add_argument("--kernel", default=None)
     ap.add_argument("--seeds", type=int, default=5)
     ap.add_argument("--false", type=int, default=0, dest="n_false")
     ap.add_argument("--false-kind", choices=("far", "near"), default="far")
+    ap.add_argument("--kf-translation", type=float, default=1.5,
+                    help="keyframe travel (m); below a frame's travel every frame is one")
     ap.add_argument("--every", type=int, default=5)
     ap.add_argument("--optimize-loops", type=str, default=None,
                     help="optimise only at these loop numbers (comma-separated, 1-based) and "
@@ -224,6 +268,11 @@ def main() -> None:
     if args.fit:
         fit(gt, sim_cfg, args.seeds)
         return
+    if args.timing:
+        rows = timing(gt, cfg, repeat=args.repeat)
+        if args.json:
+            args.json.write_text(json.dumps(rows, indent=1))
+        return
     out = []
     seeds = [0] if args.odometry else range(args.seeds)
     for seed in seeds:
@@ -231,7 +280,7 @@ def main() -> None:
         if len(odo) != len(gt):
             raise SystemExit(f"{args.odometry}: {len(odo)} poses, the drive has {len(gt)}")
         odo = gt[0] @ np.linalg.inv(odo[0]) @ odo
-        kf = keyframes(odo)
+        kf = keyframes(odo, args.kf_translation)
         loops = true_loops(gt, kf, args.every)
         wrong = false_loops(gt, kf, args.n_false, args.false_kind)
         at = None
