@@ -12,13 +12,26 @@ Definitions (all distances in metres, all results plain floats/ints for JSON):
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import math
+import tempfile
+from collections.abc import Callable, Iterable
+from pathlib import Path
 
 import numpy as np
 from tsmap.core.geometry import pack_voxel_keys
 
 __all__ = ["cloud_to_reference", "compare_to_reference", "lidar_region", "map_accuracy",
-           "nearest_distance", "voxel_mean"]
+           "map_accuracy_streamed", "nearest_distance", "voxel_mean"]
+
+# Completeness of a streamed map takes the visible surface a group of frames at a time,
+# against the triangles near that group: a sample's nearest triangle, when within this many
+# metres, is certainly among them (a drifted map lies metres off the truth); samples farther
+# from all of them are measured against the whole mesh, a run of triangles at a time.
+_NEAR_M = 30.0
+_RUN = 1 << 20
+"""Vertices, samples or distances read at a time (8-24 MiB)."""
+_TRI_RUN = 1 << 18
+"""Triangles read at a time (their corners in float64: 18 MiB)."""
 
 
 def _stats(d: np.ndarray, prefix: str) -> dict:
@@ -86,6 +99,173 @@ def map_accuracy(mesh_vertices: np.ndarray, surface_distance: Callable[[np.ndarr
     finite = comp[np.isfinite(comp)]
     out.update(_stats(finite, "completeness_dist"))
     return out
+
+
+class _Values:
+    """Floats written to a file as they come: their count and sum, and exact order
+    statistics from two passes over the file (a histogram, then the values of the bins that
+    hold the ranks asked for), without holding them all."""
+
+    _BINS = 4096
+
+    def __init__(self, path: Path):
+        self.path = path
+        self._fh = open(path, "wb")  # noqa: SIM115 (closed by done())
+        self.n = 0
+        self.total = 0.0
+        self.lo, self.hi = math.inf, -math.inf
+
+    def add(self, values: np.ndarray) -> None:
+        v = np.ascontiguousarray(values, dtype=np.float64).reshape(-1)
+        if not v.size:
+            return
+        self._fh.write(v.tobytes())
+        self.n += v.size
+        self.total += float(v.sum())
+        self.lo, self.hi = min(self.lo, float(v.min())), max(self.hi, float(v.max()))
+
+    def done(self) -> None:
+        self._fh.close()
+
+    def _runs(self):
+        for start in range(0, self.n, _RUN):
+            yield np.fromfile(self.path, dtype=np.float64, count=_RUN, offset=8 * start)
+
+    def _bin(self, v: np.ndarray, edges: np.ndarray) -> np.ndarray:
+        return np.clip(np.searchsorted(edges, v, side="right") - 1, 0, self._BINS - 1)
+
+    def ranked(self, ranks: list[int]) -> dict[int, float]:
+        """The values of the given ranks (0: the smallest) among all added."""
+        edges = np.linspace(self.lo, self.hi, self._BINS + 1)
+        counts = np.zeros(self._BINS, np.int64)
+        for v in self._runs():
+            counts += np.bincount(self._bin(v, edges), minlength=self._BINS)
+        before = np.concatenate([[0], np.cumsum(counts)])
+        where = {r: int(np.searchsorted(before, r, side="right")) - 1 for r in ranks}
+        wanted = sorted(set(where.values()))
+        held: dict[int, list] = {b: [] for b in wanted}
+        for v in self._runs():
+            b = self._bin(v, edges)
+            for w in wanted:
+                held[w].append(v[b == w])
+        inside = {b: np.sort(np.concatenate(held[b])) for b in wanted}
+        return {r: float(inside[where[r]][r - before[where[r]]]) for r in ranks}
+
+    def stats(self, prefix: str) -> dict:
+        """_stats of the values: numpy's mean (up to the rounding of a sum in runs), median
+        and 90th percentile (linear, as np.percentile)."""
+        if self.n == 0:
+            return _stats(np.zeros(0), prefix)
+        n = self.n
+        g90 = 0.9 * (n - 1)
+        p90_lo = math.floor(g90)
+        ranked = self.ranked(sorted({(n - 1) // 2, n // 2, p90_lo, min(p90_lo + 1, n - 1)}))
+        median = (ranked[n // 2] if n % 2 else
+                  float(np.mean([ranked[n // 2 - 1], ranked[n // 2]])))
+        a, b, t = ranked[p90_lo], ranked[min(p90_lo + 1, n - 1)], g90 - p90_lo
+        p90 = b - (b - a) * (1 - t) if t >= 0.5 else a + (b - a) * t  # np.percentile's lerp
+        return {f"{prefix}_mean_m": self.total / n, f"{prefix}_median_m": median,
+                f"{prefix}_p90_m": float(p90)}
+
+
+def _transformed(points: np.ndarray, world_from_map: np.ndarray | None) -> np.ndarray:
+    V = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    if world_from_map is None:
+        return V
+    T = np.asarray(world_from_map, dtype=np.float64)
+    return V @ T[:3, :3].T + T[:3, 3]
+
+
+def map_accuracy_streamed(mesh, surface_distance: Callable[[np.ndarray], np.ndarray],
+                          sample_groups: Iterable[np.ndarray], voxel_size: float,
+                          world_from_map: np.ndarray | None = None) -> dict:
+    """map_accuracy of a mesh PLY too large to hold (an export.PlyChunks), with the visible
+    surface samples coming in groups (a few frames' each): the same figures, point to
+    triangle, read a run of the file at a time. ``world_from_map`` places the mesh in the
+    samples' and ``surface_distance``'s world. Distances wait in temporary files; the
+    samples farther than _NEAR_M from the triangles near their group wait there too."""
+    tol = 2.0 * float(voxel_size)
+    with tempfile.TemporaryDirectory(prefix="tsmap-accuracy-") as tmp:
+        tmp = Path(tmp)
+        acc = _Values(tmp / "accuracy.f8")
+        within = 0
+        for _, P in mesh.vertex_chunks(_RUN):
+            d = np.asarray(surface_distance(_transformed(P, world_from_map)),
+                           dtype=np.float64).reshape(-1)
+            acc.add(d)
+            within += int(np.count_nonzero(d <= tol))
+        acc.done()
+        # Each run of triangles' bounds, so a group reads only the runs near it.
+        runs = []
+        for start in range(0, mesh.n_faces, _TRI_RUN):
+            corners = _run_corners(mesh, start, world_from_map)
+            runs.append((start, corners.min(axis=(0, 1)), corners.max(axis=(0, 1))))
+        comp = _Values(tmp / "completeness.f8")
+        far_path = tmp / "far.f8"
+        near, n_samples, n_far = 0, 0, 0
+        with open(far_path, "wb") as far_fh:
+            for group in sample_groups:
+                S = np.asarray(group, dtype=np.float64).reshape(-1, 3)
+                if not len(S):
+                    continue
+                n_samples += len(S)
+                lo, hi = S.min(axis=0) - _NEAR_M, S.max(axis=0) + _NEAR_M
+                soup = _triangles_in(mesh, runs, lo, hi, world_from_map)
+                d = (_triangle_distance(S, soup, np.arange(len(soup)).reshape(-1, 3))
+                     if len(soup) else np.full(len(S), np.inf))
+                sure = d <= _NEAR_M
+                comp.add(d[sure])
+                near += int(np.count_nonzero(d[sure] <= tol))
+                far_fh.write(S[~sure].tobytes())
+                n_far += int(np.count_nonzero(~sure))
+        # The far samples against every run of triangles (the nearest of the runs' nearest).
+        for start in range(0, n_far, _RUN):
+            S = np.fromfile(far_path, dtype=np.float64, count=3 * _RUN,
+                            offset=24 * start).reshape(-1, 3)
+            best = np.full(len(S), np.inf)
+            for run_start, _, _ in runs:
+                soup = _run_soup(mesh, run_start, world_from_map)
+                best = np.minimum(best, _triangle_distance(S, soup,
+                                                           np.arange(len(soup)).reshape(-1, 3)))
+            comp.add(best[np.isfinite(best)])
+            near += int(np.count_nonzero(best <= tol))
+        comp.done()
+        out: dict = {"voxel_size_m": float(voxel_size), "num_vertices": int(mesh.n_vertices),
+                     "num_samples": int(n_samples)}
+        out.update(acc.stats("accuracy"))
+        out["accuracy_mean_vox"] = (None if acc.n == 0 else
+                                    out["accuracy_mean_m"] / float(voxel_size))
+        out["accuracy_within_2vox"] = within / acc.n if acc.n else 0.0
+        out["completeness_method"] = "point_to_triangle"
+        out["completeness"] = near / n_samples if n_samples and mesh.n_faces else 0.0
+        out.update(comp.stats("completeness_dist"))
+        return out
+
+
+def _run_soup(mesh, start: int, world_from_map) -> np.ndarray:
+    """The triangles ``start`` to ``start + _TRI_RUN`` as a soup of corners, (3M)x3 world."""
+    tris = mesh.triangles(start, _TRI_RUN)
+    if not len(tris):
+        return np.zeros((0, 3))
+    lo = int(tris.min())
+    P = mesh.points(lo, int(tris.max()) + 1 - lo)
+    return _transformed(P, world_from_map)[(tris - lo).reshape(-1)]
+
+
+def _run_corners(mesh, start: int, world_from_map) -> np.ndarray:
+    return _run_soup(mesh, start, world_from_map).reshape(-1, 3, 3)
+
+
+def _triangles_in(mesh, runs, lo: np.ndarray, hi: np.ndarray, world_from_map) -> np.ndarray:
+    """The triangles whose bounds meet the box [lo, hi], as a soup of corners."""
+    parts = []
+    for start, run_lo, run_hi in runs:
+        if np.any(run_hi < lo) or np.any(run_lo > hi):
+            continue
+        tri = _run_soup(mesh, start, world_from_map).reshape(-1, 3, 3)
+        meet = np.all(tri.max(axis=1) >= lo, axis=1) & np.all(tri.min(axis=1) <= hi, axis=1)
+        parts.append(tri[meet].reshape(-1, 3))
+    return np.concatenate(parts) if parts else np.zeros((0, 3))
 
 
 def cloud_to_reference(points: np.ndarray, reference_points: np.ndarray,

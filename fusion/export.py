@@ -19,7 +19,8 @@ from tsmap.core.io import atomic_write
 from .cleanup import PieceComponents, on_kept_voxels
 from .types import MapPieces, Mesh, PointCloud, to_uint8
 
-__all__ = ["read_ply", "write_map_ply", "write_pcd", "write_ply", "write_ply_stream"]
+__all__ = ["PlyChunks", "read_ply", "write_map_ply", "write_pcd", "write_ply",
+           "write_ply_stream"]
 
 
 def _check_vertices(points, colors, normals, what: str):
@@ -354,3 +355,95 @@ def read_ply(path) -> PointCloud | Mesh:
          else np.zeros_like(P, dtype=np.uint8))
     N = np.asarray(pcd.normals, dtype=np.float32) if pcd.has_normals() else None
     return PointCloud(P, C, N)
+
+
+class PlyChunks:
+    """A binary little-endian PLY of coloured vertices and triangles (what write_ply and
+    write_map_ply write) read a range at a time, never whole: for evaluating and rendering a
+    map of any length. Other layouts are refused (read them with read_ply)."""
+
+    _TYPES = {"float": "<f4", "uchar": "u1"}
+
+    def __init__(self, path):
+        self.path = Path(path)
+        if not self.path.is_file():
+            raise TsmapError(f"{self.path}: no such PLY file")
+        with open(self.path, "rb") as fh:
+            head = fh.read(65536)
+        end = head.find(b"end_header\n")
+        lines = head[:max(end, 0)].decode("ascii", "replace").splitlines()
+        if not head.startswith(b"ply") or end < 0 or "format binary_little_endian 1.0" not in lines:
+            raise TsmapError(f"{self.path}: not a binary little-endian PLY")
+        fields, element = [], None
+        self.n_vertices = self.n_faces = 0
+        for line in lines:
+            parts = line.split()
+            if parts[:1] == ["element"]:
+                element = parts[1]
+                if element == "vertex":
+                    self.n_vertices = int(parts[2])
+                elif element == "face":
+                    self.n_faces = int(parts[2])
+                else:
+                    raise TsmapError(f"{self.path}: element {element!r}; expected vertex, face")
+            elif parts[:1] == ["property"] and element == "vertex":
+                if parts[1] not in self._TYPES:
+                    raise TsmapError(f"{self.path}: vertex property of type {parts[1]!r}")
+                fields.append((parts[2], self._TYPES[parts[1]]))
+            elif parts[:1] == ["property"] and element == "face":
+                if parts[1:] != ["list", "uchar", "int", "vertex_indices"]:
+                    raise TsmapError(f"{self.path}: face property {' '.join(parts[1:])!r}; "
+                                     "expected 'list uchar int vertex_indices'")
+        names = [f[0] for f in fields]
+        if names[:3] != ["x", "y", "z"] or not {"red", "green", "blue"} <= set(names):
+            raise TsmapError(f"{self.path}: vertices without x y z and red green blue")
+        self.vertex_dtype = np.dtype(fields)
+        self.has_normals = "nx" in names
+        self._vertex_at = end + len("end_header\n")
+        self._face_at = self._vertex_at + self.n_vertices * self.vertex_dtype.itemsize
+        self._face_dtype = np.dtype([("n", "u1"), ("idx", "<i4", (3,))])
+        want = self._face_at + self.n_faces * self._face_dtype.itemsize
+        if self.path.stat().st_size != want:
+            raise TsmapError(f"{self.path}: {self.path.stat().st_size} bytes, expected {want} "
+                             f"for {self.n_vertices} vertices and {self.n_faces} triangles")
+
+    def vertex_records(self, start: int, count: int) -> np.ndarray:
+        """Vertices ``start`` to ``start + count`` as records of the file's properties."""
+        count = max(0, min(int(count), self.n_vertices - int(start)))
+        return np.fromfile(self.path, dtype=self.vertex_dtype, count=count,
+                           offset=self._vertex_at + int(start) * self.vertex_dtype.itemsize)
+
+    def points(self, start: int, count: int) -> np.ndarray:
+        """Positions of vertices ``start`` to ``start + count``, Nx3 float32."""
+        rec = self.vertex_records(start, count)
+        return np.stack([rec["x"], rec["y"], rec["z"]], 1)
+
+    def colors(self, rec: np.ndarray) -> np.ndarray:
+        return np.stack([rec["red"], rec["green"], rec["blue"]], 1)
+
+    def triangles(self, start: int, count: int) -> np.ndarray:
+        """Triangles ``start`` to ``start + count``, Mx3 int64 vertex numbers."""
+        count = max(0, min(int(count), self.n_faces - int(start)))
+        rec = np.fromfile(self.path, dtype=self._face_dtype, count=count,
+                          offset=self._face_at + int(start) * self._face_dtype.itemsize)
+        if len(rec) and (rec["n"] != 3).any():
+            raise TsmapError(f"{self.path}: a face that is not a triangle")
+        return rec["idx"].astype(np.int64)
+
+    def vertex_chunks(self, size: int = 1 << 20):
+        """(first vertex number, positions) for consecutive runs of ``size`` vertices."""
+        for start in range(0, self.n_vertices, size):
+            yield start, self.points(start, size)
+
+    def triangle_chunks(self, size: int = 1 << 20):
+        """(triangles in vertex numbers, the first vertex they name, the positions of the
+        vertices from there to the last they name) for runs of ``size`` triangles: a map's
+        triangles name nearby vertex numbers, so each run reads a window of vertices."""
+        for start in range(0, self.n_faces, size):
+            tris = self.triangles(start, size)
+            if not len(tris):
+                continue
+            lo, hi = int(tris.min()), int(tris.max())
+            if lo < 0 or hi >= self.n_vertices:
+                raise TsmapError(f"{self.path}: triangle indices outside [0, {self.n_vertices})")
+            yield tris, lo, self.vertex_records(lo, hi + 1 - lo)
