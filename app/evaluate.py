@@ -261,25 +261,29 @@ def _flat_trajectory(tm: dict) -> dict:
     return out
 
 
-def _map_metrics(run_dir, sequence, scene, positions, mesh_path, first_position, cfg) -> dict:
-    from tsmap.fusion.evaluate import map_accuracy
-    from tsmap.fusion.export import read_ply
+_SAMPLE_FRAMES = 20
+"""Frames whose visible surface the map is compared with at a time."""
 
-    mesh = read_ply(mesh_path)
-    vertices = np.asarray(mesh.vertices, dtype=np.float64)
+
+def _map_metrics(run_dir, sequence, scene, positions, mesh_path, first_position, cfg) -> dict:
+    from tsmap.fusion.evaluate import map_accuracy_streamed
+    from tsmap.fusion.export import PlyChunks
+
+    # The mesh is read a run of the file at a time and the visible surface a few frames at a
+    # time, so the scoring holds no more of a long drive than its export did.
+    mesh = PlyChunks(mesh_path)
     gt_all = sequence.gt_poses()
     # The run's world is its first frame; the scene's is the sequence's first frame.
-    if gt_all is not None and len(vertices):
-        T = gt_all[first_position]
-        vertices = vertices @ T[:3, :3].T + T[:3, 3]
+    T = gt_all[first_position] if gt_all is not None else None
     voxel = _voxel_size(run_dir, cfg)
     max_depth = _max_depth(run_dir, cfg)
-    samples = _visible_surface_samples(sequence, positions, stride=4, max_depth=max_depth)
-    if not len(vertices):
+    if not mesh.n_vertices:
         return {"accuracy_mean_m": None, "completeness": 0.0, "vertices": 0,
                 "voxel_size_m": voxel}
-    out = map_accuracy(vertices, scene.surface_distance, samples, voxel,
-                       mesh_triangles=np.asarray(mesh.triangles))
+    groups = (_visible_surface_samples(sequence, positions[i:i + _SAMPLE_FRAMES], stride=4,
+                                       max_depth=max_depth)
+              for i in range(0, len(positions), _SAMPLE_FRAMES))
+    out = map_accuracy_streamed(mesh, scene.surface_distance, groups, voxel, world_from_map=T)
     out["voxel_size_m"] = voxel
     return out
 
@@ -438,12 +442,11 @@ def _plots(run_dir: Path, est: np.ndarray, gt: np.ndarray | None, positions) -> 
 
 def _mesh_views(mesh_path: Path, run_dir: Path) -> list[str]:
     """Offscreen renders of the mesh (software rasteriser: no GPU or display needed)."""
-    from tsmap.fusion import Mesh
-    from tsmap.fusion.export import read_ply
+    from tsmap.fusion.export import PlyChunks
     from tsmap.fusion.render import render_mesh_png
 
-    mesh = read_ply(mesh_path)
-    if not isinstance(mesh, Mesh) or not len(mesh.triangles):
+    mesh = PlyChunks(mesh_path)  # drawn a run of triangles at a time
+    if not mesh.n_faces:
         return []
     written = []
     for view in ("perspective", "top"):
