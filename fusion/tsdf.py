@@ -326,6 +326,11 @@ class TsdfMap:
 
     # ---------------------------------------------------------------- re-integration
 
+    def frame_poses(self) -> dict[int, np.ndarray]:
+        """The pose each kept frame is fused at, by frame index (empty: no frame store)."""
+        store = self._frames
+        return {} if store is None else {i: store.pose(i) for i in store.order}
+
     def reintegrate(self, poses: dict[int, np.ndarray]) -> dict:
         """Fuse the map again from its frame store, each frame at its pose in ``poses`` (by
         frame index; frames not in it keep their current pose, indices the store lacks are
@@ -360,7 +365,13 @@ class TsdfMap:
             folder = _next_generation(old_folder)
             if folder.exists():
                 shutil.rmtree(folder)
-        fresh = TsdfMap(self.config, parts_dir=folder)
+        # Sized as the grid is now: the rebuild's grid would grow to about that, moving into
+        # a new one at each doubling.
+        capacity = int(self._grid.vbg.hashmap().capacity())
+        fresh = TsdfMap(dataclasses.replace(
+            self.config, initial_block_count=max(self.config.initial_block_count, capacity)),
+            parts_dir=folder)
+        fresh.config = self.config
         fresh._tensor_update = self._tensor_update
         try:
             for index in store.order:
