@@ -23,7 +23,7 @@ from .types import Mesh
 __all__ = ["render_mesh", "render_mesh_png", "render_ply"]
 
 _BACKGROUND = np.array([245, 245, 245], np.uint8)
-_MAX_FRAGMENTS = 3_000_000  # candidate pixels per batch (bounds memory)
+_MAX_FRAGMENTS = 1_000_000  # candidate pixels per batch (bounds memory: ~50 MiB of them)
 
 
 def _look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray) -> np.ndarray:
@@ -190,7 +190,7 @@ def render_mesh(mesh: Mesh, width: int = 1280, height: int = 720, view: str = "t
 
 
 def render_ply(ply, width: int = 1280, height: int = 720, view: str = "top",
-               camera_pose: np.ndarray | None = None, run: int = 1 << 18) -> np.ndarray:
+               camera_pose: np.ndarray | None = None, run: int = 1 << 16) -> np.ndarray:
     """render_mesh of a mesh PLY (an export.PlyChunks) read ``run`` triangles at a time,
     never whole: the same picture, but where two fragments of a pixel are equally near the
     first run's wins (the whole mesh drawn at once orders them by size class first)."""
