@@ -1,9 +1,14 @@
 """``tsmap bench``: where the time goes on this machine.
 
+0. The machine: the CPU's model and its vector extensions (from /proc/cpuinfo's flags) and
+   the kernels torch dispatches to (torch.backends.cpu.get_cpu_capability()), which decide
+   whether bf16 is native or emulated.
 1. The machine's ceiling: float32 matmul GFLOP/s (torch, 2048^3, best of a few runs), and
    that of the network's precision when it is not fp32.
 2. The pipeline's per-stage timings (load, pose, depth, fusion, viewer, write) over a short
-   synthetic street run at the requested size, with the viewer in save mode.
+   synthetic street run at the requested size, with the viewer in save mode: median ms a
+   frame and the frames/s a stage alone would run at; the depth method's backend and
+   precision.
 3. TemporalStereo (the chosen config, random weights with BatchNorm statistics calibrated on
    the benchmark pair, in its inference form at
    ``--precision``, and fp32 beside a bf16 network): parameters and MACs per part, CPU time
@@ -26,9 +31,61 @@ import numpy as np
 
 from .synth import parse_size
 
+# The flags that decide which kernels run: x86 SIMD widths, the bf16 and int8 dot products,
+# and AMX's tile units (the kernel's names in /proc/cpuinfo).
+VECTOR_FLAGS = ("sse4_2", "avx", "avx2", "fma", "avx512f", "avx512bw", "avx512vl",
+                "avx512_vnni", "avx512_bf16", "avx_vnni", "amx_tile", "amx_bf16", "amx_int8")
+
+
+def cpu_description(cpuinfo: str = "/proc/cpuinfo") -> tuple[str, tuple[str, ...]]:
+    """(the CPU's model name, the VECTOR_FLAGS it has) as the kernel reports them; ("", ())
+    where there is no cpuinfo (not Linux)."""
+    try:
+        text = Path(cpuinfo).read_text()
+    except OSError:
+        return "", ()
+    model, flags = "", set()
+    for line in text.splitlines():
+        key, _, value = line.partition(":")
+        key = key.strip()
+        if key == "model name" and not model:
+            model = value.strip()
+        elif key == "flags" and not flags:
+            flags = set(value.split())
+    return model, tuple(f for f in VECTOR_FLAGS if f in flags)
+
+
+def _cpu_line() -> str:
+    import os
+
+    import torch
+
+    model, flags = cpu_description()
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    capability = torch.backends.cpu.get_cpu_capability()
+    bf16 = "native" if {"avx512_bf16", "amx_bf16"} & set(flags) else "emulated"
+    return (f"CPU: {model or 'unknown model'}, {cores} cores; vector extensions: "
+            f"{' '.join(flags) or 'none listed'}; torch kernels: {capability}; bf16 {bf16}")
+
+
+def depth_backend(estimator) -> str:
+    """What computes the depth stage: the library (and its threads) or the network's
+    inference runtime."""
+    if estimator.backend:
+        return estimator.backend
+    if estimator.name == "sgbm":
+        import cv2
+
+        return f"OpenCV {cv2.__version__} StereoSGBM, {cv2.getNumThreads()} threads"
+    if estimator.name == "temporalstereo":
+        import torch
+
+        return f"torch {torch.__version__}, {torch.get_num_threads()} threads"
+    return estimator.name
+
 
 def _pipeline_timings(size: tuple[int, int], frames: int, depth: str, pose: str,
-                      source: str, precision: str = "fp32") -> dict:
+                      source: str, precision: str = "fp32") -> tuple[dict, str, str]:
     import dataclasses
     import io
 
@@ -68,8 +125,13 @@ def _pipeline_timings(size: tuple[int, int], frames: int, depth: str, pose: str,
             if k > 0:  # frame 0 initialises every stage (no motion, cold caches)
                 records.append(rec)
         run.viewer.close()
+        backend = depth_backend(run.estimator)
+        # A network's precision; OpenCV's SGBM sums its matching costs in 16-bit integers.
+        depth_precision = run.estimator.precision or (
+            "16-bit integer costs" if run.estimator.name == "sgbm" else "-")
     stages = ("load", "pose", "depth", "fusion", "viewer", "write", "total")
-    return {s: statistics.median(r.timings_ms[s] for r in records) for s in stages}
+    return ({s: statistics.median(r.timings_ms[s] for r in records) for s in stages}, backend,
+            depth_precision)
 
 
 def _network_report(name: str, size: tuple[int, int], precisions: list[str],
@@ -125,6 +187,17 @@ def _network_report(name: str, size: tuple[int, int], precisions: list[str],
     return {"config": name, "input": f"{h}x{w}", "params": params, "macs": macs, "rows": rows}
 
 
+def stage_table(stages: dict[str, float]) -> list[str]:
+    """Lines of median ms a frame and frames/s per stage (a stage alone at that rate; the
+    total is the pipeline's)."""
+    lines = ["  stage   ms/frame  frames/s"]
+    for name, ms in stages.items():
+        # A stage that takes no measurable time (a viewer that logs nothing) has no rate.
+        fps = f"{1000.0 / ms:9.2f}" if ms >= 0.05 else f"{'-':>9s}"
+        lines.append(f"  {name:7s} {ms:8.1f} {fps}")
+    return lines
+
+
 def run_bench(size: str = "375x1242", frames: int = 10, depth: str = "sgbm",
               network: str = "full", pose: str = "vo", source: str = "synthetic",
               precision: str = "auto") -> str:
@@ -149,18 +222,22 @@ def run_bench(size: str = "375x1242", frames: int = 10, depth: str = "sgbm",
              f"{load:.2f}", ""]
     from tsmap.depth.profile import matmul_gflops
 
+    lines.append(_cpu_line())
     ceiling = matmul_gflops()
     lines.append(f"float32 matmul ceiling: {ceiling:.1f} GFLOP/s (torch, 2048^3)")
-    stages = _pipeline_timings(hw, frames, depth, pose, source, resolved)
+    stages, backend, depth_precision = _pipeline_timings(hw, frames, depth, pose, source,
+                                                         resolved)
     lines.append("")
-    lines.append("pipeline, median ms per frame:")
-    for s, v in stages.items():
-        lines.append(f"  {s:7s} {v:8.1f}")
+    lines.append(f"pipeline: depth {depth} on {backend}, {depth_precision}")
+    lines += stage_table(stages)
     non_net_pipeline = stages["total"] - stages["depth"]
     if network != "none":
         precisions = [resolved] + (["fp32"] if resolved != "fp32" else [])
         net = _network_report(network, hw, precisions)
-        lines += ["", f"TemporalStereo '{net['config']}' at {net['input']} "
+        import torch
+
+        lines += ["", f"TemporalStereo '{net['config']}' at {net['input']} on torch "
+                      f"{torch.__version__}, {torch.get_num_threads()} threads "
                       "(random weights, BatchNorm calibrated):"]
         p = net["params"]
         lines.append("  parameters: " + ", ".join(f"{k} {v / 1e6:.2f} M" for k, v in p.items()))

@@ -24,6 +24,9 @@ class DepthEstimator(Protocol):
     """Carries temporal state between frames (a resume warms it up on the last saved frame)."""
     precision: str
     """The precision the network runs at (``fp32``, ``bf16``), or "" for a classical one."""
+    backend: str
+    """The runtime the network's inference runs on, or "" where that is the estimator's own
+    library (OpenCV, torch): tsmap bench names it then."""
     weights: str
     """The weights file it runs, or "" where there is none."""
     adapter: object | None
@@ -55,6 +58,7 @@ class DepthEstimatorBase:
     name: str = "depth"
     stateful: bool = False
     precision: str = ""
+    backend: str = ""
     weights: str = ""
     adapter: object | None = None
     last_adapt: object | None = None

@@ -23,7 +23,7 @@ from .types import Mesh
 __all__ = ["render_mesh", "render_mesh_png", "render_ply"]
 
 _BACKGROUND = np.array([245, 245, 245], np.uint8)
-_MAX_FRAGMENTS = 1_000_000  # candidate pixels per batch (bounds memory: ~50 MiB of them)
+_MAX_FRAGMENTS = 1_000_000  # candidate pixels per batch (bounds memory: ~80 B each)
 
 
 def _look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray) -> np.ndarray:
