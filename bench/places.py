@@ -259,7 +259,8 @@ def cmd_retrieval(args) -> dict:
     for k, i in enumerate(kfs):
         gray, depth = drive.frame(i)
         kf = pr.describe(k, i, gray, depth, odom[i])
-        pr._add(kf)  # index only: eligibility needs the path lengths
+        kf.path_m = pr._path_to(kf)  # what detect sets: eligibility reads it
+        pr._add(kf)  # index only
         described.append(kf)
     n = len(described)
     gt = drive.gt[kfs]
@@ -283,7 +284,7 @@ def cmd_retrieval(args) -> dict:
     def evaluate(name: str, rank_fn, timed_at=(400, 800), stride=1):
         hits = {k: 0 for k in ks}
         times: dict[int, list[float]] = {t: [] for t in timed_at}
-        asked = queries[::stride]
+        asked = queries[:: stride * args.query_stride]
         for q in asked:
             ids = eligible[q]
             t0, c0 = time.perf_counter(), time.process_time()
@@ -403,8 +404,10 @@ def main() -> None:
                     help="NAME:key=value,key=value: another recognizer on the same keyframes "
                     "(the --set values, then these)")
     ap.add_argument("--no-brute", action="store_true")
+    ap.add_argument("--query-stride", type=int, default=1,
+                    help="retrieval: every N-th query with a true revisit")
     ap.add_argument("--brute-stride", type=int, default=8,
-                    help="brute force on every N-th query only (16 ms a keyframe pair)")
+                    help="brute force on every N-th of those only (16 ms a keyframe pair)")
     ap.add_argument("--json", type=Path)
     args = ap.parse_args()
     out = cmd_run(args) if args.command == "run" else cmd_retrieval(args)

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from tsmap.core.config import check_literals
@@ -115,7 +115,8 @@ class PlaceConfig:
 
 @dataclass
 class PlaceKeyframe:
-    """What is kept of a keyframe (about 53 bytes a keypoint)."""
+    """A keyframe's keypoints, descriptors and 3D points (52 bytes a keypoint). Once indexed
+    (``PlaceRecognizer.keyframes``) it keeps only the keypoints with a 3D point."""
 
     id: int
     frame_index: int
@@ -316,14 +317,27 @@ class PlaceRecognizer:
                                                   - last.world_from_cam[:3, 3]))
 
     def _add(self, kf: PlaceKeyframe) -> None:
-        kf.path_m = self._path_to(kf)
+        """Index ``kf`` (a copy: the caller's keyframe is left as it is)."""
+        kf = replace(kf, path_m=self._path_to(kf))
         self.keyframes.append(kf)
         if self._vocabulary is not None:
-            if len(kf.words) != len(kf.descriptors):
-                kf.words = self._vocabulary.quantize(kf.descriptors)
-            self._rows.append(self._vocabulary.vector(kf.words))
+            self._index(len(self.keyframes) - 1)
         elif len(self.keyframes) >= self.config.vocabulary_keyframes:
             self._build_vocabulary()
+
+    def _index(self, k: int) -> None:
+        """The tf-idf row of keyframe ``k`` from all its words; then the keyframe keeps only
+        the keypoints with a 3D point, all that verification reads of an earlier keyframe
+        (about half the memory)."""
+        kf = self.keyframes[k]
+        if len(kf.words) != len(kf.descriptors):
+            kf.words = self._vocabulary.quantize(kf.descriptors)
+        self._rows.append(self._vocabulary.vector(kf.words))
+        keep = np.isfinite(kf.points_cam[:, 0])
+        self.keyframes[k] = replace(kf, keypoints=kf.keypoints[keep],
+                                    descriptors=np.ascontiguousarray(kf.descriptors[keep]),
+                                    points_cam=kf.points_cam[keep],
+                                    words=np.zeros(0, np.int32))
 
     def _build_vocabulary(self) -> None:
         c = self.config
@@ -333,9 +347,8 @@ class PlaceRecognizer:
         self._vocabulary = _Vocabulary.train(descs, c.vocabulary_words,
                                              c.vocabulary_iterations, c.seed)
         self._rows = []
-        for k in self.keyframes:
-            k.words = self._vocabulary.quantize(k.descriptors)
-            self._rows.append(self._vocabulary.vector(k.words))
+        for k in range(len(self.keyframes)):
+            self._index(k)
         self._matrix = None
 
     def _eligible(self, kf: PlaceKeyframe) -> np.ndarray:
@@ -569,6 +582,9 @@ class PlaceRecognizer:
             "keypoints": cat([k.keypoints for k in kfs], (0, 2), np.float32),
             "descriptors": cat([k.descriptors for k in kfs], (0, 32), np.uint8),
             "points_cam": cat([k.points_cam for k in kfs], (0, 3), np.float32),
+            "row_counts": np.array([len(r[0]) for r in self._rows], np.int64),
+            "row_words": cat([r[0] for r in self._rows], (0,), np.int32),
+            "row_weights": cat([r[1] for r in self._rows], (0,), np.float32),
             "vocabulary": (self._vocabulary.words if self._vocabulary is not None
                            else np.zeros((0, 32), np.uint8)),
             "idf": (self._vocabulary.idf if self._vocabulary is not None
@@ -600,10 +616,11 @@ class PlaceRecognizer:
                                a["points_cam"][s:e].astype(np.float32).copy(),
                                a["kf_poses"][i].astype(np.float64).copy(),
                                float(a["kf_path"][i]))
-            if self._vocabulary is not None:
-                kf.words = self._vocabulary.quantize(kf.descriptors)
-                self._rows.append(self._vocabulary.vector(kf.words))
             self.keyframes.append(kf)
+        row_ends = np.cumsum(a["row_counts"])
+        for s, e in zip(row_ends - a["row_counts"], row_ends, strict=True):
+            self._rows.append((a["row_words"][s:e].astype(np.int32).copy(),
+                               a["row_weights"][s:e].astype(np.float32).copy()))
         self._previous = [
             LoopMatch(int(r[0]), int(r[1]), int(r[2]), int(r[3]), a["prev_poses"][j].copy(),
                       int(r[4]), None, matches=int(r[5]), score=float(a["prev_scores"][j]),

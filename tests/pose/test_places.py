@@ -177,6 +177,9 @@ def test_a_loop_is_accepted_after_consecutive_agreeing_matches(block):
     assert abs(m.match_frame - (m.query_frame - lap)) <= 4
     assert pr.stats["accepted"] == sum(d.accepted is not None for d in decisions)
     assert pr.stats["rejected"]["consecutive"] >= 2
+    # indexed keyframes keep only what verification reads: keypoints with a 3D point
+    assert all(np.isfinite(k.points_cam).all() and len(k.descriptors) == len(k.points_cam)
+               for k in pr.keyframes)
 
 
 def test_an_inconsistent_odometry_breaks_the_chain(block):
