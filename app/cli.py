@@ -80,6 +80,10 @@ def run(
     adapt: bool = typer.Option(False, "--adapt", help="Adapt TemporalStereo to the video "
                                "while mapping (self-supervised; the adapted weights are saved "
                                "in the run folder as adapted.pt)."),
+    loop: str = typer.Option("auto", "--loop", help="on | off | auto: close loops (place "
+                             "recognition, a pose graph, the map rebuilt at the corrected "
+                             "poses); auto: on for the odometry pose sources vo, kiss, "
+                             "vo+kiss."),
     config: Path | None = typer.Option(None, "--config", help="YAML config file."),
     settings: list[str] | None = typer.Option(None, "--set", help="section.key=value, any "
                                               "config setting (repeatable; wins over --config "
@@ -107,7 +111,7 @@ def run(
             weights=weights, mode=mode, viewer=viewer, viewer_url=viewer_url, voxel=voxel,
             max_depth=max_depth, save_disparity=save_disparity, device=device,
             config_file=config, data_roots=data_root, precision=precision, adapt=adapt,
-            overrides=settings, left_topic=left_topic, right_topic=right_topic,
+            overrides=settings, left_topic=left_topic, right_topic=right_topic, loop=loop,
         )
         summary = run_mapping(cfg, out=out, overwrite=overwrite)
     if summary.status != "complete":

@@ -209,6 +209,7 @@ from tsmap.depth.sgbm import SgbmConfig  # noqa: E402
 from tsmap.fusion.tsdf import TsdfConfig  # noqa: E402
 from tsmap.pose.combined import VoKissConfig  # noqa: E402
 from tsmap.pose.kiss import KissIcpConfig  # noqa: E402
+from tsmap.pose.loop.closer import LOOP_MODES, LoopConfig  # noqa: E402
 from tsmap.pose.stereo_vo import StereoVOConfig  # noqa: E402
 from tsmap.viewers.rerun_viewer import RerunConfig  # noqa: E402
 
@@ -396,6 +397,7 @@ class AppConfig:
     tsdf: TsdfConfig = field(default_factory=_run_tsdf)
     viewer: ViewerConfig = field(default_factory=ViewerConfig)
     pipeline: PipelineConfig = field(default_factory=PipelineConfig)
+    loop: LoopConfig = field(default_factory=LoopConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
 
     def to_yaml(self) -> str:
@@ -421,7 +423,7 @@ def build_run_config(*, source: str, frames: int | None, start: int, pose: str, 
                      data_roots: list[str] | None, precision: str = "auto",
                      adapt: bool = False, overrides: list[str] | None = None,
                      left_topic: str | None = None,
-                     right_topic: str | None = None) -> AppConfig:
+                     right_topic: str | None = None, loop: str = "auto") -> AppConfig:
     """AppConfig from defaults, then the YAML file, then the flags, then ``--set``'s
     ``section.key=value`` items (each later one wins)."""
     cfg = AppConfig.from_yaml_file(config_file) if config_file is not None else AppConfig()
@@ -430,6 +432,7 @@ def build_run_config(*, source: str, frames: int | None, start: int, pose: str, 
     _choice(viewer, choices(ViewerConfig, "kind"), "--viewer")
     _choice(device, DEVICES, "--device")
     _choice(precision, PRECISIONS, "--precision")
+    _choice(loop, LOOP_MODES, "--loop")
     from tsmap.pose import POSE_SPECS
 
     if not (pose in POSE_SPECS or pose.startswith("file:")):
@@ -483,5 +486,7 @@ def build_run_config(*, source: str, frames: int | None, start: int, pose: str, 
         cfg.tsdf = dataclasses.replace(cfg.tsdf, depth_max=float(max_depth))
         cfg.pose.kiss = dataclasses.replace(cfg.pose.kiss, max_depth_m=float(max_depth))
     cfg.pipeline.save_disparity = save_disparity or cfg.pipeline.save_disparity
+    if loop != "auto" or config_file is None:
+        cfg.loop = dataclasses.replace(cfg.loop, mode=loop)
     cfg.pipeline.device = device
     return apply_overrides(cfg, overrides)

@@ -114,6 +114,16 @@ def evaluate_run(run_dir: Path, sequence=None, data_roots=None, quiet: bool = Fa
         metrics["trajectory_detail"] = tm
         if tm_valid is not None:
             metrics["trajectory_valid_only"] = _flat_trajectory(tm_valid)
+        odometry_path = run_dir / "poses_odometry_kitti.txt"
+        if odometry_path.is_file():
+            odo = read_kitti(odometry_path)
+            if len(odo) >= len(est):
+                # The pose source's own trajectory: the error before loop closure.
+                metrics["trajectory_odometry"] = _flat_trajectory(
+                    trajectory_metrics(odo[:len(est)], gt, valid=None))
+    loop_path = run_dir / "loop.json"
+    if loop_path.is_file():
+        metrics["loop"] = json.loads(loop_path.read_text())
 
     dpath = run_dir / "disparity_metrics.json"
     if dpath.is_file():
@@ -459,6 +469,45 @@ def _f(v, fmt: str = ".3f") -> str:
     return "n/a" if v is None else format(v, fmt)
 
 
+def _loop_report(m: dict) -> list[str]:
+    """The report's loop-closure section: loops accepted (where, inliers), candidates
+    rejected by test, the trajectory error before and after, the cost."""
+    lp = m.get("loop")
+    if not lp:
+        return []
+    per_kf, per_fix = lp.get("ms_per_keyframe") or {}, lp.get("ms_per_correction") or {}
+    rejected = ", ".join(f"{n} by {test}" for test, n in
+                         (lp.get("candidates_rejected") or {}).items()) or "none"
+    lines = ["## Loop closure", "",
+             f"- {lp.get('keyframes', 0)} keyframes, {lp.get('loops_accepted', 0)} loops "
+             f"accepted; candidates rejected: {rejected}",
+             f"- cost: recognition {_f(per_kf.get('recognition'), '.1f')} ms a keyframe, "
+             f"graph {_f(per_fix.get('graph'), '.1f')} ms a correction"]
+    before, after = m.get("trajectory_odometry"), m.get("trajectory")
+    if before and after:
+        lines.append(f"- ATE RMSE {_f(before.get('ate_rmse_m'))} m before, "
+                     f"{_f(after.get('ate_rmse_m'))} m after; endpoint drift "
+                     f"{_f(before.get('endpoint_drift_m'))} -> "
+                     f"{_f(after.get('endpoint_drift_m'))} m")
+    loops = lp.get("loops") or []
+    if loops:
+        lines += ["", "| frame | with frame | inliers | where (m) |", "|---|---|---|---|"]
+        for x in loops[:50]:
+            lines.append(f"| {x['frame']} | {x['match_frame']} | {x['inliers']} | "
+                         f"{', '.join(f'{v:.1f}' for v in x['position_m'])} |")
+        if len(loops) > 50:
+            lines.append(f"| ... {len(loops) - 50} more in metrics.json | | | |")
+    corr = lp.get("corrections") or []
+    rebuilt = [c for c in corr if c.get("map_frames")]
+    if corr:
+        lines.append("")
+        lines.append(f"{len(corr)} corrections; the map was rebuilt {len(rebuilt)} times"
+                     + (f" ({_f(np.mean([c['map_ms'] for c in rebuilt]), '.0f')} ms each on "
+                        "average)" if rebuilt else ""))
+    lines.append("")
+    return lines
+
+
 def _report(m: dict, plots: list[str]) -> str:
     lines = [f"# tsmap evaluation: {m['run']}", "",
              f"source `{m['source']}`, {m['frames']} frames, status {m['status']}, "
@@ -480,6 +529,7 @@ def _report(m: dict, plots: list[str]) -> str:
         elif t.get("kitti_note"):
             lines.append(f"- KITTI segments: {t['kitti_note']}")
         lines.append("")
+    lines += _loop_report(m)
     d = m.get("disparity")
     if d:
         lines += ["## Disparity", "", "| region | EPE px | >1 px % | >3 px % | D1 % | density % "

@@ -59,6 +59,11 @@ class Viewer(Protocol):
         """Redraw the whole path after the pose source revised earlier frames' poses."""
         ...
 
+    def log_loops(self, segments: np.ndarray, frame_index: int) -> None:
+        """Draw the accepted loop closures so far ((N, 2, 3): each loop's two keyframe
+        positions) at ``frame_index``."""
+        ...
+
     def close(self) -> None:
         """Flush everything and release files, connections and servers. Idempotent."""
         ...
@@ -79,6 +84,9 @@ class ViewerBase:
     web_url: str | None = None
 
     def revise_trajectory(self, world_from_cams: list[np.ndarray]) -> None:
+        return None
+
+    def log_loops(self, segments: np.ndarray, frame_index: int) -> None:
         return None
 
     def __enter__(self):

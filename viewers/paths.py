@@ -38,6 +38,10 @@ TRAJECTORY_ESTIMATED = "world/trajectory/estimated"
 TRAJECTORY_GROUND_TRUTH = "world/trajectory/ground_truth"
 """The ground-truth camera path so far, when the source has one (``LineStrips3D``)."""
 
+LOOP_EDGES = "world/trajectory/loops"
+"""Each accepted loop closure: a segment between the two keyframes it joined, at their
+corrected positions (``LineStrips3D``), redrawn at each correction."""
+
 MAP_CLOUD = "world/map/cloud"
 """The fused point cloud (``Points3D``), logged every ``map_every`` frames."""
 

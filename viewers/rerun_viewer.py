@@ -468,6 +468,17 @@ class RerunViewer(ViewerBase):
         self._est_positions = [np.asarray(T, dtype=np.float64)[:3, 3].copy()
                                for T in world_from_cams]
 
+    def log_loops(self, segments: np.ndarray, frame_index: int) -> None:
+        """Draw the loop closures and the revised path now (a correction has just moved it)."""
+        if self._closed:
+            return
+        segs = np.asarray(segments, dtype=np.float32).reshape(-1, 2, 3)
+        self._set_time_for_index(int(frame_index))
+        self.rec.log(paths.LOOP_EDGES,
+                     self._rr.LineStrips3D(list(segs), colors=(230, 40, 200),
+                                           radii=self._rr.Radius.ui_points(2.0)))
+        self._log_strip(paths.TRAJECTORY_ESTIMATED, self._est_positions, (255, 140, 0))
+
     def log_map(self, points: np.ndarray, colors: np.ndarray, frame_index: int) -> None:
         """Log the fused cloud at ``frame_index`` (thinned to ``max_map_points``)."""
         if self._closed:

@@ -15,7 +15,7 @@ from .sources import Drive
 STATE_FILE = "batch.json"
 LOG_DIR = "logs"
 COLUMNS = ("drive", "status", "reason", "frames", "frames_planned", "wall_s", "fps",
-           "path_m", "ate_m", "drift_pct", "cloud_points", "mesh_triangles", "lidar_f_0.2",
+           "path_m", "ate_m", "drift_pct", "loops", "cloud_points", "mesh_triangles", "lidar_f_0.2",
            "attempts", "node_ip", "node_id", "source", "run_dir")
 
 
@@ -62,6 +62,9 @@ def drive_summary(run_dir: Path) -> dict:
     traj = metrics.get("trajectory") or {}
     out["ate_m"] = traj.get("ate_rmse_m")
     out["drift_pct"] = traj.get("endpoint_drift_pct")
+    loop = metrics.get("loop")
+    if loop is not None:
+        out["loops"] = loop.get("loops_accepted")
     at = ((metrics.get("map_lidar") or {}).get("at") or {}).get("0.2") or {}
     out["lidar_f_0.2"] = at.get("fscore")
     if out["run_status"] == "complete":
@@ -103,6 +106,7 @@ def _row(rec: dict) -> dict:
         "wall_s": _fmt(wall if wall else None, 1), "fps": _fmt(fps, 2),
         "path_m": _fmt(rec.get("path_m"), 2), "ate_m": _fmt(rec.get("ate_m"), 3),
         "drift_pct": _fmt(rec.get("drift_pct"), 2),
+        "loops": "" if rec.get("loops") is None else rec["loops"],
         "cloud_points": "" if rec.get("cloud_points") is None else rec["cloud_points"],
         "mesh_triangles": "" if rec.get("mesh_triangles") is None else rec["mesh_triangles"],
         "lidar_f_0.2": _fmt(rec.get("lidar_f_0.2"), 3),
@@ -140,7 +144,8 @@ def write_reports(out: Path, drives: list[Drive], records: dict, header: dict) -
         cells = [str(r[c]).replace("|", "\\|") for c in shown]
         lines.append("| " + " | ".join(cells) + " |")
     lines += ["", "Wall time and frames/s are per drive (its `tsmap run` processes, every "
-              "attempt); ATE and drift where the source has ground-truth poses; F at 0.2 m "
+              "attempt); ATE and drift where the source has ground-truth poses (after loop "
+              "closure); loops: the loop closures accepted; F at 0.2 m "
               "against the LiDAR where it has one. Logs: `logs/<drive>.log`.", ""]
     write_text(out / "batch.md", "\n".join(lines))
     write_json(out / STATE_FILE, {"header": header, "drives": records})

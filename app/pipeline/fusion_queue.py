@@ -37,6 +37,10 @@ class PendingFusion:
     """Frames done before this one: where a resume starts if its integration fails."""
     record: FrameRecord | None = None
     fused_offset_px: float | None = None
+    frame_index: int = -1
+    """The frame's own index (the map's frame store keys its inputs by it)."""
+    odometry_world_from_cam: np.ndarray | None = None
+    """The pose source's pose; ``world_from_cam`` is it corrected by loop closure."""
 
 
 def detached(depth):
@@ -73,6 +77,7 @@ class FusionQueue:
         for item in self.items:
             if item.record is not None and item.record.index in revised:
                 item.world_from_cam = item.record.world_from_cam
+                item.odometry_world_from_cam = item.record.odometry_world_from_cam
 
     def fuse(self, tsdf, offset_px: float, keep: int = 0) -> float:
         """Integrate the waiting depths into ``tsdf`` until ``keep`` are left, each moved to
@@ -89,7 +94,8 @@ class FusionQueue:
             if item.dynamic is not None:
                 depth_m[item.dynamic] = 0.0
             weight = depth.confidence if self.fuse_confidence else None
-            tsdf.integrate(depth_m, item.image, item.calib, item.world_from_cam, weight=weight)
+            tsdf.integrate(depth_m, item.image, item.calib, item.world_from_cam, weight=weight,
+                           frame_index=item.frame_index)
             self.items.popleft()
             item.fused_offset_px = offset_px
             if item.record is not None:

@@ -9,6 +9,7 @@ import logging
 import numpy as np
 
 from ..io import write_bytes, write_json
+from .closure import LOOP_FILE, ODOMETRY_POSES, finish_map
 from .records import write_metrics_before, write_tables
 from .step import MappingRun
 
@@ -30,13 +31,24 @@ def save_progress(run: MappingRun, final: bool) -> list[str]:
     except Exception as exc:  # the caller raises it once the files are written
         log.error("fusing the waiting depth failed: %s", exc)
         run.forget_unfused(exc)
+    if final and run.loop is not None:
+        finish_map(run)
     written = []
     d = run.run_dir
     if run.records:
+        if run.loop is not None:
+            # Before poses_kitti.txt: a run killed between the two still has both trajectories
+            # of every frame poses_kitti.txt holds.
+            write_kitti(d / ODOMETRY_POSES,
+                        np.stack([r.odometry_world_from_cam for r in run.records]))
+            written.append(ODOMETRY_POSES)
         poses = np.stack([r.world_from_cam for r in run.records])
         write_kitti(d / "poses_kitti.txt", poses)
         write_tum(d / "poses_tum.txt", np.array([r.timestamp_s for r in run.records]), poses)
         written += ["poses_kitti.txt", "poses_tum.txt"]
+    if run.loop is not None:
+        write_json(d / LOOP_FILE, run.loop.summary())
+        written.append(LOOP_FILE)
     write_tables(d, run.records)
     written += ["timings.csv", "frames.csv"]
     run.tsdf.save(d / "tsdf.npz")

@@ -15,7 +15,7 @@ from tsmap.core import OutputError
 
 from ..io import write_json, write_text
 
-STAGES = ("load", "pose", "depth", "adapt", "fusion", "viewer", "write")
+STAGES = ("load", "pose", "depth", "adapt", "loop", "fusion", "viewer", "write")
 """The per-frame stages, in order: the columns of timings.csv (then ``total``)."""
 
 
@@ -49,6 +49,13 @@ class FrameRecord:
     map_offset_px: float | None = None
     """The offset its depth had when it was fused (frames.csv): the estimate of
     ``pipeline.fuse_delay_frames`` frames later, or of the last checkpoint before that."""
+    odometry_world_from_cam: np.ndarray | None = None
+    """The pose source's pose (``poses_odometry_kitti.txt``); ``world_from_cam`` is it
+    corrected by loop closure (the same pose where no loop was closed)."""
+
+    def __post_init__(self) -> None:
+        if self.odometry_world_from_cam is None:
+            self.odometry_world_from_cam = self.world_from_cam
 
 
 _FRAME_COLUMNS = ("frame", "position", "timestamp_s", "pose_valid", "fused", "epe", "d1",
@@ -111,6 +118,8 @@ def read_records(run_dir: Path, at_least: int | None = None) -> list[FrameRecord
 
     d = Path(run_dir)
     poses = read_kitti(d / "poses_kitti.txt")
+    odometry = (read_kitti(d / "poses_odometry_kitti.txt")
+                if (d / "poses_odometry_kitti.txt").is_file() else poses)
     rows = list(csv.DictReader((d / "frames.csv").open()))
     trows = {int(t["frame"]): t for t in csv.DictReader((d / "timings.csv").open())}
     metrics = _metrics_by_index(d / "disparity_metrics.json")
@@ -123,13 +132,16 @@ def read_records(run_dir: Path, at_least: int | None = None) -> list[FrameRecord
                           f"{len(poses)} frames, run.json says {at_least} are saved; "
                           "cannot resume")
     rows, poses = rows[:len(poses)], poses[:len(rows)]
+    if len(odometry) < len(poses):
+        raise OutputError(f"{d}: poses_odometry_kitti.txt holds {len(odometry)} frames, "
+                          f"poses_kitti.txt {len(poses)}; cannot resume")
     records = []
-    for row, T in zip(rows, poses, strict=True):
+    for row, T, T_odom in zip(rows, poses, odometry[:len(poses)], strict=True):
         idx = int(row["frame"])
         t = trows.get(idx, {})
         records.append(FrameRecord(
             index=idx, position=int(row["position"]), timestamp_s=float(row["timestamp_s"]),
-            world_from_cam=T,
+            world_from_cam=T, odometry_world_from_cam=T_odom,
             pose_valid=bool(int(row["pose_valid"])), fused=bool(int(row["fused"])),
             timings_ms={s: float(t.get(s, 0.0)) for s in (*STAGES, "total")},
             disparity_metrics=metrics.get(idx), rss_mib=float(row.get("rss_mib") or 0),

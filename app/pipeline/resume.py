@@ -14,6 +14,7 @@ import logging
 import zipfile
 
 import numpy as np
+from tsmap.core.geometry import invert
 
 from ..io import write_bytes
 from ..runfolder import RESUME_STATE
@@ -51,8 +52,14 @@ def write(run: MappingRun, complete: bool) -> None:
     if complete or run.resume_arrays is None:
         path.unlink(missing_ok=True)
         return
+    arrays = dict(run.resume_arrays)
+    if run.loop is not None:
+        # The closer's state of now (a few MB: it is taken here, not after every frame), and
+        # the frames it has seen; a resume uses it where that is where the files end.
+        arrays.update({f"loop.{k}": v for k, v in run.loop.snapshot().items()})
+        arrays["loop_frames_done"] = np.array(len(run.records) + len(run.manifest.skipped))
     buf = io.BytesIO()
-    np.savez(buf, **run.resume_arrays)
+    np.savez(buf, **arrays)
     write_bytes(path, buf.getvalue())
 
 
@@ -107,12 +114,15 @@ def restore(run: MappingRun, done: int) -> bool:
     it exact."""
     path = run.run_dir / RESUME_STATE
     if done == 0 or not path.is_file():
+        _restart_loop(run, None)
         return False
     try:
         arrays = _read(path)
     except ValueError as exc:
         _unusable(run, path, str(exc))
+        _restart_loop(run, None)
         return False
+    _restore_loop(run, arrays, done, path)
     pose_arrays = {k[len("pose."):]: v for k, v in arrays.items() if k.startswith("pose.")}
     if not pose_arrays:
         return False  # the source keeps no state: it re-starts in any case
@@ -131,6 +141,40 @@ def restore(run: MappingRun, done: int) -> bool:
     run.prev_world_from_cam = np.array(prev, dtype=np.float64) if prev.size else None
     run.keyframes.restore(arrays["fusion_keyframe"])
     return True
+
+
+def _restore_loop(run: MappingRun, arrays: dict, done: int, path) -> None:
+    """The loop closer's saved state where it was taken after the frames the files hold;
+    else the closer starts anew from the last saved frame's correction (the loops already
+    closed stay in the saved poses and map; later ones are found among new keyframes)."""
+    if run.loop is None:
+        return
+    loop_arrays = {k[len("loop."):]: v for k, v in arrays.items() if k.startswith("loop.")}
+    saved = arrays.get("loop_frames_done")
+    if loop_arrays and saved is not None and saved.shape == () and int(saved) == done:
+        try:
+            run.loop.restore(loop_arrays)
+            return
+        except Exception as exc:  # arrays of another version: start anew
+            why = f"the loop closer's state does not fit ({_what(exc)})"
+    else:
+        why = ("no loop closer state" if not loop_arrays else
+               f"loop closer state saved after {int(saved)} frames, the files after {done}"
+               if saved is not None and saved.shape == () else "no loop closer frame count")
+    _restart_loop(run, why, path)
+
+
+def _restart_loop(run: MappingRun, why: str | None, path=None) -> None:
+    """Start the closer anew, continuing the last saved frame's correction."""
+    if run.loop is None or not run.records:
+        return
+    last = run.records[-1]
+    run.loop.start_from(last.world_from_cam @ invert(last.odometry_world_from_cam))
+    if why is not None:
+        line = (f"warning: {path}: {why}; loop closure starts anew from the last saved frame "
+                "(loops closed before stay in the saved poses and map)")
+        log.info(line)
+        run.console.print(line, style="yellow", markup=False, highlight=False, soft_wrap=True)
 
 
 def _unusable(run: MappingRun, path, why: str) -> None:

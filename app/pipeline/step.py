@@ -17,6 +17,7 @@ from ..config import AppConfig
 from ..io import write_png
 from ..runfolder import RunManifest
 from ..sources import open_source
+from . import closure
 from .fusion_queue import FusionQueue, PendingFusion, detached
 from .records import STAGES, FrameRecord
 
@@ -71,6 +72,7 @@ class MappingRun:
     """One run: the rooms, the records so far, and the files in its folder."""
 
     def __init__(self, cfg: AppConfig, run_dir: Path, manifest: RunManifest, console):
+        from tsmap.fusion.framestore import FRAMES_DIRNAME
         from tsmap.fusion.tsdf import PARTS_DIRNAME, TsdfMap
         from tsmap.pose import PoseConfig, make_pose_source
         from tsmap.pose.keyframes import KeyframeSelector
@@ -97,8 +99,12 @@ class MappingRun:
         tsdf_cfg = cfg.tsdf
         if cfg.pipeline.device != "auto":
             tsdf_cfg = dataclasses.replace(tsdf_cfg, device=cfg.pipeline.device)
+        self.loop = closure.make_closer(cfg, self.sequence.calib)
+        """The loop closer (None: loop closure off); the map then keeps its frames' depth."""
         # Rolling mode streams the rolled-out surface into the run folder (bounded memory).
-        self.tsdf = TsdfMap(tsdf_cfg, parts_dir=run_dir / PARTS_DIRNAME)
+        self.tsdf = TsdfMap(tsdf_cfg, parts_dir=run_dir / PARTS_DIRNAME,
+                            frames_dir=(None if self.loop is None
+                                        else run_dir / FRAMES_DIRNAME))
         self.gt_poses = self.sequence.gt_poses()
         self.viewer = None
         self.records: list[FrameRecord] = []
@@ -161,9 +167,13 @@ class MappingRun:
         if self.pose.needs_depth:
             est = self._pose_after_depth(frame, depth, used_world_from_cam, timings)
         self._revise_poses()
-        world_from_cam = self.world_from_source @ est.world_from_cam
+        odom_world_from_cam = self.world_from_source @ est.world_from_cam
         pose_source = self.pose.frame_label(est)
-        # 5. fusion, after the depth's wait for the offset estimate
+        # 5. loop closure: the odometry's keyframes searched for a revisit; a loop found
+        # corrects the trajectory and the map, and this frame's pose
+        world_from_cam = closure.observe(self, frame, depth, est, odom_world_from_cam,
+                                         fuse_allowed, timings)
+        # 6. fusion, after the depth's wait for the offset estimate
         a = time.perf_counter()
         pending = None
         earlier_ms = 0.0  # integrating earlier frames' depth: their cost, not this frame's
@@ -173,11 +183,12 @@ class MappingRun:
                 frame.left, frame.calib, world_from_cam,
                 depth if delay == 0 else detached(depth), offset,
                 frame.gt_dynamic if self.cfg.pipeline.mask_dynamic else None,
-                len(self.records) + len(self.manifest.skipped))
+                len(self.records) + len(self.manifest.skipped),
+                frame_index=int(frame.index), odometry_world_from_cam=odom_world_from_cam)
             self.fusion.push(pending)
             earlier_ms = self.fusion.fuse(self.tsdf, self._disparity_offset(), keep=delay)
         timings["fusion"] = (time.perf_counter() - a) * 1e3 - earlier_ms
-        # 6. what the run reports of the frame: metrics, the viewer, files
+        # 7. what the run reports of the frame: metrics, the viewer, files
         gt_rel = None
         if self.gt_poses is not None:
             origin = self.gt_poses[self.manifest.frames_planned[0]]
@@ -200,10 +211,11 @@ class MappingRun:
         timings["write"] = (time.perf_counter() - a) * 1e3
         timings["total"] = (time.perf_counter() - t0) * 1e3 - reference_ms - earlier_ms
 
-        self.prev_world_from_cam = world_from_cam
+        self.prev_world_from_cam = odom_world_from_cam  # the network's motion: odometry
         rec = FrameRecord(index=int(frame.index), position=int(position),
                           timestamp_s=float(frame.timestamp_s),
                           world_from_cam=world_from_cam, pose_valid=bool(est.valid),
+                          odometry_world_from_cam=odom_world_from_cam,
                           fused=pending is not None, timings_ms=timings,
                           disparity_metrics=metrics, gt_world_from_cam=gt_rel,
                           rss_mib=rss_mib(), pose_source=pose_source,
@@ -310,7 +322,10 @@ class MappingRun:
         for rec in self.records:
             pose = revised.get(rec.index)
             if pose is not None:
-                rec.world_from_cam = self.world_from_source @ pose
+                rec.odometry_world_from_cam = self.world_from_source @ pose
+                rec.world_from_cam = (rec.odometry_world_from_cam if self.loop is None else
+                                      self.loop.corrected(rec.index,
+                                                          rec.odometry_world_from_cam))
                 changed += 1
         self.fusion.follow_revised_poses(revised)
         log.info("pose source revised %d earlier poses", changed)

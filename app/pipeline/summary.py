@@ -62,7 +62,8 @@ def print_summary(run: MappingRun, summary: RunSummary, wall_s: float, console) 
               f"{sum(not r.pose_valid for r in recs)} with an invalid pose")
     if recs:
         med = {s: float(np.median([r.timings_ms[s] for r in recs])) for s in (*STAGES, "total")}
-        shown = [s for s in STAGES if s != "adapt" or run.adapter is not None]
+        hidden = {"adapt": run.adapter is None, "loop": run.loop is None}
+        shown = [s for s in STAGES if not hidden.get(s)]
         stage_txt = ", ".join(f"{s} {med[s]:.0f}" for s in shown)
         t.add_row("median ms/frame", f"{stage_txt} | total {med['total']:.0f} "
                   f"({1000.0 / max(med['total'], 1e-6):.2f} fr/s)")

@@ -385,9 +385,10 @@ def test_poses_the_pose_source_revises_reach_the_trajectory_and_the_map(tmp_path
 
     fused, integrate = [], TsdfMap.integrate
 
-    def recording(self, depth_m, color, calib, world_from_cam, weight=None):
+    def recording(self, depth_m, color, calib, world_from_cam, weight=None, frame_index=None):
         fused.append(np.array(world_from_cam))
-        return integrate(self, depth_m, color, calib, world_from_cam, weight=weight)
+        return integrate(self, depth_m, color, calib, world_from_cam, weight=weight,
+                         frame_index=frame_index)
 
     monkeypatch.setattr(KissIcpOdometry, "take_revised_poses", take)
     monkeypatch.setattr(TsdfMap, "integrate", recording)
