@@ -16,7 +16,8 @@ crashed, killed) continues with `tsmap run --resume`. A run that fails is report
 next one starts.
 
 Ends with OUT/soak.md (per run: frames, frames/s, drift and ATE against the ground truth,
-resident memory at frames 100, 500 and the last, growth after frame 100) and OUT/soak.png
+resident memory at frames 100, 500 and the last, growth after frame 100, and the whole run's
+peak with the export and evaluation, OUT/logs/NAME.peak_mib.txt) and OUT/soak.png
 (memory, time per frame and position error against the frame number). The machine load
 (os.getloadavg) is logged around every run: time per frame on a shared machine includes other
 processes' time.
@@ -107,8 +108,17 @@ def _run(out: Path, drive: Path, cfg: dict) -> dict:
         fh.write(f"\n=== {time.strftime('%Y-%m-%d %H:%M:%S')} load {os.getloadavg()} "
                  f"{' '.join(cmd)}\n")
         fh.flush()
-        code = subprocess.run(cmd, stdout=fh, stderr=subprocess.STDOUT).returncode
-    _log(f"{cfg['name']}: exit {code} after {time.perf_counter() - t0:.0f} s")
+        proc = subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT)
+        # wait4 gives this child's own peak resident memory: the whole run, export and
+        # evaluation included (frames.csv's rss_mib ends with the last frame).
+        _, status, usage = os.wait4(proc.pid, 0)
+        proc.returncode = code = os.waitstatus_to_exitcode(status)
+    peak = usage.ru_maxrss / 1024.0  # kB on Linux
+    peaks = out / "logs" / f"{cfg['name']}.peak_mib.txt"
+    with peaks.open("a") as fh:  # one line per attempt (a resume is one more)
+        fh.write(f"{peak:.0f}\n")
+    _log(f"{cfg['name']}: exit {code} after {time.perf_counter() - t0:.0f} s, "
+         f"peak resident memory {peak:.0f} MiB")
     return {"exit": code}
 
 
@@ -145,6 +155,10 @@ def _summary(out: Path, drive: Path, cfg: dict, gt: np.ndarray) -> dict | None:
     parts = run_dir / "map_parts"
     disk = sum(f.stat().st_size for f in parts.glob("*.npz")) if parts.is_dir() else 0
 
+    peaks = out / "logs" / f"{cfg['name']}.peak_mib.txt"
+    whole = (max(float(v) for v in peaks.read_text().split()) if peaks.is_file()
+             else float("nan"))
+
     def at(frame: int) -> float:
         return float(rss[frame - 1]) if len(rss) >= frame else float("nan")
 
@@ -159,7 +173,7 @@ def _summary(out: Path, drive: Path, cfg: dict, gt: np.ndarray) -> dict | None:
         "end_error_m": float(err[-1]),
         "rss_100": at(100), "rss_500": at(500), "rss_last": float(rss[-1]),
         "growth_after_100_pct": 100.0 * (float(after.max()) / at(100) - 1.0),
-        "peak_mib": float(rss.max()), "parts_mib": disk / 2**20,
+        "peak_mib": float(rss.max()), "whole_run_peak_mib": whole, "parts_mib": disk / 2**20,
         "invalid_poses": int(sum(1 - int(r["pose_valid"]) for r in rows)),
         "series": {"rss": rss, "ms": total, "err": err, "frame": np.arange(1, len(rss) + 1)},
     }
@@ -172,15 +186,15 @@ def _report(out: Path, summaries: list[dict], results: dict, args) -> None:
              f"{' '.join(f'{x:.1f}' for x in os.getloadavg())} (2 cores).", "",
              "| run | frames | path m | fr/s (median) | fr/s (mean) | drift % | ATE m | "
              "invalid poses | RSS MiB @100 | @500 | @last | growth after 100 | peak MiB | "
-             "map parts on disk MiB | exit |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "whole-run peak MiB | map parts on disk MiB | exit |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for s in summaries:
         lines.append(
             f"| {s['name']} | {s['frames']}/{s['planned']} | {s['path_m']:.0f} | "
             f"{s['fps_median']:.2f} | {s['fps_mean']:.2f} | {s['drift_pct']:.2f} | "
             f"{s['ate_m']:.2f} | {s['invalid_poses']} | {s['rss_100']:.0f} | "
             f"{s['rss_500']:.0f} | {s['rss_last']:.0f} | {s['growth_after_100_pct']:+.1f} % | "
-            f"{s['peak_mib']:.0f} | {s['parts_mib']:.0f} | "
+            f"{s['peak_mib']:.0f} | {s['whole_run_peak_mib']:.0f} | {s['parts_mib']:.0f} | "
             f"{results.get(s['name'], {}).get('exit', '-')} |")
     (out / "soak.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
