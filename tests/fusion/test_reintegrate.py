@@ -75,8 +75,8 @@ def test_a_store_never_used_leaves_the_map_as_it_is(tmp_path, small_calib, wall_
     assert files == [f"frame_{i:08d}.npz" for i in range(40, 45)]
     assert kept.frames.disk_bytes == sum(p.stat().st_size
                                          for p in (tmp_path / "frames").iterdir())
-    # 160x96 frames: depth, JPEG colour and weight ~20 KB (raw inputs: 169 KB).
-    assert kept.frames.disk_bytes / len(poses) < 26_000  # measured 22.0 KB; 1.2x margin
+    # 160x96 frames: depth, JPEG colour and weight (raw inputs: 169 KB per frame).
+    assert kept.frames.disk_bytes / len(poses) < 26_000  # measured 21,965 B; 1.2x margin
 
 
 def test_the_store_refuses_a_frame_without_index_or_twice(tmp_path, small_calib, wall_world):
@@ -108,17 +108,17 @@ def test_rebuilding_at_the_same_poses_gives_the_same_map(tmp_path, small_calib, 
     seen = a["weight"] > 0
     np.testing.assert_array_equal(seen, b["weight"] > 0)
     # Depth in 1 mm steps: |dz| <= 0.5 mm is 8.3e-4 of the 0.6 m truncation band.
-    assert np.abs(a["tsdf"] - b["tsdf"])[seen].max() < 1.5e-3  # measured 9.0e-4
+    assert np.abs(a["tsdf"] - b["tsdf"])[seen].max() < 1.5e-3  # measured 8.5e-4
     # Weights of 0.2..1 in 1/255 steps: at most 0.5/255/0.2 = 0.98 % off.
     rel = np.abs(a["weight"] - b["weight"])[seen] / a["weight"][seen]
-    assert rel.max() < 0.0105  # measured 0.96 %
+    assert rel.max() < 0.0105  # measured 0.95 %
     dc = np.abs(a["color"] - b["color"])[np.repeat(seen, 3, -1)].max()
     # Colour (0..255): PNG keeps it, only the weights move it; JPEG q95 on this image.
     assert dc < (0.5 if color == "png" else 6.0)  # measured 0.13 and 4.0
     c_ref, c_new = ref.extract_point_cloud(), kept.extract_point_cloud()
     assert len(c_new) == len(c_ref) > 2000
     dist, _ = cKDTree(c_ref.points).query(c_new.points)
-    assert dist.max() < 1e-3  # measured 0.4 mm: the depth quantum's shift of the surface
+    assert dist.max() < 1e-3  # measured 0.48 mm: the depth quantum's shift
 
 
 def test_rebuilding_at_corrected_poses_moves_the_map(tmp_path, small_calib, wall_world):
@@ -143,9 +143,10 @@ def test_rebuilding_at_corrected_poses_moves_the_map(tmp_path, small_calib, wall
     moved = PlaneWorld(list(zip((wall_world.n @ G[:3, :3].T).tolist(),
                                 wall_world.c + wall_world.n @ G[:3, :3].T @ G[:3, 3],
                                 strict=True)))
-    err0 = wall_world.distance(before.points) / 0.1
-    err1 = moved.distance(kept.extract_point_cloud().points) / 0.1
-    assert err1.mean() < 0.1 and err0.mean() < 0.1  # voxels; measured 0.016 and 0.017
+    err0 = wall_world.distance(before.points).mean() / 0.1  # voxels; measured 0.0153
+    err1 = moved.distance(kept.extract_point_cloud().points).mean() / 0.1  # measured 0.0172
+    assert err0 < 0.1
+    assert err1 < 1.5 * err0  # the grid meets the rotated planes at other angles: 1.13x
     # Frames left out of ``poses`` keep the pose they have; unknown indices are ignored.
     out = kept.reintegrate({0: poses[0], 99: np.eye(4)})
     assert out["moved"] == 1
