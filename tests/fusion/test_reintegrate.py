@@ -89,6 +89,7 @@ def test_the_store_refuses_a_frame_without_index_or_twice(tmp_path, small_calib,
     with pytest.raises(FrameError, match="frame 7 is already"):
         tsdf.integrate(d, checker_color(d), small_calib, T, frame_index=7)
     assert tsdf.num_integrated == 1
+    assert TsdfMap(TsdfConfig()).frame_poses() == {}
     with pytest.raises(TsmapError, match="keeps no frames"):
         TsdfMap(TsdfConfig()).reintegrate({})
 
@@ -135,7 +136,9 @@ def test_rebuilding_at_corrected_poses_moves_the_map(tmp_path, small_calib, wall
     after = kept.extract_point_cloud()
     assert len(after) == len(before)
     np.testing.assert_allclose(_points(after), _points(before) + shift[:3, 3], atol=2e-5)
-    np.testing.assert_array_equal(kept.frames.pose(3), shift @ poses[3])
+    fused = kept.frame_poses()
+    assert list(fused) == list(range(6))
+    np.testing.assert_array_equal(fused[3], shift @ poses[3])
     # A rotation too: the map lies on the planes moved by it, as closely as the first map
     # lay on the world's own planes.
     G = make_pose(rotation_from_axis_angle([0.0, 0.2, 0.05]), [0.3, 0.1, -0.2])
