@@ -1,7 +1,7 @@
 """The pose graph (pose/loop/graph.py) on the 2-lap block, without running the pipeline.
 
-Usage: python bench/loop_graph.py [DRIVE] [--fit | --timing] [--solver gtsam|open3d]
-                                  [--kernel K] [--seeds N] [--false N] [--false-kind far|near]
+Usage: python bench/loop_graph.py [DRIVE] [--fit | --timing] [--kernel dcs|gnc|cauchy|none]
+                                  [--seeds N] [--false N] [--false-kind far|near]
                                   [--odometry POSES_KITTI] [--every K] [--optimize-loops I,J,..]
                                   [--json PATH]
 
@@ -200,7 +200,7 @@ def timing(gt: np.ndarray, cfg, sizes=(300, 450, 600), repeat: int = 3) -> list[
             warm.append(g.optimize().ms)
         row = {"nodes": len(kf), "loops": len(loops), "all_new_ms": min(cold),
                "one_new_ms": min(warm)}
-        print(f"{cfg.solver} {cfg.loop_kernel}: {row['nodes']} nodes, {row['loops']} loops: "
+        print(f"{cfg.loop_kernel}: {row['nodes']} nodes, {row['loops']} loops: "
               f"all loops new {row['all_new_ms']:.0f} ms, one new {row['one_new_ms']:.0f} ms")
         out.append(row)
     return out
@@ -233,7 +233,6 @@ def main() -> None:
     ap.add_argument("--timing", action="store_true",
                     help="ms of one optimisation at 300, 450 and 600 keyframes")
     ap.add_argument("--repeat", type=int, default=3)
-    ap.add_argument("--solver", default="gtsam")
     ap.add_argument("--kernel", default=None)
     ap.add_argument("--seeds", type=int, default=5)
     ap.add_argument("--false", type=int, default=0, dest="n_false")
@@ -257,12 +256,10 @@ def main() -> None:
                 for k, v in (p.split("=", 1) for p in pairs)}
 
     over = parse(args.set)
-    over["solver"] = args.solver
     if args.kernel:
         over["loop_kernel"] = args.kernel
     cfg = GraphConfig(**over)
-    if cfg.solver == "gtsam":
-        import gtsam  # noqa: F401  (imported before the first optimisation is timed)
+    import gtsam  # noqa: F401  (imported before the first optimisation is timed)
     sim_cfg = dataclasses.replace(cfg, **parse(args.sim))
     gt = load_gt(args.drive)
     if args.fit:

@@ -4,8 +4,8 @@ edges from place recognition under a robust kernel, the first node fixed.
 Conventions (``tsmap.core.geometry``): a node's pose is ``world_from_cam``; an edge ``(i, j,
 i_from_j)`` measures node j's camera in node i's. An edge's 6 x 6 information is over the
 error ``[rotation vector, translation]`` of ``inv(i_from_j) @ inv(world_from_i) @
-world_from_j`` (rotation first, in node j's frame), the convention of both GTSAM's
-``BetweenFactorPose3`` and Open3D's ``PoseGraphEdge``.
+world_from_j`` (rotation first, in node j's frame), the convention of GTSAM's
+``BetweenFactorPose3``: GTSAM (the optional extra ``loop``) is the solver.
 
 A wrong loop must not bend the map, and two tests stand in its way (:meth:`PoseGraph.optimize`):
 a gate against the odometry alone (a loop further from where the odometry puts it than the
@@ -23,7 +23,7 @@ from typing import Literal
 
 import numpy as np
 from tsmap.core.config import check_literals
-from tsmap.core.errors import ConfigError
+from tsmap.core.errors import ConfigError, TsmapError
 from tsmap.core.geometry import (
     axis_angle_from_rotation,
     invert,
@@ -31,6 +31,8 @@ from tsmap.core.geometry import (
     rotation_from_axis_angle,
 )
 
+GTSAM_MISSING = ("loop closure needs GTSAM, which is not installed: pip install 'tsmap[loop]' "
+                 "(or run with --loop off)")
 ODOMETRY, LOOP = 0, 1
 # A loop edge's state: not judged yet, kept, rejected by the gate (for good), rejected by the
 # robust solve (judged again at the next optimisation).
@@ -43,16 +45,14 @@ class GraphConfig:
     """The pose graph: the odometry's uncertainty model, the loops' robust kernel, the solver."""
 
     # --- user settings
-    solver: Literal["gtsam", "open3d"] = "gtsam"
-    """The least-squares solver: GTSAM's Levenberg-Marquardt or Open3D's global optimisation."""
-    loop_kernel: Literal["gnc", "dcs", "cauchy", "none"] = "gnc"
-    """Robust kernel on loop edges: graduated non-convexity of a truncated quadratic (GTSAM's
-    GNC, odometry edges known inliers), dynamic covariance scaling, Cauchy, or none. Open3D's
-    solver has one kernel of its own (the line process of Choi et al. 2015, which weighs like
-    dcs): any kernel but none selects it."""
+    loop_kernel: Literal["dcs", "gnc", "cauchy", "none"] = "dcs"
+    """Robust kernel on loop edges: dynamic covariance scaling or Cauchy, both started from the
+    least-squares answer; graduated non-convexity of a truncated quadratic (GTSAM's GNC, the
+    odometry edges known inliers: as robust on the block, several times slower); or none
+    (least squares: a wrong loop that passed the gate pulls true ones out)."""
     loop_kernel_chi2: float = 20.0
-    """Scale of the kernel, as a loop's squared whitened error (chi-square, 6 dof): gnc's
-    inlier threshold, dcs's Phi, Cauchy's c^2, the line process's mu."""
+    """Scale of the kernel, as a loop's squared whitened error (chi-square, 6 dof): dcs's Phi,
+    gnc's inlier threshold, Cauchy's c^2."""
     gate_chi2: float = 50.0
     """A new loop is rejected for good when its squared Mahalanobis distance from the
     relative pose the odometry gives is above this (chi-square with 6 dof where the odometry
@@ -104,6 +104,15 @@ class GraphConfig:
                                     "> 0 when both rotation growths are 0")
         if not (isinstance(self.max_iterations, int | np.integer) and self.max_iterations >= 1):
             raise ConfigError.field("max_iterations", self.max_iterations, "an integer >= 1")
+
+
+def gtsam_available() -> bool:
+    """Whether GTSAM, the graph's solver (the optional extra ``loop``), can be imported."""
+    try:
+        import gtsam  # noqa: F401
+    except ImportError:
+        return False
+    return True
 
 
 def odometry_information(i_from_j: np.ndarray, config: GraphConfig) -> np.ndarray:
@@ -186,6 +195,8 @@ class PoseGraph:
     """Keyframe nodes, odometry and loop edges; :meth:`optimize` after a loop is added."""
 
     def __init__(self, config: GraphConfig | None = None) -> None:
+        if not gtsam_available():
+            raise TsmapError(GTSAM_MISSING)
         self.config = config if config is not None else GraphConfig()
         self._ids: list[int] = []
         self._index: dict[int, int] = {}
@@ -298,15 +309,15 @@ class PoseGraph:
         poses = start
         solves = 0
         if candidates:
-            poses = self._solve(poses, active, robust=True)
+            poses = self._solve_gtsam(poses, active, robust=True)
             solves += 1
             chi2 = self._chi2_all(poses, candidates)
             for e, c in zip(candidates, chi2, strict=True):
                 self._state[e] = _KEPT if c <= cfg.reject_chi2 else _SET_ASIDE
                 active[e] = c <= cfg.reject_chi2
-        poses = self._solve(poses, active, robust=False)
+        poses = self._solve_gtsam(poses, active, robust=False)
         solves += 1
-        # The first node is fixed exactly (the solvers hold it to their own tolerance).
+        # The first node is fixed exactly (the solver holds it to its own tolerance).
         poses = self._estimate[0] @ invert(poses[0]) @ poses
         poses[0] = self._estimate[0]
         self._estimate = [T.copy() for T in poses]
@@ -387,13 +398,9 @@ class PoseGraph:
         info = np.asarray(self._information)[edges]
         return np.einsum("ni,nij,nj->n", r, info, r)
 
-    def _solve(self, poses: np.ndarray, active: np.ndarray, robust: bool) -> np.ndarray:
-        if self.config.solver == "gtsam":
-            return self._solve_gtsam(poses, active, robust)
-        return self._solve_open3d(poses, active, robust)
-
     def _solve_gtsam(self, poses: np.ndarray, active: np.ndarray, robust: bool) -> np.ndarray:
-        gtsam = _import_gtsam()
+        import gtsam
+
         cfg = self.config
         graph = gtsam.NonlinearFactorGraph()
         values = gtsam.Values()
@@ -421,7 +428,8 @@ class PoseGraph:
         params.setMaxIterations(cfg.max_iterations)
         if kernel in ("dcs", "cauchy"):
             # The kernels start from the least-squares answer, where a true loop that the
-            # odometry drifted far from is no longer an outlier (as Open3D's line process).
+            # odometry drifted far from is no longer an outlier (at the odometry poses a
+            # 3 m gap under a 2 cm loop sigma would weigh nothing).
             values = gtsam.LevenbergMarquardtOptimizer(
                 self._without_kernel(graph, gtsam), values, params).optimize()
         if kernel == "gnc":
@@ -447,37 +455,6 @@ class PoseGraph:
                                              noise.noise())
             out.add(f)
         return out
-
-    def _solve_open3d(self, poses: np.ndarray, active: np.ndarray, robust: bool) -> np.ndarray:
-        import open3d as o3d
-
-        reg = o3d.pipelines.registration
-        cfg = self.config
-        pg = reg.PoseGraph()
-        for T in poses:
-            pg.nodes.append(reg.PoseGraphNode(T))
-        infos = []
-        for e, (i, j) in enumerate(self._edges):
-            if not active[e]:
-                continue
-            uncertain = robust and self._kind[e] == LOOP and cfg.loop_kernel != "none"
-            pg.edges.append(reg.PoseGraphEdge(self._index[j], self._index[i],
-                                              self._measurement[e], self._information[e],
-                                              uncertain=uncertain, confidence=1.0))
-            infos.append(self._information[e][5, 5])
-        # Open3D's line-process weight is preference * max_correspondence_distance^2 * the
-        # mean information[5, 5] of the edges: chosen so that it is loop_kernel_chi2. Its own
-        # pruning (confidence < 0.25, i.e. chi2 > loop_kernel_chi2) is kept.
-        distance = float(np.sqrt(cfg.loop_kernel_chi2 / np.mean(infos)))
-        option = reg.GlobalOptimizationOption(max_correspondence_distance=distance,
-                                              edge_prune_threshold=0.25,
-                                              preference_loop_closure=1.0, reference_node=0)
-        criteria = reg.GlobalOptimizationConvergenceCriteria()
-        criteria.max_iteration = cfg.max_iterations
-        with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
-            reg.global_optimization(pg, reg.GlobalOptimizationLevenbergMarquardt(), criteria,
-                                    option)
-        return np.stack([np.asarray(n.pose) for n in pg.nodes])
 
     # ------------------------------------------------------------------ resume
 
@@ -591,12 +568,3 @@ def _pose(T, what: str) -> np.ndarray:
         raise ValueError(f"pose graph: {what}: pose must be a finite 4 x 4 matrix, got shape "
                          f"{T.shape}")
     return T.copy()
-
-
-def _import_gtsam():
-    try:
-        import gtsam
-    except ImportError as err:
-        raise ConfigError.field("solver", "gtsam",
-                                "gtsam installed (pip install 'tsmap[loop]'), or open3d") from err
-    return gtsam

@@ -8,16 +8,16 @@ import sys
 
 import numpy as np
 import pytest
-from tsmap.core.errors import ConfigError
+from tsmap.core.errors import ConfigError, TsmapError
 from tsmap.core.geometry import invert, make_pose, relative_pose, rotation_from_axis_angle
 from tsmap.pose.loop.graph import (
+    GTSAM_MISSING,
     GraphConfig,
     PoseGraph,
     correct_frames,
+    gtsam_available,
     odometry_information,
 )
-
-SOLVERS = ["gtsam", "open3d"]
 
 
 def square(laps: int = 1, side_m: float = 50.0, step_m: float = 1.0) -> np.ndarray:
@@ -60,11 +60,10 @@ def positions(result, n: int) -> np.ndarray:
     return np.stack([result.poses[k][:3, 3] for k in range(n)])
 
 
-@pytest.mark.parametrize("solver", SOLVERS)
-def test_square_loop_closed(solver):
+def test_square_loop_closed():
     truth = square()
     odo = drifted(truth)
-    g = chain(odo, GraphConfig(solver=solver))
+    g = chain(odo, GraphConfig())
     n = len(truth)
     g.add_loop(0, n - 1, np.eye(4))  # the last node is back at the start
     before = np.linalg.norm(odo[:, :3, 3] - truth[:, :3, 3], axis=1).max()
@@ -72,27 +71,27 @@ def test_square_loop_closed(solver):
     p = positions(res, n)
     assert res.loops_kept == [(0, n - 1)]
     assert before > 1.4  # 1.53 m: the drift the loop has to take out (the gap is 1.25 m)
-    # The loop closes to its own noise (measured 1.1 mm on both solvers, bound 3 mm).
+    # The loop closes to its own noise (measured 1.1 mm, bound 3 mm).
     assert np.linalg.norm(p[-1] - p[0]) < 3e-3
     # A single loop spreads a systematic drift along the square: what is left is the
-    # drift's shape (max error measured 0.83 m on both solvers, bound 0.9).
+    # drift's shape (max error measured 0.83 m, bound 0.9).
     assert np.linalg.norm(p - truth[:, :3, 3], axis=1).max() < 0.9
     assert res.cost_after < res.cost_before
 
 
-def two_laps_with_loops(solver: str, kernel: str = "gnc"):
+def two_laps_with_loops(kernel: str = "dcs"):
     truth = square(laps=2, side_m=20.0)
     odo = drifted(truth)
-    config = GraphConfig(solver=solver, loop_kernel=kernel)
+    config = GraphConfig(loop_kernel=kernel)
     g = chain(odo, config)
     lap = (len(truth) - 1) // 2
     true_loops = [(k - lap, k) for k in range(lap, 2 * lap + 1, 5)]
     return truth, odo, g, lap, true_loops
 
 
-@pytest.mark.parametrize("solver", SOLVERS)
-def test_wrong_loop_among_true_ones_is_rejected(solver):
-    truth, odo, g, lap, true_loops = two_laps_with_loops(solver)
+@pytest.mark.parametrize("kernel", ["dcs", "gnc", "cauchy"])
+def test_wrong_loop_among_true_ones_is_rejected(kernel):
+    truth, odo, g, lap, true_loops = two_laps_with_loops(kernel)
     for i, j in true_loops:
         g.add_loop(i, j, relative_pose(truth[i], truth[j]))
     clean = g.optimize()
@@ -110,11 +109,23 @@ def test_wrong_loop_among_true_ones_is_rejected(solver):
     assert np.abs(p - q).max() < 1e-3
 
 
-@pytest.mark.parametrize("solver", SOLVERS)
-def test_lone_wrong_loop_is_gated(solver):
+def test_without_a_kernel_the_wrong_loop_takes_a_true_one_with_it():
+    # What the kernel is for: by least squares the wrong loop pulls the true loop at the
+    # same node out of place, and both are set aside.
+    truth, odo, g, lap, true_loops = two_laps_with_loops("none")
+    for i, j in true_loops:
+        g.add_loop(i, j, relative_pose(truth[i], truth[j]))
+    g.optimize()
+    wrong = (true_loops[2][0] - 2, true_loops[2][1])
+    g.add_loop(*wrong, make_pose(None, [0.0, 0.0, 1.0]))
+    res = g.optimize()
+    assert sorted(res.loops_rejected) == sorted([wrong, true_loops[2]])
+
+
+def test_lone_wrong_loop_is_gated():
     truth = square()
     odo = drifted(truth)
-    g = chain(odo, GraphConfig(solver=solver))
+    g = chain(odo, GraphConfig())
     # Nodes 30 m of path apart claimed to be the same place, with no other loop to
     # contradict it: the odometry's own uncertainty rejects it.
     g.add_loop(10, 40, np.eye(4))
@@ -124,12 +135,11 @@ def test_lone_wrong_loop_is_gated(solver):
     np.testing.assert_allclose(positions(res, len(odo)), odo[:, :3, 3], atol=1e-9)
 
 
-@pytest.mark.parametrize("solver", SOLVERS)
-def test_first_node_fixed(solver):
+def test_first_node_fixed():
     truth = square()
     offset = make_pose(rotation_from_axis_angle([0.1, 0.5, -0.2]), [3.0, -1.0, 7.0])
     odo = offset @ drifted(truth)
-    g = chain(odo, GraphConfig(solver=solver))
+    g = chain(odo, GraphConfig())
     g.add_loop(0, len(odo) - 1, np.eye(4))
     res = g.optimize()
     np.testing.assert_array_equal(res.poses[0], odo[0])
@@ -137,17 +147,16 @@ def test_first_node_fixed(solver):
     assert np.linalg.norm(res.poses[len(odo) - 1][:3, 3] - odo[0][:3, 3]) < 3e-3
 
 
-@pytest.mark.parametrize("solver", SOLVERS)
-def test_odometry_only_graph_returns_the_odometry(solver):
+def test_odometry_only_graph_returns_the_odometry():
     odo = drifted(square())
-    res = chain(odo, GraphConfig(solver=solver)).optimize()
+    res = chain(odo, GraphConfig()).optimize()
     got = np.stack([res.poses[k] for k in range(len(odo))])
     np.testing.assert_allclose(got, odo, atol=1e-9)
     assert res.loops_kept == [] and res.loops_rejected == []
 
 
 @pytest.mark.parametrize(("key", "value"), [
-    ("solver", "ceres"), ("loop_kernel", "tukey"), ("loop_kernel_chi2", 0.0),
+    ("loop_kernel", "tukey"), ("loop_kernel_chi2", 0.0),
     ("gate_chi2", -1.0), ("reject_chi2", float("nan")), ("odometry_translation_rw", -0.1),
     ("loop_translation_sigma_m", 0.0), ("max_iterations", 0),
 ])
@@ -166,9 +175,12 @@ def test_no_odometry_noise_at_all_is_refused():
 
 def test_missing_gtsam_says_what_to_install(monkeypatch):
     monkeypatch.setitem(sys.modules, "gtsam", None)
-    g = chain(drifted(square()), GraphConfig(solver="gtsam"))
-    with pytest.raises(ConfigError, match=r"solver='gtsam': expected gtsam installed"):
-        g.optimize()
+    assert not gtsam_available()
+    # Refused when the graph is made, not at the first loop in the middle of a run.
+    with pytest.raises(TsmapError) as err:
+        PoseGraph(GraphConfig())
+    assert str(err.value) == GTSAM_MISSING
+    assert "pip install 'tsmap[loop]'" in GTSAM_MISSING and "--loop off" in GTSAM_MISSING
 
 
 def test_odometry_information_grows_like_a_random_walk():
@@ -186,7 +198,7 @@ def test_odometry_information_grows_like_a_random_walk():
 
 
 def test_snapshot_restore_round_trip():
-    truth, odo, g, lap, true_loops = two_laps_with_loops("gtsam")
+    truth, odo, g, lap, true_loops = two_laps_with_loops()
     for i, j in true_loops[:3]:
         g.add_loop(i, j, relative_pose(truth[i], truth[j]))
     g.add_loop(10, 40, np.eye(4))  # gated: its state must survive too
