@@ -14,8 +14,9 @@ every --every-th keyframe of the second lap against the first lap's keyframe nea
 true relative pose with 2 cm / 0.1 deg noise); --false N adds wrong loops (an aliased place
 claimed to be the same place). The graph is optimised at each loop, as the closer does.
 
---fit prints what the odometry model's noise does to one lap (no graph): endpoint gap, ATE,
-KITTI t_rel / r_rel, mean and spread over --seeds, to fit the model's constants to the VO.
+--fit prints the odometry model's drift (no graph): RMS relative error over 2-200 m segments,
+the gap, ATE and KITTI t_rel / r_rel of one lap, the gap and ATE of both, over --seeds draws;
+with --odometry the same of that real run beside it, to fit the model's constants to the VO.
 """
 
 from __future__ import annotations
@@ -206,20 +207,53 @@ def timing(gt: np.ndarray, cfg, sizes=(300, 450, 600), repeat: int = 3) -> list[
     return out
 
 
-def fit(gt: np.ndarray, cfg, seeds: int) -> None:
-    from tsmap.pose.metrics import ate, endpoint_drift, kitti_segment_errors
+SEGMENTS_M = (2.0, 5.0, 10.0, 20.0, 50.0, 100.0, 200.0)
 
-    lap = gt[:LAP_FRAMES + 1]
-    rows = []
-    for seed in range(seeds):
-        odo = simulate_odometry(lap, cfg, seed)
-        k = kitti_segment_errors(odo, lap)
-        rows.append((endpoint_drift(odo, lap)["endpoint_m"], ate(odo, lap)["rmse"],
-                     k["translation_pct"], k["rotation_deg_per_100m"]))
-    a = np.array(rows)
-    for name, col in zip(("gap m", "ATE m", "t_rel %", "r_rel deg/100m"), a.T, strict=True):
-        print(f"{name:>15}: mean {col.mean():.3f}  median {np.median(col):.3f}  "
-              f"p10-p90 {np.percentile(col, 10):.3f}-{np.percentile(col, 90):.3f}")
+
+def drift_figures(est: np.ndarray, gt: np.ndarray) -> dict:
+    """RMS relative error (translation m, rotation deg) over segments of each length of
+    SEGMENTS_M, and the gap and ATE after one lap and after the whole drive."""
+    from tsmap.pose.metrics import (
+        _cumulative_distance,
+        _pairs_at_distance,
+        _relative_errors,
+        ate,
+        endpoint_drift,
+        kitti_segment_errors,
+    )
+
+    dist = _cumulative_distance(gt)
+    out = {}
+    for length in SEGMENTS_M:
+        i, j = _pairs_at_distance(dist, length)
+        t, r = _relative_errors(est, gt, i, j)
+        out[f"{length:g}m"] = (float(np.sqrt(np.mean(t ** 2))), float(np.sqrt(np.mean(r ** 2))))
+    lap = slice(0, LAP_FRAMES + 1)
+    k = kitti_segment_errors(est[lap], gt[lap])
+    out["lap"] = (endpoint_drift(est[lap], gt[lap])["endpoint_m"], ate(est[lap], gt[lap])["rmse"],
+                  k["translation_pct"], k["rotation_deg_per_100m"])
+    out["drive"] = (endpoint_drift(est, gt)["endpoint_m"], ate(est, gt)["rmse"])
+    return out
+
+
+def fit(gt: np.ndarray, cfg, seeds: int, odometry: np.ndarray | None) -> None:
+    """The odometry model's drift (RMS over ``seeds`` draws) beside a real run's."""
+    rows = [("model", [drift_figures(simulate_odometry(gt, cfg, s), gt) for s in range(seeds)])]
+    if odometry is not None:
+        rows.insert(0, ("real run", [drift_figures(odometry, gt)]))
+    print("segment RMS error, translation m / rotation deg; lap: gap m, ATE m, t_rel %, "
+          "r_rel deg/100m; drive: gap m, ATE m")
+    for name, figs in rows:
+        cells = []
+        for length in SEGMENTS_M:
+            v = np.array([f[f"{length:g}m"] for f in figs])
+            t, r = np.sqrt(np.mean(v ** 2, axis=0))
+            cells.append(f"{length:g}m {t:.3f}/{r:.3f}")
+        lap = np.mean([f["lap"] for f in figs], axis=0)
+        drive = np.mean([f["drive"] for f in figs], axis=0)
+        print(f"{name:>9}: " + "  ".join(cells)
+              + "  | lap " + " ".join(f"{x:.3f}" for x in lap)
+              + "  | drive " + " ".join(f"{x:.3f}" for x in drive))
 
 
 def main() -> None:
@@ -263,7 +297,11 @@ def main() -> None:
     sim_cfg = dataclasses.replace(cfg, **parse(args.sim))
     gt = load_gt(args.drive)
     if args.fit:
-        fit(gt, sim_cfg, args.seeds)
+        real = None
+        if args.odometry:
+            real = read_kitti(args.odometry)
+            real = gt[0] @ np.linalg.inv(real[0]) @ real
+        fit(gt, sim_cfg, args.seeds, real)
         return
     if args.timing:
         rows = timing(gt, cfg, repeat=args.repeat)
