@@ -66,6 +66,7 @@ nav:
       - The authors' weights: experiments/authors-weights.md
       - Rectifying an own stereo rig: experiments/rectification.md
       - Synthetic worlds that come back: experiments/synthetic-loops.md
+      - Loop closure: experiments/loop-closure.md
       - ROS bags and MCAP files: experiments/ros-bags.md
       - EuRoC MAV folders and stereo videos: experiments/own-camera-inputs.md
       - Batches on Ray: experiments/batch.md
