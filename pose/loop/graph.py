@@ -134,14 +134,17 @@ def odometry_information(i_from_j: np.ndarray, config: GraphConfig) -> np.ndarra
 
 
 def _adjoint(T: np.ndarray) -> np.ndarray:
-    """The 6 x 6 adjoint of a transform on ``[rotation, translation]`` tangent vectors:
-    ``T @ exp(xi) = exp(Ad(T) xi) @ T``."""
-    R, t = T[:3, :3], T[:3, 3]
-    tx = np.array([[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]])
-    A = np.zeros((6, 6))
-    A[:3, :3] = R
-    A[3:, 3:] = R
-    A[3:, :3] = tx @ R
+    """The 6 x 6 adjoint of a transform (or a batch ...x4x4) on ``[rotation, translation]``
+    tangent vectors: ``T @ exp(xi) = exp(Ad(T) xi) @ T``."""
+    T = np.asarray(T, dtype=np.float64)
+    R, t = T[..., :3, :3], T[..., :3, 3]
+    tx = np.zeros(T.shape[:-2] + (3, 3))
+    tx[..., 0, 1], tx[..., 0, 2], tx[..., 1, 2] = -t[..., 2], t[..., 1], -t[..., 0]
+    tx[..., 1, 0], tx[..., 2, 0], tx[..., 2, 1] = t[..., 2], -t[..., 1], t[..., 0]
+    A = np.zeros(T.shape[:-2] + (6, 6))
+    A[..., :3, :3] = R
+    A[..., 3:, 3:] = R
+    A[..., 3:, :3] = tx @ R
     return A
 
 
@@ -208,6 +211,8 @@ class PoseGraph:
         self._information: list[np.ndarray] = []
         self._state: list[int] = []
         self._gate: list[float] = []
+        self._into: dict[int, tuple[int, np.ndarray, np.ndarray]] = {}
+        """The odometry edge into each node (index) from an earlier one, for the gate."""
 
     # ------------------------------------------------------------------ building
 
@@ -276,6 +281,8 @@ class PoseGraph:
         self._information.append(info)
         self._state.append(_NEW if kind == LOOP else _KEPT)
         self._gate.append(float("nan"))
+        if kind == ODOMETRY:
+            self._track_odometry(len(self._edges) - 1)
 
     # ------------------------------------------------------------------ solving
 
@@ -337,50 +344,46 @@ class PoseGraph:
         between its nodes (first-order propagation of the chain's edge covariances); inf when
         no chain of odometry edges joins them."""
         i, j = (self._index[n] for n in self._edges[e])
-        forward = i < j
-        lo, hi = (i, j) if forward else (j, i)
-        into = self._odometry_into()
-        S = np.eye(4)  # lo_from_hi built backwards: product of the edges after the current
-        cov = np.zeros((6, 6))
+        lo, hi = min(i, j), max(i, j)
+        steps = []
         k = hi
         while k != lo:
-            edge = into.get(k)
-            if edge is None:
+            edge = self._into.get(k)
+            if edge is None or edge[0] < lo:
                 return float("inf")
-            prev, T, info = edge
-            if prev < lo:
-                return float("inf")
-            A = _adjoint(invert(S))
-            cov += A @ np.linalg.inv(info) @ A.T
-            S = T @ S
-            k = prev
-        # The loop measures i_from_j; the chain gives lo_from_hi.
-        if forward:
-            Z, P = self._measurement[e], S
-        else:
-            Z, P = self._measurement[e], invert(S)
-            A = _adjoint(S)
+            steps.append(edge)
+            k = edge[0]
+        steps.reverse()
+        T = np.stack([s_[1] for s_ in steps])  # (n, 4, 4): each node's pose in the previous
+        C = np.stack([s_[2] for s_ in steps])
+        W = np.empty_like(T)  # lo_from_node after each step
+        acc = np.eye(4)
+        for n, step in enumerate(T):
+            acc = acc @ step
+            W[n] = acc
+        # Edge n's noise reaches the end through the edges after it: Ad(inv(W_end) @ W_n).
+        A = _adjoint(invert(W[-1]) @ W)
+        cov = np.einsum("nij,njk,nlk->il", A, C, A)
+        P = W[-1]  # lo_from_hi
+        if i > j:  # the loop measures hi_from_lo
+            A = _adjoint(P)
             cov = A @ cov @ A.T
-        r = edge_errors(Z, np.eye(4), P)
+            P = invert(P)
+        r = edge_errors(self._measurement[e], np.eye(4), P)
         total = cov + np.linalg.inv(self._information[e])
         return float(r @ np.linalg.solve(total, r))
 
-    def _odometry_into(self) -> dict[int, tuple[int, np.ndarray, np.ndarray]]:
-        """For each node (index), the odometry edge from an earlier node into it:
-        (earlier index, earlier_from_node, information)."""
-        out = {}
-        for e, kind in enumerate(self._kind):
-            if kind != ODOMETRY:
-                continue
-            a, b = (self._index[n] for n in self._edges[e])
-            T, info = self._measurement[e], self._information[e]
-            if a < b:
-                out.setdefault(b, (a, T, info))
-            else:
-                # An edge written later_from_earlier: turn it round (covariance by the adjoint).
-                A = _adjoint(T)
-                out.setdefault(a, (b, invert(T), np.linalg.inv(A @ np.linalg.inv(info) @ A.T)))
-        return out
+    def _track_odometry(self, e: int) -> None:
+        """Note odometry edge ``e`` as the way into its later node: (earlier index,
+        earlier_from_later, covariance)."""
+        a, b = (self._index[n] for n in self._edges[e])
+        T, cov = self._measurement[e], np.linalg.inv(self._information[e])
+        if a < b:
+            self._into.setdefault(b, (a, T, cov))
+        else:
+            # Written later_from_earlier: turned round, its covariance moved by the adjoint.
+            A = _adjoint(T)
+            self._into.setdefault(a, (b, invert(T), A @ cov @ A.T))
 
     def _cost(self, poses: np.ndarray, active: np.ndarray) -> float:
         return 0.5 * float(self._chi2_all(poses, np.flatnonzero(active)).sum())
@@ -506,6 +509,10 @@ class PoseGraph:
                                                           np.float64)]
         self._state = [int(r) for r in np.asarray(arrays["edge_state"]).reshape(-1)]
         self._gate = [float(g) for g in np.asarray(arrays["edge_gate"]).reshape(-1)]
+        self._into = {}
+        for e, kind in enumerate(self._kind):
+            if kind == ODOMETRY:
+                self._track_odometry(e)
 
 
 def correct_frames(odometry: np.ndarray, keyframe_frames, keyframe_poses: np.ndarray,

@@ -14,8 +14,10 @@ from tsmap.pose.loop.graph import (
     GTSAM_MISSING,
     GraphConfig,
     PoseGraph,
+    _adjoint,
     correct_frames,
     gtsam_available,
+    loop_information,
     odometry_information,
 )
 
@@ -133,6 +135,33 @@ def test_lone_wrong_loop_is_gated():
     assert res.loops_gated == [(10, 40)]
     assert res.loop_gate[0] > 100 * GraphConfig().gate_chi2  # measured 1.7e4
     np.testing.assert_allclose(positions(res, len(odo)), odo[:, :3, 3], atol=1e-9)
+
+
+def test_the_gate_does_not_depend_on_how_edges_are_written():
+    truth = square()
+    odo = drifted(truth)
+    claim = make_pose(rotation_from_axis_angle([0.0, 0.02, 0.0]), [0.3, 0.0, 1.0])
+    forward = chain(odo, GraphConfig())
+    forward.add_loop(10, 40, claim)
+    # The same loop and the same odometry, each edge written the other way round, with its
+    # covariance turned round too (inv(Z exp(xi)) = inv(Z) exp(-Ad(Z) xi)).
+    config = GraphConfig()
+    backward = PoseGraph(config)
+    for k, T in enumerate(odo):
+        backward.add_node(k, T)
+        if k:
+            Z = relative_pose(odo[k - 1], T)
+            A = _adjoint(Z)
+            cov = A @ np.linalg.inv(odometry_information(Z, config)) @ A.T
+            backward.add_odometry(k, k - 1, invert(Z), np.linalg.inv(cov))
+    A = _adjoint(claim)
+    loop_cov = A @ np.linalg.inv(loop_information(config)) @ A.T
+    backward.add_loop(40, 10, invert(claim), np.linalg.inv(loop_cov))
+    a, b = forward.optimize().loop_gate[0], backward.optimize().loop_gate[0]
+    assert a > 1000.0  # 1.6e4: 30 m of path claimed to be 1 m
+    # First-order propagation either way: 2.5e-6 relative apart (the error's second order;
+    # the edges' information not turned round puts them 2.3e-4 apart).
+    assert b == pytest.approx(a, rel=1e-5)
 
 
 def test_first_node_fixed():
