@@ -37,11 +37,19 @@ def loop_enabled(cfg) -> bool:
     return mode == "on" or (mode == "auto" and odometry)
 
 
-def make_closer(cfg, calib):
-    """The run's LoopCloser, or None when loop closure is off."""
+def make_closer(cfg, calib, console):
+    """The run's LoopCloser, or None when loop closure is off. Under ``auto`` a missing
+    GTSAM (the optional extra ``loop``) turns it off, and the run says so; ``on`` then
+    fails with one line before the run starts."""
     if not loop_enabled(cfg):
         return None
     from tsmap.pose.loop.closer import LoopCloser
+    from tsmap.pose.loop.graph import GTSAM_MISSING, gtsam_available
+
+    if cfg.loop.mode == "auto" and not gtsam_available():
+        console.print(f"loop closure off: {GTSAM_MISSING}", style="yellow", markup=False,
+                      highlight=False, soft_wrap=True)
+        return None
 
     return LoopCloser(cfg.loop, calib.K, calib.baseline_m)
 

@@ -99,7 +99,7 @@ class MappingRun:
         tsdf_cfg = cfg.tsdf
         if cfg.pipeline.device != "auto":
             tsdf_cfg = dataclasses.replace(tsdf_cfg, device=cfg.pipeline.device)
-        self.loop = closure.make_closer(cfg, self.sequence.calib)
+        self.loop = closure.make_closer(cfg, self.sequence.calib, console)
         """The loop closer (None: loop closure off); the map then keeps its frames' depth."""
         # Rolling mode streams the rolled-out surface into the run folder (bounded memory).
         self.tsdf = TsdfMap(tsdf_cfg, parts_dir=run_dir / PARTS_DIRNAME,

@@ -187,3 +187,29 @@ def test_a_resumed_run_continues_the_closer(street, tmp_path, monkeypatch):
     assert a["keyframes"] == b["keyframes"] and a["loops"] == b["loops"]
     assert np.allclose(_poses(whole / "poses_kitti.txt"), _poses(cut / "poses_kitti.txt"),
                        atol=1e-9)
+
+
+def test_without_gtsam_auto_turns_loop_closure_off_and_on_refuses(street, tmp_path, capsys,
+                                                                   monkeypatch):
+    """GTSAM is the optional extra ``loop``: without it ``auto`` maps without loop closure
+    and says so, ``--loop on`` is one line naming the extra, exit 2, nothing written."""
+    import builtins
+
+    real_import = builtins.__import__
+
+    def no_gtsam(name, *args, **kwargs):
+        if name == "gtsam" or name.startswith("gtsam."):
+            raise ImportError("No module named 'gtsam'")
+        return real_import(name, *args, **kwargs)
+
+    monkeypatch.setattr(builtins, "__import__", no_gtsam)
+    auto = tmp_path / "auto"
+    assert main(_args(street, auto, "--frames", "3")) == 0
+    err = capsys.readouterr().err
+    assert "loop closure off" in err and "tsmap[loop]" in err
+    assert not (auto / "loop.json").exists() and not (auto / "map_frames").exists()
+    on = tmp_path / "on"
+    assert main(_args(street, on, "--frames", "3", "--loop", "on")) == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and "tsmap[loop]" in lines[0]
+    assert not on.exists()
