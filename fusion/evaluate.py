@@ -182,10 +182,11 @@ def map_accuracy_streamed(mesh, surface_distance: Callable[[np.ndarray], np.ndar
     """map_accuracy of a mesh PLY too large to hold (an export.PlyChunks), with the visible
     surface samples coming in groups (a few frames' each): the same figures, point to
     triangle, read a run of the file at a time. ``world_from_map`` places the mesh in the
-    samples' and ``surface_distance``'s world. Distances wait in temporary files; the
-    samples farther than _NEAR_M from the triangles near their group wait there too."""
+    samples' and ``surface_distance``'s world. Distances wait in temporary files beside
+    the PLY (on its disk: /tmp may be memory); the samples farther than _NEAR_M from the
+    triangles near their group wait there too."""
     tol = 2.0 * float(voxel_size)
-    with tempfile.TemporaryDirectory(prefix="tsmap-accuracy-") as tmp:
+    with tempfile.TemporaryDirectory(prefix=".accuracy-", dir=mesh.path.parent) as tmp:
         tmp = Path(tmp)
         acc = _Values(tmp / "accuracy.f8")
         within = 0
