@@ -46,6 +46,7 @@ def test_streamed_accuracy_gives_the_figures_of_the_mesh_in_memory(tmp_path, mon
     samples = local @ T[:3, :3].T + T[:3, 3]
     groups = np.array_split(samples[np.argsort(local[:, 0])], 7)
     got = map_accuracy_streamed(PlyChunks(path), truth, groups, 0.1, world_from_map=T)
+    assert not list(tmp_path.glob(".accuracy-*"))  # the spilled distances are gone
     V = mesh.vertices.astype(np.float64) @ T[:3, :3].T + T[:3, 3]
     want = map_accuracy(V, truth, samples, 0.1, mesh_triangles=mesh.triangles)
     assert set(got) == set(want)
