@@ -373,6 +373,24 @@ def _savefig(fig, path: Path) -> None:
         fig.savefig(tmp, dpi=110, bbox_inches="tight", format="png")
 
 
+def _odometry_and_loops(run_dir: Path, est: np.ndarray):
+    """With loop closure: the odometry's camera path (N x 3) and each accepted loop as the
+    corrected positions of its two frames; None without (or before any loop)."""
+    from tsmap.pose.trajectory import read_kitti
+
+    odo_path, loop_path = run_dir / "poses_odometry_kitti.txt", run_dir / "loop.json"
+    if not (odo_path.is_file() and loop_path.is_file()):
+        return None
+    loops = json.loads(loop_path.read_text()).get("loops") or []
+    if not loops:
+        return None
+    odo = read_kitti(odo_path)[:len(est), :3, 3]
+    row = {int(r["frame"]): i for i, r in enumerate(_read_frames(run_dir))}
+    segments = [(est[row[x["match_frame"]], :3, 3], est[row[x["frame"]], :3, 3])
+                for x in loops if x["frame"] in row and x["match_frame"] in row]
+    return odo, segments
+
+
 def _plots(run_dir: Path, est: np.ndarray, gt: np.ndarray | None, positions) -> list[str]:
     import matplotlib
 
@@ -381,7 +399,15 @@ def _plots(run_dir: Path, est: np.ndarray, gt: np.ndarray | None, positions) -> 
 
     written = []
     fig, ax = plt.subplots(figsize=(6, 6))
-    ax.plot(est[:, 0, 3], est[:, 2, 3], "-", color="tab:blue", label="estimated")
+    odo = _odometry_and_loops(run_dir, est)
+    label = "estimated" if odo is None else "estimated, loops closed"
+    ax.plot(est[:, 0, 3], est[:, 2, 3], "-", color="tab:blue", label=label)
+    if odo is not None:
+        path, segments = odo
+        ax.plot(path[:, 0], path[:, 2], "-", color="tab:orange", lw=0.8, label="odometry")
+        for k, (a, b) in enumerate(segments):
+            ax.plot([a[0], b[0]], [a[2], b[2]], "-", color="tab:pink", lw=0.8,
+                    label="loop closures" if k == 0 else None)
     if gt is not None:
         ax.plot(gt[:, 0, 3], gt[:, 2, 3], "--", color="tab:green", label="ground truth")
     ax.plot([0], [0], "ko", ms=4)
