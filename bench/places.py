@@ -24,7 +24,7 @@ than 1 m or 5 degrees off), and mean ms of describe / retrieval / verification.
 ``retrieval`` compares retrieval indexes on the same keyframes: the bag of words (several
 vocabulary sizes), an LSH index (OpenCV FLANN, rebuilt every 25 keyframes) and brute force
 (every eligible keyframe matched); recall@k of the true revisits (a query whose truth has an
-eligible keyframe within 3 m and 15 degrees; hit: one within 5 m and 20 degrees among the
+eligible keyframe within 4 m and 15 degrees; hit: one within 6 m and 20 degrees among the
 top k) and the ms per query at 380-420 and 780-820 indexed keyframes.
 """
 
@@ -38,8 +38,8 @@ from pathlib import Path
 
 import numpy as np
 
-TRUE_M, TRUE_DEG = 3.0, 15.0  # a true revisit exists
-HIT_M, HIT_DEG = 5.0, 20.0  # a retrieved keyframe is a revisit
+TRUE_M, TRUE_DEG = 4.0, 15.0  # a true revisit exists (the other lane is 3.5 m over)
+HIT_M, HIT_DEG = 6.0, 20.0  # a retrieved keyframe is a revisit
 FALSE_M, FALSE_DEG = 1.0, 5.0  # an accepted loop further off than this is false
 
 
@@ -128,6 +128,16 @@ def pose_error(estimate, truth) -> tuple[float, float]:
     return float(np.linalg.norm(e[:3, 3])), float(np.degrees(rotation_angle(e)))
 
 
+def edge_error(i_from_j, world_from_i, world_from_j) -> np.ndarray:
+    """[rotation vector, translation] of inv(i_from_j) @ inv(world_from_i) @ world_from_j,
+    the pose graph's edge error (tsmap.pose.loop.graph)."""
+    from scipy.spatial.transform import Rotation
+    from tsmap.core.geometry import invert
+
+    E = invert(i_from_j) @ invert(world_from_i) @ world_from_j
+    return np.concatenate([Rotation.from_matrix(E[:3, :3]).as_rotvec(), E[:3, 3]])
+
+
 def parse_sets(items: list[str]):
     from tsmap.pose.loop.places import PlaceConfig
 
@@ -158,6 +168,7 @@ class Variant:
         self.verified_true = self.verified_false = 0
         self.cycles = {"true": [], "false": []}  # cycle errors of consecutive verified matches
         self._prev: list = []
+        self.chi2: list[float] = []
         self.rejected_max: dict[str, list[int]] = {}  # test: [most matches, most inliers]
 
     def feed(self, k: int, i: int, gray, depth, odom) -> None:
@@ -170,6 +181,9 @@ class Variant:
         for m in d.verified:
             dt, dr = pose_error(m.match_from_query, invert(gt[m.match_frame]) @ gt[m.query_frame])
             ok = dt <= FALSE_M and dr <= FALSE_DEG
+            if ok:  # the information's calibration: chi2 of the true error, 6 dof
+                e = edge_error(m.match_from_query, gt[m.match_frame], gt[m.query_frame])
+                self.chi2.append(float(e @ m.information @ e))
             self.verified_true += ok
             self.verified_false += not ok
             now.append((m, ok))
@@ -206,7 +220,16 @@ class Variant:
             "ms": {k: round(v, 2) for k, v in pr.mean_ms().items()},
             "cpu_ms": {k: round(v, 2) for k, v in pr.mean_ms(cpu=True).items()},
             "accepted_loops": acc,
+            "snapshot_kib_per_keyframe": round(sum(a.nbytes for a in pr.snapshot().values())
+                                               / 1024 / max(len(pr.keyframes), 1), 1),
         }
+        if self.chi2:
+            c = np.array(self.chi2)
+            # a 6-dof chi2 has median 5.35 and 95th percentile 12.6 when the information
+            # is right; sigma_px scales it as 1 / sigma^2
+            out["chi2_true_p50_p95"] = np.percentile(c, [50, 95]).round(2).tolist()
+            out["sigma_px_for_median"] = round(self.config.information_sigma_px * float(
+                np.sqrt(np.median(c) / 5.35)), 2)
         for name, v in self.cycles.items():
             a = np.array(v).reshape(-1, 2)
             out[f"cycle_{name}"] = ({"n": len(a), "m_p50_p95_max": np.percentile(
@@ -378,9 +401,13 @@ def cmd_retrieval(args) -> dict:
         s = votes[ids]
         return ids[np.argsort(-s, kind="stable")]
 
-    evaluate("lsh", lsh_rank)
-    rank_fns["lsh"] = lsh_rank
-    results["lsh"]["build_ms_mean"] = round(float(np.mean(lsh["build_ms"])), 1)
+    if args.no_lsh:
+        lsh_rank = None
+    else:
+        evaluate("lsh", lsh_rank)
+    if lsh_rank is not None:
+        rank_fns["lsh"] = lsh_rank
+        results["lsh"]["build_ms_mean"] = round(float(np.mean(lsh["build_ms"])), 1)
     if not args.no_brute:
         evaluate("brute", brute_rank, stride=args.brute_stride)
         # the other indexes on the same queries as brute force
@@ -404,6 +431,8 @@ def main() -> None:
                     help="NAME:key=value,key=value: another recognizer on the same keyframes "
                     "(the --set values, then these)")
     ap.add_argument("--no-brute", action="store_true")
+    ap.add_argument("--no-lsh", action="store_true",
+                    help="leave out LSH (1.8 s a query at 400 keyframes of the block)")
     ap.add_argument("--query-stride", type=int, default=1,
                     help="retrieval: every N-th query with a true revisit")
     ap.add_argument("--brute-stride", type=int, default=8,

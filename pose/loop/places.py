@@ -83,6 +83,10 @@ class PlaceConfig:
     """Pixel noise of a loop's inliers for its information matrix (larger than the ~1 px of
     the residuals: it also stands for the depth noise of the match's 3D points and for the
     inliers not being independent)."""
+    information_floor_m: float = 0.1
+    """Translation noise (1 sigma, m) added to every loop's covariance."""
+    information_floor_deg: float = 0.3
+    """Rotation noise (1 sigma, degrees) added to every loop's covariance."""
     seed: int = 0
     """Seed of the vocabulary's initial words (runs are repeatable)."""
 
@@ -96,7 +100,8 @@ class PlaceConfig:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < low:
                 raise ConfigError.field(name, value, f"an integer >= {low}")
-        nonneg = ("min_path_m", "min_path_ratio")
+        nonneg = ("min_path_m", "min_path_ratio", "information_floor_m",
+                  "information_floor_deg")
         positive = ("max_depth_m", "pnp_reprojection_px", "consistency_m", "consistency_deg",
                     "information_sigma_px")
         for name in nonneg + positive:
@@ -458,9 +463,10 @@ class PlaceRecognizer:
 
     def _information(self, points_q: np.ndarray) -> np.ndarray:
         """6 x 6 information of ``match_from_query`` over ``[rotation vector, translation]``
-        of a perturbation on its right (in the query camera: the pose graph's convention),
-        from the reprojection Jacobian of the inliers (query-camera points) with
-        ``information_sigma_px`` of noise per pixel coordinate."""
+        of a perturbation on its right (in the query camera: the pose graph's convention):
+        the reprojection Jacobian of the inliers (query-camera points) with
+        ``information_sigma_px`` of noise per pixel coordinate, its covariance plus the
+        ``information_floor_*`` noise."""
         K = self.K
         X, Y, Z = points_q[:, 0], points_q[:, 1], points_q[:, 2]
         n = len(points_q)
@@ -477,7 +483,17 @@ class PlaceRecognizer:
         dp[:, 2, 0], dp[:, 2, 1] = -Y, X
         dp[:, :, 3:] = -np.eye(3)
         J = (dpi @ dp).reshape(-1, 6)
-        info = J.T @ J / self.config.information_sigma_px ** 2
+        c = self.config
+        info = J.T @ J / c.information_sigma_px ** 2
+        # a floor under the covariance: many inliers make the Jacobian's alone confident
+        # beyond what the depth and the keypoints' localisation allow
+        floor = np.diag([np.radians(c.information_floor_deg) ** 2] * 3
+                        + [c.information_floor_m ** 2] * 3)
+        try:
+            cov = np.linalg.inv(info) + floor
+        except np.linalg.LinAlgError:
+            cov = np.linalg.pinv(info) + floor
+        info = np.linalg.inv(cov)
         return 0.5 * (info + info.T)
 
     def _cycle_error(self, a: LoopMatch, b: LoopMatch, query: PlaceKeyframe

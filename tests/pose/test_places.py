@@ -107,7 +107,8 @@ def test_information_is_the_reprojection_jacobian_in_the_graph_convention():
     from scipy.spatial.transform import Rotation
 
     K = np.array([[360.0, 0.0, 300.0], [0.0, 360.0, 90.0], [0.0, 0.0, 1.0]])
-    pr = PlaceRecognizer(PlaceConfig(information_sigma_px=2.0), K, 0.5)
+    pr = PlaceRecognizer(PlaceConfig(information_sigma_px=2.0, information_floor_m=0.0,
+                                     information_floor_deg=0.0), K, 0.5)
     M = make_pose(Rotation.from_rotvec([0.05, 0.3, -0.02]).as_matrix(), [1.0, 0.2, 3.0])
     X_match = np.random.default_rng(1).uniform([-5, -2, 4], [5, 2, 20], (6, 3))
 
@@ -127,6 +128,13 @@ def test_information_is_the_reprojection_jacobian_in_the_graph_convention():
     info = pr._information(X_match @ q[:3, :3].T + q[:3, 3])
     np.testing.assert_allclose(info, J.T @ J / 2.0 ** 2, rtol=1e-6,
                                atol=1e-6 * np.abs(info).max())
+    # the floors add their noise to the covariance
+    floored = PlaceRecognizer(PlaceConfig(information_sigma_px=2.0, information_floor_m=0.1,
+                                          information_floor_deg=0.3), K, 0.5)
+    cov = np.linalg.inv(floored._information(X_match @ q[:3, :3].T + q[:3, 3]))
+    floor = np.diag([np.radians(0.3) ** 2] * 3 + [0.1 ** 2] * 3)
+    np.testing.assert_allclose(cov - floor, np.linalg.inv(J.T @ J / 2.0 ** 2), rtol=1e-5,
+                               atol=1e-9)
 
 
 def test_a_place_that_is_not_a_revisit_is_rejected(street, block):
