@@ -79,12 +79,13 @@ class PlaceConfig:
     min_loop_gap: int = 5
     """After an accepted loop, the next one only this many keyframes later (each accepted
     loop costs a graph optimisation; the chain keeps growing meanwhile)."""
-    information_sigma_px: float = 3.0
-    """Pixel noise of a loop's inliers for its information matrix (larger than the ~1 px of
-    the residuals: it also stands for the depth noise of the match's 3D points and for the
-    inliers not being independent)."""
+    information_sigma_px: float = 1.0
+    """Pixel noise of a loop's inliers (the residuals' size) for its information matrix."""
     information_floor_m: float = 0.1
-    """Translation noise (1 sigma, m) added to every loop's covariance."""
+    """Translation noise (1 sigma, m) added to every loop's covariance: the inliers are not
+    independent and the match's depth has its own error, which the Jacobian alone does not
+    see (with these floors the true errors' chi-square on KITTI with SGBM depth is about a
+    6-dof one's)."""
     information_floor_deg: float = 0.3
     """Rotation noise (1 sigma, degrees) added to every loop's covariance."""
     seed: int = 0
