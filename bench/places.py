@@ -271,7 +271,8 @@ def cmd_run(args) -> dict:
 
 def cmd_retrieval(args) -> dict:
     import cv2
-    from tsmap.pose.loop.places import PlaceRecognizer, _Vocabulary
+    from tsmap.pose.loop.places import PlaceRecognizer
+    from tsmap.pose.loop.words import Vocabulary
 
     drive = Drive(args.source, args.depth)
     config = parse_sets(args.set)
@@ -339,7 +340,7 @@ def cmd_retrieval(args) -> dict:
     first = [k.descriptors for k in described[: config.vocabulary_keyframes]]
     for words in (256, 1024, 4096):
         t0 = time.perf_counter()
-        voc = _Vocabulary.train(first, words, config.vocabulary_iterations, config.seed)
+        voc = Vocabulary.train(first, words, config.vocabulary_iterations, config.seed)
         train_ms = (time.perf_counter() - t0) * 1e3
         word_ids = [voc.quantize(k.descriptors) for k in described]
         t0 = time.perf_counter()

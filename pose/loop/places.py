@@ -23,6 +23,8 @@ from tsmap.core.config import check_literals
 from tsmap.core.errors import ConfigError
 from tsmap.core.geometry import invert, rotation_angle
 
+from .words import Vocabulary
+
 
 @dataclass
 class PlaceConfig:
@@ -179,57 +181,6 @@ REJECTION_TESTS = ("matches", "pnp", "inliers", "consistency", "consecutive", "d
 _STAGES = ("describe", "retrieval", "verification")
 
 
-class _Vocabulary:
-    """A flat binary vocabulary: words (K, 32) uint8 and their idf weights."""
-
-    def __init__(self, words: np.ndarray, idf: np.ndarray) -> None:
-        import cv2
-
-        self.words = np.ascontiguousarray(words, np.uint8)
-        self.idf = np.asarray(idf, np.float32)
-        self._bf = cv2.BFMatcher(cv2.NORM_HAMMING)
-
-    def quantize(self, descriptors: np.ndarray) -> np.ndarray:
-        if len(descriptors) == 0:
-            return np.zeros(0, np.int32)
-        return np.array([m.trainIdx for m in self._bf.match(descriptors, self.words)],
-                        np.int32)
-
-    def vector(self, words: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Sorted word ids and L2-normalised tf-idf weights of a keyframe's words."""
-        ids, counts = np.unique(words, return_counts=True)
-        w = counts.astype(np.float32) * self.idf[ids]
-        n = float(np.linalg.norm(w))
-        return ids.astype(np.int32), (w / n if n > 0 else w).astype(np.float32)
-
-    @classmethod
-    def train(cls, per_keyframe: list[np.ndarray], k: int, iterations: int,
-              seed: int) -> _Vocabulary:
-        """k-majority clustering of the descriptors (each word the bitwise majority of its
-        members), idf from the keyframes that contain each word."""
-        import cv2
-
-        X = np.ascontiguousarray(np.concatenate(per_keyframe), np.uint8)
-        k = min(k, len(X))
-        rng = np.random.default_rng(seed)
-        C = X[rng.choice(len(X), size=k, replace=False)].copy()
-        bits = np.unpackbits(X, axis=1)
-        bf = cv2.BFMatcher(cv2.NORM_HAMMING)
-        for _ in range(iterations):
-            label = np.array([m.trainIdx for m in bf.match(X, C)], np.int64)
-            order = np.argsort(label, kind="stable")
-            ids, starts, counts = np.unique(label[order], return_index=True, return_counts=True)
-            sums = np.add.reduceat(bits[order].astype(np.int32), starts, axis=0)
-            # ties go to 0; a word that lost every member keeps its bits
-            C[ids] = np.packbits((2 * sums > counts[:, None]).astype(np.uint8), axis=1)
-        voc = cls(C, np.ones(k, np.float32))
-        df = np.zeros(k, np.float64)
-        for d in per_keyframe:
-            df[np.unique(voc.quantize(d))] += 1
-        voc.idf = np.log(len(per_keyframe) / np.maximum(df, 1.0)).astype(np.float32) + 1e-3
-        return voc
-
-
 class PlaceRecognizer:
     """Keyframes described, searched for earlier visits and verified (see the module)."""
 
@@ -242,7 +193,7 @@ class PlaceRecognizer:
         self._orb = cv2.ORB_create(nfeatures=int(config.features))
         self._bf = cv2.BFMatcher(cv2.NORM_HAMMING)
         self.keyframes: list[PlaceKeyframe] = []
-        self._vocabulary: _Vocabulary | None = None
+        self._vocabulary: Vocabulary | None = None
         self._rows: list[tuple[np.ndarray, np.ndarray]] = []  # tf-idf vector per keyframe
         self._matrix = None  # CSR of the first rows (rebuilt when a query needs more)
         self._previous: list[LoopMatch] = []  # the last query's verified matches
@@ -350,7 +301,7 @@ class PlaceRecognizer:
         descs = [k.descriptors for k in self.keyframes if len(k.descriptors)]
         if sum(len(d) for d in descs) < 2:
             return
-        self._vocabulary = _Vocabulary.train(descs, c.vocabulary_words,
+        self._vocabulary = Vocabulary.train(descs, c.vocabulary_words,
                                              c.vocabulary_iterations, c.seed)
         self._rows = []
         for k in range(len(self.keyframes)):
@@ -623,7 +574,7 @@ class PlaceRecognizer:
         ends = np.cumsum(a["kf_counts"])
         starts = ends - a["kf_counts"]
         voc = a["vocabulary"]
-        self._vocabulary = (_Vocabulary(voc, a["idf"]) if len(voc) else None)
+        self._vocabulary = (Vocabulary(voc, a["idf"]) if len(voc) else None)
         self.keyframes, self._rows, self._matrix = [], [], None
         for i in range(len(a["kf_ids"])):
             s, e = int(starts[i]), int(ends[i])

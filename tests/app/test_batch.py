@@ -80,6 +80,9 @@ def test_broken_drive_is_reported_and_the_others_complete(first_batch, drives):
         assert float(r["wall_s"]) > 0 and float(r["fps"]) > 0
         assert float(r["path_m"]) > 1.0
         assert r["ate_m"] != "" and r["drift_pct"] != ""  # synthetic drives have ground truth
+        # Loop closure's count, from the drive's metrics (a straight street: none).
+        loops = json.loads((out / name / "metrics.json").read_text())["loop"]
+        assert r["loops"] == str(loops["loops_accepted"]) == "0"
         assert r["lidar_f_0.2"] == ""  # and no LiDAR
         assert int(r["cloud_points"]) > 0 and int(r["mesh_triangles"]) > 0
         assert r["node_id"] and r["node_ip"] and r["attempts"] == "1"
