@@ -61,3 +61,14 @@ def corridor_world(half_width: float = 2.05, half_height: float = 1.47,
     return PlaneWorld([((1, 0, 0), half_width), ((-1, 0, 0), half_width),
                        ((0, 1, 0), half_height), ((0, -1, 0), half_height),
                        ((0, 0, 1), length)])
+
+
+def canonical_triangles(mesh) -> np.ndarray:
+    """Triangles as sorted rows of their vertex coordinates (each triangle's rotation
+    normalised): equal for equal meshes whatever the vertex numbering."""
+    tv = mesh.vertices[mesh.triangles].reshape(-1, 3, 3).astype(np.float64)
+    keyed = tv[:, :, 0] * 1e6 + tv[:, :, 1] * 1e3 + tv[:, :, 2]
+    first = keyed.argmin(axis=1)
+    roll = (np.arange(3)[None, :] + first[:, None]) % 3
+    rows = np.take_along_axis(tv, roll[:, :, None], axis=1).reshape(-1, 9)
+    return rows[np.lexsort(rows.T[::-1])]

@@ -6,7 +6,13 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from fusion_testlib import PlaneWorld, checker_color, corridor_world, orbit_poses
+from fusion_testlib import (
+    PlaneWorld,
+    canonical_triangles,
+    checker_color,
+    corridor_world,
+    orbit_poses,
+)
 from scipy.spatial import cKDTree
 from tsmap.core import FrameError, TsmapError
 from tsmap.core.geometry import make_pose, rotation_from_axis_angle
@@ -26,17 +32,6 @@ def _grid_state(tsdf: TsdfMap) -> dict:
 
 def _points(cloud) -> np.ndarray:
     return np.unique(np.round(cloud.points.astype(np.float64), 5), axis=0)
-
-
-def _canonical(mesh) -> np.ndarray:
-    """Triangles as sorted rows of their vertex coordinates (each triangle's rotation
-    normalised): equal for equal meshes whatever the vertex numbering."""
-    tv = mesh.vertices[mesh.triangles].reshape(-1, 3, 3).astype(np.float64)
-    keyed = tv[:, :, 0] * 1e6 + tv[:, :, 1] * 1e3 + tv[:, :, 2]
-    first = keyed.argmin(axis=1)
-    roll = (np.arange(3)[None, :] + first[:, None]) % 3
-    rows = np.take_along_axis(tv, roll[:, :, None], axis=1).reshape(-1, 9)
-    return rows[np.lexsort(rows.T[::-1])]
 
 
 def _weights(calib, n: int) -> list[np.ndarray]:
@@ -184,7 +179,7 @@ def test_a_rolling_streamed_rebuild_is_a_fresh_run_at_the_new_poses(tmp_path, mo
                                   _points(fresh.extract_point_cloud()))
     m, mf = tsdf.extract_mesh(), fresh.extract_mesh()
     assert m.num_vertices == mf.num_vertices and m.num_triangles == mf.num_triangles
-    np.testing.assert_allclose(_canonical(m), _canonical(mf), atol=1e-5)
+    np.testing.assert_allclose(canonical_triangles(m), canonical_triangles(mf), atol=1e-5)
     np.testing.assert_array_equal(m.colors[np.lexsort(m.vertices.T)],
                                   mf.colors[np.lexsort(mf.vertices.T)])
     # The rebuilt parts live in a new folder; the old one, named by no tsdf.npz, is gone.
@@ -211,7 +206,7 @@ def test_a_failed_rebuild_leaves_the_old_map(tmp_path, monkeypatch, small_calib)
                          frames_dir=run / "map_frames"), small_calib, world, ROLL_POSES)
     tsdf.save(run / "tsdf.npz")
     before_cloud = _points(tsdf.extract_point_cloud())
-    before_mesh = _canonical(tsdf.extract_mesh())
+    before_mesh = canonical_triangles(tsdf.extract_mesh())
     before_files = {p.name: p.read_bytes() for p in (run / "map_parts").iterdir()}
     read = framestore.FrameStore.read
     calls = []
@@ -229,7 +224,7 @@ def test_a_failed_rebuild_leaves_the_old_map(tmp_path, monkeypatch, small_calib)
     assert not (run / "map_parts.r1").exists()
     assert tsdf.parts_dir == run / "map_parts"
     np.testing.assert_array_equal(_points(tsdf.extract_point_cloud()), before_cloud)
-    np.testing.assert_allclose(_canonical(tsdf.extract_mesh()), before_mesh, atol=0)
+    np.testing.assert_allclose(canonical_triangles(tsdf.extract_mesh()), before_mesh, atol=0)
     assert {p.name: p.read_bytes() for p in (run / "map_parts").iterdir()} == before_files
     np.testing.assert_array_equal(tsdf.frames.pose(20), ROLL_POSES[20])
     # A crash mid-rebuild leaves a half-written folder beside the checkpoint's: the map

@@ -7,7 +7,7 @@ import math
 
 import numpy as np
 import pytest
-from fusion_testlib import checker_color, corridor_world
+from fusion_testlib import canonical_triangles, checker_color, corridor_world
 from tsmap.core.geometry import make_pose
 from tsmap.fusion import TsdfConfig, TsdfMap, export, rolling
 from tsmap.fusion.cleanup import remove_floaters
@@ -16,17 +16,6 @@ from tsmap.fusion.types import concat_clouds, concat_meshes
 
 CFG = dict(voxel_size=0.2, depth_max=8.0, initial_block_count=64)
 POSES = [make_pose(None, [0.0, 0.0, 1.0 * i]) for i in range(60)]
-
-
-def _canonical(mesh) -> np.ndarray:
-    """Triangles as sorted rows of their vertex coordinates (rotation of each triangle
-    normalised): equal for equal meshes whatever the vertex numbering."""
-    tv = mesh.vertices[mesh.triangles].reshape(-1, 3, 3).astype(np.float64)
-    keyed = tv[:, :, 0] * 1e6 + tv[:, :, 1] * 1e3 + tv[:, :, 2]
-    first = keyed.argmin(axis=1)
-    roll = (np.arange(3)[None, :] + first[:, None]) % 3
-    rows = np.take_along_axis(tv, roll[:, :, None], axis=1).reshape(-1, 9)
-    return rows[np.lexsort(rows.T[::-1])]
 
 
 def _points(cloud) -> np.ndarray:
@@ -87,14 +76,14 @@ def test_streamed_map_equals_the_full_map_in_bounded_memory(tmp_path, monkeypatc
     m_full, m_roll = full_map.extract_mesh(), rolled.extract_mesh()
     assert m_roll.num_vertices == m_full.num_vertices
     assert m_roll.num_triangles == m_full.num_triangles
-    np.testing.assert_allclose(_canonical(m_roll), _canonical(m_full), atol=1e-5)
+    np.testing.assert_allclose(canonical_triangles(m_roll), canonical_triangles(m_full), atol=1e-5)
     # The streaming export writes the same map.
     sizes = rolled.write_map(tmp_path / "cloud.ply", tmp_path / "mesh.ply")
     assert (sizes["cloud_points"], sizes["mesh_vertices"], sizes["mesh_triangles"]) == (
         len(c_full), m_full.num_vertices, m_full.num_triangles)
     c_file, m_file = read_ply(tmp_path / "cloud.ply"), read_ply(tmp_path / "mesh.ply")
     np.testing.assert_array_equal(_points(c_file), _points(c_full))
-    np.testing.assert_allclose(_canonical(m_file), _canonical(m_full), atol=1e-5)
+    np.testing.assert_allclose(canonical_triangles(m_file), canonical_triangles(m_full), atol=1e-5)
 
 
 
@@ -131,7 +120,7 @@ def test_streamed_clean_up_drops_what_the_map_in_memory_drops(tmp_path, monkeypa
     assert stats["points_removed"] == expected["points_removed"] > 0
     c_file, m_file = read_ply(tmp_path / "cloud.ply"), read_ply(tmp_path / "mesh.ply")
     np.testing.assert_array_equal(_points(c_file), _points(cloud))
-    np.testing.assert_allclose(_canonical(m_file), _canonical(mesh), atol=1e-5)
+    np.testing.assert_allclose(canonical_triangles(m_file), canonical_triangles(mesh), atol=1e-5)
 
 @pytest.mark.parametrize("keys_per_bucket", [1 << 21, 200])
 def test_streamed_export_writes_the_files_of_the_map_in_memory(tmp_path, monkeypatch,
@@ -190,7 +179,8 @@ def test_streamed_map_resumes_from_its_checkpoint(tmp_path, monkeypatch, small_c
                                   _points(full_map.extract_point_cloud()))
     m = resumed.extract_mesh()
     assert m.num_vertices == full_map.extract_mesh().num_vertices
-    np.testing.assert_allclose(_canonical(m), _canonical(full_map.extract_mesh()), atol=1e-5)
+    np.testing.assert_allclose(canonical_triangles(m),
+                               canonical_triangles(full_map.extract_mesh()), atol=1e-5)
     assert len(list((run / "map_parts").glob("part_*.npz"))) == resumed._surface.parts
 
 
@@ -249,5 +239,5 @@ def test_a_format_1_map_loads_with_its_rolled_out_pieces_welded(tmp_path, small_
         assert getattr(old._surface, count) == getattr(rolled._surface, count)
     np.testing.assert_array_equal(_points(old.extract_point_cloud()),
                                   _points(rolled.extract_point_cloud()))
-    np.testing.assert_array_equal(_canonical(old.extract_mesh()),
-                                  _canonical(rolled.extract_mesh()))
+    np.testing.assert_array_equal(canonical_triangles(old.extract_mesh()),
+                                  canonical_triangles(rolled.extract_mesh()))
