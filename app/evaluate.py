@@ -157,6 +157,9 @@ def evaluate_run(run_dir: Path, sequence=None, data_roots=None, quiet: bool = Fa
     if scene is not None and mesh_path.is_file():
         metrics["map"] = _map_metrics(run_dir, sequence, scene, positions, mesh_path,
                                       manifest.frames_planned[0], cfg)
+        if (metrics.get("loop") or {}).get("loops_accepted"):
+            metrics["map_odometry"] = _odometry_map_metrics(
+                run_dir, rows, sequence, scene, positions, manifest.frames_planned[0], cfg)
 
     lidar_plots: list[str] = []
     cloud_path = run_dir / "cloud.ply"
@@ -296,6 +299,26 @@ def _map_metrics(run_dir, sequence, scene, positions, mesh_path, first_position,
     out = map_accuracy_streamed(mesh, scene.surface_distance, groups, voxel, world_from_map=T)
     out["voxel_size_m"] = voxel
     return out
+
+
+def _odometry_map_metrics(run_dir, rows, sequence, scene, positions, first_position,
+                          cfg) -> dict:
+    """The map before loop closure, scored as the run's: fused again from the run's frame
+    store at the odometry poses into a scratch folder in the run (removed after)."""
+    import tempfile
+
+    from tsmap.fusion.tsdf import TsdfMap
+    from tsmap.pose.trajectory import read_kitti
+
+    odometry = read_kitti(run_dir / "poses_odometry_kitti.txt")
+    poses = {int(r["frame"]): T for r, T in zip(rows, odometry, strict=False)}
+    with tempfile.TemporaryDirectory(dir=run_dir, prefix=".odometry-map-") as tmp:
+        tmp = Path(tmp)
+        before = TsdfMap.from_frames(run_dir / "tsdf.npz", poses, parts_dir=tmp / "parts")
+        before.write_map(tmp / "cloud.ply", tmp / "mesh.ply",
+                         before.config.min_component_triangles)
+        return _map_metrics(run_dir, sequence, scene, positions, tmp / "mesh.ply",
+                            first_position, cfg)
 
 
 def _visible_surface_samples(sequence, positions, stride: int, max_depth: float) -> np.ndarray:
@@ -515,6 +538,12 @@ def _loop_report(m: dict) -> list[str]:
                      f"{_f(after.get('ate_rmse_m'))} m after; endpoint drift "
                      f"{_f(before.get('endpoint_drift_m'))} -> "
                      f"{_f(after.get('endpoint_drift_m'))} m")
+    before, after = m.get("map_odometry"), m.get("map")
+    if before and after:
+        lines.append(f"- map accuracy {_f(before.get('accuracy_mean_m'))} m before, "
+                     f"{_f(after.get('accuracy_mean_m'))} m after; mesh within 2 voxels of the "
+                     f"true surface {_f(100 * (before.get('accuracy_within_2vox') or 0), '.1f')}"
+                     f" -> {_f(100 * (after.get('accuracy_within_2vox') or 0), '.1f')} %")
     loops = lp.get("loops") or []
     if loops:
         lines += ["", "| frame | with frame | inliers | where (m) |", "|---|---|---|---|"]

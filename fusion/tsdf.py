@@ -331,6 +331,27 @@ class TsdfMap:
         store = self._frames
         return {} if store is None else {i: store.pose(i) for i in store.order}
 
+    @classmethod
+    def from_frames(cls, path, poses: dict[int, np.ndarray],
+                    parts_dir: Path | None = None) -> TsdfMap:
+        """A new map fused from the frame store of the map saved at ``path`` (its settings,
+        its frames in their order), each frame at its pose in ``poses`` (the others at the
+        pose they were fused at); the saved map itself is not touched. ``parts_dir``: where
+        a rolling map streams its parts."""
+        stored = persist.read_map(path, ATTRS)
+        if stored.frames_dir is None:
+            raise TsmapError(f"{path}: the map keeps no frames (expected a map saved with "
+                             "frames_dir)")
+        known = {f.name for f in fields(TsdfConfig)}
+        config = TsdfConfig(**{k: v for k, v in stored.config.items() if k in known})
+        store = FrameStore.from_arrays(stored.frames_dir, stored.frames)
+        fresh = cls(config, parts_dir=parts_dir)
+        for index in store.order:
+            f = store.read(index)
+            fresh.integrate(f.depth_m, f.color, f.calib, poses.get(index, f.world_from_cam),
+                            weight=f.weight)
+        return fresh
+
     def reintegrate(self, poses: dict[int, np.ndarray]) -> dict:
         """Fuse the map again from its frame store, each frame at its pose in ``poses`` (by
         frame index; frames not in it keep their current pose, indices the store lacks are

@@ -162,6 +162,14 @@ def test_a_correction_moves_the_trajectory_and_rebuilds_the_map(street, tmp_path
     metrics = json.loads((run / "metrics.json").read_text())
     assert metrics["loop"]["loops_accepted"] == 1
     assert "trajectory_odometry" in metrics and "Loop closure" in (run / "report.md").read_text()
+    # The map before correction, fused again from the frame store at the odometry, scores
+    # as the run without loop closure (whose poses are that odometry) but for the store's
+    # 1 mm depth steps; no scratch folder is left behind.
+    before = metrics["map_odometry"]["accuracy_mean_m"]
+    off = json.loads((odo_run / "metrics.json").read_text())["map"]["accuracy_mean_m"]
+    assert abs(before - off) < 1e-3, (before, off)
+    assert abs(before - metrics["map"]["accuracy_mean_m"]) > 5e-3
+    assert not list(run.glob(".odometry-map-*"))
 
 
 def test_a_resumed_run_continues_the_closer(street, tmp_path, monkeypatch):
