@@ -489,19 +489,4 @@ def build_run_config(*, source: str, frames: int | None, start: int, pose: str, 
     if loop != "auto" or config_file is None:
         cfg.loop = dataclasses.replace(cfg.loop, mode=loop)
     cfg.pipeline.device = device
-    cfg = apply_overrides(cfg, overrides)
-    if cfg.depth.sgbm.max_depth_m is None:
-        cfg.depth.sgbm = dataclasses.replace(cfg.depth.sgbm, max_depth_m=_depth_used_m(cfg))
-    return cfg
-
-
-def _depth_used_m(cfg: AppConfig) -> float:
-    """The farthest depth a run uses of its estimated depth, where SGBM's search may stop:
-    the map's range, place recognition's, and KISS-ICP's where the pose source registers
-    depth (its cap, when it derives its range from the stereo noise)."""
-    far = max(cfg.tsdf.depth_max, cfg.loop.places.max_depth_m)
-    if "kiss" in cfg.pose.source:
-        kiss = cfg.pose.kiss
-        far = max(far, kiss.max_depth_m if kiss.max_depth_m is not None
-                  else kiss.max_depth_cap_m)
-    return float(far)
+    return apply_overrides(cfg, overrides)

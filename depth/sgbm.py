@@ -1,11 +1,9 @@
 """Classical baseline depth: OpenCV semi-global block matching with a left-right check.
 
-The right view's disparity comes from running the matcher on the mirrored pair (the
+The right view's disparity comes from running the same matcher on the mirrored pair (the
 mirrored right image becomes the left one), since the contrib ``ximgproc`` right matcher is
-not part of the headless OpenCV wheel, and OpenCV's own ``disp12MaxDiff`` is ignored in the
-3-way mode. That pass runs at ``lr_scale`` of the matching resolution. A left pixel keeps its
-disparity d_L(x) only when the right disparity where it lands agrees: |d_L(x) - d_R(x -
-d_L(x))| <= ``lr_max_diff`` pixels of the mirrored pass.
+not part of the headless OpenCV wheel. A left pixel keeps its disparity d_L(x) only when the
+right disparity where it lands agrees: |d_L(x) - d_R(x - d_L(x))| <= ``lr_max_diff``.
 """
 
 from __future__ import annotations
@@ -53,20 +51,9 @@ class SgbmConfig:
     pre_filter_cap: int = 63
     """Clip of the x-derivative prefilter OpenCV applies to the images."""
     lr_check: bool = True
-    """Invalidate pixels whose left and right disparities disagree (a second, mirrored pass)."""
-    lr_scale: float = 0.5
-    """The mirrored pass matches images resized by this factor of the matching resolution
-    (0 < lr_scale <= 1): at 0.5 it costs about an eighth of the left pass, and on KITTI 0009
-    the map is as good as with a full-size pass (docs/experiments/sgbm.md)."""
+    """Invalidate pixels whose left and right disparities disagree (runs the matcher twice)."""
     lr_max_diff: float = 1.0
-    """Largest allowed |d_L(x) - d_R(x - d_L(x))|, in pixels of the mirrored pass (at
-    lr_scale 0.5, 1 px there is 2 px at full resolution)."""
-    max_depth_m: float | None = None
-    """Farthest depth the search must find (m): it starts 6 px below fx * baseline /
-    max_depth_m and drops a 16-disparity step of the range, its high end staying within 16
-    px under min_disparity + num_disparities. None: the whole configured range. ``tsmap
-    run`` sets it to the farthest depth the run uses: the map's tsdf.depth_max, place
-    recognition's, and KISS-ICP's where the pose source registers depth."""
+    """Largest allowed |d_L(x) - d_R(x - d_L(x))| (px at full resolution)."""
     fill_left_border: bool = True
     """Also match the left image's first num_disparities columns, which OpenCV leaves empty,
     over the part of the range the right image holds there. Their confidence falls with
@@ -96,40 +83,12 @@ class SgbmConfig:
             raise ConfigError.field("downscale", self.downscale, "0 < downscale <= 1")
         if self.lr_max_diff < 0:
             raise ConfigError.field("lr_max_diff", self.lr_max_diff, ">= 0")
-        if not 0.0 < self.lr_scale <= 1.0:
-            raise ConfigError.field("lr_scale", self.lr_scale, "0 < lr_scale <= 1")
-        if self.max_depth_m is not None and not self.max_depth_m > 0:
-            raise ConfigError.field("max_depth_m", self.max_depth_m,
-                                    "a positive depth in metres or null")
         if self.confidence_spread_px is not None and not self.confidence_spread_px > 0:
             raise ConfigError.field("confidence_spread_px", self.confidence_spread_px,
                                     "a positive number of pixels or null")
         if self.confidence_texture_grey is not None and not self.confidence_texture_grey > 0:
             raise ConfigError.field("confidence_texture_grey", self.confidence_texture_grey,
                                     "a positive number of grey levels or null")
-
-
-#: How far (px) below fx * baseline / max_depth_m the search starts: room for the pair's
-#: disparity offset (added after matching) and for the uniqueness test to see the costs just
-#: past the range.
-RANGE_MARGIN_PX = 6
-
-
-def search_range(config: SgbmConfig, width: int, fx_baseline: float | None = None
-                 ) -> tuple[int, int]:
-    """(min disparity, number of disparities) SGBM searches at the matching resolution of
-    an image ``width`` px wide there; ``fx_baseline`` (px m, full resolution) with
-    ``config.max_depth_m`` moves the range's low end up to the map's farthest depth."""
-    c = config
-    min_d = int(round(c.min_disparity * c.downscale))
-    num = max(16, int(math.ceil(c.num_disparities * c.downscale / 16.0)) * 16)
-    if c.max_depth_m is not None and fx_baseline:
-        lo = int(math.floor(fx_baseline * c.downscale / c.max_depth_m)) - RANGE_MARGIN_PX
-        if lo > min_d:
-            num = max(16, ((min_d + num - lo) // 16) * 16)
-            min_d = lo
-    # OpenCV fails (or allocates nonsense) when the search range reaches the image width.
-    return min_d, max(16, min(num, ((width - 1) // 16) * 16))
 
 
 def _grey(rgb: np.ndarray) -> np.ndarray:
@@ -148,12 +107,11 @@ def lr_consistent(disp_left: np.ndarray, disp_right: np.ndarray, max_diff: float
     image, valid, and within ``max_diff`` of d.
     """
     H, W = disp_left.shape
-    xr = np.rint(np.arange(W, dtype=np.float32)[None, :] - disp_left).astype(np.int32)
+    xs = np.arange(W, dtype=np.float32)[None, :]
+    xr = np.rint(xs - disp_left).astype(np.int64)
     inside = (disp_left > 0) & (xr >= 0) & (xr < W)
-    np.clip(xr, 0, W - 1, out=xr)
-    # Flat indices: a 1-D take is several times faster than 2-D fancy indexing.
-    xr += (np.arange(H, dtype=np.int32) * np.int32(W))[:, None]
-    dr = np.ascontiguousarray(disp_right).ravel().take(xr)
+    rows = np.broadcast_to(np.arange(H)[:, None], (H, W))
+    dr = disp_right[rows, np.clip(xr, 0, W - 1)]
     return inside & (dr > 0) & (np.abs(disp_left - dr) <= max_diff)
 
 
@@ -197,12 +155,12 @@ class SgbmEstimator(DepthEstimatorBase):
 
     def __init__(self, config: SgbmConfig | None = None):
         self.config = config or SgbmConfig()
-        self._matchers: dict[tuple[int, int], object] = {}
+        self._matchers: dict[int, object] = {}
 
-    def _matcher(self, min_d: int, num_disp: int):
+    def _matcher(self, num_disp: int):
         import cv2
 
-        m = self._matchers.get((min_d, num_disp))
+        m = self._matchers.get(num_disp)
         if m is None:
             c = self.config
             modes = {"sgbm": cv2.STEREO_SGBM_MODE_SGBM, "hh": cv2.STEREO_SGBM_MODE_HH,
@@ -210,55 +168,23 @@ class SgbmEstimator(DepthEstimatorBase):
                      "hh4": cv2.STEREO_SGBM_MODE_HH4}
             bs2 = c.block_size * c.block_size
             m = cv2.StereoSGBM_create(
-                minDisparity=min_d,
+                minDisparity=int(round(c.min_disparity * c.downscale)),
                 numDisparities=num_disp,
                 blockSize=c.block_size,
                 P1=c.p1 if c.p1 is not None else 8 * 3 * bs2,
                 P2=c.p2 if c.p2 is not None else 32 * 3 * bs2,
-                disp12MaxDiff=-1,  # the 3-way mode ignores it; checked on the mirrored pair
+                disp12MaxDiff=-1,  # the check is done here, on the mirrored pair
                 preFilterCap=c.pre_filter_cap,
                 uniquenessRatio=c.uniqueness_ratio,
                 speckleWindowSize=c.speckle_window_size,
                 speckleRange=c.speckle_range,
                 mode=modes[c.mode],
             )
-            self._matchers[(min_d, num_disp)] = m
+            self._matchers[num_disp] = m
         return m
 
-    def _right_disparity(self, gl: np.ndarray, gr: np.ndarray, top: int
-                         ) -> tuple[np.ndarray, float]:
-        """(the right view's disparity at the matching resolution, 0 where invalid; the
-        scale its pass ran at) from the mirrored pair resized by ``lr_scale``, searched over
-        [0, ``top``): its low end is not narrowed, so pixels the left pass puts at its
-        range's bottom are checked against the same costs."""
-        import cv2
-
-        c = self.config
-        h, w = gl.shape
-        if c.lr_scale < 1.0:
-            w2, h2 = max(1, int(w * c.lr_scale)), max(1, int(h * c.lr_scale))
-            gl = cv2.resize(gl, (w2, h2), interpolation=cv2.INTER_AREA)
-            gr = cv2.resize(gr, (w2, h2), interpolation=cv2.INTER_AREA)
-        else:
-            h2, w2 = h, w
-        num = max(16, int(math.ceil(top * w2 / w / 16.0)) * 16)
-        num = max(16, min(num, ((w2 - 1) // 16) * 16))
-        # Mirroring turns the right view into a left one. Pad its (mirrored) left side so the
-        # right image's last columns, which the left view still sees, get disparities.
-        fr = cv2.copyMakeBorder(np.ascontiguousarray(gr[:, ::-1]), 0, 0, num, 0,
-                                cv2.BORDER_REPLICATE)
-        fl = cv2.copyMakeBorder(np.ascontiguousarray(gl[:, ::-1]), 0, 0, num, 0,
-                                cv2.BORDER_REPLICATE)
-        dr = self._matcher(0, num).compute(fr, fl).astype(np.float32)[:, num:][:, ::-1] / 16.0
-        dr = np.where(dr > 0, dr, 0.0).astype(np.float32)
-        if (h2, w2) != (h, w):
-            dr = cv2.resize(dr, (w, h), interpolation=cv2.INTER_NEAREST) * np.float32(w / w2)
-        return dr, w2 / w
-
-    def disparity(self, left: np.ndarray, right: np.ndarray, fx_baseline: float | None = None
-                  ) -> tuple[np.ndarray, np.ndarray]:
-        """(disparity HxW float32 px, 0 where invalid; valid HxW bool) of an RGB/grey pair;
-        ``fx_baseline`` (px m) lets ``max_depth_m`` narrow the search."""
+    def disparity(self, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(disparity HxW float32 px, 0 where invalid; valid HxW bool) of an RGB/grey pair."""
         import cv2
 
         c = self.config
@@ -270,8 +196,11 @@ class SgbmEstimator(DepthEstimatorBase):
             gr = cv2.resize(gr, (w, h), interpolation=cv2.INTER_AREA)
         else:
             h, w = H, W
-        min_d, num_disp = search_range(c, w, fx_baseline)
-        matcher = self._matcher(min_d, num_disp)
+        num_disp = max(16, int(math.ceil(c.num_disparities * c.downscale / 16.0)) * 16)
+        # OpenCV fails (or allocates nonsense) when the search range reaches the image width.
+        num_disp = max(16, min(num_disp, ((w - 1) // 16) * 16))
+        matcher = self._matcher(num_disp)
+        min_d = int(round(c.min_disparity * c.downscale))
         if c.fill_left_border:
             # OpenCV leaves the first min_d + num_disp columns empty. Padded on the left, they
             # are matched over the part of the range that lies inside the right image; a
@@ -285,8 +214,16 @@ class SgbmEstimator(DepthEstimatorBase):
             dl = matcher.compute(gl, gr).astype(np.float32) / 16.0
             valid = np.isfinite(dl) & (dl > min_d)
         if c.lr_check:
-            dr, scale = self._right_disparity(gl, gr, min_d + num_disp)
-            valid &= lr_consistent(np.where(valid, dl, 0.0), dr, c.lr_max_diff / scale)
+            # Mirroring turns the right view into a left one. Pad its (mirrored) left side so
+            # the right image's last columns, which the left view still sees, get disparities.
+            pad = num_disp + min_d
+            fr = cv2.copyMakeBorder(np.ascontiguousarray(gr[:, ::-1]), 0, 0, pad, 0,
+                                    cv2.BORDER_REPLICATE)
+            fl = cv2.copyMakeBorder(np.ascontiguousarray(gl[:, ::-1]), 0, 0, pad, 0,
+                                    cv2.BORDER_REPLICATE)
+            dr = matcher.compute(fr, fl).astype(np.float32)[:, pad:][:, ::-1] / 16.0
+            dr = np.where(dr > min_d, dr, 0.0).astype(np.float32)
+            valid &= lr_consistent(np.where(valid, dl, 0.0), dr, c.lr_max_diff * c.downscale)
         disp = np.where(valid, dl, 0.0).astype(np.float32)
         if (h, w) != (H, W):
             disp = cv2.resize(disp, (W, H), interpolation=cv2.INTER_NEAREST) * np.float32(W / w)
@@ -295,14 +232,12 @@ class SgbmEstimator(DepthEstimatorBase):
 
     def __call__(self, frame: StereoFrame, cur_from_prev: np.ndarray | None = None) -> DepthFrame:
         """Depth of ``frame``; ``cur_from_prev`` is ignored (SGBM has no temporal state)."""
-        disp, valid = self.disparity(frame.left, frame.right, frame.calib.fx_baseline)
+        disp, valid = self.disparity(frame.left, frame.right)
         depth = disparity_to_depth(disp, frame.calib.fx, frame.calib.baseline_m)
         valid &= depth > 0
         c = self.config
         # Left of x = min + num disparities the search covered only x of them.
-        min_d, num = search_range(c, max(1, int(round(disp.shape[1] * c.downscale))),
-                                  frame.calib.fx_baseline)
-        partial = int(round((min_d + num) / c.downscale)) if c.fill_left_border else 0
+        partial = int(c.min_disparity + c.num_disparities) if c.fill_left_border else 0
         conf = None
         if c.confidence_spread_px is not None:
             conf = spread_confidence(disp, valid, c.confidence_spread_px)

@@ -146,7 +146,8 @@ def restore(run: MappingRun, done: int) -> bool:
 def _restore_loop(run: MappingRun, arrays: dict, done: int, path) -> None:
     """The loop closer's saved state where it was taken after the frames the files hold;
     else the closer starts anew from the last saved frame's correction (the loops already
-    closed stay in the saved poses and map; later ones are found among new keyframes)."""
+    closed stay in the saved poses and map; later ones are found among new keyframes). A
+    state of another checkpoint than the files is said once, by the pose source's line."""
     if run.loop is None:
         return
     loop_arrays = {k[len("loop."):]: v for k, v in arrays.items() if k.startswith("loop.")}
@@ -157,10 +158,12 @@ def _restore_loop(run: MappingRun, arrays: dict, done: int, path) -> None:
             return
         except Exception as exc:  # arrays of another version: start anew
             why = f"the loop closer's state does not fit ({_what(exc)})"
+    elif not loop_arrays:
+        why = "no loop closer state"
+    elif saved is not None and saved.shape == ():
+        why = None  # of another checkpoint: the whole state is, and _loop_state says so
     else:
-        why = ("no loop closer state" if not loop_arrays else
-               f"loop closer state saved after {int(saved)} frames, the files after {done}"
-               if saved is not None and saved.shape == () else "no loop closer frame count")
+        why = "no loop closer frame count"
     _restart_loop(run, why, path)
 
 
@@ -169,7 +172,10 @@ def _restart_loop(run: MappingRun, why: str | None, path=None) -> None:
     if run.loop is None or not run.records:
         return
     last = run.records[-1]
-    run.loop.start_from(last.world_from_cam @ invert(last.odometry_world_from_cam))
+    # Formed only where a loop moved the frame: T @ inv(T) is not the identity to the bit.
+    moved = not np.array_equal(last.world_from_cam, last.odometry_world_from_cam)
+    run.loop.start_from(last.world_from_cam @ invert(last.odometry_world_from_cam) if moved
+                        else np.eye(4))
     if why is not None:
         line = (f"warning: {path}: {why}; loop closure starts anew from the last saved frame "
                 "(loops closed before stay in the saved poses and map)")

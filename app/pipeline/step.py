@@ -376,6 +376,10 @@ class MappingRun:
         done = len(self.records) + len(self.manifest.skipped)
         self.resume_arrays = next((a for a in self.resume_history
                                    if int(a["frames_done"]) == done), None)
+        if self.loop is not None and self.records:
+            # The closer has seen the dropped frames: it starts anew from the last kept one's
+            # correction (its loops stay in the kept poses).
+            self.loop.start_from(self.loop.map_from_odom(self.records[-1].index))
         self.manifest.status = "partial"
 
     def _keep_sample(self, frame, depth) -> None:

@@ -127,17 +127,3 @@ def test_a_run_folder_from_before_a_setting_was_retired_still_loads():
                                           r"was retired; only 'stereo' remains"):
         from_dict(AppConfig, tree)
 
-
-def test_sgbm_searches_the_depths_the_run_uses():
-    from tsmap.app.config import build_run_config
-
-    cfg = build_run_config(**RUN_DEFAULTS, overrides=["tsdf.depth_max=40"])
-    assert cfg.depth.sgbm.max_depth_m == 40.0  # the map's range, past place recognition's 30
-    # KISS-ICP registers the depth: its range counts too (its cap when it derives one).
-    kiss = build_run_config(**{**RUN_DEFAULTS, "pose": "kiss"})
-    assert kiss.depth.sgbm.max_depth_m == kiss.pose.kiss.max_depth_cap_m
-    fixed = build_run_config(**{**RUN_DEFAULTS, "max_depth": 12.0, "pose": "vo+kiss"})
-    assert fixed.depth.sgbm.max_depth_m == 30.0  # --max-depth 12 m; places still use 30 m
-    # A setting of its own stands.
-    own = build_run_config(**RUN_DEFAULTS, overrides=["depth.sgbm.max_depth_m=50"])
-    assert own.depth.sgbm.max_depth_m == 50.0

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from tsmap.core import ConfigError, StereoCalib, StereoFrame
 from tsmap.depth.metrics import disparity_metrics
-from tsmap.depth.sgbm import RANGE_MARGIN_PX, SgbmConfig, SgbmEstimator, lr_consistent, search_range
+from tsmap.depth.sgbm import SgbmConfig, SgbmEstimator, lr_consistent
 
 DATA = Path(__file__).resolve().parents[2] / ".." / "shared" / "data"
 DRIVE = DATA / "kitti_raw" / "2011_09_26" / "2011_09_26_drive_0009_sync"
@@ -80,8 +80,7 @@ def test_lr_consistent_by_hand():
 
 def test_synthetic_planar_pair_accuracy_and_occlusions(pair):
     left, right, gt, occ = pair
-    # The full-size check; the default half-size one is held to it below.
-    est = SgbmEstimator(SgbmConfig(num_disparities=64, lr_scale=1.0))
+    est = SgbmEstimator(SgbmConfig(num_disparities=64))
     out = est(_frame(left, right))
     assert out.disparity.shape == gt.shape and out.disparity.dtype == np.float32
     m = disparity_metrics(out.disparity, gt, pred_valid=out.valid, occlusion=occ)
@@ -105,59 +104,6 @@ def test_synthetic_planar_pair_accuracy_and_occlusions(pair):
     # OpenCV's SGBM leaves the first num_disparities columns without values.
     plain = SgbmEstimator(SgbmConfig(num_disparities=64, fill_left_border=False))
     assert plain(_frame(left, right)).valid[:, :60].mean() < 0.05
-
-
-def test_half_size_check_flags_what_the_full_size_check_does(pair):
-    left, right, gt, occ = pair
-    full = SgbmEstimator(SgbmConfig(num_disparities=64, lr_scale=1.0))(_frame(left, right))
-    half = SgbmEstimator(SgbmConfig(num_disparities=64))(_frame(left, right))
-    beyond = np.zeros_like(occ)
-    beyond[:, 64:] = True
-    occ_box = occ & beyond
-    flagged = occ_box & ~full.valid
-    assert flagged.sum() > 1000
-    # Seeds 0-2: 97.8-99.2 % of them flagged by the half-size check too.
-    assert (~half.valid[flagged]).mean() > 0.95
-    # ... and 0.2-1.2 points more of the hidden pixels left valid.
-    assert half.valid[occ_box].mean() < full.valid[occ_box].mean() + 0.02
-    m_full = disparity_metrics(full.disparity, gt, pred_valid=full.valid, occlusion=occ)["noc"]
-    m_half = disparity_metrics(half.disparity, gt, pred_valid=half.valid, occlusion=occ)["noc"]
-    assert m_half["density"] > m_full["density"] - 2.0  # measured 0.5-1.2 points fewer
-    assert m_half["epe"] < 1.0 and m_half["d1"] < 2.0, m_half
-
-
-def test_search_range_follows_the_depth_range():
-    kitti = 721.5377 * 0.5327  # fx * baseline, px m
-    assert search_range(SgbmConfig(), 1242) == (0, 192)
-    assert search_range(SgbmConfig(max_depth_m=30.0), 1242) == (0, 192)  # no calibration
-    lo, num = search_range(SgbmConfig(max_depth_m=30.0), 1242, kitti)
-    assert (lo, num) == (12 - RANGE_MARGIN_PX, 176)
-    # Every disparity the map fuses at 30 m is inside, with the pair's offset (VO's
-    # estimate on KITTI: +0.45-0.65 px) either way; the high end loses under 16 px.
-    assert lo + 1 < kitti / 30.0 - 1.0 and kitti / 30.0 + 1.0 < lo + num
-    assert 192 - 16 < lo + num <= 192
-    # Far enough that the low end would not rise: the range stays as configured.
-    assert search_range(SgbmConfig(max_depth_m=80.0), 1242, kitti) == (0, 192)
-    # At half resolution the range is in half-resolution pixels.
-    assert search_range(SgbmConfig(max_depth_m=10.0, downscale=0.5), 621, kitti) == (13, 80)
-
-
-def test_narrowed_search_finds_the_disparities_the_depth_range_needs(pair):
-    left, right, gt, occ = pair
-    # fx * baseline = 150 px m: 7.5 m is 20 px; the search becomes [14, 62).
-    full = SgbmEstimator(SgbmConfig(num_disparities=64))(_frame(left, right))
-    narrow = SgbmEstimator(SgbmConfig(num_disparities=64, max_depth_m=7.5))(_frame(left, right))
-    assert narrow.partial_search_columns == 62
-    x = np.arange(gt.shape[1])[None, :]
-    need = (gt >= 20.0) & ~occ & (x >= 64)
-    assert need.sum() > 10000
-    # Seeds 0-2: as many of them valid (97.4-98.5 %), 99.99 % within 0.25 px of the full
-    # search's disparity.
-    assert narrow.valid[need].mean() > full.valid[need].mean() - 0.005
-    both = need & full.valid & narrow.valid
-    assert (np.abs(full.disparity - narrow.disparity)[both] <= 0.25).mean() > 0.995
-    # Nothing is found at or below the range's low end.
-    assert (narrow.disparity[narrow.valid] > 14).all()
 
 
 def test_left_border_is_matched_over_the_range_the_right_image_holds(pair):
@@ -247,8 +193,7 @@ def test_downscale_keeps_full_resolution_and_accuracy(pair):
 
 @pytest.mark.parametrize("kw", [dict(num_disparities=100), dict(block_size=4),
                                 dict(mode="fast"), dict(downscale=0.0), dict(lr_max_diff=-1),
-                                dict(confidence_texture_grey=0.0), dict(lr_scale=0.0),
-                                dict(lr_scale=1.5), dict(max_depth_m=0.0)])
+                                dict(confidence_texture_grey=0.0)])
 def test_config_validation(kw):
     with pytest.raises(ConfigError):
         SgbmConfig(**kw)
@@ -281,11 +226,6 @@ def test_kitti_frame0_against_velodyne():
     # Measured: EPE 1.68 px, D1 6.1 %, density 68.9 % of 16818 LiDAR pixels.
     assert m["n_gt"] > 10000
     assert m["epe"] < 2.5 and m["d1"] < 10.0 and m["density"] > 60.0, m
-    # The half-size left-right check against the full-size one on the same LiDAR pixels
-    # (measured: D1 7.85 against 7.94 %, density 78.9 against 80.7 %).
-    full = SgbmEstimator(SgbmConfig(lr_scale=1.0))(frame)
-    f = disparity_metrics(full.disparity, frame.gt_disparity, pred_valid=full.valid)["all"]
-    assert m["d1"] < f["d1"] + 0.5 and m["density"] > f["density"] - 3.0, (m, f)
 
 
 def test_search_range_is_clamped_to_narrow_images():
