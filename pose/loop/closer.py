@@ -55,14 +55,12 @@ class LoopConfig:
 
     def __post_init__(self) -> None:
         check_literals(self)
-        for name in ("keyframe_translation_m", "keyframe_rotation_deg"):
+        for name, unit in (("keyframe_translation_m", "a number"),
+                           ("keyframe_rotation_deg", "a number"),
+                           ("rebuild_shift_m", "metres"), ("export_shift_m", "metres")):
             value = getattr(self, name)
             if not (isinstance(value, int | float) and value >= 0):
-                raise ConfigError.field(name, value, "a number >= 0")
-        for name in ("rebuild_shift_m", "export_shift_m"):
-            value = getattr(self, name)
-            if not (isinstance(value, int | float) and value >= 0):
-                raise ConfigError.field(name, value, "metres >= 0")
+                raise ConfigError.field(name, value, f"{unit} >= 0")
 
 
 @dataclass
@@ -99,12 +97,12 @@ class LoopCloser:
         whose rounding would move every pose by 1e-16 m with no loop closed)."""
         self.loops: list[dict] = []
         """Every accepted loop, in order."""
-        self.rejected: dict[str, int] = {}
-        """Candidates rejected, by the test that rejected them."""
+        self.graph_rejected = 0
+        """Accepted loops the graph then found at odds with the odometry (place recognition
+        counts the candidates its own tests rejected)."""
         self.corrections: list[dict] = []
         """Each optimisation after an accepted loop: frame, ms, how far poses moved."""
         self.ms: dict[str, float] = {"recognition": 0.0, "graph": 0.0}
-        self.queries = 0
         self._thread = None
         self.final_rebuild: dict | None = None
         """The map's rebuild before the export (frames, ms), once the run has ended."""
@@ -145,9 +143,6 @@ class LoopCloser:
         decision = self._worker().submit(self._recognise, kf_id, int(frame_index), gray,
                                          depth_m, T).result()
         self.ms["recognition"] += (time.perf_counter() - t0) * 1e3
-        self.queries += 1
-        for r in decision.rejected:
-            self.rejected[r["test"]] = self.rejected.get(r["test"], 0) + 1
         # The new keyframe's corrected pose follows the previous one's correction.
         prev_corr = self.map_from_odom()
         self.kf_frames.append(int(frame_index))
@@ -193,7 +188,7 @@ class LoopCloser:
         edge = (int(match.match_id), int(match.query_id))
         if edge not in {(int(i), int(j)) for i, j in result.loops_kept}:
             # The graph found the loop at odds with the odometry and the loops it keeps.
-            self.rejected["graph"] = self.rejected.get("graph", 0) + 1
+            self.graph_rejected += 1
             return None
         before = [p.copy() for p in self.kf_map]
         for k, pose in result.poses.items():
@@ -222,13 +217,20 @@ class LoopCloser:
 
     # ---------------------------------------------------------------- reporting
 
+    def candidates_rejected(self) -> dict[str, int]:
+        """Candidates rejected so far, by the test that rejected them (those that did)."""
+        counts = {k: int(v) for k, v in self.places.stats["rejected"].items() if v}
+        if self.graph_rejected:
+            counts["graph"] = self.graph_rejected
+        return dict(sorted(counts.items()))
+
     def summary(self) -> dict:
         """What metrics.json reports of the loop closure."""
-        n = max(self.queries, 1)
+        n = max(self.places.stats["queries"], 1)
         return {
             "keyframes": len(self.kf_frames),
             "loops_accepted": len(self.loops),
-            "candidates_rejected": dict(sorted(self.rejected.items())),
+            "candidates_rejected": self.candidates_rejected(),
             "loops": self.loops,
             "corrections": self.corrections,
             "ms_per_keyframe": {"recognition": round(self.ms["recognition"] / n, 2)},
@@ -248,9 +250,9 @@ class LoopCloser:
             "kf_fix": np.asarray(self._kf_fix, np.float64).reshape(-1, 4, 4),
             "selector": self._selector.snapshot(),
             "base": self._base.copy(),
-            "book": np.array(json.dumps({"loops": self.loops, "rejected": self.rejected,
-                                         "corrections": self.corrections, "ms": self.ms,
-                                         "queries": self.queries})),
+            "book": np.array(json.dumps({"loops": self.loops,
+                                         "graph_rejected": self.graph_rejected,
+                                         "corrections": self.corrections, "ms": self.ms})),
         }
         arrays.update({f"places.{k}": v for k, v in self.places.snapshot().items()})
         arrays.update({f"graph.{k}": v for k, v in self.graph.snapshot().items()})
@@ -264,8 +266,8 @@ class LoopCloser:
         self._selector.restore(arrays["selector"])
         self._base = np.asarray(arrays["base"], np.float64).reshape(4, 4).copy()
         book = json.loads(str(arrays["book"]))
-        self.loops, self.rejected = book["loops"], book["rejected"]
-        self.corrections, self.ms, self.queries = book["corrections"], book["ms"], book["queries"]
+        self.loops, self.graph_rejected = book["loops"], book["graph_rejected"]
+        self.corrections, self.ms = book["corrections"], book["ms"]
         self.places.restore({k[len("places."):]: v for k, v in arrays.items()
                              if k.startswith("places.")})
         self.graph.restore({k[len("graph."):]: v for k, v in arrays.items()
