@@ -63,4 +63,6 @@ def test_bench_reports_the_cpu_the_backend_and_frames_per_second():
     assert "StereoSGBM" in report and "16-bit integer costs" in report
     total = next(line for line in report.splitlines() if line.split()[:1] == ["total"])
     ms, fps = (float(v) for v in total.split()[1:3])
-    assert fps == pytest.approx(1000.0 / ms, abs=0.006)  # both as printed (0.1 ms, 0.01 fr/s)
+    # Both are printed rounded (ms to 0.1, frames/s to 0.01), so the frames/s lies within the
+    # range the unrounded time allows, widened by its own rounding.
+    assert 1000.0 / (ms + 0.05) - 0.005 <= fps <= 1000.0 / (ms - 0.05) + 0.005
