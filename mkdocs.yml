@@ -60,6 +60,7 @@ nav:
       - KISS-ICP on stereo depth: experiments/kiss-icp-on-stereo.md
       - Map accuracy and fusion: experiments/map-accuracy.md
       - SGBM: experiments/sgbm.md
+      - The SGBM pipeline, overlapped: experiments/pipeline-overlap.md
       - Online adaptation: experiments/online-adaptation.md
       - Long drives: experiments/long-drives.md
       - Network and pipeline speed: experiments/network-speed.md

@@ -93,6 +93,7 @@ def _pipeline_timings(size: tuple[int, int], frames: int, depth: str, pose: str,
 
     from .config import AppConfig
     from .pipeline import MappingRun, make_viewer
+    from .pipeline.depth_ahead import DepthAhead
     from .runfolder import RunManifest
 
     cfg = AppConfig()
@@ -120,16 +121,20 @@ def _pipeline_timings(size: tuple[int, int], frames: int, depth: str, pose: str,
                              f"--frames + 1 = {frames + 1}")
         run.viewer = make_viewer(cfg, Path(tmp), run.sequence.calib, console)
         records = []
-        for k in range(frames + 1):
-            rec = run.step(k)
-            if k > 0:  # frame 0 initialises every stage (no motion, cold caches)
-                records.append(rec)
+        try:
+            for k in range(frames + 1):
+                upcoming = tuple(range(k + 1, frames + 1))[:DepthAhead.frames_ahead]
+                rec = run.step(k, ahead=upcoming)
+                if k > 0:  # frame 0 initialises every stage (no motion, cold caches)
+                    records.append(rec)
+        finally:
+            run.close_workers()
         run.viewer.close()
         backend = depth_backend(run.estimator)
         # A network's precision; OpenCV's SGBM sums its matching costs in 16-bit integers.
         depth_precision = run.estimator.precision or (
             "16-bit integer costs" if run.estimator.name == "sgbm" else "-")
-    stages = ("load", "pose", "depth", "fusion", "viewer", "write", "total")
+    stages = ("load", "pose", "depth", "loop", "fusion", "viewer", "write", "total")
     return ({s: statistics.median(r.timings_ms[s] for r in records) for s in stages}, backend,
             depth_precision)
 
@@ -230,7 +235,9 @@ def run_bench(size: str = "375x1242", frames: int = 10, depth: str = "sgbm",
     lines.append("")
     lines.append(f"pipeline: depth {depth} on {backend}, {depth_precision}")
     lines += stage_table(stages)
-    non_net_pipeline = stages["total"] - stages["depth"]
+    # The stages' sum, not the total less depth: with the depth made ahead, in its own thread,
+    # the total is less than the sum.
+    non_net_pipeline = sum(ms for name, ms in stages.items() if name not in ("depth", "total"))
     if network != "none":
         precisions = [resolved] + (["fp32"] if resolved != "fp32" else [])
         net = _network_report(network, hw, precisions)

@@ -56,6 +56,9 @@ class RunManifest:
     allocator: str = ""
     """The process's memory allocator settings: 'tuned' (tsmap's, core/allocator.py) or
     'system' (``TSMAP_ALLOCATOR=system``, or a C library without mallopt)."""
+    mapping_s: float = 0.0
+    """Wall seconds of the frame loop (each frame's steps, the live map, checkpoints), summed
+    over the run's resumes: with the frames done, the run's mapping rate."""
 
     def save(self, run_dir: Path) -> None:
         write_json(Path(run_dir) / MANIFEST, self.__dict__)

@@ -23,6 +23,7 @@ from ..runfolder import (
     update_latest_link,
 )
 from . import resume
+from .depth_ahead import DepthAhead
 from .outputs import restore_saved, save_progress
 from .step import MappingRun, make_viewer, rss_mib
 from .summary import RunSummary, final_eval, print_summary
@@ -226,9 +227,8 @@ def _frames(run: MappingRun, start_at: int, interrupt, bar, task, t_start: float
     for k in range(start_at, len(planned)):
         if interrupt.hit:
             return "interrupted"
-        ahead = planned[k + 1] if k + 1 < len(planned) else None
         run.position = planned[k]
-        rec = run.step(planned[k], ahead=ahead)
+        rec = run.step(planned[k], ahead=tuple(planned[k + 1:k + 1 + DepthAhead.frames_ahead]))
         if rec is not None:
             run.records.append(rec)
         n_new += 1
@@ -275,6 +275,9 @@ def _loop(run: MappingRun, start_at: int) -> RunSummary:
     except Exception as exc:  # a crash (or a user error) mid-run still saves what was computed
         status = "failed"
         error = exc
+    finally:
+        run.close_workers()
+        manifest.mapping_s = round(manifest.mapping_s + time.perf_counter() - t_start, 3)
     manifest.status = "complete" if status == "complete" else "partial"
     manifest.finished = now_iso()
     serve_s = _serve_after_s(run) if status == "complete" else 0.0
@@ -325,7 +328,9 @@ def _loop(run: MappingRun, start_at: int) -> RunSummary:
                         error) from error
     summary = RunSummary(run_dir=run.run_dir, status=status, frames=len(run.records),
                          files=files, metrics=metrics)
-    print_summary(run, summary, time.perf_counter() - t_start, console)
+    print_summary(run, summary, time.perf_counter() - t_start, console,
+                  mapping=(manifest.mapping_s, len(planned) - start_at) if start_at == 0
+                  else None)
     if serve_s > 0:
         _keep_serving(run, serve_s)
     return summary

@@ -18,6 +18,7 @@ from ..io import write_png
 from ..runfolder import RunManifest
 from ..sources import open_source
 from . import closure
+from .depth_ahead import AheadResult, DepthAhead
 from .fusion_queue import FusionQueue, PendingFusion, detached
 from .records import STAGES, FrameRecord
 
@@ -87,6 +88,11 @@ class MappingRun:
         self.depth_method = resolve_method(cfg.depth.method, cfg.depth.weights)
         pose_cfg = PoseConfig(vo=cfg.pose.vo, kiss=cfg.pose.kiss, combined=cfg.pose.combined)
         self.pose = make_pose_source(cfg.pose.source, sequence=self.sequence, config=pose_cfg)
+        if self.depth_method == "sgbm" and cfg.depth.sgbm.lr_scale is None:
+            # The half-size check maps as well as the full-size one; KISS-ICP registers its
+            # depth worse. Resolved here, so config.yaml (and a resume) says what ran.
+            cfg.depth.sgbm = dataclasses.replace(
+                cfg.depth.sgbm, lr_scale=1.0 if self.pose.needs_depth else 0.5)
         self.estimator = make_estimator(cfg.depth, device=cfg.pipeline.device,
                                         sequence=self.sequence)
         manifest.depth = self.depth_method
@@ -94,6 +100,10 @@ class MappingRun:
         manifest.precision = self.estimator.precision
         manifest.allocator = allocator_mode()
         self.adapter = self.estimator.adapter
+        self.depth_ahead = (DepthAhead(self.sequence, self.estimator)
+                            if (cfg.pipeline.overlap_depth and not self.estimator.stateful
+                                and self.adapter is None) else None)
+        """The next frame's depth made while this one is posed and fused (None: serial)."""
         self.reference = None
         self._reference_decided = self.adapter is None or not cfg.depth.adapt.compare
         tsdf_cfg = cfg.tsdf
@@ -145,24 +155,29 @@ class MappingRun:
 
     # ---------------------------------------------------------------- one frame
     def step(self, position: int, fuse_allowed: bool = True,
-             ahead: int | None = None) -> FrameRecord | None:
-        """Process frame ``position``; ``ahead``: the position to be processed next, whose
-        images are read in the background meanwhile (sources that can). ``fuse_allowed``
-        False: the frame only warms the rooms' state up (a resume's last saved frame)."""
+             ahead: tuple[int, ...] = ()) -> FrameRecord | None:
+        """Process frame ``position``; ``ahead``: the positions to be processed next, in order,
+        whose images (and, made ahead, depth) are made in the background meanwhile.
+        ``fuse_allowed`` False: the frame only warms the rooms' state up (a resume's last saved
+        frame)."""
         timings = dict.fromkeys(STAGES, 0.0)
         t0 = time.perf_counter()
-        # 1. the images
-        frame = self._load(position)
+        # 1. the images (and, made ahead, their depth)
+        frame, made = self._load(position)
         if frame is None:
             return None
-        timings["load"] = (time.perf_counter() - t0) * 1e3  # with prefetch: the wait
-        if ahead is not None:
-            self.sequence.prefetch(ahead)
+        # With prefetch: the wait; made ahead: the worker's reading.
+        timings["load"] = made.load_ms if made else (time.perf_counter() - t0) * 1e3
+        if self.depth_ahead is not None:
+            self.depth_ahead.submit(ahead)
+        elif ahead:
+            self.sequence.prefetch(ahead[0])
         # 2. the pose before depth (VO), or the prior, tells the network the motion
         est, used_world_from_cam, cur_from_prev = self._pose_before_depth(frame, position,
                                                                           timings)
         # 3. depth, with the pair's disparity offset
-        depth, offset, ref_depth, reference_ms = self._depth(frame, cur_from_prev, timings)
+        depth, offset, ref_depth, reference_ms = self._depth(frame, cur_from_prev, timings,
+                                                             made)
         # 4. the pose after depth (KISS-ICP); the network's state follows the refined pose
         if self.pose.needs_depth:
             est = self._pose_after_depth(frame, depth, used_world_from_cam, timings)
@@ -227,15 +242,27 @@ class MappingRun:
             pending.record = rec
         return rec
 
-    def _load(self, position: int):
-        """The frame at ``position``, or None when it cannot be read (the run skips it)."""
+    def _load(self, position: int) -> tuple[object | None, AheadResult | None]:
+        """(the frame at ``position`` or None when it cannot be read: the run skips it, what
+        the depth worker made of it or None)."""
+        made = None
         try:
-            return self.sequence[position]
+            if self.depth_ahead is None:
+                return self.sequence[position], None
+            made = self.depth_ahead.take(position)
+            if made.error is not None:
+                raise made.error
+            return made.frame, made
         except FrameError as exc:
             log.warning("frame %d skipped: %s", position, exc)
             self.manifest.skipped.append({"index": int(position), "reason": str(exc)})
             self.console.print(f"[yellow]frame {position} skipped: {exc}[/yellow]")
-            return None
+            return None, None
+
+    def close_workers(self) -> None:
+        """Stop the depth worker (waiting for a frame it has in flight)."""
+        if self.depth_ahead is not None:
+            self.depth_ahead.close()
 
     def _pose_before_depth(self, frame, position: int, timings: dict):
         """(estimate or None, the pose the network assumes in the run's world, its
@@ -254,15 +281,18 @@ class MappingRun:
                 else self.prev_world_from_cam @ invert(cur_from_prev))
         return None, used, cur_from_prev
 
-    def _depth(self, frame, cur_from_prev: np.ndarray, timings: dict):
+    def _depth(self, frame, cur_from_prev: np.ndarray, timings: dict,
+               made: AheadResult | None = None):
         """(depth with the offset added, the offset, the reference network's depth or None,
-        ms the reference took: a measurement, kept out of the stages and the total)."""
+        ms the reference took: a measurement, kept out of the stages and the total).
+        ``made``: the depth worker's, whose time is the worker's."""
         a = time.perf_counter()
-        depth = self.estimator(frame, cur_from_prev)
+        depth = self.estimator(frame, cur_from_prev) if made is None else made.depth
         offset = self._disparity_offset()
         depth = with_disparity_offset(depth, offset, frame.calib.fx, frame.calib.baseline_m)
-        adapt_ms = float(self.estimator.last_adapt_ms)
-        timings["depth"] = (time.perf_counter() - a) * 1e3 - adapt_ms
+        adapt_ms = float(self.estimator.last_adapt_ms) if made is None else 0.0
+        timings["depth"] = ((time.perf_counter() - a) * 1e3 - adapt_ms
+                            + (made.depth_ms if made else 0.0))
         timings["adapt"] = adapt_ms
         if not self._reference_decided:
             self.reference = self._reference_estimator(frame)

@@ -43,7 +43,10 @@ def _number(value, spec: str, scale: float = 1.0) -> str:
     return format(scale * float(value), spec)
 
 
-def print_summary(run: MappingRun, summary: RunSummary, wall_s: float, console) -> None:
+def print_summary(run: MappingRun, summary: RunSummary, wall_s: float, console,
+                  mapping: tuple[float, int] | None = None) -> None:
+    """The run's summary table; ``mapping``: (seconds, frames) of the frame loop, the rate
+    a user waits at (a resumed run's frames are not all its own: None)."""
     from rich.table import Table
 
     recs = run.records
@@ -67,7 +70,10 @@ def print_summary(run: MappingRun, summary: RunSummary, wall_s: float, console) 
         stage_txt = ", ".join(f"{s} {med[s]:.0f}" for s in shown)
         t.add_row("median ms/frame", f"{stage_txt} | total {med['total']:.0f} "
                   f"({1000.0 / max(med['total'], 1e-6):.2f} fr/s)")
-        t.add_row("wall time", f"{wall_s:.1f} s")
+        rate = ""
+        if mapping and mapping[0] > 0 and mapping[1] > 0:
+            rate = f"; mapping {mapping[0]:.1f} s, {mapping[1] / mapping[0]:.2f} fr/s"
+        t.add_row("wall time", f"{wall_s:.1f} s{rate}")
         poses = np.stack([r.world_from_cam for r in recs])
         t.add_row("trajectory", f"{path_length(poses):.1f} m")
     sizes = run.map_sizes

@@ -130,6 +130,51 @@ def test_synthetic_every_pose_source(tmp_path, pose):
         assert set(counts) <= {"vo", "fused", "kiss", "prior"} and counts.get("fused", 0) >= 3
     else:
         assert counts == {pose: 6}
+    # SGBM's mirrored pass: half size where only the map uses the depth, full size where the
+    # pose source registers it; config.yaml says which ran.
+    scale = 1.0 if pose in ("kiss", "vo+kiss") else 0.5
+    assert f"lr_scale: {scale}" in (out / "config.yaml").read_text()
+
+
+def _ply_rows(path: Path) -> list[bytes]:
+    """A binary PLY's vertex records, sorted (the order of the map's blocks may differ)."""
+    data = path.read_bytes()
+    head, body = data.split(b"end_header\n", 1)
+    count = ply_vertex_count(path)
+    size = len(body) // count
+    return sorted(body[i * size:(i + 1) * size] for i in range(count))
+
+
+def test_depth_made_ahead_gives_the_serial_run_to_the_bit(tmp_path):
+    runs = {}
+    for overlap in ("false", "true"):
+        out = tmp_path / f"overlap_{overlap}"
+        code = main(["run", "synthetic", "--config", str(synth_config(tmp_path, 12, 188, 621)),
+                     "--pose", "vo", "--depth", "sgbm", "--out", str(out), "--save-disparity",
+                     "--set", f"pipeline.overlap_depth={overlap}", *SMALL])
+        assert code == 0
+        runs[overlap] = out
+    serial, ahead = runs["false"], runs["true"]
+    for name in ("poses_kitti.txt", "poses_odometry_kitti.txt"):
+        assert (serial / name).read_bytes() == (ahead / name).read_bytes(), name
+    pngs = sorted(p.name for p in (serial / "disparity").glob("*.png"))
+    assert len(pngs) == 12
+    for name in pngs:
+        assert (serial / "disparity" / name).read_bytes() == \
+            (ahead / "disparity" / name).read_bytes(), name
+    assert _ply_rows(serial / "cloud.ply") == _ply_rows(ahead / "cloud.ply")
+    a, b = read_csv(serial / "frames.csv"), read_csv(ahead / "frames.csv")
+    assert [r["frame"] for r in a] == [r["frame"] for r in b] == [str(i) for i in range(12)]
+    # Made ahead, a frame's wall time is less than its stages' sum (the depth ran beside them);
+    # serial, it is at least that sum.
+    stages = ("load", "pose", "depth", "adapt", "loop", "fusion", "viewer", "write")
+    for name, out in runs.items():
+        rows = read_csv(out / "timings.csv")[1:]
+        gaps = [float(r["total"]) - sum(float(r[k]) for k in stages) for r in rows]
+        if name == "false":
+            assert min(gaps) > -0.5, gaps  # the rounding of timings.csv's 0.01 ms
+        else:
+            assert np.median(gaps) < 0, gaps
 
 
 def test_file_pose_source_reproduces_the_file(tmp_path):

@@ -1,0 +1,90 @@
+"""Mapping frames/s of `tsmap run`, variants side by side, rounds interleaved.
+
+Usage: python bench/pipeline_speed.py SOURCE [--rounds 3] [--variant NAME='KEY=VALUE ...']
+       [-- extra tsmap run arguments]
+
+Each round runs `tsmap run SOURCE --viewer none` once per variant, in turn (the variant's
+settings as ``--set`` items), so a load that changes over the minutes weighs on all alike.
+The rate is the frame loop's, from ``run.json`` (``mapping_s``; the export and the scoring
+after it are left out). Prints each round, the median of the per-round ratios to the first
+variant, and whether each variant's ``poses_kitti.txt`` and map (``cloud.ply``'s vertices
+as a set) are byte-identical to the first's. Without --variant: ``before`` (the serial loop
+and the full-size mirrored pass of SGBM's check) against the defaults.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+BEFORE = "pipeline.overlap_depth=false depth.sgbm.lr_scale=1.0"
+
+
+def _vertex_rows(path: Path) -> list[bytes]:
+    data = path.read_bytes()
+    head, body = data.split(b"end_header\n", 1)
+    count = next(int(line.split()[-1]) for line in head.decode("ascii").splitlines()
+                 if line.startswith("element vertex"))
+    size = len(body) // count if count else 0
+    return sorted(body[i * size:(i + 1) * size] for i in range(count))
+
+
+def _run(source: str, sets: list[str], extra: list[str], out: Path) -> dict:
+    cmd = [sys.executable, "-m", "tsmap.app.cli", "run", source, "--viewer", "none",
+           "--out", str(out), "--overwrite", *extra]
+    for item in sets:
+        cmd += ["--set", item]
+    subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    manifest = json.loads((out / "run.json").read_text())
+    metrics = json.loads((out / "metrics.json").read_text())
+    f = ((metrics.get("map_lidar") or {}).get("at") or {}).get("0.2") or {}
+    return {"fps": len(manifest["frames_planned"]) / manifest["mapping_s"],
+            "poses": (out / "poses_kitti.txt").read_bytes(),
+            "map": _vertex_rows(out / "cloud.ply"), "f": f.get("fscore")}
+
+
+def main() -> None:
+    argv = sys.argv[1:]
+    extra = argv[argv.index("--") + 1:] if "--" in argv else []
+    argv = argv[:argv.index("--")] if "--" in argv else argv
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("source")
+    ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--variant", action="append", default=None,
+                    help="NAME='section.key=value ...' (the first is the reference)")
+    args = ap.parse_args(argv)
+    variants = [(n, s.split()) for n, _, s in
+                (v.partition("=") for v in (args.variant or [f"before={BEFORE}", "after="]))]
+    from tsmap.app.bench import cpu_description
+
+    model, flags = cpu_description()
+    print(f"CPU: {model} ({', '.join(flags)}), {os.cpu_count()} cores; load average "
+          f"{os.getloadavg()[0]:.2f}", flush=True)
+    got: dict[str, list[dict]] = {name: [] for name, _ in variants}
+    with tempfile.TemporaryDirectory(prefix="tsmap-pipeline-speed-") as tmp:
+        for r in range(args.rounds):
+            for name, sets in variants:
+                res = _run(args.source, sets, extra, Path(tmp) / name)
+                got[name].append(res)
+                f = "" if res["f"] is None else f", map F at 0.2 m {100 * res['f']:.2f} %"
+                print(f"round {r + 1} {name}: {res['fps']:.2f} frames/s{f}", flush=True)
+    ref = variants[0][0]
+    for name, _ in variants:
+        ratios = [a["fps"] / b["fps"] for a, b in zip(got[name], got[ref], strict=True)]
+        poses = all(x["poses"] == got[ref][0]["poses"] for x in got[name])
+        maps = all(x["map"] == got[ref][0]["map"] for x in got[name])
+        print(f"{name}: median {statistics.median(x['fps'] for x in got[name]):.2f} frames/s, "
+              f"x{statistics.median(ratios):.2f} against {ref} (rounds "
+              f"{', '.join(f'{x:.2f}' for x in ratios)}); poses byte-identical: {poses}, "
+              f"map: {maps}")
+    print(f"load average at the end {os.getloadavg()[0]:.2f}")
+
+
+if __name__ == "__main__":
+    main()
