@@ -8,8 +8,8 @@ settings as ``--set`` items), so a load that changes over the minutes weighs on 
 The rate is the frame loop's, from ``run.json`` (``mapping_s``; the export and the scoring
 after it are left out). Prints each round, the median of the per-round ratios to the first
 variant, and whether each variant's ``poses_kitti.txt`` and map (``cloud.ply``'s vertices
-as a set) are byte-identical to the first's. Without --variant: ``before`` (the serial loop
-and the full-size mirrored pass of SGBM's check) against the defaults.
+as a set) are byte-identical to the first's. Without --variant: ``before`` (the serial
+loop) against the defaults.
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-BEFORE = "pipeline.overlap_depth=false depth.sgbm.lr_scale=1.0"
+BEFORE = "pipeline.overlap_depth=false"
 
 
 def _vertex_rows(path: Path) -> list[bytes]:

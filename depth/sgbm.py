@@ -2,9 +2,8 @@
 
 The right view's disparity comes from running the same matcher on the mirrored pair (the
 mirrored right image becomes the left one), since the contrib ``ximgproc`` right matcher is
-not part of the headless OpenCV wheel; that pass may run on the pair resized by ``lr_scale``.
-A left pixel keeps its disparity d_L(x) only when the right disparity where it lands agrees:
-|d_L(x) - d_R(x - d_L(x))| <= ``lr_max_diff``.
+not part of the headless OpenCV wheel. A left pixel keeps its disparity d_L(x) only when the
+right disparity where it lands agrees: |d_L(x) - d_R(x - d_L(x))| <= ``lr_max_diff``.
 """
 
 from __future__ import annotations
@@ -55,13 +54,7 @@ class SgbmConfig:
     lr_check: bool = True
     """Invalidate pixels whose left and right disparities disagree (runs the matcher twice)."""
     lr_max_diff: float = 1.0
-    """Largest allowed |d_L(x) - d_R(x - d_L(x))| (px at full resolution; in pixels of the
-    mirrored pass when it runs resized, so at ``lr_scale`` 0.5, 1 px there is 2 here)."""
-    lr_scale: float | None = None
-    """The mirrored pass matches the pair resized by this factor (0 < lr_scale <= 1); at 0.5
-    it costs about a quarter of the full-size pass. None: full size here; ``tsmap run`` takes
-    0.5 where only the map uses the depth and full size where the pose source registers it
-    (KISS-ICP registers the half-size check's depth worse: docs/experiments/sgbm.md)."""
+    """Largest allowed |d_L(x) - d_R(x - d_L(x))| (px at full resolution)."""
     fill_left_border: bool = True
     """Also match the left image's first num_disparities columns, which OpenCV leaves empty,
     over the part of the range the right image holds there. Their confidence falls with
@@ -91,8 +84,6 @@ class SgbmConfig:
             raise ConfigError.field("downscale", self.downscale, "0 < downscale <= 1")
         if self.lr_max_diff < 0:
             raise ConfigError.field("lr_max_diff", self.lr_max_diff, ">= 0")
-        if self.lr_scale is not None and not 0.0 < self.lr_scale <= 1.0:
-            raise ConfigError.field("lr_scale", self.lr_scale, "0 < lr_scale <= 1, or null")
         if self.confidence_spread_px is not None and not self.confidence_spread_px > 0:
             raise ConfigError.field("confidence_spread_px", self.confidence_spread_px,
                                     "a positive number of pixels or null")
@@ -169,23 +160,19 @@ class SgbmEstimator(DepthEstimatorBase):
         # threads making depth at once (the pipeline's depth workers) never share one.
         self._local = threading.local()
 
-    def _matcher(self, num_disp: int, min_d: int | None = None):
-        """The matcher searching [min_d, min_d + num_disp) (``min_d`` None: the configured
-        smallest disparity)."""
+    def _matcher(self, num_disp: int):
         import cv2
 
-        c = self.config
-        if min_d is None:
-            min_d = int(round(c.min_disparity * c.downscale))
         matchers = self._local.__dict__.setdefault("matchers", {})
-        m = matchers.get((min_d, num_disp))
+        m = matchers.get(num_disp)
         if m is None:
+            c = self.config
             modes = {"sgbm": cv2.STEREO_SGBM_MODE_SGBM, "hh": cv2.STEREO_SGBM_MODE_HH,
                      "sgbm_3way": cv2.STEREO_SGBM_MODE_SGBM_3WAY,
                      "hh4": cv2.STEREO_SGBM_MODE_HH4}
             bs2 = c.block_size * c.block_size
             m = cv2.StereoSGBM_create(
-                minDisparity=min_d,
+                minDisparity=int(round(c.min_disparity * c.downscale)),
                 numDisparities=num_disp,
                 blockSize=c.block_size,
                 P1=c.p1 if c.p1 is not None else 8 * 3 * bs2,
@@ -197,7 +184,7 @@ class SgbmEstimator(DepthEstimatorBase):
                 speckleRange=c.speckle_range,
                 mode=modes[c.mode],
             )
-            matchers[(min_d, num_disp)] = m
+            matchers[num_disp] = m
         return m
 
     def disparity(self, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -230,11 +217,7 @@ class SgbmEstimator(DepthEstimatorBase):
         else:
             dl = matcher.compute(gl, gr).astype(np.float32) / 16.0
             valid = np.isfinite(dl) & (dl > min_d)
-        if c.lr_check and (c.lr_scale or 1.0) < 1.0:
-            dr, scale = self._small_right_disparity(gl, gr, min_d + num_disp)
-            valid &= lr_consistent(np.where(valid, dl, 0.0), dr,
-                                   c.lr_max_diff * c.downscale / scale)
-        elif c.lr_check:
+        if c.lr_check:
             # Mirroring turns the right view into a left one. Pad its (mirrored) left side so
             # the right image's last columns, which the left view still sees, get disparities.
             pad = num_disp + min_d
@@ -250,28 +233,6 @@ class SgbmEstimator(DepthEstimatorBase):
             disp = cv2.resize(disp, (W, H), interpolation=cv2.INTER_NEAREST) * np.float32(W / w)
             valid = disp > 0
         return disp, valid
-
-    def _small_right_disparity(self, gl: np.ndarray, gr: np.ndarray, top: int
-                               ) -> tuple[np.ndarray, float]:
-        """(the right view's disparity from the mirrored pair resized by ``lr_scale``, brought
-        back to the matching resolution, 0 where invalid; the scale it ran at), searched over
-        [0, ``top``) scaled."""
-        import cv2
-
-        h, w = gl.shape
-        w2, h2 = max(1, int(w * self.config.lr_scale)), max(1, int(h * self.config.lr_scale))
-        gl = cv2.resize(gl, (w2, h2), interpolation=cv2.INTER_AREA)
-        gr = cv2.resize(gr, (w2, h2), interpolation=cv2.INTER_AREA)
-        num = max(16, int(math.ceil(top * w2 / w / 16.0)) * 16)
-        num = max(16, min(num, ((w2 - 1) // 16) * 16))
-        fr = cv2.copyMakeBorder(np.ascontiguousarray(gr[:, ::-1]), 0, 0, num, 0,
-                                cv2.BORDER_REPLICATE)
-        fl = cv2.copyMakeBorder(np.ascontiguousarray(gl[:, ::-1]), 0, 0, num, 0,
-                                cv2.BORDER_REPLICATE)
-        dr = self._matcher(num, min_d=0).compute(fr, fl).astype(np.float32)[:, num:][:, ::-1]
-        dr = np.where(dr > 0, dr / np.float32(16.0), 0.0).astype(np.float32)
-        dr = cv2.resize(dr, (w, h), interpolation=cv2.INTER_NEAREST) * np.float32(w / w2)
-        return dr, w2 / w
 
     def __call__(self, frame: StereoFrame, cur_from_prev: np.ndarray | None = None) -> DepthFrame:
         """Depth of ``frame``; ``cur_from_prev`` is ignored (SGBM has no temporal state)."""

@@ -88,11 +88,6 @@ class MappingRun:
         self.depth_method = resolve_method(cfg.depth.method, cfg.depth.weights)
         pose_cfg = PoseConfig(vo=cfg.pose.vo, kiss=cfg.pose.kiss, combined=cfg.pose.combined)
         self.pose = make_pose_source(cfg.pose.source, sequence=self.sequence, config=pose_cfg)
-        if self.depth_method == "sgbm" and cfg.depth.sgbm.lr_scale is None:
-            # The half-size check maps as well as the full-size one; KISS-ICP registers its
-            # depth worse. Resolved here, so config.yaml (and a resume) says what ran.
-            cfg.depth.sgbm = dataclasses.replace(
-                cfg.depth.sgbm, lr_scale=1.0 if self.pose.needs_depth else 0.5)
         self.estimator = make_estimator(cfg.depth, device=cfg.pipeline.device,
                                         sequence=self.sequence)
         manifest.depth = self.depth_method

@@ -130,10 +130,6 @@ def test_synthetic_every_pose_source(tmp_path, pose):
         assert set(counts) <= {"vo", "fused", "kiss", "prior"} and counts.get("fused", 0) >= 3
     else:
         assert counts == {pose: 6}
-    # SGBM's mirrored pass: half size where only the map uses the depth, full size where the
-    # pose source registers it; config.yaml says which ran.
-    scale = 1.0 if pose in ("kiss", "vo+kiss") else 0.5
-    assert f"lr_scale: {scale}" in (out / "config.yaml").read_text()
 
 
 def _ply_rows(path: Path) -> list[bytes]:

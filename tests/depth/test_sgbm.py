@@ -106,29 +106,6 @@ def test_synthetic_planar_pair_accuracy_and_occlusions(pair):
     assert plain(_frame(left, right)).valid[:, :60].mean() < 0.05
 
 
-@pytest.mark.parametrize("seed", [0, 1, 2])
-def test_half_size_check_flags_the_hidden_pixels_the_full_size_one_flags(seed):
-    left, right, gt, occ = planar_pair(seed=seed)
-    frame = _frame(left, right)
-    full = SgbmEstimator(SgbmConfig(num_disparities=64))(frame)
-    half = SgbmEstimator(SgbmConfig(num_disparities=64, lr_scale=0.5))(frame)
-    assert SgbmEstimator(SgbmConfig(num_disparities=64, lr_scale=1.0))(frame).valid.tolist() \
-        == full.valid.tolist()  # 1.0 is the full-size pass itself
-    beyond = np.zeros_like(occ)
-    beyond[:, 64:] = True
-    hidden = occ & beyond
-    flagged_full = hidden & ~full.valid
-    # The half-size pass catches nearly every hidden pixel the full-size one catches ...
-    assert (flagged_full & ~half.valid).sum() >= 0.95 * flagged_full.sum()
-    assert half.valid[hidden].mean() < full.valid[hidden].mean() + 0.02
-    # ... and keeps the visible ones as accurate; its coarser pass (60 x 160 here) drops a
-    # few more of them, never more than 1.5 points of the density.
-    m_full = disparity_metrics(full.disparity, gt, pred_valid=full.valid, occlusion=occ)["noc"]
-    m_half = disparity_metrics(half.disparity, gt, pred_valid=half.valid, occlusion=occ)["noc"]
-    assert m_half["epe"] < m_full["epe"] + 0.05
-    assert m_half["density"] > m_full["density"] - 1.5
-
-
 def test_one_estimator_in_two_threads_at_once_gives_each_frame_its_own_depth():
     from concurrent.futures import ThreadPoolExecutor
 
@@ -141,7 +118,7 @@ def test_one_estimator_in_two_threads_at_once_gives_each_frame_its_own_depth():
     # Real frames: two threads sharing one matcher overwrite each other's buffers there.
     seq = KittiRawSequence(DRIVE)
     frames = [seq[i] for i in range(0, 40, 5)]
-    est = SgbmEstimator(SgbmConfig(lr_scale=0.5))
+    est = SgbmEstimator()
     alone = [est(f).disparity for f in frames]
     threads = cv2.getNumThreads()
     cv2.setNumThreads(1)  # as the pipeline runs them: each call in its own thread only
@@ -245,8 +222,7 @@ def test_downscale_keeps_full_resolution_and_accuracy(pair):
 
 @pytest.mark.parametrize("kw", [dict(num_disparities=100), dict(block_size=4),
                                 dict(mode="fast"), dict(downscale=0.0), dict(lr_max_diff=-1),
-                                dict(confidence_texture_grey=0.0), dict(lr_scale=0.0),
-                                dict(lr_scale=1.5)])
+                                dict(confidence_texture_grey=0.0)])
 def test_config_validation(kw):
     with pytest.raises(ConfigError):
         SgbmConfig(**kw)
@@ -274,11 +250,11 @@ def test_kitti_frame0_against_velodyne():
 
     frame = KittiRawSequence(DRIVE)[0]
     assert frame.gt_disparity is not None
-    for scale in (None, 0.5):  # the full-size check, and the half-size one tsmap run takes
-        out = SgbmEstimator(SgbmConfig(lr_scale=scale))(frame)
-        m = disparity_metrics(out.disparity, frame.gt_disparity, pred_valid=out.valid)["all"]
-        assert m["n_gt"] > 10000
-        assert m["epe"] < 2.5 and m["d1"] < 10.0 and m["density"] > 60.0, (scale, m)
+    out = SgbmEstimator()(frame)
+    m = disparity_metrics(out.disparity, frame.gt_disparity, pred_valid=out.valid)["all"]
+    # Measured: EPE 1.68 px, D1 6.1 %, density 68.9 % of 16818 LiDAR pixels.
+    assert m["n_gt"] > 10000
+    assert m["epe"] < 2.5 and m["d1"] < 10.0 and m["density"] > 60.0, m
 
 
 def test_search_range_is_clamped_to_narrow_images():
