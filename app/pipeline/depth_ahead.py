@@ -1,4 +1,4 @@
-"""The next frame's images and depth, made in a worker thread while this frame is posed, fused
+"""The next frames' images and depth, made in worker threads while this frame is posed, fused
 and written.
 
 Only for an estimator without temporal state (SGBM, ground truth): its depth of a frame does
@@ -54,7 +54,7 @@ class DepthAhead:
         self._pool: ThreadPoolExecutor | None = None
         self._pending: dict[int, Future] = {}
         self._cv_threads: int | None = None
-        """OpenCV's thread count before the worker started (restored by close())."""
+        """OpenCV's thread count before the workers started (restored by close())."""
 
     def _work(self, position: int) -> AheadResult:
         t0 = time.perf_counter()
