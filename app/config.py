@@ -361,7 +361,7 @@ class PipelineConfig:
     eval_samples: int = 3
     """Frames kept for the disparity/error strip of the report."""
     overlap_depth: bool = True
-    """Make the next frame's depth in a worker thread while this one is posed, fused and
+    """Make the next frames' depth in worker threads while this one is posed, fused and
     written, where the estimator has no temporal state (SGBM, ground truth). The run's
     poses, map and files are the same either way; each frame's ``total`` time is then its
     wall time on the main thread, less than the sum of its stages."""

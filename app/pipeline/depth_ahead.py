@@ -100,7 +100,7 @@ class DepthAhead:
             _wait_quietly(self._pending.pop(next(iter(self._pending))))
 
     def close(self) -> None:
-        """Wait for the frame in flight, if any, and stop the worker."""
+        """Wait for the frames in flight, if any, and stop the workers."""
         self.drop()
         if self._pool is not None:
             import cv2

@@ -98,7 +98,7 @@ class MappingRun:
         self.depth_ahead = (DepthAhead(self.sequence, self.estimator)
                             if (cfg.pipeline.overlap_depth and not self.estimator.stateful
                                 and self.adapter is None) else None)
-        """The next frame's depth made while this one is posed and fused (None: serial)."""
+        """The next frames' depth made while this one is posed and fused (None: serial)."""
         self.reference = None
         self._reference_decided = self.adapter is None or not cfg.depth.adapt.compare
         tsdf_cfg = cfg.tsdf
@@ -240,7 +240,6 @@ class MappingRun:
     def _load(self, position: int) -> tuple[object | None, AheadResult | None]:
         """(the frame at ``position`` or None when it cannot be read: the run skips it, what
         the depth worker made of it or None)."""
-        made = None
         try:
             if self.depth_ahead is None:
                 return self.sequence[position], None
@@ -255,7 +254,7 @@ class MappingRun:
             return None, None
 
     def close_workers(self) -> None:
-        """Stop the depth worker (waiting for a frame it has in flight)."""
+        """Stop the depth workers (waiting for the frames they have in flight)."""
         if self.depth_ahead is not None:
             self.depth_ahead.close()
 
