@@ -71,8 +71,7 @@ class DepthAhead:
         ``frames_ahead`` are taken) and making their depth. Frames in flight that are not
         among them are dropped."""
         wanted = [int(p) for p in positions][:self.frames_ahead]
-        for position in [p for p in self._pending if p not in wanted]:
-            _wait_quietly(self._pending.pop(position))
+        _forget([self._pending.pop(p) for p in list(self._pending) if p not in wanted])
         if not wanted:
             return
         if self._pool is None:
@@ -95,12 +94,15 @@ class DepthAhead:
         return self._work(int(position))
 
     def drop(self) -> None:
-        """Forget the frames in flight (waited for, so nothing runs behind the caller)."""
-        while self._pending:
-            _wait_quietly(self._pending.pop(next(iter(self._pending))))
+        """Forget the frames in flight: those not started are cancelled, the others waited
+        for, so nothing runs behind the caller (an interrupt waits for two frames at most,
+        not four)."""
+        futures = list(self._pending.values())
+        self._pending.clear()
+        _forget(futures)
 
     def close(self) -> None:
-        """Wait for the frames in flight, if any, and stop the workers."""
+        """Drop the frames in flight, if any (drop()), and stop the workers."""
         self.drop()
         if self._pool is not None:
             import cv2
@@ -142,9 +144,13 @@ def _cores() -> int:
         return os.cpu_count() or 1
 
 
-def _wait_quietly(future: Future) -> None:
-    """Wait for a result nobody will use; its error, if any, belongs to no frame."""
-    try:
-        future.result()
-    except Exception:  # noqa: BLE001 - the frame was never asked for
-        pass
+def _forget(futures: list[Future]) -> None:
+    """Cancel the frames nobody will use that have not started, then wait for the others;
+    their errors, if any, belong to no frame. All are cancelled first: waiting for one
+    would free a worker to start the next."""
+    running = [f for f in futures if not f.cancel()]
+    for future in running:
+        try:
+            future.result()
+        except Exception:  # noqa: BLE001 - the frame was never asked for
+            pass

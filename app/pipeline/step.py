@@ -254,7 +254,8 @@ class MappingRun:
             return None, None
 
     def close_workers(self) -> None:
-        """Stop the depth workers (waiting for the frames they have in flight)."""
+        """Stop the depth workers (the frames they have not started are cancelled, the
+        others waited for)."""
         if self.depth_ahead is not None:
             self.depth_ahead.close()
 

@@ -42,7 +42,7 @@ def test_a_submitted_frame_is_made_in_the_worker_and_taken_in_turn():
         first = ahead.take(0)  # nothing submitted: made here
         assert (first.frame, first.depth, first.error) == ("frame 0", "depth of frame 0", None)
         assert est.threads["frame 0"] == threading.current_thread().name
-        ahead.submit([1, 2, 3])  # two in flight at most: 3 waits for the next call
+        ahead.submit([1, 2, 3])
         got = ahead.take(1)
         assert (got.frame, got.depth) == ("frame 1", "depth of frame 1")
         assert est.threads["frame 1"].startswith("tsmap-depth")
@@ -53,9 +53,33 @@ def test_a_submitted_frame_is_made_in_the_worker_and_taken_in_turn():
         # Frames in flight that are not asked for any more are dropped; the asked one is made.
         ahead.submit([7])
         assert ahead.take(5).frame == "frame 5"
-        ahead.drop()  # 7, never asked for, waited for
-        assert sorted(seq.read) == [0, 1, 2, 3, 5, 7]
+        ahead.drop()  # 7, never asked for: cancelled, or waited for if it had started
+        assert set(seq.read) - {7} == {0, 1, 2, 3, 5}
+        assert "frame 5" in est.threads and ahead._pending == {}
     finally:
+        ahead.close()
+
+
+def test_dropped_frames_that_have_not_started_are_cancelled():
+    started, gate = threading.Semaphore(0), threading.Event()
+
+    class _Held(_Estimator):
+        def __call__(self, frame, cur_from_prev=None):
+            started.release()
+            assert gate.wait(10)
+            return super().__call__(frame, cur_from_prev)
+
+    seq, est = _Sequence(), _Held()
+    ahead = DepthAhead(seq, est)
+    try:
+        ahead.submit([1, 2, 3, 4])  # two workers: 1 and 2 run, 3 and 4 wait
+        assert started.acquire(timeout=10) and started.acquire(timeout=10)
+        threading.Timer(0.2, gate.set).start()
+        ahead.drop()  # 3 and 4 are cancelled, 1 and 2 waited for
+        assert sorted(seq.read) == [1, 2] and sorted(est.threads) == ["frame 1", "frame 2"]
+        assert ahead.take(3).depth == "depth of frame 3"  # made again when asked for
+    finally:
+        gate.set()
         ahead.close()
 
 
