@@ -8,12 +8,12 @@ settings as ``--set`` items), so a load that changes over the minutes weighs on 
 The rate is the frame loop's, from ``run.json`` (``mapping_s``; the export and the scoring
 after it are left out). Prints each round, the median of the per-round ratios to the first
 variant, and whether each variant's ``poses_kitti.txt`` and map (``cloud.ply``'s vertices
-as a set) are byte-identical to the first's; the depth stage's median time (timings.csv; its
-ratio is the first's time over the variant's, so made ahead, on a worker with fewer OpenCV
-threads, it reads below 1 while the run is faster), the
-disparity's D1 against the LiDAR (metrics.json) and, with ``-- --save-disparity``, how far each
-variant's disparity PNGs are from the first's (in the first round). Without --variant:
-``before`` (the serial loop) against the defaults.
+as a set) are byte-identical to the first's. Also the depth stage's median time (timings.csv;
+its ratio is the first's time over the variant's, so made ahead, on a worker with fewer
+OpenCV threads, it reads below 1 while the run is faster), the disparity's D1 against the
+LiDAR (metrics.json) and, with ``-- --save-disparity``, how far each variant's disparity PNGs
+are from the first's (in the first round). Without --variant: ``before`` (the serial loop)
+against the defaults.
 """
 
 from __future__ import annotations

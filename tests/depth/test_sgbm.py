@@ -252,7 +252,6 @@ def test_kitti_frame0_against_velodyne():
     assert frame.gt_disparity is not None
     out = SgbmEstimator()(frame)
     m = disparity_metrics(out.disparity, frame.gt_disparity, pred_valid=out.valid)["all"]
-    # Measured: EPE 1.68 px, D1 6.1 %, density 68.9 % of 16818 LiDAR pixels.
     assert m["n_gt"] > 10000
     assert m["epe"] < 2.5 and m["d1"] < 10.0 and m["density"] > 60.0, m
 
